@@ -1,0 +1,65 @@
+"""Deterministic, atomic writers for NPZ arrays and Parquet tables.
+
+``np.savez_compressed`` stamps every zip member with the current time, so two runs that compute
+identical arrays write different bytes. Sharded runs must publish byte-identical unions, so arrays
+are written here with a fixed timestamp (what ``np.load`` reads back is unchanged).
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+_FIXED_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def _atomic_target(path: Path) -> tuple[int, str]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+
+
+def save_npz(path: Path | str, compress: bool = True, **arrays: np.ndarray) -> None:
+    """Write ``arrays`` as an NPZ file byte-for-byte reproducibly, replacing ``path`` atomically."""
+    path = Path(path)
+    fd, tmp = _atomic_target(path)
+    os.close(fd)
+    try:
+        method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+        with zipfile.ZipFile(tmp, "w", compression=method) as zf:
+            for name in sorted(arrays):
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=_FIXED_TIME)
+                info.compress_type = method
+                info.external_attr = 0o644 << 16
+                zf.writestr(info, buf.getvalue())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def write_table(path: Path | str, rows: Sequence[Mapping[str, Any]] | pa.Table,
+                schema: pa.Schema | None = None) -> pa.Table:
+    """Write rows (list of dicts) or a table as Parquet, atomically; returns the table written."""
+    path = Path(path)
+    table = rows if isinstance(rows, pa.Table) else pa.Table.from_pylist(list(rows), schema=schema)
+    fd, tmp = _atomic_target(path)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp, compression="zstd")
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return table

@@ -1,0 +1,180 @@
+"""The ``disprcnn`` console script: one subcommand per stage plus artifact tools."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from pipeline.config import ConfigError, load_config
+from pipeline.kitti import KittiFormatError
+from pipeline.runner import Pipeline, RunOptions, parse_shard
+from pipeline.store import LockedError, Store
+
+
+def default_artifacts() -> Path:
+    return Path(os.environ.get("DISPRCNN_ARTIFACTS", "artifacts")).resolve()
+
+
+def make_pipeline(profile: str, overrides: tuple[str, ...], artifacts: Path) -> Pipeline:
+    from stages import SCHEMA, STAGES
+
+    config = load_config(profile, overrides, SCHEMA)
+    return Pipeline(STAGES, config, Store(artifacts))
+
+
+def _fail(err: Exception) -> None:
+    click.echo(f"error: {err}", err=True)
+    sys.exit(2)
+
+
+def profile_options(fn: Any) -> Any:
+    fn = click.option("--artifacts", type=click.Path(path_type=Path), default=None,
+                      help="Artifact store root (default ./artifacts or $DISPRCNN_ARTIFACTS).")(fn)
+    fn = click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+                      help="Override one profile value; repeatable.")(fn)
+    fn = click.option("--profile", default="demo", show_default=True,
+                      help="Profile name in configs/ or a path to a TOML file.")(fn)
+    return fn
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def main() -> None:
+    """Disp R-CNN as a staged, reproducible pipeline. Stages read and write versioned artifacts."""
+
+
+def run_stage_command(name: str, profile: str, overrides: tuple[str, ...], artifacts: Path | None,
+                      workers: int, shard: str | None, merge: bool, no_upstream: bool) -> None:
+    try:
+        pipe = make_pipeline(profile, overrides, artifacts or default_artifacts())
+        options = RunOptions(workers=workers, shard=parse_shard(shard) if shard else None, merge=merge)
+        results = pipe.run(name, options, upstream=not no_upstream)
+    except (ConfigError, KittiFormatError, LockedError, ValueError, RuntimeError, FileNotFoundError) as err:
+        _fail(err)
+        return
+    for result in results:
+        click.echo(result.message)
+    if results and results[-1].status == "incomplete":
+        sys.exit(3)
+
+
+def _stage_command(name: str, help_text: str) -> None:
+    @main.command(name, help=help_text)
+    @profile_options
+    @click.option("--workers", type=int, default=1, show_default=True, help="Process pool size (per-item stages).")
+    @click.option("--shard", default=None, metavar="I/N", help="Run only shard I of N (per-item stages).")
+    @click.option("--merge", is_flag=True, help="Publish the union of finished shards.")
+    @click.option("--no-upstream", is_flag=True, help="Fail instead of running missing upstream stages.")
+    def command(profile: str, overrides: tuple[str, ...], artifacts: Path | None, workers: int,
+                shard: str | None, merge: bool, no_upstream: bool) -> None:
+        run_stage_command(name, profile, overrides, artifacts, workers, shard, merge, no_upstream)
+
+
+def register_stage_commands() -> None:
+    from stages import STAGES, standalone_commands
+
+    special = standalone_commands()
+    for st in STAGES:
+        if st.name in special:
+            main.add_command(special[st.name], st.name)
+        else:
+            _stage_command(st.name, st.description or f"Run the {st.name} stage.")
+
+
+@main.command("run")
+@profile_options
+@click.argument("stage")
+@click.option("--workers", type=int, default=1, show_default=True)
+@click.option("--shard", default=None, metavar="I/N")
+@click.option("--merge", is_flag=True)
+def run_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None, stage: str, workers: int,
+            shard: str | None, merge: bool) -> None:
+    """Run STAGE and whatever upstream of it is missing."""
+    run_stage_command(stage, profile, overrides, artifacts, workers, shard, merge, False)
+
+
+@main.command("dag")
+@profile_options
+def dag_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None) -> None:
+    """Print the stages in run order with their upstream stages and current version ids."""
+    try:
+        pipe = make_pipeline(profile, overrides, artifacts or default_artifacts())
+    except ConfigError as err:
+        _fail(err)
+        return
+    for name in pipe.order:
+        res = pipe.resolve(name)
+        done = "complete" if pipe.store.is_complete(name, res.version) else "missing"
+        ups = ", ".join(res.inputs) or "-"
+        click.echo(f"{name:<20} {res.version}  {done:<8}  <- {ups}")
+
+
+@main.command("artifacts")
+@click.option("--artifacts", type=click.Path(path_type=Path), default=None)
+def artifacts_cmd(artifacts: Path | None) -> None:
+    """List stages, versions, status and headline metrics."""
+    from pipeline.inspect import list_artifacts
+
+    click.echo(list_artifacts(Store(artifacts or default_artifacts())))
+
+
+@main.command("inspect")
+@click.argument("ref", metavar="STAGE[@VERSION]")
+@click.option("--artifacts", type=click.Path(path_type=Path), default=None)
+@click.option("--png", "png", type=click.Path(path_type=Path), default=None, help="Write a PNG preview here.")
+@click.option("--item", default=None, help="Which item (e.g. image id) the preview shows.")
+@click.option("--instance", default=None, help="Which instance the preview shows, where the stage has them.")
+def inspect_cmd(ref: str, artifacts: Path | None, png: Path | None, item: str | None, instance: str | None) -> None:
+    """Show a version's manifest, each table's schema, row count and numeric summaries."""
+    from pipeline.inspect import inspect_version, write_preview
+
+    store = Store(artifacts or default_artifacts())
+    try:
+        stage, version = store.resolve(ref)
+        click.echo(inspect_version(store, stage, version))
+        if png is not None:
+            out = write_preview(store, stage, version, png, item=item, instance=instance)
+            click.echo(f"preview written to {out}")
+    except (FileNotFoundError, KeyError, ValueError) as err:
+        _fail(err)
+
+
+@main.command("diff")
+@click.argument("ref_a", metavar="STAGE@A")
+@click.argument("ref_b", metavar="STAGE@B")
+@click.option("--artifacts", type=click.Path(path_type=Path), default=None)
+def diff_cmd(ref_a: str, ref_b: str, artifacts: Path | None) -> None:
+    """Show the params, inputs and summary-metric differences of two versions."""
+    from pipeline.inspect import diff_versions
+
+    store = Store(artifacts or default_artifacts())
+    try:
+        click.echo(diff_versions(store, store.resolve(ref_a), store.resolve(ref_b)))
+    except FileNotFoundError as err:
+        _fail(err)
+
+
+@main.command("bench")
+@click.argument("name")
+@profile_options
+@click.option("--out", type=click.Path(path_type=Path), default=None, help="JSON result path.")
+def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Path | None, out: Path | None) -> None:
+    """Run a benchmark (see pipeline/bench.py) and write its result as an artifact."""
+    from pipeline.bench import BENCHMARKS
+
+    if name not in BENCHMARKS:
+        _fail(KeyError(f"unknown benchmark {name!r}; known: {', '.join(BENCHMARKS)}"))
+    root = artifacts or default_artifacts()
+    pipe = make_pipeline(profile, overrides, root)
+    result = BENCHMARKS[name](pipe)
+    out = out or root / "bench" / f"{name}-{profile}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    click.echo(json.dumps(result, indent=2))
+    click.echo(f"written to {out}")
+
+
+register_stage_commands()

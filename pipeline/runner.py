@@ -1,0 +1,353 @@
+"""Resolve stage versions from a profile and run the DAG, reusing every complete version.
+
+The version of a stage is a hash of its params, its upstream versions, a fingerprint of its external
+inputs and its code version (``store.version_id``), so it can be computed for the whole DAG before
+anything runs. Running a target runs each missing ancestor first; complete versions cost nothing.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import sys
+import time
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from tqdm import tqdm
+
+from pipeline.config import Config, params_to_dict
+from pipeline.stage import Stage, StageContext, check_dag
+from pipeline.store import CHUNKS_DIR, LockedError, Store, atomic_write_json, now_iso, version_id
+
+
+@dataclass(frozen=True)
+class Resolved:
+    stage: Stage
+    version: str
+    params: Any
+    inputs: dict[str, str]  # upstream stage -> version
+    reads: dict[str, Any]  # other sections this stage reads
+    fingerprint: str | None
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    workers: int = 1
+    shard: tuple[int, int] | None = None  # (index, count)
+    merge: bool = False  # only publish a version whose chunks are all done
+    quiet: bool = False
+
+
+@dataclass
+class RunResult:
+    stage: str
+    version: str
+    status: str  # "up to date" | "published" | "shard done" | "incomplete"
+    path: Path
+    message: str = ""
+    summary: dict = field(default_factory=dict)
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` with 0 <= I < N."""
+    try:
+        index_s, count_s = text.split("/")
+        index, count = int(index_s), int(count_s)
+    except ValueError:
+        raise ValueError(f"--shard {text!r}: expected I/N, e.g. 0/4") from None
+    if count < 1 or not 0 <= index < count:
+        raise ValueError(f"--shard {text!r}: need 0 <= I < N")
+    return index, count
+
+
+def _run_chunk(process: Callable, ctx: StageContext, chunk_index: int, item_ids: list[str]) -> tuple[int, float]:
+    """Process one chunk and record it; the marker is written last, so a killed chunk reruns."""
+    start = time.perf_counter()
+    rows = process(ctx, item_ids)
+    if len(rows) != len(item_ids):
+        raise RuntimeError(f"stage {ctx.stage}: process() returned {len(rows)} rows for {len(item_ids)} items")
+    seconds = time.perf_counter() - start
+    marker = ctx.workdir / CHUNKS_DIR / f"{chunk_index:05d}.json"
+    atomic_write_json(marker, {"items": item_ids, "rows": rows, "seconds": seconds})
+    return chunk_index, seconds
+
+
+def _worker_init() -> None:
+    # One process per core: keep each worker's BLAS/OpenCV single-threaded.
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+class Pipeline:
+    def __init__(self, stages: Sequence[Stage], config: Config, store: Store) -> None:
+        self.stages = {st.name: st for st in stages}
+        self.config = config
+        self.store = store
+        self.order = check_dag(list(stages), config)
+        self._resolved: dict[str, Resolved] = {}
+
+    def stage(self, name: str) -> Stage:
+        if name not in self.stages:
+            raise KeyError(f"unknown stage {name!r}; stages: {', '.join(self.order)}")
+        return self.stages[name]
+
+    def resolve(self, name: str) -> Resolved:
+        if name in self._resolved:
+            return self._resolved[name]
+        st = self.stage(name)
+        params = self.config[st.section]
+        inputs = {up: self.resolve(up).version for up in st.upstream_for(self.config)}
+        reads = {sec: params_to_dict(self.config[sec]) for sec in st.reads}
+        fingerprint = st.fingerprint(params) if st.fingerprint else None
+        version = version_id(st.name, params_to_dict(params), inputs, fingerprint, st.code_version, reads)
+        res = Resolved(st, version, params, inputs, reads, fingerprint)
+        self._resolved[name] = res
+        return res
+
+    def ancestors(self, name: str) -> list[str]:
+        """``name`` and everything upstream of it, in run order."""
+        needed: set[str] = set()
+
+        def visit(n: str) -> None:
+            if n in needed:
+                return
+            needed.add(n)
+            for up in self.stage(n).upstream_for(self.config):
+                visit(up)
+
+        visit(name)
+        return [n for n in self.order if n in needed]
+
+    def context(self, name: str, workdir: Path | None = None) -> StageContext:
+        res = self.resolve(name)
+        inputs = {up: self.store.version_dir(up, v) for up, v in res.inputs.items()}
+        extra = {sec: self.config[sec] for sec in res.stage.reads}
+        wd = workdir if workdir is not None else self.store.partial_dir(name, res.version)
+        return StageContext(name, res.version, res.params, inputs, wd, extra)
+
+    def run(self, target: str, options: RunOptions = RunOptions(), upstream: bool = True) -> list[RunResult]:
+        """Run ``target`` (and, with ``upstream``, its missing ancestors). Execution options
+        (workers, shard, merge) apply to ``target`` only; ancestors run unsharded."""
+        results = []
+        names = self.ancestors(target) if upstream else [target]
+        for name in names:
+            opts = options if name == target else RunOptions(workers=options.workers, quiet=options.quiet)
+            result = self.run_one(name, opts)
+            results.append(result)
+            if result.status not in ("up to date", "published"):
+                break
+        return results
+
+    def run_one(self, name: str, options: RunOptions) -> RunResult:
+        res = self.resolve(name)
+        st = res.stage
+        final = self.store.version_dir(name, res.version)
+        if self.store.is_complete(name, res.version):
+            self.store.set_latest(name, res.version)
+            return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
+        for up, v in res.inputs.items():
+            if not self.store.is_complete(up, v):
+                raise RuntimeError(f"{name}: upstream {up}@{v} is not published; run it first")
+        if st.per_item:
+            return self._run_items(res, options)
+        if options.shard is not None or options.merge:
+            raise ValueError(f"stage {name} is not a per-item stage: --shard and --merge do not apply")
+        with self.store.lock(name, res.version):
+            if self.store.is_complete(name, res.version):
+                return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
+            ctx = self.context(name)
+            ctx.workdir.mkdir(parents=True, exist_ok=True)
+            start = time.perf_counter()
+            summary = st.run(ctx) or {}
+            wall = time.perf_counter() - start
+            self._publish(res, summary, wall, wall, None)
+        return RunResult(name, res.version, "published", final, self._done_line(res, summary, wall), summary)
+
+    # -- per-item stages -------------------------------------------------------------------------
+
+    def _chunks(self, ctx: StageContext, st: Stage) -> list[list[str]]:
+        items = st.items(ctx)
+        if len(set(items)) != len(items):
+            raise RuntimeError(f"stage {st.name}: items() returned duplicate ids")
+        size = st.chunk_size_for(ctx.params)
+        return [items[i : i + size] for i in range(0, len(items), size)]
+
+    def _done_chunks(self, ctx: StageContext, chunks: list[list[str]]) -> set[int]:
+        done = set()
+        cdir = ctx.workdir / CHUNKS_DIR
+        for i, chunk in enumerate(chunks):
+            marker = cdir / f"{i:05d}.json"
+            if marker.is_file():
+                try:
+                    if json.loads(marker.read_text())["items"] == chunk:
+                        done.add(i)
+                except (json.JSONDecodeError, KeyError):
+                    pass  # a marker from an interrupted write: redo the chunk
+        return done
+
+    def _run_items(self, res: Resolved, options: RunOptions) -> RunResult:
+        name, st = res.stage.name, res.stage
+        ctx = self.context(name)
+        ctx.workdir.mkdir(parents=True, exist_ok=True)
+        final = self.store.version_dir(name, res.version)
+        start = time.perf_counter()
+        if options.merge:
+            return self._try_finalize(res, ctx, start, require=True)
+        shard_tag = f"-shard-{options.shard[0]}-of-{options.shard[1]}" if options.shard else ""
+        # Whole runs hold the version lock exclusively; shards share it and lock their own slice.
+        with self.store.lock(name, res.version, shared=options.shard is not None):
+            with self.store.lock(name, res.version, name=shard_tag) if shard_tag else _null():
+                chunks = self._chunks(ctx, st)
+                done = self._done_chunks(ctx, chunks)
+                todo = [
+                    i
+                    for i in range(len(chunks))
+                    if i not in done and (options.shard is None or i % options.shard[1] == options.shard[0])
+                ]
+                n_items = sum(len(chunks[i]) for i in todo)
+                resumed = f", resuming: {len(done)}/{len(chunks)} chunks already done" if done else ""
+                if not options.quiet:
+                    print(f"{name}@{res.version}: {n_items} items in {len(todo)} chunks{resumed}", file=sys.stderr)
+                self._process_chunks(st, ctx, chunks, todo, options)
+        if options.shard is not None:
+            try:
+                return self._try_finalize(res, ctx, start, require=False)
+            except LockedError:
+                return RunResult(name, res.version, "shard done", final,
+                                 f"{name}@{res.version}: shard {options.shard[0]}/{options.shard[1]} done; "
+                                 "another shard is still running and will publish")
+        return self._try_finalize(res, ctx, start, require=True)
+
+    def _process_chunks(self, st: Stage, ctx: StageContext, chunks: list[list[str]], todo: list[int],
+                        options: RunOptions) -> None:
+        bar = tqdm(total=sum(len(chunks[i]) for i in todo), desc=st.name, unit="item",
+                   disable=options.quiet or not todo, file=sys.stderr)
+        try:
+            if options.workers <= 1 or len(todo) <= 1:
+                for i in todo:
+                    _run_chunk(st.process, ctx, i, chunks[i])
+                    bar.update(len(chunks[i]))
+                return
+            saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+            os.environ.update({k: "1" for k in saved})
+            try:
+                mp = multiprocessing.get_context("spawn")
+                with ProcessPoolExecutor(options.workers, mp_context=mp, initializer=_worker_init) as pool:
+                    futures = {pool.submit(_run_chunk, st.process, ctx, i, chunks[i]): i for i in todo}
+                    pending = set(futures)
+                    while pending:
+                        finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                        for fut in finished:
+                            fut.result()  # re-raise a worker's error here
+                            bar.update(len(chunks[futures[fut]]))
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
+        finally:
+            bar.close()
+
+    def _try_finalize(self, res: Resolved, ctx: StageContext, start: float, require: bool) -> RunResult:
+        name = res.stage.name
+        final = self.store.version_dir(name, res.version)
+        with self.store.lock(name, res.version):
+            if self.store.is_complete(name, res.version):
+                return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
+            if not ctx.workdir.is_dir():
+                raise RuntimeError(f"{name}@{res.version}: nothing to merge (no partial directory)")
+            chunks = self._chunks(ctx, res.stage)
+            done = self._done_chunks(ctx, chunks)
+            missing = [i for i in range(len(chunks)) if i not in done]
+            if missing:
+                msg = f"{name}@{res.version}: {len(missing)} of {len(chunks)} chunks not done yet (e.g. {missing[:5]})"
+                if require:
+                    raise RuntimeError(msg)
+                return RunResult(name, res.version, "incomplete", final, msg)
+            rows: list[dict] = []
+            work = 0.0
+            for i in range(len(chunks)):
+                record = json.loads((ctx.workdir / CHUNKS_DIR / f"{i:05d}.json").read_text())
+                rows.extend(record["rows"])
+                work += float(record.get("seconds", 0.0))
+            t0 = time.perf_counter()
+            summary = res.stage.finalize(ctx, rows) or {}
+            work += time.perf_counter() - t0
+            wall = time.perf_counter() - start
+            counts: dict[str, int] = {}
+            for row in rows:
+                status = str(row.get("status", "ok"))
+                counts[status] = counts.get(status, 0) + 1
+            self._publish(res, summary, wall, work, {"total": len(rows), "by_status": counts})
+        return RunResult(name, res.version, "published", final, self._done_line(res, summary, wall, counts), summary)
+
+    def _publish(self, res: Resolved, summary: dict, wall: float, work: float, items: dict | None) -> None:
+        manifest = {
+            "schema": "disprcnn-manifest/1",
+            "stage": res.stage.name,
+            "version": res.version,
+            "code_version": res.stage.code_version,
+            "profile": self.config.profile,
+            "params": params_to_dict(res.params),
+            "inputs": res.inputs,
+            "reads": res.reads,
+            "fingerprint": res.fingerprint,
+            "created": now_iso(),
+            "wall_seconds": round(wall, 3),
+            "work_seconds": round(work, 3),
+            "items": items,
+            "summary": summary,
+            "status": "complete",
+        }
+        self.store.publish(res.stage.name, res.version, manifest)
+
+    @staticmethod
+    def _done_line(res: Resolved, summary: dict, wall: float, counts: dict | None = None) -> str:
+        parts = [f"{res.stage.name}@{res.version}: published in {wall:.1f} s"]
+        if counts:
+            parts.append(", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
+        headline = [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                    for k, v in list(summary.items())[:4] if isinstance(v, (int, float, str))]
+        if headline:
+            parts.append(" ".join(headline))
+        return "; ".join(parts)
+
+
+class _null:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+def run_standalone(pipe: Pipeline, name: str, out_dir: Path, workers: int = 1) -> dict:
+    """Run a per-item stage into ``out_dir`` outside the artifact store (e.g. ``synth-data --out``).
+
+    Chunk markers make it resumable like a stage run; they are removed once the output is complete.
+    """
+    import shutil
+
+    st = pipe.stage(name)
+    if not st.per_item:
+        raise ValueError(f"stage {name} cannot run standalone")
+    ctx = pipe.context(name, workdir=out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    chunks = pipe._chunks(ctx, st)
+    done = pipe._done_chunks(ctx, chunks)
+    todo = [i for i in range(len(chunks)) if i not in done]
+    pipe._process_chunks(st, ctx, chunks, todo, RunOptions(workers=workers))
+    rows = []
+    for i in range(len(chunks)):
+        rows.extend(json.loads((out_dir / CHUNKS_DIR / f"{i:05d}.json").read_text())["rows"])
+    summary = st.finalize(ctx, rows) or {}
+    shutil.rmtree(out_dir / CHUNKS_DIR, ignore_errors=True)
+    return summary

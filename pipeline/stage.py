@@ -1,0 +1,117 @@
+"""Stage declarations.
+
+A stage is a declaration plus functions: a name, the profile section holding its frozen params, its
+upstream stages, a ``CODE_VERSION`` that is bumped when its algorithm changes, and how it runs.
+
+Two shapes of stage exist:
+
+* a *whole* stage implements ``run(ctx) -> summary``, writing its files into ``ctx.workdir``;
+* a *per-item* stage implements ``items(ctx)`` (ordered item ids, e.g. image ids),
+  ``process(ctx, item_ids) -> rows`` (writes the items' files and returns one status row per item)
+  and ``finalize(ctx, rows) -> summary`` (writes the tables). The runner splits the items into
+  chunks, records each finished chunk, fans chunks out to ``--workers`` processes or ``--shard I/N``
+  machines, resumes a killed run where it stopped, and publishes the union.
+
+Library code never sees a ``StageContext``: stages unpack it and call the libraries with plain
+arguments.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What a running stage may see: its params, its inputs' directories and its work directory."""
+
+    stage: str
+    version: str
+    params: Any
+    inputs: Mapping[str, Path]
+    workdir: Path
+    # Sections of other stages this one is allowed to read (declared in ``reads``), e.g. the
+    # dataset root; they are part of the version id.
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A declared batch job.
+
+    ``upstream`` may be a tuple or a function of the loaded config (a stage whose inputs depend on
+    a parameter, e.g. ``dataset`` reads synth-data only when no real KITTI root is given).
+    ``fingerprint`` returns a content fingerprint of any external input (a KITTI root, a CAD
+    folder) so that the version id changes when that input does.
+    """
+
+    name: str
+    section: str
+    params_cls: type
+    code_version: int
+    upstream: Sequence[str] | Callable[[Any], Sequence[str]] = ()
+    reads: Sequence[str] = ()
+    run: Callable[[StageContext], dict] | None = None
+    items: Callable[[StageContext], list[str]] | None = None
+    process: Callable[[StageContext, list[str]], list[dict]] | None = None
+    finalize: Callable[[StageContext, list[dict]], dict] | None = None
+    fingerprint: Callable[[Any], str | None] | None = None
+    preview: Callable[..., None] | None = None  # preview(version_dir, png_path, **options)
+    chunk_size: Callable[[Any], int] | int = 8
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        per_item = (self.items, self.process, self.finalize)
+        if self.run is None and any(f is None for f in per_item):
+            raise ValueError(f"stage {self.name}: give run, or all of items/process/finalize")
+        if self.run is not None and any(f is not None for f in per_item):
+            raise ValueError(f"stage {self.name}: run and items/process/finalize are exclusive")
+        if not dataclasses.is_dataclass(self.params_cls):
+            raise ValueError(f"stage {self.name}: params_cls must be a dataclass")
+
+    @property
+    def per_item(self) -> bool:
+        return self.run is None
+
+    def upstream_for(self, config: Any) -> tuple[str, ...]:
+        up = self.upstream(config) if callable(self.upstream) else self.upstream
+        return tuple(up)
+
+    def chunk_size_for(self, params: Any) -> int:
+        size = self.chunk_size(params) if callable(self.chunk_size) else self.chunk_size
+        if size < 1:
+            raise ValueError(f"stage {self.name}: chunk size must be >= 1")
+        return int(size)
+
+
+def check_dag(stages: Sequence[Stage], config: Any) -> list[str]:
+    """Validate names and edges and return the stages in a topological order.
+
+    Rejects duplicate names, unknown upstream names and cycles when the stages are loaded.
+    """
+    by_name: dict[str, Stage] = {}
+    for st in stages:
+        if st.name in by_name:
+            raise ValueError(f"duplicate stage name {st.name!r}")
+        by_name[st.name] = st
+    order: list[str] = []
+    state: dict[str, int] = {}
+
+    def visit(name: str, path: tuple[str, ...]) -> None:
+        if state.get(name) == 2:
+            return
+        if state.get(name) == 1:
+            raise ValueError(f"stage cycle: {' -> '.join(path + (name,))}")
+        state[name] = 1
+        for up in by_name[name].upstream_for(config):
+            if up not in by_name:
+                raise ValueError(f"stage {name!r} names unknown upstream {up!r}")
+            visit(up, path + (name,))
+        state[name] = 2
+        order.append(name)
+
+    for st in stages:
+        visit(st.name, ())
+    return order

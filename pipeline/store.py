@@ -1,0 +1,192 @@
+"""The artifact store: ``artifacts/<stage>/<version>/`` directories with manifests.
+
+Layout of one stage::
+
+    artifacts/<stage>/
+        <version>/manifest.json     a published, complete version (never modified afterwards)
+        .partial-<version>/         work in progress; renamed to <version>/ when complete
+            _chunks/00012.json      per-item stages: the rows of a finished chunk
+        .lock-<version>             flock target; held while a run writes that version
+        latest                      text file: the version the last run resolved to
+
+A version directory exists only when complete (the rename is the commit), so a half-written
+output can never pass as done.
+"""
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+MANIFEST_SCHEMA = "1"
+CHUNKS_DIR = "_chunks"
+
+
+class LockedError(RuntimeError):
+    """Another process is writing the same stage version."""
+
+
+def version_id(
+    stage: str,
+    params: Mapping[str, Any],
+    inputs: Mapping[str, str],
+    fingerprint: str | None,
+    code_version: int,
+    extra: Mapping[str, Any] | None = None,
+) -> str:
+    """Short content hash of everything that determines a stage's output."""
+    key = {
+        "stage": stage,
+        "params": params,
+        "inputs": dict(sorted(inputs.items())),
+        "fingerprint": fingerprint,
+        "code_version": code_version,
+    }
+    if extra:
+        key["reads"] = dict(sorted(extra.items()))
+    canonical = json.dumps(key, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()[:12]
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+@dataclass(frozen=True)
+class Store:
+    root: Path
+
+    def stage_dir(self, stage: str) -> Path:
+        return self.root / stage
+
+    def version_dir(self, stage: str, version: str) -> Path:
+        return self.stage_dir(stage) / version
+
+    def partial_dir(self, stage: str, version: str) -> Path:
+        return self.stage_dir(stage) / f".partial-{version}"
+
+    def is_complete(self, stage: str, version: str) -> bool:
+        return (self.version_dir(stage, version) / "manifest.json").is_file()
+
+    def manifest(self, stage: str, version: str) -> dict:
+        path = self.version_dir(stage, version) / "manifest.json"
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{stage}@{version}: no published manifest at {path}") from None
+
+    def latest(self, stage: str) -> str | None:
+        path = self.stage_dir(stage) / "latest"
+        return path.read_text().strip() if path.is_file() else None
+
+    def set_latest(self, stage: str, version: str) -> None:
+        atomic_write_text(self.stage_dir(stage) / "latest", version + "\n")
+
+    def stages(self) -> list[str]:
+        if not self.root.is_dir():
+            return []
+        return sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+    def versions(self, stage: str) -> list[str]:
+        """Published versions, oldest first."""
+        sdir = self.stage_dir(stage)
+        if not sdir.is_dir():
+            return []
+        found = [p for p in sdir.iterdir() if p.is_dir() and (p / "manifest.json").is_file()]
+        return [p.name for p in sorted(found, key=lambda p: self.manifest(stage, p.name).get("created", ""))]
+
+    def resolve(self, ref: str) -> tuple[str, str]:
+        """``STAGE`` (its latest) or ``STAGE@VERSION`` (a unique prefix is enough)."""
+        stage, _, version = ref.partition("@")
+        if not version:
+            latest = self.latest(stage)
+            if latest is None:
+                raise FileNotFoundError(f"stage {stage!r} has no published version under {self.root}")
+            return stage, latest
+        matches = [v for v in self.versions(stage) if v.startswith(version)]
+        if len(matches) != 1:
+            known = ", ".join(self.versions(stage)) or "none"
+            what = "no" if not matches else "an ambiguous"
+            raise FileNotFoundError(f"{what} version {version!r} of stage {stage!r} (published: {known})")
+        return stage, matches[0]
+
+    @contextlib.contextmanager
+    def lock(self, stage: str, version: str, shared: bool = False, name: str = "") -> Iterator[None]:
+        """flock on a per-version lock file; the kernel releases it if the process is killed."""
+        self.stage_dir(stage).mkdir(parents=True, exist_ok=True)
+        path = self.stage_dir(stage) / f".lock-{version}{name}"
+        fh = open(path, "a+")
+        try:
+            mode = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
+            try:
+                fcntl.flock(fh.fileno(), mode | fcntl.LOCK_NB)
+            except OSError as err:
+                if err.errno in (errno.EAGAIN, errno.EACCES):
+                    raise LockedError(
+                        f"{stage}@{version} is being written by another run (lock {path}); "
+                        "wait for it or stop it"
+                    ) from None
+                raise
+            yield
+        finally:
+            fh.close()
+
+    def publish(self, stage: str, version: str, manifest: dict) -> Path:
+        """Write the manifest into the partial directory and rename it into place."""
+        partial = self.partial_dir(stage, version)
+        shutil.rmtree(partial / CHUNKS_DIR, ignore_errors=True)
+        manifest = dict(manifest)
+        manifest["files"] = summarize_files(partial)
+        atomic_write_json(partial / "manifest.json", manifest)
+        final = self.version_dir(stage, version)
+        os.replace(partial, final)
+        self.set_latest(stage, version)
+        return final
+
+
+def summarize_files(root: Path) -> dict:
+    """Top-level files listed with their sizes; sub-directories as file counts and bytes."""
+    top: dict[str, int] = {}
+    dirs: dict[str, dict[str, int]] = {}
+    for dirpath, _, filenames in os.walk(root):
+        rel = Path(dirpath).relative_to(root)
+        for fname in filenames:
+            if fname == "manifest.json" and rel == Path("."):
+                continue
+            size = (Path(dirpath) / fname).stat().st_size
+            if rel == Path("."):
+                top[fname] = size
+            else:
+                entry = dirs.setdefault(rel.as_posix(), {"files": 0, "bytes": 0})
+                entry["files"] += 1
+                entry["bytes"] += size
+    total = sum(top.values()) + sum(d["bytes"] for d in dirs.values())
+    return {"total_bytes": total, "top": dict(sorted(top.items())), "dirs": dict(sorted(dirs.items()))}
+
+
+def now_iso() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")

@@ -1,0 +1,76 @@
+"""Profiles: typed sections, overrides, and errors that name the offending key."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import ConfigError, load_config, parse_override
+
+
+@dataclass(frozen=True)
+class Toy:
+    n: int
+    rate: float
+    name: str
+    flag: bool
+    sizes: tuple[int, ...]
+
+
+SCHEMA = {"toy": Toy}
+
+
+@pytest.fixture()
+def configs(tmp_path: Path) -> Path:
+    (tmp_path / "base.toml").write_text(
+        '[toy]\nn = 3\nrate = 1\nname = "a"\nflag = false\nsizes = [1, 2]\n'
+    )
+    (tmp_path / "child.toml").write_text('extends = "base"\n[toy]\nn = 5\n')
+    return tmp_path
+
+
+def test_values_are_typed_and_extends_overrides(configs: Path) -> None:
+    cfg = load_config("child", [], SCHEMA, configs)
+    assert cfg["toy"] == Toy(n=5, rate=1.0, name="a", flag=False, sizes=(1, 2))
+    assert isinstance(cfg["toy"].rate, float)
+
+
+def test_set_overrides_parse_toml_literals_and_bare_strings(configs: Path) -> None:
+    cfg = load_config("base", ["toy.n=7", "toy.name=/data/kitti/object", "toy.flag=true", "toy.sizes=[4]"],
+                      SCHEMA, configs)
+    assert cfg["toy"] == Toy(n=7, rate=1.0, name="/data/kitti/object", flag=True, sizes=(4,))
+    assert parse_override("a.b=0.5") == ("a", "b", 0.5)
+
+
+def test_unknown_key_names_it_and_the_valid_keys(configs: Path) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config("base", ["toy.rat=2"], SCHEMA, configs)
+    msg = str(err.value)
+    assert "toy.rat" in msg and "n, rate, name, flag, sizes" in msg
+
+
+def test_wrong_type_names_the_key(configs: Path) -> None:
+    with pytest.raises(ConfigError, match=r"toy\.n: expected an integer, got 'x'"):
+        load_config("base", ["toy.n=x"], SCHEMA, configs)
+    with pytest.raises(ConfigError, match=r"toy\.flag: expected a boolean"):
+        load_config("base", ["toy.flag=1"], SCHEMA, configs)
+    with pytest.raises(ConfigError, match=r"toy\.sizes\[1\]: expected an integer"):
+        load_config("base", ['toy.sizes=[1, "b"]'], SCHEMA, configs)
+
+
+def test_unknown_section_and_missing_key(configs: Path, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="unknown section 'tyo'.*valid sections: toy"):
+        load_config("base", ["tyo.n=1"], SCHEMA, configs)
+    (tmp_path / "partial.toml").write_text("[toy]\nn = 1\n")
+    with pytest.raises(ConfigError, match=r"\[toy\] is missing key\(s\) rate, name, flag, sizes"):
+        load_config("partial", [], SCHEMA, configs)
+
+
+def test_shipped_profiles_load() -> None:
+    from stages import SCHEMA as REAL
+
+    for profile in ("tiny", "demo", "paper"):
+        cfg = load_config(profile, [], REAL)
+        assert set(cfg.sections) == set(REAL)
+    assert load_config("tiny", [], REAL)["synth_data"].n_train < load_config("demo", [], REAL)["synth_data"].n_train

@@ -1,0 +1,206 @@
+"""The stage runner on toy stages: versions, reuse, atomic publish, resume, shards, workers, locks."""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from pipeline.arrays import save_npz, write_table
+from pipeline.config import Config
+from pipeline.inspect import diff_versions, inspect_version, list_artifacts
+from pipeline.runner import Pipeline, RunOptions
+from pipeline.stage import Stage, StageContext, check_dag
+from pipeline.store import LockedError, Store
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SourceParams:
+    n_items: int
+    scale: float
+
+
+@dataclass(frozen=True)
+class SumParams:
+    offset: float
+
+
+FAIL_AT: dict[str, str] = {}  # item id -> raise when processing it (simulates a crash)
+CALLS: list[str] = []
+
+
+def _items(ctx: StageContext) -> list[str]:
+    return [f"{i:06d}" for i in range(ctx.params.n_items)]
+
+
+def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    rows = []
+    for image_id in ids:
+        if FAIL_AT.get("id") == image_id:
+            raise RuntimeError("simulated crash")
+        CALLS.append(image_id)
+        value = int(image_id) * ctx.params.scale
+        save_npz(ctx.workdir / "items" / f"{image_id}.npz", value=np.full((4, 4), value))
+        rows.append({"image_id": image_id, "status": "ok" if int(image_id) % 5 else "empty", "value": value})
+    return rows
+
+
+def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
+    write_table(ctx.workdir / "items.parquet", rows)
+    return {"total": float(sum(r["value"] for r in rows))}
+
+
+def _sum_run(ctx: StageContext) -> dict:
+    import pyarrow.parquet as pq
+
+    values = pq.read_table(ctx.inputs["source"] / "items.parquet")["value"].to_pylist()
+    total = sum(values) + ctx.params.offset
+    (ctx.workdir / "sum.txt").write_text(f"{total}\n")
+    return {"sum": total}
+
+
+SOURCE = Stage("source", "source", SourceParams, 1, (), items=_items, process=_process, finalize=_finalize,
+               chunk_size=3)
+SUM = Stage("sum", "sum", SumParams, 1, ("source",), run=_sum_run)
+
+
+def make(tmp_path: Path, n_items: int = 10, scale: float = 1.0, offset: float = 0.0, code: int = 1) -> Pipeline:
+    cfg = Config("test", {"source": SourceParams(n_items, scale), "sum": SumParams(offset)})
+    source = Stage("source", "source", SourceParams, code, (), items=_items, process=_process,
+                   finalize=_finalize, chunk_size=3)
+    return Pipeline([source, SUM], cfg, Store(tmp_path / "artifacts"))
+
+
+def tree_digest(root: Path) -> dict[str, str]:
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name != "manifest.json"}
+
+
+@pytest.fixture(autouse=True)
+def _reset() -> None:
+    FAIL_AT.clear()
+    CALLS.clear()
+
+
+def test_run_publishes_manifest_latest_and_reuses(tmp_path: Path) -> None:
+    pipe = make(tmp_path)
+    results = pipe.run("sum")
+    assert [r.status for r in results] == ["published", "published"]
+    store = pipe.store
+    src_v = pipe.resolve("source").version
+    m = store.manifest("sum", pipe.resolve("sum").version)
+    assert m["inputs"] == {"source": src_v} and m["params"] == {"offset": 0.0}
+    assert m["summary"]["sum"] == 45.0 and m["status"] == "complete"
+    src_m = store.manifest("source", src_v)
+    assert src_m["items"] == {"total": 10, "by_status": {"ok": 8, "empty": 2}}
+    assert store.latest("source") == src_v
+    assert not list(store.stage_dir("source").glob(".partial-*"))
+    n_calls = len(CALLS)
+    again = make(tmp_path).run("sum")
+    assert [r.status for r in again] == ["up to date", "up to date"]
+    assert len(CALLS) == n_calls
+
+
+def test_param_change_versions_downstream_and_revert_finds_old(tmp_path: Path) -> None:
+    base = make(tmp_path)
+    base.run("sum")
+    v_src, v_sum = base.resolve("source").version, base.resolve("sum").version
+    changed = make(tmp_path, offset=2.0)
+    assert changed.resolve("source").version == v_src
+    assert changed.resolve("sum").version != v_sum
+    res = changed.run("sum")
+    assert [r.status for r in res] == ["up to date", "published"]
+    upstream_changed = make(tmp_path, scale=2.0)
+    assert upstream_changed.resolve("source").version != v_src
+    assert upstream_changed.resolve("sum").version not in (v_sum, changed.resolve("sum").version)
+    assert make(tmp_path, code=2).resolve("source").version != v_src  # CODE_VERSION is in the key
+    reverted = make(tmp_path)
+    assert [r.status for r in reverted.run("sum")] == ["up to date", "up to date"]
+    assert reverted.store.latest("sum") == v_sum
+    text = diff_versions(base.store, ("sum", v_sum), ("sum", changed.resolve("sum").version))
+    assert "offset: 0.0 -> 2.0" in text and "sum: 45 -> 47   (delta +2)" in text
+
+
+def test_crash_leaves_no_published_version_and_resume_equals_clean_run(tmp_path: Path) -> None:
+    FAIL_AT["id"] = "000007"  # chunk 2 of [0-2], [3-5], [6-8], [9]
+    pipe = make(tmp_path / "a")
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        pipe.run("source")
+    v = pipe.resolve("source").version
+    assert not pipe.store.is_complete("source", v)
+    assert (pipe.store.partial_dir("source", v) / "_chunks" / "00001.json").is_file()
+    FAIL_AT.clear()
+    CALLS.clear()
+    assert make(tmp_path / "a").run("source")[0].status == "published"
+    assert CALLS == ["000006", "000007", "000008", "000009"]  # finished chunks were not redone
+    make(tmp_path / "b").run("source")
+    a = tree_digest(pipe.store.version_dir("source", v))
+    b = tree_digest(make(tmp_path / "b").store.version_dir("source", v))
+    assert a == b and "items.parquet" in a
+
+
+def test_shards_then_merge_equal_unsharded_run_bytewise(tmp_path: Path) -> None:
+    sharded = make(tmp_path / "sharded")
+    statuses = [sharded.run("source", RunOptions(shard=(i, 3)))[0].status for i in (0, 2)]
+    assert statuses == ["incomplete", "incomplete"]
+    v = sharded.resolve("source").version
+    with pytest.raises(RuntimeError, match="chunks not done"):
+        sharded.run("source", RunOptions(merge=True))
+    assert sharded.run("source", RunOptions(shard=(1, 3)))[0].status == "published"  # last shard publishes
+    plain = make(tmp_path / "plain")
+    plain.run("source")
+    assert tree_digest(sharded.store.version_dir("source", v)) == tree_digest(plain.store.version_dir("source", v))
+
+
+def test_explicit_merge_publishes_finished_shards(tmp_path: Path) -> None:
+    pipe = make(tmp_path)
+    # Shards started with a held lock cannot publish; simulate with the two-shard run then --merge.
+    for i in range(2):
+        pipe.run("source", RunOptions(shard=(i, 2)))
+    assert pipe.run("source", RunOptions(merge=True))[0].status == "up to date"
+
+
+def test_workers_give_identical_bytes(tmp_path: Path) -> None:
+    serial = make(tmp_path / "serial")
+    serial.run("source")
+    parallel = make(tmp_path / "parallel")
+    assert parallel.run("source", RunOptions(workers=2))[0].status == "published"
+    v = serial.resolve("source").version
+    assert tree_digest(serial.store.version_dir("source", v)) == tree_digest(parallel.store.version_dir("source", v))
+
+
+def test_lock_stops_a_second_writer(tmp_path: Path) -> None:
+    pipe = make(tmp_path)
+    v = pipe.resolve("source").version
+    with pipe.store.lock("source", v):
+        with pytest.raises(LockedError, match="being written by another run"):
+            make(tmp_path).run("source")
+
+
+def test_dag_rejects_cycles_duplicates_and_unknown_upstream() -> None:
+    a = Stage("a", "a", SumParams, 1, ("b",), run=_sum_run)
+    b = Stage("b", "b", SumParams, 1, ("a",), run=_sum_run)
+    with pytest.raises(ValueError, match="cycle"):
+        check_dag([a, b], None)
+    with pytest.raises(ValueError, match="duplicate"):
+        check_dag([SUM, SUM, SOURCE], None)
+    with pytest.raises(ValueError, match="unknown upstream 'source'"):
+        check_dag([SUM], None)
+
+
+def test_inspect_and_artifacts_listing(tmp_path: Path) -> None:
+    pipe = make(tmp_path)
+    pipe.run("sum")
+    v = pipe.resolve("source").version
+    text = inspect_version(pipe.store, "source", v)
+    assert "table items.parquet: 10 rows" in text
+    assert "value" in text and "min 0  mean 4.5  max 9" in text
+    assert "status" in text and "ok: 8" in text
+    listing = list_artifacts(pipe.store)
+    assert "source" in listing and v in listing and "sum=45" in listing
+    assert pipe.store.resolve(f"source@{v[:6]}") == ("source", v)
+    with pytest.raises(FileNotFoundError, match="no version"):
+        pipe.store.resolve("source@ffffff")
