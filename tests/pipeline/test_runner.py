@@ -1,7 +1,6 @@
 """The stage runner on toy stages: versions, reuse, atomic publish, resume, shards, workers, locks."""
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +12,7 @@ from pipeline.inspect import diff_versions, inspect_version, list_artifacts
 from pipeline.runner import Pipeline, RunOptions
 from pipeline.stage import Stage, StageContext, check_dag
 from pipeline.store import LockedError, Store
+from testutil import tree_digest
 
 import numpy as np
 
@@ -72,11 +72,6 @@ def make(tmp_path: Path, n_items: int = 10, scale: float = 1.0, offset: float = 
     source = Stage("source", "source", SourceParams, code, (), items=_items, process=_process,
                    finalize=_finalize, chunk_size=3)
     return Pipeline([source, SUM], cfg, Store(tmp_path / "artifacts"))
-
-
-def tree_digest(root: Path) -> dict[str, str]:
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and p.name != "manifest.json"}
 
 
 @pytest.fixture(autouse=True)

@@ -1,0 +1,86 @@
+"""Benchmarks (``make bench``): speed and quality figures written as JSON artifacts, never timed tests."""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+
+
+def _synth_root(pipe) -> tuple[object, "Path"]:  # noqa: F821
+    res = pipe.resolve("synth-data")
+    if not pipe.store.is_complete("synth-data", res.version):
+        pipe.run("synth-data")
+    return res, pipe.store.version_dir("synth-data", res.version)
+
+
+def synth_sgbm(pipe) -> dict:
+    """OpenCV SGBM on the synthetic val pairs against the exact GT: background vs car pixels."""
+    from pipeline.kitti import KittiLayout, read_image, read_label, read_png_uint16, read_split
+    from pipeline.stereo import disparity_errors, sgbm_disparity
+
+    res, root = _synth_root(pipe)
+    layout = KittiLayout(root)
+    ids = read_split(layout.split_file("val"))
+    acc: dict[str, list] = {"background": [], "car": []}
+    seconds = []
+    for image_id in ids:
+        left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
+        gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+        inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
+        labels = read_label(layout.label_2(image_id))
+        car_lines = np.array([0] + [1 if lab.type == "Car" else 0 for lab in labels], bool)
+        t0 = time.perf_counter()
+        pred = sgbm_disparity(left, right)
+        seconds.append(time.perf_counter() - t0)
+        for name, mask in (("background", inst == 0), ("car", car_lines[inst])):
+            region = mask & (gt > 0)
+            valid = region & (pred > 0)
+            acc[name].append((np.abs(pred[valid] - gt[valid]), gt[valid], int(region.sum())))
+    out: dict = {"synth_data_version": res.version, "frames": len(ids), "sgbm_seconds_per_frame": float(np.median(seconds))}
+    for name, parts in acc.items():
+        err = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0)
+        gt = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0)
+        total = sum(p[2] for p in parts)
+        out[name] = {
+            "pixels": total, "density": float(len(err) / max(total, 1)),
+            "epe": float(err.mean()) if len(err) else float("nan"),
+            "median": float(np.median(err)) if len(err) else float("nan"),
+            "d1": float(((err > 3) & (err > 0.05 * gt)).mean()) if len(err) else float("nan"),
+        }
+    return out
+
+
+def synth_speed(pipe, n_frames: int = 6) -> dict:
+    """Seconds per synthetic frame by phase (one process), on the profile's world settings."""
+    from pipeline.synthetic import world as W
+    from pipeline.synthetic.lidar import LidarSpec, scan
+    from pipeline.synthetic.render import RayCaster, render_view
+
+    params = pipe.config["synth_data"]
+    spec = params.world()
+    phases: dict[str, list[float]] = {k: [] for k in ("layout_and_meshes", "render_two_views", "lidar", "labels", "total")}
+    for i in range(n_frames):
+        t0 = time.perf_counter()
+        rng = W.frame_rng(params.seed + 1000, i)
+        calib = spec.calibration()
+        layout = W.sample_layout(spec, rng)
+        scene, cars = W.build_scene(layout, spec)
+        caster = RayCaster(scene)
+        t1 = time.perf_counter()
+        left = render_view(scene, caster, calib.P2, spec.width, spec.height, rng=rng, view_name="left")
+        render_view(scene, caster, calib.P3, spec.width, spec.height, rng=rng, view_name="right")
+        t2 = time.perf_counter()
+        T = np.eye(4)
+        T[:3, :] = calib.Tr_velo_to_cam
+        scan(scene, caster, T, LidarSpec(), rng)
+        t3 = time.perf_counter()
+        W.make_labels(layout, scene, cars, left.object_id, calib, spec)
+        t4 = time.perf_counter()
+        for k, v in zip(phases, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
+            phases[k].append(v)
+    return {"frames": n_frames, "width": spec.width, "height": spec.height,
+            "median_seconds": {k: float(np.median(v)) for k, v in phases.items()}}
+
+
+BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed}

@@ -1,0 +1,41 @@
+"""Shared fixtures: one tiny-profile run of the data stages for the whole session."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import load_config
+from pipeline.runner import Pipeline
+from pipeline.store import Store
+
+FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
+
+
+def tiny_pipeline(artifacts: Path, overrides: tuple[str, ...] = ()) -> Pipeline:
+    from stages import SCHEMA, STAGES
+
+    return Pipeline(STAGES, load_config("tiny", overrides, SCHEMA), Store(artifacts))
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Pipeline:
+    """The tiny profile's synth-data and dataset stages, run once (2 workers, as `make` does)."""
+    from pipeline.runner import RunOptions
+
+    pipe = tiny_pipeline(tmp_path_factory.mktemp("artifacts"))
+    results = pipe.run("dataset", RunOptions(workers=2, quiet=True))
+    assert [r.status for r in results] == ["published", "published"]
+    return pipe
+
+
+@pytest.fixture(scope="session")
+def tiny_synth_root(tiny_run: Pipeline) -> Path:
+    return tiny_run.store.version_dir("synth-data", tiny_run.resolve("synth-data").version)
+
+
+@pytest.fixture(scope="session")
+def kitti_fixtures() -> Path:
+    if not FIXTURES.is_dir():
+        pytest.skip(f"real KITTI fixtures not found at {FIXTURES}")
+    return FIXTURES
