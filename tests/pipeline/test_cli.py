@@ -1,0 +1,83 @@
+"""The console script: stage commands, config errors, artifacts / inspect / diff, and the Makefile."""
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from pipeline.cli import main
+from testutil import REPO
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(main, list(args))
+
+
+def test_help_lists_every_stage_and_tool() -> None:
+    from stages import STAGES
+
+    out = invoke("--help").output
+    for name in [st.name for st in STAGES] + ["artifacts", "inspect", "diff", "dag", "run"]:
+        assert name in out
+
+
+def test_unknown_key_and_wrong_type_are_clear_errors(tmp_path: Path) -> None:
+    res = invoke("dataset", "--profile", "tiny", "--artifacts", str(tmp_path), "--set", "dataset.rot=1")
+    assert res.exit_code == 2
+    assert "unknown key dataset.rot; valid keys of [dataset]: root, chunk_size" in res.output
+    res = invoke("synth-data", "--profile", "tiny", "--artifacts", str(tmp_path), "--set", "synth_data.n_train=abc")
+    assert res.exit_code == 2 and "synth_data.n_train: expected an integer, got 'abc'" in res.output
+
+
+def test_artifacts_inspect_diff_on_a_real_root(kitti_fixtures: Path, tmp_path: Path) -> None:
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti_fixtures, root)
+    art = str(tmp_path / "artifacts")
+    base = ("dataset", "--profile", "tiny", "--artifacts", art, "--set", f"dataset.root={root}")
+    first = invoke(*base)
+    assert first.exit_code == 0, first.output
+    assert re.search(r"dataset@[0-9a-f]{12}: published in [0-9.]+ s; 6 ok", first.output)
+    again = invoke(*base)
+    assert again.exit_code == 0 and "up to date" in again.output
+    second = invoke(*base, "--set", "dataset.chunk_size=2")
+    assert second.exit_code == 0, second.output
+    v1 = re.search(r"dataset@([0-9a-f]{12})", first.output).group(1)
+    v2 = re.search(r"dataset@([0-9a-f]{12})", second.output).group(1)
+    assert v1 != v2
+    listing = invoke("artifacts", "--artifacts", art).output
+    assert v1 in listing and f"* {v2}" in listing  # latest is marked
+    shown = invoke("inspect", f"dataset@{v1}", "--artifacts", art).output
+    assert "table frames.parquet: 6 rows" in shown and "n_lidar_points" in shown and "chunk_size = 4" in shown
+    diff = invoke("diff", f"dataset@{v1}", f"dataset@{v2[:6]}", "--artifacts", art).output
+    assert "chunk_size: 4 -> 2" in diff
+    bad = invoke("inspect", "dataset@zzzz", "--artifacts", art)
+    assert bad.exit_code == 2 and "no version 'zzzz'" in bad.output
+
+
+def test_dag_lists_stages_with_versions(tmp_path: Path) -> None:
+    out = invoke("dag", "--profile", "tiny", "--artifacts", str(tmp_path)).output
+    assert re.search(r"synth-data\s+[0-9a-f]{12}\s+missing", out)
+    assert re.search(r"dataset\s+[0-9a-f]{12}\s+missing\s+<- synth-data", out)
+
+
+def test_makefile_has_a_target_per_stage_calling_that_stage() -> None:
+    from stages import STAGES
+
+    text = (REPO / "Makefile").read_text()
+    for st in STAGES:
+        recipe = re.search(rf"^{re.escape(st.name)}:.*\n\t(.*)$", text, re.M)
+        assert recipe, f"no Make target for stage {st.name}"
+        assert f"$(DISPRCNN) {st.name} $(STAGE_ARGS)" in recipe.group(1)
+    assert re.search(r"^all: dataset$", text, re.M)
+    assert "pip install --quiet torch==2.14.1 torchvision==0.29.1" in text
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="make not installed")
+def test_make_passes_profile_and_set_through() -> None:
+    out = subprocess.run(["make", "-n", "synth-data", "PROFILE=tiny", "SET=synth_data.seed=7 dataset.root=/x"],
+                         cwd=REPO, capture_output=True, text=True).stdout
+    assert "synth-data --profile tiny --set synth_data.seed=7 --set dataset.root=/x --workers 2" in out
