@@ -71,9 +71,7 @@ def synth_speed(pipe, n_frames: int = 6) -> dict:
         left = render_view(scene, caster, calib.P2, spec.width, spec.height, rng=rng, view_name="left")
         render_view(scene, caster, calib.P3, spec.width, spec.height, rng=rng, view_name="right")
         t2 = time.perf_counter()
-        T = np.eye(4)
-        T[:3, :] = calib.Tr_velo_to_cam
-        scan(scene, caster, T, LidarSpec(), rng)
+        scan(scene, caster, W.velo_to_rect_matrix(calib), LidarSpec(), rng)
         t3 = time.perf_counter()
         W.make_labels(layout, scene, cars, left.object_id, calib, spec)
         t4 = time.perf_counter()
