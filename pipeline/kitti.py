@@ -215,14 +215,15 @@ def difficulty(rec: LabelRecord) -> str | None:
     """KITTI difficulty of a label: the easiest level it meets, "easy", "moderate" or "hard";
     None when it meets none (or is DontCare). The one place this is computed.
 
-    Easy: 2D height >= 40 px, fully visible (occluded 0), truncation <= 0.15; moderate: >= 25 px,
-    occluded <= 1, truncation <= 0.30; hard: >= 25 px, occluded <= 2, truncation <= 0.50. KITTI's
+    Easy: 2D height > 40 px, fully visible (occluded 0), truncation <= 0.15; moderate: > 25 px,
+    occluded <= 1, truncation <= 0.30; hard: > 25 px, occluded <= 2, truncation <= 0.50. The
+    height test is strict, as in the official devkit (a box exactly 40 px high is not easy). KITTI's
     evaluation nests the levels: an easy object also counts for moderate and hard.
     """
     if rec.is_dontcare:
         return None
     for name, (min_h, max_occ, max_trunc) in _DIFFICULTY.items():
-        if rec.height_2d >= min_h and 0 <= rec.occluded <= max_occ and rec.truncated <= max_trunc:
+        if rec.height_2d > min_h and 0 <= rec.occluded <= max_occ and rec.truncated <= max_trunc:
             return name
     return None
 

@@ -94,8 +94,9 @@ def test_difficulty_levels() -> None:
     def rec(height: float, occ: int, trunc: float) -> LabelRecord:
         return LabelRecord("Car", trunc, occ, 0.0, (0, 100, 50, 100 + height), (1.5, 1.6, 4), (0, 1, 20), 0.0)
 
-    assert rec(40, 0, 0.15).difficulty == "easy" == difficulty(rec(40, 0, 0.15))
-    assert rec(39, 0, 0.0).difficulty == "moderate"
+    assert rec(40.5, 0, 0.15).difficulty == "easy" == difficulty(rec(40.5, 0, 0.15))
+    assert rec(40, 0, 0.0).difficulty == "moderate"  # the devkit's test is height > 40, strictly
+    assert rec(25, 0, 0.0).difficulty is None
     assert rec(30, 1, 0.3).difficulty == "moderate"
     assert rec(30, 2, 0.5).difficulty == "hard"
     assert rec(30, 3, 0.0).difficulty is None

@@ -358,3 +358,30 @@ def test_frames_table_and_summary(tiny_run, root: Path) -> None:
     frames = pq.read_table(root / "frames.parquet").to_pylist()
     assert [f["image_id"] for f in frames] == ids_of(root)
 
+
+
+def test_shards_publish_a_union_identical_to_the_unsharded_run(tmp_path: Path, tiny_run, root: Path) -> None:
+    sharded = tiny_pipeline(tmp_path)
+    first = sharded.run("synth-data", RunOptions(shard=(1, 2), quiet=True))[-1]
+    assert first.status == "incomplete"
+    last = sharded.run("synth-data", RunOptions(shard=(0, 2), quiet=True))[-1]
+    assert last.status == "published"
+    assert tree_digest(last.path) == tree_digest(root)
+
+
+def test_inspect_png_draws_the_frame_with_its_boxes(tiny_run, tmp_path: Path) -> None:
+    from pipeline.inspect import write_preview
+    from pipeline.kitti import read_image, read_label
+
+    version = tiny_run.resolve("synth-data").version
+    png = write_preview(tiny_run.store, "synth-data", version, tmp_path / "frame.png", item="000001")
+    panel = read_image(png)
+    root = tiny_run.store.version_dir("synth-data", version)
+    image = read_image(root / "training" / "image_2" / "000001.png")
+    h, w = image.shape[:2]
+    assert panel.shape == (3 * h, w, 3)  # image with boxes, GT disparity, instance ids
+    cars = [r for r in read_label(root / "training" / "label_2" / "000001.txt") if r.type == "Car"]
+    drawn = np.any(panel[:h] != image, axis=2)
+    for rec in cars:  # the 2D box outline changes pixels on the box's left edge
+        x1, y1, x2, y2 = (int(round(v)) for v in rec.bbox)
+        assert drawn[y1:y2 + 1, x1].mean() > 0.5
