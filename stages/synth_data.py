@@ -28,7 +28,7 @@ from pipeline.arrays import save_npz, write_table
 from pipeline.kitti import write_calib, write_image, write_label, write_png_uint16, write_split, write_velodyne
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 1
+CODE_VERSION = 2
 
 
 @dataclass(frozen=True)

@@ -374,7 +374,7 @@ def make_labels(layout: Layout, scene: Scene, cars: list[CarMesh], object_id_2: 
                "color_r": car.color[0], "color_g": car.color[1], "color_b": car.color[2],
                "visible_pixels_2": visible_px, "silhouette_pixels_2": silhouette,
                "truncation": truncation, "occlusion": occluded}
-        row.update({f"car_{key}": val for key, val in dataclasses.asdict(car.params).items()})
+        row.update({f"mesh_{key}": val for key, val in dataclasses.asdict(car.params).items()})
         objects.append(row)
     return labels, line_of, objects
 
@@ -398,10 +398,11 @@ def generate_frame(spec: WorldSpec, seed: int, index: int) -> Frame:
     scene, cars = build_scene(layout, spec)
     caster = RayCaster(scene)
     exposure_r = float(1.0 + rng.normal(0.0, spec.exposure_jitter))
+    texture_seed = int(rng.integers(0, 2**31 - 1))  # one per frame, shared by both views
     left = render_view(scene, caster, calib.P2, spec.width, spec.height, rng=rng, exposure=1.0,
-                       noise_sigma=spec.noise_sigma, view_name="left")
+                       noise_sigma=spec.noise_sigma, view_name="left", texture_seed=texture_seed)
     right = render_view(scene, caster, calib.P3, spec.width, spec.height, rng=rng, exposure=exposure_r,
-                        noise_sigma=spec.noise_sigma, view_name="right")
+                        noise_sigma=spec.noise_sigma, view_name="right", texture_seed=texture_seed)
     lidar = scan(scene, caster, velo_to_rect_matrix(calib), LidarSpec(dropout=spec.lidar_dropout), rng)
     labels, line_of, objects = make_labels(layout, scene, cars, left.object_id, calib, spec)
     fb = spec.focal * spec.baseline

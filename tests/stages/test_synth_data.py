@@ -1,8 +1,13 @@
 """synth-data on the tiny profile, checked against independent computations.
 
 Each check recomputes something the generator also produced, by another route: label files parsed
-by a plain whitespace parser, car depth by ray casting the rebuilt mesh with trimesh's own (non-embree)
-intersector, LiDAR against the GT disparity, points in boxes against the car's surface.
+by a plain whitespace parser, car depth by a brute-force ray-triangle intersection with the mesh
+rebuilt from objects.parquet, LiDAR against the GT disparity, points in boxes against the car's surface.
+
+The ``test_frame_*`` checks run on every frame of any published synth-data version when
+``DISPRCNN_SYNTH_ROOT`` names its directory (e.g. the demo set:
+``DISPRCNN_SYNTH_ROOT=artifacts/synth-data/<version> pytest tests/stages/test_synth_data.py -k frame``);
+otherwise on the tiny profile's run.
 """
 from __future__ import annotations
 
@@ -68,7 +73,7 @@ def car_meshes(root: Path, image_id: str) -> dict[int, "object"]:
     for row in table:
         if row["image_id"] != image_id or row["label_type"] != "Car":
             continue
-        params = CarParams(**{k[4:]: v for k, v in row.items() if k.startswith("car_")})
+        params = CarParams(**{k[5:]: v for k, v in row.items() if k.startswith("mesh_")})
         mesh = build_car_mesh(params).mesh.copy()
         mesh.vertices = mesh.vertices @ rotation_y(row["rotation_y"]).T + np.array([row["x"], row["y"], row["z"]])
         out[row["label_line"]] = mesh
@@ -77,33 +82,43 @@ def car_meshes(root: Path, image_id: str) -> dict[int, "object"]:
 
 @pytest.fixture(scope="module")
 def root(tiny_synth_root: Path) -> Path:
-    return tiny_synth_root
+    chosen = os.environ.get("DISPRCNN_SYNTH_ROOT")
+    return Path(chosen).resolve() if chosen else tiny_synth_root
+
+
+def params_of(root: Path):
+    """The synth_data params a published version was made with (from its manifest)."""
+    import json
+
+    from stages.synth_data import SynthDataParams
+
+    return SynthDataParams(**json.loads((root / "manifest.json").read_text())["params"])
 
 
 def ids_of(root: Path) -> list[str]:
     return sorted(p.stem for p in (root / "training" / "image_2").glob("*.png"))
 
 
-def test_layout_splits_and_sizes(root: Path, tiny_run) -> None:
+def test_layout_splits_and_sizes(tiny_synth_root: Path, tiny_run) -> None:
     params = tiny_run.config["synth_data"]
-    ids = ids_of(root)
+    ids = ids_of(tiny_synth_root)
     assert len(ids) == params.n_train + params.n_val
-    train = (root / "ImageSets" / "train.txt").read_text().split()
-    val = (root / "ImageSets" / "val.txt").read_text().split()
+    train = (tiny_synth_root / "ImageSets" / "train.txt").read_text().split()
+    val = (tiny_synth_root / "ImageSets" / "val.txt").read_text().split()
     assert len(train) == params.n_train and len(val) == params.n_val and set(train) | set(val) == set(ids)
     for sub in ("image_3", "calib", "label_2", "velodyne", "disparity_gt_2", "disparity_gt_3",
                 "instance_gt_2", "instance_gt_3"):
-        assert len(list((root / "training" / sub).iterdir())) == len(ids), sub
+        assert len(list((tiny_synth_root / "training" / sub).iterdir())) == len(ids), sub
     import cv2
 
-    img = cv2.imread(str(root / "training" / "image_2" / f"{ids[0]}.png"), cv2.IMREAD_UNCHANGED)
-    inst = cv2.imread(str(root / "training" / "instance_gt_2" / f"{ids[0]}.png"), cv2.IMREAD_UNCHANGED)
+    img = cv2.imread(str(tiny_synth_root / "training" / "image_2" / f"{ids[0]}.png"), cv2.IMREAD_UNCHANGED)
+    inst = cv2.imread(str(tiny_synth_root / "training" / "instance_gt_2" / f"{ids[0]}.png"), cv2.IMREAD_UNCHANGED)
     assert img.shape == (params.height, params.width, 3) and img.dtype == np.uint8
     assert inst.shape == (params.height, params.width) and inst.dtype == np.uint16
 
 
-def test_files_read_back_by_a_plain_parser_equal_what_was_generated(root: Path, tiny_run) -> None:
-    spec = tiny_run.config["synth_data"].world()
+def test_frame_files_read_back_by_a_plain_parser_equal_what_was_generated(root: Path) -> None:
+    spec = params_of(root).world()
     calib = spec.calibration()
     objects = pq.read_table(root / "objects.parquet").to_pylist()
     for image_id in ids_of(root):
@@ -122,7 +137,7 @@ def test_files_read_back_by_a_plain_parser_equal_what_was_generated(root: Path, 
             if fields[0] != "Car":
                 continue
             h, w, l, x, y, z, ry = map(float, fields[8:15])
-            assert (h, w, l) == (row["car_height"], row["car_width"], row["car_length"])
+            assert (h, w, l) == (row["mesh_height"], row["mesh_width"], row["mesh_length"])
             assert (x, y, z, ry) == (row["x"], row["y"], row["z"], row["rotation_y"])
             alpha = float(fields[3])
             expect = np.arctan2(np.sin(ry - np.arctan2(x, z)), np.cos(ry - np.arctan2(x, z)))
@@ -133,17 +148,17 @@ def test_files_read_back_by_a_plain_parser_equal_what_was_generated(root: Path, 
         assert ((velo[:, 3] >= 0) & (velo[:, 3] <= 1)).all()
 
 
-def test_cars_have_kitti_dimensions_and_disjoint_footprints(root: Path) -> None:
+def test_frame_cars_have_kitti_dimensions_and_disjoint_footprints(root: Path) -> None:
     objects = [o for o in pq.read_table(root / "objects.parquet").to_pylist() if o["label_type"] == "Car"]
     assert objects
     for o in objects:
-        assert 3.2 <= o["car_length"] <= 5.5 and 1.4 <= o["car_width"] <= 2.0 and 1.3 <= o["car_height"] <= 2.0
+        assert 3.2 <= o["mesh_length"] <= 5.5 and 1.4 <= o["mesh_width"] <= 2.0 and 1.3 <= o["mesh_height"] <= 2.0
     # Footprints as dense point sets in the ground plane: no point of one car lies inside another.
     u = np.linspace(-0.5, 0.5, 25)
     for image_id in ids_of(root):
         cars = [o for o in objects if o["image_id"] == image_id]
         for a in cars:
-            gx, gz = np.meshgrid(u * a["car_length"], u * a["car_width"])
+            gx, gz = np.meshgrid(u * a["mesh_length"], u * a["mesh_width"])
             c, s = np.cos(a["rotation_y"]), np.sin(a["rotation_y"])
             px, pz = gx * c + gz * s + a["x"], -gx * s + gz * c + a["z"]
             for b in cars:
@@ -152,11 +167,11 @@ def test_cars_have_kitti_dimensions_and_disjoint_footprints(root: Path) -> None:
                 dx, dz = px - b["x"], pz - b["z"]
                 cb, sb = np.cos(b["rotation_y"]), np.sin(b["rotation_y"])
                 xo, zo = cb * dx - sb * dz, sb * dx + cb * dz
-                inside = (np.abs(xo) <= b["car_length"] / 2) & (np.abs(zo) <= b["car_width"] / 2)
+                inside = (np.abs(xo) <= b["mesh_length"] / 2) & (np.abs(zo) <= b["mesh_width"] / 2)
                 assert not inside.any(), (image_id, a["label_line"], b["label_line"])
 
 
-def test_projected_3d_box_contains_2d_box(root: Path) -> None:
+def test_frame_projected_3d_box_contains_2d_box(root: Path) -> None:
     from pipeline.geometry import Boxes3D
     from pipeline.kitti import read_calib, read_label
 
@@ -175,11 +190,11 @@ def test_projected_3d_box_contains_2d_box(root: Path) -> None:
     assert n_checked >= 5
 
 
-def test_gt_disparity_is_fB_over_depth_of_an_independent_ray_cast(root: Path, tiny_run) -> None:
+def test_frame_gt_disparity_is_fB_over_depth_of_an_independent_ray_cast(root: Path) -> None:
     from pipeline.kitti import read_calib, read_png_uint16
 
     n_pixels = 0
-    for image_id in ids_of(root)[:3]:
+    for image_id in ids_of(root):
         calib = read_calib(root / "training" / "calib" / f"{image_id}.txt")
         disp = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
         inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
@@ -202,23 +217,23 @@ def test_gt_disparity_is_fB_over_depth_of_an_independent_ray_cast(root: Path, ti
     assert n_pixels > 50
 
 
-def test_gt_disparity_equals_fB_over_rendered_depth(tiny_run, root: Path) -> None:
+def test_gt_disparity_equals_fB_over_rendered_depth(tiny_run, tiny_synth_root: Path) -> None:
     from pipeline.synthetic.world import generate_frame
 
     params = tiny_run.config["synth_data"]
     frame = generate_frame(params.world(), params.seed, 0)
-    stored = np.load(root / "training" / "disparity_gt_2" / "000000.npz")["disparity"]
+    stored = np.load(tiny_synth_root / "training" / "disparity_gt_2" / "000000.npz")["disparity"]
     np.testing.assert_array_equal(stored, frame.disparity_2)  # generation is deterministic
     hit = frame.depth_2 > 0
     fb = params.focal * params.baseline
     np.testing.assert_allclose(stored[hit], fb / frame.depth_2[hit].astype(np.float64), rtol=0, atol=1e-4)
     assert (stored[~hit] == 0).all()
     hit3 = frame.depth_3 > 0
-    stored3 = np.load(root / "training" / "disparity_gt_3" / "000000.npz")["disparity"]
+    stored3 = np.load(tiny_synth_root / "training" / "disparity_gt_3" / "000000.npz")["disparity"]
     np.testing.assert_allclose(stored3[hit3], fb / frame.depth_3[hit3].astype(np.float64), rtol=0, atol=1e-4)
 
 
-def test_lidar_agrees_with_rendered_depth(root: Path) -> None:
+def test_frame_lidar_agrees_with_rendered_depth(root: Path) -> None:
     from pipeline.kitti import read_calib, read_velodyne
 
     agree, total = 0, 0
@@ -243,7 +258,7 @@ def test_lidar_agrees_with_rendered_depth(root: Path) -> None:
     assert agree / total > 0.97, agree / total
 
 
-def test_lidar_points_in_a_labelled_box_lie_on_that_car_or_the_ground(root: Path) -> None:
+def test_frame_lidar_points_in_a_labelled_box_lie_on_that_car_or_the_ground(root: Path) -> None:
     from pipeline.geometry import Boxes3D
     from pipeline.kitti import read_calib, read_label, read_velodyne
 
@@ -269,7 +284,7 @@ def test_lidar_points_in_a_labelled_box_lie_on_that_car_or_the_ground(root: Path
     assert n_on_car > 100
 
 
-def test_instance_maps_name_label_lines(root: Path) -> None:
+def test_frame_instance_maps_name_label_lines(root: Path) -> None:
     from pipeline.kitti import read_label, read_png_uint16
 
     for image_id in ids_of(root):
@@ -318,7 +333,7 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(tmp_path: Path) -> None:
         tree_digest(clean.store.version_dir("synth-data", version))
 
 
-def test_standalone_out_dir_equals_the_stage_output(tmp_path: Path, tiny_run, root: Path) -> None:
+def test_standalone_out_dir_equals_the_stage_output(tmp_path: Path, tiny_run, tiny_synth_root: Path) -> None:
     from click.testing import CliRunner
 
     from pipeline.cli import main
@@ -328,20 +343,20 @@ def test_standalone_out_dir_equals_the_stage_output(tmp_path: Path, tiny_run, ro
                                        "--artifacts", str(tmp_path / "unused")])
     assert result.exit_code == 0, result.output
     assert "wrote 5 frames" in result.output
-    assert tree_digest(out) == tree_digest(root)
+    assert tree_digest(out) == tree_digest(tiny_synth_root)
 
 
-def test_sgbm_matches_background_well_and_cars_worse(root: Path) -> None:
+def test_sgbm_matches_background_well_and_cars_worse(tiny_synth_root: Path) -> None:
     from pipeline.kitti import read_image, read_label, read_png_uint16
     from pipeline.stereo import sgbm_disparity
 
     errs = {"background": [], "car": []}
-    for image_id in ids_of(root):
-        left = read_image(root / "training" / "image_2" / f"{image_id}.png")
-        right = read_image(root / "training" / "image_3" / f"{image_id}.png")
-        gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
-        inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
-        is_car = np.array([False] + [r.type == "Car" for r in read_label(root / "training" / "label_2" / f"{image_id}.txt")])
+    for image_id in ids_of(tiny_synth_root):
+        left = read_image(tiny_synth_root / "training" / "image_2" / f"{image_id}.png")
+        right = read_image(tiny_synth_root / "training" / "image_3" / f"{image_id}.png")
+        gt = np.load(tiny_synth_root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+        inst = read_png_uint16(tiny_synth_root / "training" / "instance_gt_2" / f"{image_id}.png")
+        is_car = np.array([False] + [r.type == "Car" for r in read_label(tiny_synth_root / "training" / "label_2" / f"{image_id}.txt")])
         pred = sgbm_disparity(left, right, num_disparities=64)
         for name, mask in (("background", inst == 0), ("car", is_car[inst])):
             valid = mask & (gt > 0) & (pred > 0)
@@ -351,22 +366,22 @@ def test_sgbm_matches_background_well_and_cars_worse(root: Path) -> None:
     assert car.mean() > 1.5 * bg.mean()
 
 
-def test_frames_table_and_summary(tiny_run, root: Path) -> None:
+def test_frames_table_and_summary(tiny_run, tiny_synth_root: Path) -> None:
     m = tiny_run.store.manifest("synth-data", tiny_run.resolve("synth-data").version)
     assert m["items"]["by_status"] == {"ok": 5}
     assert m["summary"]["frames"] == 5 and m["summary"]["cars"] >= 5
-    frames = pq.read_table(root / "frames.parquet").to_pylist()
-    assert [f["image_id"] for f in frames] == ids_of(root)
+    frames = pq.read_table(tiny_synth_root / "frames.parquet").to_pylist()
+    assert [f["image_id"] for f in frames] == ids_of(tiny_synth_root)
 
 
 
-def test_shards_publish_a_union_identical_to_the_unsharded_run(tmp_path: Path, tiny_run, root: Path) -> None:
+def test_shards_publish_a_union_identical_to_the_unsharded_run(tmp_path: Path, tiny_run, tiny_synth_root: Path) -> None:
     sharded = tiny_pipeline(tmp_path)
     first = sharded.run("synth-data", RunOptions(shard=(1, 2), quiet=True))[-1]
     assert first.status == "incomplete"
     last = sharded.run("synth-data", RunOptions(shard=(0, 2), quiet=True))[-1]
     assert last.status == "published"
-    assert tree_digest(last.path) == tree_digest(root)
+    assert tree_digest(last.path) == tree_digest(tiny_synth_root)
 
 
 def test_inspect_png_draws_the_frame_with_its_boxes(tiny_run, tmp_path: Path) -> None:
