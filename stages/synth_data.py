@@ -27,44 +27,26 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.kitti import write_calib, write_image, write_label, write_png_uint16, write_split, write_velodyne
 from pipeline.stage import Stage, StageContext
+from pipeline.synthetic.spec import WorldSpec
 
 CODE_VERSION = 2
 
 
 @dataclass(frozen=True)
-class SynthDataParams:
+class SynthDataParams(WorldSpec):
+    """The world's settings (camera, scene, sensors: see WorldSpec) plus what this stage adds."""
+
     seed: int
     n_train: int
     n_val: int
     chunk_size: int
-    width: int
-    height: int
-    focal: float
-    cx: float
-    cy: float
-    baseline: float
-    cam2_offset: float
-    camera_height: float
-    min_cars: int
-    max_cars: int
-    min_depth: float
-    max_depth: float
-    dontcare_height: float
-    noise_sigma: float
-    exposure_jitter: float
-    lidar_dropout: float
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.n_train < 0 or self.n_val < 0 or self.n_train + self.n_val == 0:
             raise ValueError("n_train and n_val must be >= 0 and not both 0")
-        if not 0 < self.min_cars <= self.max_cars:
-            raise ValueError("need 0 < min_cars <= max_cars")
-        if not 0 < self.min_depth < self.max_depth:
-            raise ValueError("need 0 < min_depth < max_depth")
 
-    def world(self):  # -> WorldSpec (imported lazily: rendering pulls in embree)
-        from pipeline.synthetic.world import WorldSpec
-
+    def world(self) -> WorldSpec:
         names = {f.name for f in dataclasses.fields(WorldSpec)}
         return WorldSpec(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
 

@@ -29,6 +29,7 @@ from pipeline.synthetic import materials as M
 from pipeline.synthetic.lidar import LidarSpec, scan
 from pipeline.synthetic.render import RayCaster, render_view
 from pipeline.synthetic.scene import Scene
+from pipeline.synthetic.spec import WorldSpec
 from shape_prior.cars import CarMesh, CarParams, build_car_mesh, sample_car_params
 
 # Paint colours of real car fleets, roughly by frequency (white, grey and black dominate).
@@ -37,44 +38,6 @@ PAINT_PALETTE = np.array([
     [0.07, 0.07, 0.08], [0.55, 0.06, 0.05], [0.08, 0.15, 0.40], [0.15, 0.25, 0.55], [0.12, 0.30, 0.15],
     [0.62, 0.55, 0.42], [0.50, 0.30, 0.12], [0.75, 0.70, 0.20],
 ])
-
-
-@dataclass(frozen=True)
-class WorldSpec:
-    """Camera, scene and sensor settings of the synthetic world (values: the synth_data profile section)."""
-
-    width: int
-    height: int
-    focal: float
-    cx: float
-    cy: float
-    baseline: float
-    cam2_offset: float  # camera 2 sits this far left of camera 0, as in KITTI
-    camera_height: float
-    min_cars: int
-    max_cars: int
-    min_depth: float
-    max_depth: float
-    noise_sigma: float
-    exposure_jitter: float
-    dontcare_height: float
-    lidar_dropout: float
-
-    def calibration(self) -> Calibration:
-        f, cx, cy = self.focal, self.cx, self.cy
-        K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
-
-        def proj(cam_x: float) -> np.ndarray:
-            # P = K [I | t] with the camera centre at (cam_x, 0, 0): t = (-cam_x, 0, 0).
-            return np.hstack([K, K @ np.array([[-cam_x], [0.0], [0.0]])])
-
-        # Velodyne (x forward, y left, z up) 1.73 m above the ground and 0.27 m behind camera 0.
-        R = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-        t = np.array([[0.0], [self.camera_height - 1.73], [-0.27]])
-        return Calibration(
-            P0=proj(0.0), P1=proj(self.baseline), P2=proj(-self.cam2_offset),
-            P3=proj(self.baseline - self.cam2_offset), R0_rect=np.eye(3), Tr_velo_to_cam=np.hstack([R, t]),
-        )
 
 
 @dataclass(frozen=True)
@@ -213,72 +176,52 @@ def car_to_rect(vertices: np.ndarray, x: float, y: float, z: float, ry: float) -
     return vertices @ R.T + np.array([x, y, z])
 
 
-class _Soup:
-    def __init__(self) -> None:
-        self.vertices: list[np.ndarray] = []
-        self.faces: list[np.ndarray] = []
-        self.material: list[np.ndarray] = []
-        self.obj: list[np.ndarray] = []
-        self.n = 0
+def _quad(corners: np.ndarray, material: int) -> tuple:
+    return corners, np.array([[0, 1, 2], [0, 2, 3]]), material, 0
 
-    def add(self, vertices: np.ndarray, faces: np.ndarray, material: np.ndarray | int, obj: int) -> None:
-        faces = np.asarray(faces, np.int64)
-        mat = np.broadcast_to(np.asarray(material, np.int16), (len(faces),))
-        self.vertices.append(np.asarray(vertices, float))
-        self.faces.append(faces + self.n)
-        self.material.append(mat.astype(np.int16))
-        self.obj.append(np.full(len(faces), obj, np.int32))
-        self.n += len(vertices)
 
-    def quad(self, corners: np.ndarray, material: int) -> None:
-        self.add(corners, np.array([[0, 1, 2], [0, 2, 3]]), material, 0)
-
-    def box(self, lo: np.ndarray, hi: np.ndarray, material: int) -> None:
-        b = trimesh.creation.box(bounds=np.stack([lo, hi]))
-        self.add(b.vertices, b.faces, material, 0)
+def _box(lo: np.ndarray, hi: np.ndarray, material: int) -> tuple:
+    b = trimesh.creation.box(bounds=np.stack([lo, hi]))
+    return b.vertices, b.faces, material, 0
 
 
 def build_scene(layout: Layout, spec: WorldSpec) -> tuple[Scene, list[CarMesh]]:
     g = spec.camera_height
-    soup = _Soup()
+    parts: list[tuple] = []
     z0, z1 = -80.0, 180.0
     # Road, then sidewalks (raised 15 cm) with their curbs; quads wound so normals point up (-y).
-    soup.quad(np.array([[layout.road_left, g, z0], [layout.road_left, g, z1],
-                        [layout.road_right, g, z1], [layout.road_right, g, z0]]), M.ASPHALT)
+    parts.append(_quad(np.array([[layout.road_left, g, z0], [layout.road_left, g, z1],
+                                 [layout.road_right, g, z1], [layout.road_right, g, z0]]), M.ASPHALT))
     for side in (-1, 1):
         inner = layout.road_left if side < 0 else layout.road_right
         outer = inner + side * (layout.sidewalk_width + 4.0)
         lo_x, hi_x = min(inner, outer), max(inner, outer)
-        soup.box(np.array([lo_x, g - 0.15, z0]), np.array([hi_x, g + 0.5, z1]), M.SIDEWALK)
+        parts.append(_box(np.array([lo_x, g - 0.15, z0]), np.array([hi_x, g + 0.5, z1]), M.SIDEWALK))
     # Lane markings: dashed lines between lanes, 5 mm above the asphalt.
     y_paint = g - 0.005
     for x in layout.lane_lines:
         for zs in np.arange(z0, z1, 12.0):
-            soup.quad(np.array([[x - 0.07, y_paint, zs], [x - 0.07, y_paint, zs + 3.0],
-                                [x + 0.07, y_paint, zs + 3.0], [x + 0.07, y_paint, zs]]), M.LANE_PAINT)
+            parts.append(_quad(np.array([[x - 0.07, y_paint, zs], [x - 0.07, y_paint, zs + 3.0],
+                                         [x + 0.07, y_paint, zs + 3.0], [x + 0.07, y_paint, zs]]), M.LANE_PAINT))
     for x_face, bz0, bz1, height, depth, side in layout.buildings:
         x_back = x_face + side * depth
-        soup.box(np.array([min(x_face, x_back), g - 0.15 - height, bz0]),
-                 np.array([max(x_face, x_back), g - 0.1, bz1]), M.FACADE)
+        parts.append(_box(np.array([min(x_face, x_back), g - 0.15 - height, bz0]),
+                          np.array([max(x_face, x_back), g - 0.1, bz1]), M.FACADE))
     for x, z, height in layout.poles:
         cyl = trimesh.creation.cylinder(radius=0.1, height=height, sections=12)
         v = cyl.vertices[:, [0, 2, 1]] * np.array([1.0, -1.0, 1.0])  # axis along -y (up)
         v = v + np.array([x, g - 0.15 - height / 2, z])
-        soup.add(v, cyl.faces, M.POLE, 0)  # (x, y, z) -> (x, -z, y) is a proper rotation
+        parts.append((v, cyl.faces, M.POLE, 0))  # (x, y, z) -> (x, -z, y) is a proper rotation
     cars = []
     for k, car in enumerate(layout.cars, start=1):
         mesh = build_car_mesh(car.params)
         cars.append(mesh)
         v = car_to_rect(mesh.mesh.vertices, car.x, g, car.z, car.ry)
-        soup.add(v, mesh.mesh.faces, mesh.face_material, k)
+        parts.append((v, mesh.mesh.faces, mesh.face_material, k))
     colors = np.zeros((len(layout.cars) + 1, 3))
     for k, car in enumerate(layout.cars, start=1):
         colors[k] = car.color
-    scene = Scene(
-        vertices=np.concatenate(soup.vertices), faces=np.concatenate(soup.faces),
-        face_material=np.concatenate(soup.material), face_object=np.concatenate(soup.obj),
-        car_colors=colors, sun_direction=np.array(layout.sun), ground_y=g,
-    )
+    scene = Scene.from_parts(parts, colors, sun_direction=np.array(layout.sun), ground_y=g)
     return scene, cars
 
 

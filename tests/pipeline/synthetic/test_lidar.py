@@ -23,17 +23,7 @@ def velo_to_rect() -> np.ndarray:
 
 
 def make_scene(parts: list[tuple[np.ndarray, np.ndarray, int, int]]) -> Scene:
-    verts, faces, fmat, fobj, off = [], [], [], [], 0
-    for v, f, mat, obj in parts:
-        verts.append(np.asarray(v, float))
-        faces.append(np.asarray(f, np.int64) + off)
-        fmat.append(np.full(len(f), mat, np.int16))
-        fobj.append(np.full(len(f), obj, np.int32))
-        off += len(v)
-    colors = np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.5]])
-    if not parts:
-        return Scene(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int16), np.zeros(0, np.int32), colors)
-    return Scene(np.concatenate(verts), np.concatenate(faces), np.concatenate(fmat), np.concatenate(fobj), colors)
+    return Scene.from_parts(parts, np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.5]]))
 
 
 def ground(material: int = M.ASPHALT, half: float = 200.0) -> tuple[np.ndarray, np.ndarray, int, int]:

@@ -33,17 +33,7 @@ def kitti_p(right: bool, cu: float = CU, cv: float = CV) -> np.ndarray:
 
 def make_scene(parts: list[tuple[np.ndarray, np.ndarray, int, int]], n_cars: int = 1) -> Scene:
     """Concatenate (vertices, faces, material, object id) parts into one Scene."""
-    verts, faces, fmat, fobj, off = [], [], [], [], 0
-    for v, f, mat, obj in parts:
-        verts.append(np.asarray(v, float))
-        faces.append(np.asarray(f, np.int64) + off)
-        fmat.append(np.full(len(f), mat, np.int16))
-        fobj.append(np.full(len(f), obj, np.int32))
-        off += len(v)
-    colors = np.vstack([np.zeros(3), np.tile([0.1, 0.2, 0.6], (n_cars, 1))])
-    if not parts:
-        return Scene(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int16), np.zeros(0, np.int32), colors)
-    return Scene(np.concatenate(verts), np.concatenate(faces), np.concatenate(fmat), np.concatenate(fobj), colors)
+    return Scene.from_parts(parts, np.vstack([np.zeros(3), np.tile([0.1, 0.2, 0.6], (n_cars, 1))]))
 
 
 def quad_z(z: float, half: float = 50.0) -> tuple[np.ndarray, np.ndarray]:
