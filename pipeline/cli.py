@@ -55,10 +55,9 @@ def run_stage_command(name: str, profile: str, overrides: tuple[str, ...], artif
     except (ConfigError, KittiFormatError, LockedError, ValueError, RuntimeError, FileNotFoundError) as err:
         _fail(err)
         return
+    # A shard that finished its own chunks succeeded, even while other shards are still running.
     for result in results:
         click.echo(result.message)
-    if results and results[-1].status == "incomplete":
-        sys.exit(3)
 
 
 def _stage_command(name: str, help_text: str) -> None:

@@ -172,6 +172,12 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     }
 
 
+def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    from pipeline.previews import draw_frame_boxes
+
+    draw_frame_boxes(dataset_root(version_dir), item, png)
+
+
 STAGE = Stage(
     name="dataset",
     section="dataset",
@@ -182,6 +188,7 @@ STAGE = Stage(
     process=_process,
     finalize=_finalize,
     fingerprint=fingerprint_root,
+    preview=_preview,
     chunk_size=lambda p: p.chunk_size,
     description="Validate and index the KITTI root (synthetic, or dataset.root) for every later stage.",
 )

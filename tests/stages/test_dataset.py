@@ -87,3 +87,14 @@ def test_synthetic_dataset_indexes_synth_data(tiny_run) -> None:
     assert len(frames) == 5 and all(f["status"] == "ok" and f["has_image_3"] for f in frames)
     splits = {f["split"] for f in frames}
     assert splits == {"train", "val"}
+
+
+def test_preview_draws_a_real_frame(kitti_copy: Path, tmp_path: Path) -> None:
+    from pipeline.inspect import write_preview
+    from pipeline.kitti import read_image
+
+    pipe, out = run_dataset(tmp_path, kitti_copy)
+    png = write_preview(pipe.store, "dataset", pipe.resolve("dataset").version, tmp_path / "f.png")
+    panel = read_image(png)
+    image = read_image(kitti_copy / "training" / "image_2" / "000008.png")  # the frame with most cars
+    assert panel.shape == image.shape and (panel != image).any()

@@ -400,3 +400,16 @@ def test_inspect_png_draws_the_frame_with_its_boxes(tiny_run, tmp_path: Path) ->
     for rec in cars:  # the 2D box outline changes pixels on the box's left edge
         x1, y1, x2, y2 = (int(round(v)) for v in rec.bbox)
         assert drawn[y1:y2 + 1, x1].mean() > 0.5
+
+
+def test_two_concurrent_shard_processes_publish_the_unsharded_result(tmp_path: Path, tiny_synth_root: Path) -> None:
+    art = tmp_path / "artifacts"
+    base = [sys.executable, "-c", "from pipeline.cli import main; main()", "synth-data", "--profile", "tiny",
+            "--artifacts", str(art)]
+    procs = [subprocess.Popen(base + ["--shard", f"{i}/2"], cwd=REPO, stdout=subprocess.PIPE,
+                              stderr=subprocess.DEVNULL, text=True) for i in range(2)]
+    outputs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outputs
+    assert sum("published" in o for o in outputs) == 1, outputs  # exactly one shard publishes
+    version = tiny_pipeline(art).resolve("synth-data").version
+    assert tree_digest(art / "synth-data" / version) == tree_digest(tiny_synth_root)
