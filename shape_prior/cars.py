@@ -406,7 +406,7 @@ class _Layout:
         a = np.zeros_like(d)
         for dk in self.d_axle:
             dx = np.clip(np.abs(d - dk), 0.0, self.R_arch)
-            ceil = self.r + np.sqrt(self.R_arch ** 2 - dx ** 2)
+            ceil = self.r + np.sqrt(np.maximum(self.R_arch ** 2 - dx ** 2, 0.0))  # dx <= R_arch: rounding only
             inside = np.abs(d - dk) <= self.R_arch + 1e-9
             a = np.where(inside, np.maximum(a, ceil - self.u0), a)
         self.a = np.maximum(a, 0.0)

@@ -154,6 +154,8 @@ def sample_layout(spec: WorldSpec, rng: np.random.Generator) -> Layout:
         fp = _footprint(x, z, ry, params.length, params.width, 0.0)
         if fp[:, 1].min() < 1.0:  # stays in front of the cameras
             continue
+        if fp[:, 0].min() < road_left + 0.1 or fp[:, 0].max() > road_right - 0.1:  # on the road, off the curb
+            continue
         if abs(x) < 1.6 and z < 6.0:  # not on top of the ego car
             continue
         fp_margin = _footprint(x, z, ry, params.length, params.width, 0.25)
