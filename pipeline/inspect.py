@@ -149,5 +149,6 @@ def diff_versions(store: Store, a: tuple[str, str], b: tuple[str, str]) -> str:
     section("reads", ma.get("reads", {}), mb.get("reads", {}))
     section("inputs", ma.get("inputs", {}), mb.get("inputs", {}))
     section("code_version", {"code_version": ma.get("code_version")}, {"code_version": mb.get("code_version")})
+    section("fingerprint", {"fingerprint": ma.get("fingerprint")}, {"fingerprint": mb.get("fingerprint")})
     section("summary", ma.get("summary", {}), mb.get("summary", {}), numeric=True)
     return "\n".join(lines)

@@ -11,7 +11,7 @@ import multiprocessing
 import os
 import sys
 import time
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -106,7 +106,8 @@ class Pipeline:
         inputs = {up: self.resolve(up).version for up in st.upstream_for(self.config)}
         reads = {sec: params_to_dict(self.config[sec]) for sec in st.reads}
         fingerprint = st.fingerprint(params) if st.fingerprint else None
-        version = version_id(st.name, params_to_dict(params), inputs, fingerprint, st.code_version, reads)
+        keyed = {k: v for k, v in params_to_dict(params).items() if k not in st.unversioned}
+        version = version_id(st.name, keyed, inputs, fingerprint, st.code_version, reads)
         res = Resolved(st, version, params, inputs, reads, fingerprint)
         self._resolved[name] = res
         return res
@@ -241,12 +242,14 @@ class Pipeline:
                 mp = multiprocessing.get_context("spawn")
                 with ProcessPoolExecutor(options.workers, mp_context=mp, initializer=_worker_init) as pool:
                     futures = {pool.submit(_run_chunk, st.process, ctx, i, chunks[i]): i for i in todo}
-                    pending = set(futures)
-                    while pending:
-                        finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                        for fut in finished:
+                    try:
+                        for fut in as_completed(futures):
                             fut.result()  # re-raise a worker's error here
                             bar.update(len(chunks[futures[fut]]))
+                    except BaseException:
+                        # Finished chunks stay recorded; drop the queued ones and let running ones end.
+                        pool.shutdown(wait=True, cancel_futures=True)
+                        raise
             finally:
                 for k, v in saved.items():
                     if v is None:

@@ -61,6 +61,9 @@ class Stage:
     preview: Callable[..., None] | None = None  # preview(version_dir, png_path, **options)
     chunk_size: Callable[[Any], int] | int = 8
     description: str = ""
+    # Params that change how the work is scheduled but never what it produces (e.g. chunk_size):
+    # recorded in the manifest, left out of the version id, so changing them reuses the output.
+    unversioned: Sequence[str] = ()
 
     def __post_init__(self) -> None:
         per_item = (self.items, self.process, self.finalize)
@@ -70,6 +73,9 @@ class Stage:
             raise ValueError(f"stage {self.name}: run and items/process/finalize are exclusive")
         if not dataclasses.is_dataclass(self.params_cls):
             raise ValueError(f"stage {self.name}: params_cls must be a dataclass")
+        unknown = set(self.unversioned) - {f.name for f in dataclasses.fields(self.params_cls)}
+        if unknown:
+            raise ValueError(f"stage {self.name}: unversioned names unknown params {sorted(unknown)}")
 
     @property
     def per_item(self) -> bool:

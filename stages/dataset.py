@@ -190,5 +190,6 @@ STAGE = Stage(
     fingerprint=fingerprint_root,
     preview=_preview,
     chunk_size=lambda p: p.chunk_size,
+    unversioned=("chunk_size",),
     description="Validate and index the KITTI root (synthetic, or dataset.root) for every later stage.",
 )

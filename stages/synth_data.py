@@ -138,6 +138,7 @@ STAGE = Stage(
     finalize=_finalize,
     preview=_preview,
     chunk_size=lambda p: p.chunk_size,
+    unversioned=("chunk_size",),
     description="Generate the synthetic KITTI stereo world (images, calib, labels, LiDAR, exact GT).",
 )
 

@@ -36,6 +36,8 @@ def test_unknown_key_and_wrong_type_are_clear_errors(tmp_path: Path) -> None:
 def test_artifacts_inspect_diff_on_a_real_root(kitti_fixtures: Path, tmp_path: Path) -> None:
     root = tmp_path / "kitti"
     shutil.copytree(kitti_fixtures, root)
+    for p in root.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
     art = str(tmp_path / "artifacts")
     base = ("dataset", "--profile", "tiny", "--artifacts", art, "--set", f"dataset.root={root}")
     first = invoke(*base)
@@ -43,7 +45,12 @@ def test_artifacts_inspect_diff_on_a_real_root(kitti_fixtures: Path, tmp_path: P
     assert re.search(r"dataset@[0-9a-f]{12}: published in [0-9.]+ s; 6 ok", first.output)
     again = invoke(*base)
     assert again.exit_code == 0 and "up to date" in again.output
-    second = invoke(*base, "--set", "dataset.chunk_size=2")
+    # chunk_size schedules the work but does not change it: same version, nothing rerun
+    rechunked = invoke(*base, "--set", "dataset.chunk_size=2")
+    assert rechunked.exit_code == 0 and "up to date" in rechunked.output
+    label = root / "training" / "label_2" / "000001.txt"
+    label.write_text(label.read_text().replace("Car", "Van", 1))  # the external input changed
+    second = invoke(*base)
     assert second.exit_code == 0, second.output
     v1 = re.search(r"dataset@([0-9a-f]{12})", first.output).group(1)
     v2 = re.search(r"dataset@([0-9a-f]{12})", second.output).group(1)
@@ -53,7 +60,7 @@ def test_artifacts_inspect_diff_on_a_real_root(kitti_fixtures: Path, tmp_path: P
     shown = invoke("inspect", f"dataset@{v1}", "--artifacts", art).output
     assert "table frames.parquet: 6 rows" in shown and "n_lidar_points" in shown and "chunk_size = 4" in shown
     diff = invoke("diff", f"dataset@{v1}", f"dataset@{v2[:6]}", "--artifacts", art).output
-    assert "chunk_size: 4 -> 2" in diff
+    assert "fingerprint" in diff and "cars: 11 -> 10   (delta -1)" in diff
     bad = invoke("inspect", "dataset@zzzz", "--artifacts", art)
     assert bad.exit_code == 2 and "no version 'zzzz'" in bad.output
 

@@ -199,3 +199,29 @@ def test_inspect_and_artifacts_listing(tmp_path: Path) -> None:
     assert pipe.store.resolve(f"source@{v[:6]}") == ("source", v)
     with pytest.raises(FileNotFoundError, match="no version"):
         pipe.store.resolve("source@ffffff")
+
+
+def test_unversioned_params_must_exist() -> None:
+    with pytest.raises(ValueError, match=r"unversioned names unknown params \['chunks'\]"):
+        Stage("x", "x", SourceParams, 1, (), items=_items, process=_process, finalize=_finalize,
+              unversioned=("chunks",))
+
+
+def test_a_failing_worker_stops_the_run_and_keeps_finished_chunks(tmp_path: Path) -> None:
+    pipe = make(tmp_path, n_items=12)
+    v = pipe.resolve("source").version
+    bad = Stage("source", "source", SourceParams, 1, (), items=_items, process=_process_failing_on_9,
+                finalize=_finalize, chunk_size=3)
+    failing = Pipeline([bad, SUM], pipe.config, pipe.store)
+    with pytest.raises(RuntimeError, match="item 000009 is broken"):
+        failing.run("source", RunOptions(workers=2, quiet=True))
+    assert not pipe.store.is_complete("source", v)
+    markers = sorted(p.name for p in (pipe.store.partial_dir("source", v) / "_chunks").glob("*.json"))
+    assert "00003.json" not in markers and len(markers) >= 1
+    assert make(tmp_path, n_items=12).run("source")[0].status == "published"
+
+
+def _process_failing_on_9(ctx: StageContext, ids: list[str]) -> list[dict]:
+    if "000009" in ids:
+        raise RuntimeError("item 000009 is broken")
+    return _process(ctx, ids)
