@@ -12,6 +12,7 @@ import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -204,7 +205,7 @@ class Pipeline:
         shard_tag = f"-shard-{options.shard[0]}-of-{options.shard[1]}" if options.shard else ""
         # Whole runs hold the version lock exclusively; shards share it and lock their own slice.
         with self.store.lock(name, res.version, shared=options.shard is not None):
-            with self.store.lock(name, res.version, name=shard_tag) if shard_tag else _null():
+            with self.store.lock(name, res.version, name=shard_tag) if shard_tag else nullcontext():
                 chunks = self._chunks(ctx, st)
                 done = self._done_chunks(ctx, chunks)
                 todo = [
@@ -322,14 +323,6 @@ class Pipeline:
         if headline:
             parts.append(" ".join(headline))
         return "; ".join(parts)
-
-
-class _null:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None
 
 
 def run_standalone(pipe: Pipeline, name: str, out_dir: Path, workers: int = 1) -> dict:
