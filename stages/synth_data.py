@@ -158,6 +158,8 @@ def standalone_command() -> click.Command:
     @click.option("--seed", type=int, default=None)
     def command(profile, overrides, artifacts, workers, shard, merge, no_upstream, out, n_frames, seed):
         overrides = tuple(overrides)
+        if n_frames is not None and n_frames < 1:
+            raise click.BadParameter("must be at least 1", param_hint="--n-frames")
         if n_frames is not None:
             n_train = max(1, round(n_frames * 2 / 3)) if n_frames > 1 else n_frames
             overrides += (f"synth_data.n_train={n_train}", f"synth_data.n_val={n_frames - n_train}")
@@ -167,9 +169,13 @@ def standalone_command() -> click.Command:
             run_stage_command("synth-data", profile, overrides, artifacts, workers, shard, merge, no_upstream)
             return
         from pipeline.cli import make_pipeline
+        from pipeline.config import ConfigError
         from pipeline.runner import run_standalone
 
-        pipe = make_pipeline(profile, overrides, artifacts or Path("artifacts"))
+        try:
+            pipe = make_pipeline(profile, overrides, artifacts or Path("artifacts"))
+        except ConfigError as err:
+            raise click.UsageError(str(err)) from None
         summary = run_standalone(pipe, "synth-data", out.resolve(), workers)
         click.echo(f"synth-data: wrote {summary['frames']} frames to {out} "
                    f"({summary['cars']} cars, median {summary['median_seconds_per_frame']} s/frame)", err=False)

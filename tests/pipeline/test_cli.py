@@ -88,3 +88,15 @@ def test_make_passes_profile_and_set_through() -> None:
     out = subprocess.run(["make", "-n", "synth-data", "PROFILE=tiny", "SET=synth_data.seed=7 dataset.root=/x"],
                          cwd=REPO, capture_output=True, text=True).stdout
     assert "synth-data --profile tiny --set synth_data.seed=7 --set dataset.root=/x --workers 2" in out
+
+
+def test_bad_command_line_values_are_clear_errors(tmp_path: Path) -> None:
+    res = invoke("synth-data", "--out", str(tmp_path / "o"), "--n-frames", "0")
+    assert res.exit_code == 2 and "--n-frames" in res.output and "at least 1" in res.output
+    res = invoke("synth-data", "--out", str(tmp_path / "o"), "--set", "synth_data.max_cars=-1")
+    assert res.exit_code == 2 and "need 0 < min_cars <= max_cars" in res.output
+    res = invoke("synth-data", "--profile", "tiny", "--artifacts", str(tmp_path), "--shard", "2/2")
+    assert res.exit_code == 2 and "--shard '2/2': need 0 <= I < N" in res.output
+    res = invoke("dataset", "--profile", "nope", "--artifacts", str(tmp_path))
+    assert res.exit_code == 2 and "nope.toml does not exist" in res.output
+    assert not (tmp_path / "o").exists()
