@@ -15,7 +15,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DISPRCNN := $(VENV)/bin/disprcnn
 STAMP := $(VENV)/.installed
-STAGE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set $(s)) --workers $(WORKERS)
+STAGE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)') --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset dag artifacts clean-artifacts
 
@@ -41,7 +41,7 @@ dataset: $(STAMP)
 	$(DISPRCNN) dataset $(STAGE_ARGS)
 
 dag: $(STAMP)
-	$(DISPRCNN) dag --profile $(PROFILE) $(foreach s,$(SET),--set $(s))
+	$(DISPRCNN) dag --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
 
 artifacts: $(STAMP)
 	$(DISPRCNN) artifacts
@@ -50,8 +50,8 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
-	$(DISPRCNN) bench synth-sgbm --profile $(PROFILE) $(foreach s,$(SET),--set $(s))
-	$(DISPRCNN) bench synth-speed --profile $(PROFILE) $(foreach s,$(SET),--set $(s))
+	$(DISPRCNN) bench synth-sgbm --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
+	$(DISPRCNN) bench synth-speed --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
 
 clean-artifacts:
 	rm -rf artifacts/*/ artifacts/bench

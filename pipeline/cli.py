@@ -26,8 +26,23 @@ def make_pipeline(profile: str, overrides: tuple[str, ...], artifacts: Path) -> 
     return Pipeline(STAGES, config, Store(artifacts))
 
 
-def _fail(err: Exception) -> None:
-    click.echo(f"error: {err}", err=True)
+USER_ERRORS = (ConfigError, KittiFormatError, LockedError, FileNotFoundError, KeyError)
+
+
+def _fail(err: BaseException) -> None:
+    """Print one clear line and exit 2. Errors that are not about the user's input also say where
+    in the code they arose, so a bug report can point at it (set DISPRCNN_TRACEBACK=1 for all)."""
+    if os.environ.get("DISPRCNN_TRACEBACK"):
+        raise err
+    message = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+    if not isinstance(err, USER_ERRORS):
+        tb = err.__traceback__
+        while tb is not None and tb.tb_next is not None:
+            tb = tb.tb_next
+        if tb is not None:
+            where = f"{Path(tb.tb_frame.f_code.co_filename).name}:{tb.tb_lineno} in {tb.tb_frame.f_code.co_name}"
+            message = f"{type(err).__name__}: {message} (raised at {where})"
+    click.echo(f"error: {message}", err=True)
     sys.exit(2)
 
 
@@ -49,10 +64,10 @@ def main() -> None:
 def run_stage_command(name: str, profile: str, overrides: tuple[str, ...], artifacts: Path | None,
                       workers: int, shard: str | None, merge: bool, no_upstream: bool) -> None:
     try:
-        pipe = make_pipeline(profile, overrides, artifacts or default_artifacts())
+        pipe = make_pipeline(profile, overrides, (artifacts or default_artifacts()).resolve())
         options = RunOptions(workers=workers, shard=parse_shard(shard) if shard else None, merge=merge)
         results = pipe.run(name, options, upstream=not no_upstream)
-    except (ConfigError, KittiFormatError, LockedError, ValueError, RuntimeError, FileNotFoundError) as err:
+    except (*USER_ERRORS, ValueError, RuntimeError, OSError) as err:
         _fail(err)
         return
     # A shard that finished its own chunks succeeded, even while other shards are still running.
@@ -101,11 +116,11 @@ def dag_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None) ->
     """Print the stages in run order with their upstream stages and current version ids."""
     try:
         pipe = make_pipeline(profile, overrides, artifacts or default_artifacts())
-    except ConfigError as err:
+        rows = [(name, pipe.resolve(name)) for name in pipe.order]
+    except USER_ERRORS as err:
         _fail(err)
         return
-    for name in pipe.order:
-        res = pipe.resolve(name)
+    for name, res in rows:
         done = "complete" if pipe.store.is_complete(name, res.version) else "missing"
         ups = ", ".join(res.inputs) or "-"
         click.echo(f"{name:<20} {res.version}  {done:<8}  <- {ups}")
@@ -137,7 +152,7 @@ def inspect_cmd(ref: str, artifacts: Path | None, png: Path | None, item: str | 
         if png is not None:
             out = write_preview(store, stage, version, png, item=item, instance=instance)
             click.echo(f"preview written to {out}")
-    except (FileNotFoundError, KeyError, ValueError) as err:
+    except (*USER_ERRORS, ValueError, OSError) as err:
         _fail(err)
 
 
@@ -166,9 +181,13 @@ def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Pa
 
     if name not in BENCHMARKS:
         _fail(KeyError(f"unknown benchmark {name!r}; known: {', '.join(BENCHMARKS)}"))
-    root = artifacts or default_artifacts()
-    pipe = make_pipeline(profile, overrides, root)
-    result = BENCHMARKS[name](pipe)
+    root = (artifacts or default_artifacts()).resolve()
+    try:
+        pipe = make_pipeline(profile, overrides, root)
+        result = BENCHMARKS[name](pipe)
+    except (*USER_ERRORS, ValueError, RuntimeError) as err:
+        _fail(err)
+        return
     out = out or root / "bench" / f"{name}-{profile}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 import types
 import typing
@@ -52,9 +53,12 @@ def coerce_value(value: Any, tp: Any, where: str) -> Any:
         raise ConfigError(f"{where}: expected {_type_name(tp)}, got {value!r}")
     if origin is typing.Literal:
         allowed = typing.get_args(tp)
-        if value not in allowed:
-            raise ConfigError(f"{where}: expected one of {list(allowed)}, got {value!r}")
-        return value
+        for option in allowed:  # type-exact: True is not 1, and 1 becomes the declared 1.0
+            if type(option) is type(value) and option == value:
+                return option
+            if type(option) is float and type(value) is int and option == value:
+                return option
+        raise ConfigError(f"{where}: expected one of {list(allowed)}, got {value!r}")
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
@@ -80,6 +84,8 @@ def coerce_value(value: Any, tp: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -100,7 +106,12 @@ def build_params(cls: type, values: Mapping[str, Any], section: str) -> Any:
     missing = [f for f in fields if f not in values]
     if missing:
         raise ConfigError(f"[{section}] is missing key(s) {', '.join(missing)}")
-    kwargs = {f: coerce_value(values[f], hints[f], f"{section}.{f}") for f in fields}
+    def plain(value: Any, tp: Any) -> Any:
+        if isinstance(value, RawText):
+            return value.text if tp is str else value.value
+        return value
+
+    kwargs = {f: coerce_value(plain(values[f], hints[f]), hints[f], f"{section}.{f}") for f in fields}
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as err:  # __post_init__ range checks
@@ -108,7 +119,10 @@ def build_params(cls: type, values: Mapping[str, Any], section: str) -> Any:
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
-    """``"section.key=value"`` -> (section, key, value parsed as a TOML literal or a bare string)."""
+    """``"section.key=value"`` -> (section, key, value parsed as a TOML literal or a bare string).
+
+    The raw text stays available as ``RawText`` so that a key declared as a string gets exactly
+    what was typed (``dataset.root=2024-01-01`` is a folder name, not a TOML date)."""
     if "=" not in text:
         raise ConfigError(f"override {text!r} must look like section.key=value")
     lhs, raw = text.split("=", 1)
@@ -120,7 +134,17 @@ def parse_override(text: str) -> tuple[str, str, Any]:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
+    if not isinstance(value, str):
+        value = RawText(value, raw.strip())
     return section, key, value
+
+
+@dataclasses.dataclass(frozen=True)
+class RawText:
+    """An override value parsed as TOML, with the text it came from."""
+
+    value: Any
+    text: str
 
 
 def _read_profile(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, dict[str, Any]]:
@@ -135,12 +159,21 @@ def _read_profile(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, dict[str
     base_name = data.pop("extends", None)
     merged: dict[str, dict[str, Any]] = {}
     if base_name is not None:
-        merged = _read_profile(resolve_profile_path(str(base_name), path.parent), seen + (path,))
+        merged = _read_profile(_resolve_base(str(base_name), path.parent), seen + (path,))
     for section, table in data.items():
         if not isinstance(table, dict):
             raise ConfigError(f"{path}: top-level key {section!r} must be a [section] table")
         merged.setdefault(section, {}).update(table)
     return merged
+
+
+def _resolve_base(name: str, here: Path) -> Path:
+    """``extends``: a path relative to the extending file, or a profile name found beside it or
+    among the shipped profiles (so a user's own profile can say ``extends = "demo"``)."""
+    if name.endswith(".toml") or "/" in name:
+        return (here / name).resolve()
+    local = here / f"{name}.toml"
+    return local if local.is_file() else CONFIGS_DIR / f"{name}.toml"
 
 
 def resolve_profile_path(profile: str, configs_dir: Path = CONFIGS_DIR) -> Path:

@@ -83,7 +83,13 @@ def draw_frame_boxes(root: Path, image_id: str | None, png: Path) -> str:
     if inst_path.is_file():
         panels.append(colorize_instances(read_png_uint16(inst_path)))
     out = np.concatenate(panels, axis=0)
+    if png.suffix.lower() != ".png":
+        raise ValueError(f"preview path {png} must end in .png")
     png.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(png), out[..., ::-1]):
+    try:
+        ok = cv2.imwrite(str(png), out[..., ::-1])
+    except cv2.error as err:
+        raise OSError(f"could not write {png}: {err}") from None
+    if not ok:
         raise OSError(f"could not write {png}")
     return image_id

@@ -105,13 +105,19 @@ class Pipeline:
         st = self.stage(name)
         params = self.config[st.section]
         inputs = {up: self.resolve(up).version for up in st.upstream_for(self.config)}
-        reads = {sec: params_to_dict(self.config[sec]) for sec in st.reads}
+        reads = {sec: self._versioned_section(sec) for sec in st.reads}
         fingerprint = st.fingerprint(params) if st.fingerprint else None
         keyed = {k: v for k, v in params_to_dict(params).items() if k not in st.unversioned}
         version = version_id(st.name, keyed, inputs, fingerprint, st.code_version, reads)
         res = Resolved(st, version, params, inputs, reads, fingerprint)
         self._resolved[name] = res
         return res
+
+    def _versioned_section(self, section: str) -> dict:
+        """A section as another stage reading it sees it: without its owner's unversioned keys."""
+        owners = [st for st in self.stages.values() if st.section == section]
+        skip = set(owners[0].unversioned) if owners else set()
+        return {k: v for k, v in params_to_dict(self.config[section]).items() if k not in skip}
 
     def ancestors(self, name: str) -> list[str]:
         """``name`` and everything upstream of it, in run order."""
@@ -138,6 +144,10 @@ class Pipeline:
         """Run ``target`` (and, with ``upstream``, its missing ancestors). Execution options
         (workers, shard, merge) apply to ``target`` only; ancestors run unsharded."""
         results = []
+        if options.shard is not None or options.merge:
+            # Shards of one fan-out start together: none of them may build upstream stages, or
+            # they would race for them. Run the upstream stages once, before the fan-out.
+            upstream = False
         names = self.ancestors(target) if upstream else [target]
         for name in names:
             opts = options if name == target else RunOptions(workers=options.workers, quiet=options.quiet)
@@ -152,11 +162,13 @@ class Pipeline:
         st = res.stage
         final = self.store.version_dir(name, res.version)
         if self.store.is_complete(name, res.version):
+            self.store.tidy(name, res.version)
             self.store.set_latest(name, res.version)
             return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
         for up, v in res.inputs.items():
             if not self.store.is_complete(up, v):
-                raise RuntimeError(f"{name}: upstream {up}@{v} is not published; run it first")
+                raise RuntimeError(f"{name}: upstream {up}@{v} is not published; run `disprcnn {up}` "
+                                   "with the same profile and --set values first")
         if st.per_item:
             return self._run_items(res, options)
         if options.shard is not None or options.merge:
@@ -197,15 +209,19 @@ class Pipeline:
     def _run_items(self, res: Resolved, options: RunOptions) -> RunResult:
         name, st = res.stage.name, res.stage
         ctx = self.context(name)
-        ctx.workdir.mkdir(parents=True, exist_ok=True)
         final = self.store.version_dir(name, res.version)
         start = time.perf_counter()
         if options.merge:
             return self._try_finalize(res, ctx, start, require=True)
         shard_tag = f"-shard-{options.shard[0]}-of-{options.shard[1]}" if options.shard else ""
         # Whole runs hold the version lock exclusively; shards share it and lock their own slice.
-        with self.store.lock(name, res.version, shared=options.shard is not None):
+        # A shard waits out another shard's brief exclusive hold (its check whether to publish).
+        sharded = options.shard is not None
+        with self.store.lock(name, res.version, shared=sharded, wait=60.0 if sharded else 0.0):
             with self.store.lock(name, res.version, name=shard_tag) if shard_tag else nullcontext():
+                if self.store.is_complete(name, res.version):  # another run published meanwhile
+                    return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
+                ctx.workdir.mkdir(parents=True, exist_ok=True)
                 chunks = self._chunks(ctx, st)
                 done = self._done_chunks(ctx, chunks)
                 todo = [
@@ -267,7 +283,7 @@ class Pipeline:
             if self.store.is_complete(name, res.version):
                 return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
             if not ctx.workdir.is_dir():
-                raise RuntimeError(f"{name}@{res.version}: nothing to merge (no partial directory)")
+                raise RuntimeError(f"{name}@{res.version}: nothing to merge (no shard has run for this version)")
             chunks = self._chunks(ctx, res.stage)
             done = self._done_chunks(ctx, chunks)
             missing = [i for i in range(len(chunks)) if i not in done]
@@ -328,22 +344,42 @@ class Pipeline:
 def run_standalone(pipe: Pipeline, name: str, out_dir: Path, workers: int = 1) -> dict:
     """Run a per-item stage into ``out_dir`` outside the artifact store (e.g. ``synth-data --out``).
 
-    Chunk markers make it resumable like a stage run; they are removed once the output is complete.
+    ``out_dir`` must be empty, or hold an interrupted run of the same version (its chunk markers
+    and ``_chunks/VERSION``), which is resumed; anything else is refused rather than mixed in.
+    The markers are removed once the output is complete.
     """
+    import fcntl
     import shutil
+
+    from pipeline.store import atomic_write_text, remove_temp_files
 
     st = pipe.stage(name)
     if not st.per_item:
         raise ValueError(f"stage {name} cannot run standalone")
-    ctx = pipe.context(name, workdir=out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    chunks = pipe._chunks(ctx, st)
-    done = pipe._done_chunks(ctx, chunks)
-    todo = [i for i in range(len(chunks)) if i not in done]
-    pipe._process_chunks(st, ctx, chunks, todo, RunOptions(workers=workers))
-    rows = []
-    for i in range(len(chunks)):
-        rows.extend(json.loads((out_dir / CHUNKS_DIR / f"{i:05d}.json").read_text())["rows"])
-    summary = st.finalize(ctx, rows) or {}
+    version = pipe.resolve(name).version
+    stamp = out_dir / CHUNKS_DIR / "VERSION"
+    if out_dir.exists() and any(out_dir.iterdir()):
+        found = stamp.read_text().strip() if stamp.is_file() else None
+        if found != version:
+            why = (f"holds an interrupted run with other parameters ({name}@{found})" if found
+                   else "is not empty")
+            raise RuntimeError(f"{out_dir} {why}; choose an empty folder or remove it first")
+    (out_dir / CHUNKS_DIR).mkdir(parents=True, exist_ok=True)
+    with open(out_dir / CHUNKS_DIR / ".lock", "a+") as lock:
+        try:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise RuntimeError(f"another run is writing {out_dir}") from None
+        atomic_write_text(stamp, version + "\n")
+        ctx = pipe.context(name, workdir=out_dir)
+        chunks = pipe._chunks(ctx, st)
+        done = pipe._done_chunks(ctx, chunks)
+        todo = [i for i in range(len(chunks)) if i not in done]
+        pipe._process_chunks(st, ctx, chunks, todo, RunOptions(workers=workers))
+        rows = []
+        for i in range(len(chunks)):
+            rows.extend(json.loads((out_dir / CHUNKS_DIR / f"{i:05d}.json").read_text())["rows"])
+        summary = st.finalize(ctx, rows) or {}
+        remove_temp_files(out_dir)
     shutil.rmtree(out_dir / CHUNKS_DIR, ignore_errors=True)
     return summary

@@ -22,6 +22,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -135,45 +136,77 @@ class Store:
         return stage, matches[0]
 
     @contextlib.contextmanager
-    def lock(self, stage: str, version: str, shared: bool = False, name: str = "") -> Iterator[None]:
-        """flock on a per-version lock file; the kernel releases it if the process is killed."""
+    def lock(self, stage: str, version: str, shared: bool = False, name: str = "",
+             wait: float = 0.0) -> Iterator[None]:
+        """flock on a per-version lock file; the kernel releases it if the process is killed.
+
+        ``wait`` seconds are spent retrying before giving up (shards wait out another shard's
+        brief exclusive hold while it checks whether it can publish).
+        """
         self.stage_dir(stage).mkdir(parents=True, exist_ok=True)
         path = self.stage_dir(stage) / f".lock-{version}{name}"
         fh = open(path, "a+")
         try:
             mode = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
-            try:
-                fcntl.flock(fh.fileno(), mode | fcntl.LOCK_NB)
-            except OSError as err:
-                if err.errno in (errno.EAGAIN, errno.EACCES):
-                    raise LockedError(
-                        f"{stage}@{version} is being written by another run (lock {path}); "
-                        "wait for it or stop it"
-                    ) from None
-                raise
+            deadline = time.monotonic() + wait
+            while True:
+                try:
+                    fcntl.flock(fh.fileno(), mode | fcntl.LOCK_NB)
+                    break
+                except OSError as err:
+                    if err.errno not in (errno.EAGAIN, errno.EACCES):
+                        raise
+                    if time.monotonic() >= deadline:
+                        raise LockedError(
+                            f"{stage}@{version} is being written by another run (lock {path}); "
+                            "wait for it or stop it"
+                        ) from None
+                    time.sleep(0.05)
             yield
         finally:
             fh.close()
 
     def publish(self, stage: str, version: str, manifest: dict) -> Path:
-        """Write the manifest into the partial directory and rename it into place."""
+        """Write the manifest into the partial directory and rename it into place.
+
+        Temp files of writers killed mid-write (``.<name>.*.tmp``) are removed first, so they never
+        become part of a version. Chunk markers are removed only after the rename, so a kill at any
+        point either leaves a resumable partial or a complete version.
+        """
         partial = self.partial_dir(stage, version)
-        shutil.rmtree(partial / CHUNKS_DIR, ignore_errors=True)
+        remove_temp_files(partial)
         manifest = dict(manifest)
-        manifest["files"] = summarize_files(partial)
+        manifest["files"] = summarize_files(partial, skip=(CHUNKS_DIR,))
         atomic_write_json(partial / "manifest.json", manifest)
         final = self.version_dir(stage, version)
         os.replace(partial, final)
+        shutil.rmtree(final / CHUNKS_DIR, ignore_errors=True)
         self.set_latest(stage, version)
         return final
 
+    def tidy(self, stage: str, version: str) -> None:
+        """Remove chunk markers a kill right after publishing left in a complete version."""
+        shutil.rmtree(self.version_dir(stage, version) / CHUNKS_DIR, ignore_errors=True)
 
-def summarize_files(root: Path) -> dict:
+
+def remove_temp_files(root: Path) -> int:
+    """Delete atomic-writer leftovers (``.<name>.<...>.tmp``) below ``root``; returns how many."""
+    n = 0
+    for path in root.rglob(".*.tmp"):
+        if path.is_file():
+            path.unlink()
+            n += 1
+    return n
+
+
+def summarize_files(root: Path, skip: tuple[str, ...] = ()) -> dict:
     """Top-level files listed with their sizes; sub-directories as file counts and bytes."""
     top: dict[str, int] = {}
     dirs: dict[str, dict[str, int]] = {}
-    for dirpath, _, filenames in os.walk(root):
+    for dirpath, dirnames, filenames in os.walk(root):
         rel = Path(dirpath).relative_to(root)
+        if rel == Path("."):
+            dirnames[:] = [d for d in dirnames if d not in skip]
         for fname in filenames:
             if fname == "manifest.json" and rel == Path("."):
                 continue

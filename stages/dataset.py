@@ -19,11 +19,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.arrays import write_table
+from pipeline.config import ConfigError
 from pipeline.kitti import (KittiFormatError, KittiLayout, difficulty, read_calib, read_image, read_label,
                             read_split)
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 1
+CODE_VERSION = 2
 SPLIT_NAMES = ("train", "val", "trainval", "test")
 
 
@@ -33,8 +34,8 @@ class DatasetParams:
     chunk_size: int
 
     def __post_init__(self) -> None:
-        if self.root and not Path(self.root).is_dir():
-            raise ValueError(f"dataset.root {self.root!r} is not a directory")
+        if self.chunk_size < 1:
+            raise ValueError("chunk_size must be >= 1")
 
 
 def _upstream(config) -> tuple[str, ...]:
@@ -48,12 +49,23 @@ def fingerprint_root(params: DatasetParams) -> str | None:
     if not params.root:
         return None
     root = Path(params.root).resolve()
+    if not root.is_dir():
+        # Checked here, not when the profile loads, so commands that never read the root
+        # (synth-data, say) work while it is not mounted.
+        raise ConfigError(f"dataset.root {params.root!r} is not a directory")
     h = hashlib.sha256()
+    seen: set[Path] = set()
     for sub in ("training", "ImageSets"):
         base = root / sub
         if not base.is_dir():
             continue
-        for dirpath, dirnames, filenames in os.walk(base):
+        # followlinks: image_2 -> /other/disk is a common layout; `seen` guards against link loops.
+        for dirpath, dirnames, filenames in os.walk(base, followlinks=True):
+            real = Path(dirpath).resolve()
+            if real in seen:
+                dirnames[:] = []
+                continue
+            seen.add(real)
             dirnames.sort()
             for fname in sorted(filenames):
                 path = Path(dirpath) / fname
@@ -71,10 +83,13 @@ def resolve_root(ctx: StageContext) -> Path:
 
 
 def dataset_root(dataset_dir: Path) -> Path:
-    """The KITTI root a published ``dataset`` version indexes (for downstream stages)."""
+    """The KITTI root a published ``dataset`` version indexes (for downstream stages).
+
+    A synthetic root is found through the store (``<store>/synth-data/<version>``), so a store that
+    is moved or reached through a symlink still resolves."""
     info = json.loads((dataset_dir / "dataset.json").read_text())
     if info["source"] == "synthetic":
-        return (dataset_dir / info["root_relative"]).resolve()
+        return dataset_dir.parent.parent / "synth-data" / info["synth_data_version"]
     return Path(info["root"])
 
 
@@ -146,8 +161,7 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     if ctx.params.root:
         info = {"source": "kitti", "root": str(root)}
     else:
-        info = {"source": "synthetic", "root": str(root),
-                "root_relative": os.path.relpath(root, ctx.workdir.parent / ctx.version)}
+        info = {"source": "synthetic", "root": str(root), "synth_data_version": root.name}
     (ctx.workdir / "dataset.json").write_text(json.dumps(info, indent=2) + "\n")
     frames = [{k: v for k, v in r.items() if k != "objects"} for r in rows]
     objects = [o for r in rows for o in r["objects"]]

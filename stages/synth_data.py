@@ -45,6 +45,10 @@ class SynthDataParams(WorldSpec):
         super().__post_init__()
         if self.n_train < 0 or self.n_val < 0 or self.n_train + self.n_val == 0:
             raise ValueError("n_train and n_val must be >= 0 and not both 0")
+        if self.seed < 0:
+            raise ValueError("seed must be >= 0")
+        if self.chunk_size < 1:
+            raise ValueError("chunk_size must be >= 1")
 
     def world(self) -> WorldSpec:
         names = {f.name for f in dataclasses.fields(WorldSpec)}
@@ -168,6 +172,8 @@ def standalone_command() -> click.Command:
         if out is None:
             run_stage_command("synth-data", profile, overrides, artifacts, workers, shard, merge, no_upstream)
             return
+        if shard or merge:
+            raise click.UsageError("--shard and --merge apply to stage runs in the artifact store, not to --out")
         from pipeline.cli import make_pipeline
         from pipeline.config import ConfigError
         from pipeline.runner import run_standalone
@@ -176,7 +182,10 @@ def standalone_command() -> click.Command:
             pipe = make_pipeline(profile, overrides, artifacts or Path("artifacts"))
         except ConfigError as err:
             raise click.UsageError(str(err)) from None
-        summary = run_standalone(pipe, "synth-data", out.resolve(), workers)
+        try:
+            summary = run_standalone(pipe, "synth-data", out.resolve(), workers)
+        except RuntimeError as err:
+            raise click.UsageError(str(err)) from None
         click.echo(f"synth-data: wrote {summary['frames']} frames to {out} "
                    f"({summary['cars']} cars, median {summary['median_seconds_per_frame']} s/frame)", err=False)
         sys.stdout.flush()

@@ -40,6 +40,10 @@ class WorldSpec:
             raise ValueError("need 0 < min_depth < max_depth")
         if not 0 <= self.lidar_dropout < 1:
             raise ValueError("lidar_dropout must be in [0, 1)")
+        if self.noise_sigma < 0 or self.exposure_jitter < 0 or self.dontcare_height < 0:
+            raise ValueError("noise_sigma, exposure_jitter and dontcare_height must be >= 0")
+        if self.camera_height <= 0:
+            raise ValueError("camera_height must be positive")
 
     def calibration(self) -> Calibration:
         f, cx, cy = self.focal, self.cx, self.cy

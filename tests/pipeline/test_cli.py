@@ -87,7 +87,7 @@ def test_makefile_has_a_target_per_stage_calling_that_stage() -> None:
 def test_make_passes_profile_and_set_through() -> None:
     out = subprocess.run(["make", "-n", "synth-data", "PROFILE=tiny", "SET=synth_data.seed=7 dataset.root=/x"],
                          cwd=REPO, capture_output=True, text=True).stdout
-    assert "synth-data --profile tiny --set synth_data.seed=7 --set dataset.root=/x --workers 2" in out
+    assert "synth-data --profile tiny --set 'synth_data.seed=7' --set 'dataset.root=/x' --workers 2" in out
 
 
 def test_bad_command_line_values_are_clear_errors(tmp_path: Path) -> None:
@@ -100,3 +100,33 @@ def test_bad_command_line_values_are_clear_errors(tmp_path: Path) -> None:
     res = invoke("dataset", "--profile", "nope", "--artifacts", str(tmp_path))
     assert res.exit_code == 2 and "nope.toml does not exist" in res.output
     assert not (tmp_path / "o").exists()
+
+
+def test_unknown_stage_and_bad_preview_path_are_clear_errors(tmp_path: Path) -> None:
+    res = invoke("run", "nosuch", "--profile", "tiny", "--artifacts", str(tmp_path))
+    assert res.exit_code == 2 and "unknown stage 'nosuch'; stages: synth-data, dataset" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_shards_never_build_upstream_stages(tmp_path: Path) -> None:
+    res = invoke("dataset", "--profile", "tiny", "--artifacts", str(tmp_path), "--shard", "0/2")
+    assert res.exit_code == 2
+    assert "upstream synth-data@" in res.output and "run `disprcnn synth-data`" in res.output
+    assert not (tmp_path / "synth-data").exists()
+
+
+def test_out_dir_is_never_mixed(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "something.txt").write_text("mine")
+    res = invoke("synth-data", "--profile", "tiny", "--out", str(out), "--n-frames", "1")
+    assert res.exit_code == 2 and "is not empty" in res.output
+    # An interrupted run with other parameters is refused rather than resumed with the new ones.
+    stale = tmp_path / "stale"
+    (stale / "_chunks").mkdir(parents=True)
+    (stale / "_chunks" / "VERSION").write_text("0123456789ab\n")
+    (stale / "_chunks" / "00000.json").write_text("{}")
+    res = invoke("synth-data", "--profile", "tiny", "--out", str(stale), "--n-frames", "1")
+    assert res.exit_code == 2 and "interrupted run with other parameters (synth-data@0123456789ab)" in res.output
+    res = invoke("synth-data", "--profile", "tiny", "--out", str(out), "--shard", "0/2")
+    assert res.exit_code == 2 and "not to --out" in res.output

@@ -40,7 +40,40 @@ def test_set_overrides_parse_toml_literals_and_bare_strings(configs: Path) -> No
     cfg = load_config("base", ["toy.n=7", "toy.name=/data/kitti/object", "toy.flag=true", "toy.sizes=[4]"],
                       SCHEMA, configs)
     assert cfg["toy"] == Toy(n=7, rate=1.0, name="/data/kitti/object", flag=True, sizes=(4,))
-    assert parse_override("a.b=0.5") == ("a", "b", 0.5)
+    assert parse_override("a.b=0.5")[2].value == 0.5
+
+
+def test_string_keys_get_the_text_as_typed(configs: Path) -> None:
+    for text in ("2024-01-01", "inf", "true", "1234"):
+        assert load_config("base", [f"toy.name={text}"], SCHEMA, configs)["toy"].name == text
+
+
+def test_non_finite_floats_are_rejected(configs: Path) -> None:
+    for text in ("nan", "inf", "-inf"):
+        with pytest.raises(ConfigError, match=r"toy\.rate: expected a finite number"):
+            load_config("base", [f"toy.rate={text}"], SCHEMA, configs)
+
+
+def test_extends_resolves_beside_the_file_then_among_shipped_profiles(tmp_path: Path) -> None:
+    from stages import SCHEMA as REAL
+
+    sub = tmp_path / "mine"
+    sub.mkdir()
+    (sub / "base.toml").write_text('extends = "demo"\n[synth_data]\nseed = 11\n')
+    (sub / "child.toml").write_text('extends = "base.toml"\n[synth_data]\nn_val = 3\n')
+    cfg = load_config(str(sub / "child.toml"), [], REAL)
+    assert cfg["synth_data"].seed == 11 and cfg["synth_data"].n_val == 3 and cfg["synth_data"].n_train == 300
+
+
+def test_literal_types_are_exact() -> None:
+    from typing import Literal
+
+    from pipeline.config import coerce_value
+
+    assert coerce_value(1, Literal[1.0, 2.0], "k") == 1.0 and type(coerce_value(1, Literal[1.0], "k")) is float
+    with pytest.raises(ConfigError):
+        coerce_value(True, Literal[0, 1], "k")
+    assert coerce_value("pob", Literal["pob", "vob"], "k") == "pob"
 
 
 def test_unknown_key_names_it_and_the_valid_keys(configs: Path) -> None:

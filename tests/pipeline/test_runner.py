@@ -225,3 +225,25 @@ def _process_failing_on_9(ctx: StageContext, ids: list[str]) -> list[dict]:
     if "000009" in ids:
         raise RuntimeError("item 000009 is broken")
     return _process(ctx, ids)
+
+
+def test_temp_files_of_killed_writers_are_not_published(tmp_path: Path) -> None:
+    FAIL_AT["id"] = "000004"
+    pipe = make(tmp_path)
+    with pytest.raises(RuntimeError):
+        pipe.run("source")
+    v = pipe.resolve("source").version
+    leftover = pipe.store.partial_dir("source", v) / "items" / ".000004.npz.1234.tmp"
+    leftover.write_bytes(b"half a file")  # what a SIGKILL during an atomic write leaves behind
+    FAIL_AT.clear()
+    make(tmp_path).run("source")
+    final = pipe.store.version_dir("source", v)
+    assert not list(final.rglob("*.tmp")) and not (final / "_chunks").exists()
+    assert pipe.store.manifest("source", v)["files"]["dirs"]["items"]["files"] == 10
+
+
+def test_merge_without_any_shard_run_says_so(tmp_path: Path) -> None:
+    pipe = make(tmp_path)
+    with pytest.raises(RuntimeError, match="nothing to merge"):
+        pipe.run("source", RunOptions(merge=True))
+    assert not list(pipe.store.stage_dir("source").glob(".partial-*"))

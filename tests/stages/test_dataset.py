@@ -76,8 +76,10 @@ def test_fingerprint_follows_label_edits(kitti_copy: Path, tmp_path: Path) -> No
 def test_missing_root_is_a_config_error(tmp_path: Path) -> None:
     from pipeline.config import ConfigError
 
+    pipe = tiny_pipeline(tmp_path, (f"dataset.root={tmp_path / 'nope'}",))
+    pipe.resolve("synth-data")  # stages that do not read the root still work
     with pytest.raises(ConfigError, match="is not a directory"):
-        tiny_pipeline(tmp_path, (f"dataset.root={tmp_path / 'nope'}",))
+        pipe.resolve("dataset")
 
 
 def test_synthetic_dataset_indexes_synth_data(tiny_run) -> None:
@@ -98,3 +100,22 @@ def test_preview_draws_a_real_frame(kitti_copy: Path, tmp_path: Path) -> None:
     panel = read_image(png)
     image = read_image(kitti_copy / "training" / "image_2" / "000008.png")  # the frame with most cars
     assert panel.shape == image.shape and (panel != image).any()
+
+
+def test_fingerprint_follows_symlinked_folders(kitti_copy: Path, tmp_path: Path) -> None:
+    moved = tmp_path / "other_disk" / "image_2"
+    moved.parent.mkdir()
+    (kitti_copy / "training" / "image_2").rename(moved)
+    (kitti_copy / "training" / "image_2").symlink_to(moved)
+    before = tiny_pipeline(tmp_path / "a", (f"dataset.root={kitti_copy}",)).resolve("dataset").version
+    (moved / "000003.png").unlink()
+    after = tiny_pipeline(tmp_path / "a", (f"dataset.root={kitti_copy}",)).resolve("dataset").version
+    assert before != after
+
+
+def test_synthetic_root_resolves_through_a_symlinked_store(tiny_run, tmp_path: Path) -> None:
+    link = tmp_path / "link"
+    link.symlink_to(tiny_run.store.root)
+    v = tiny_run.resolve("dataset").version
+    root = dataset_root(link / "dataset" / v)
+    assert (root / "training" / "image_2" / "000000.png").is_file()
