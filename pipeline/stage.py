@@ -5,7 +5,9 @@ upstream stages, a ``CODE_VERSION`` that is bumped when its algorithm changes, a
 
 Two shapes of stage exist:
 
-* a *whole* stage implements ``run(ctx) -> summary``, writing its files into ``ctx.workdir``;
+* a *whole* stage implements ``run(ctx) -> summary``, writing its files into ``ctx.workdir``. It
+  owns that directory across attempts: after a kill it finds what it left there (a training stage
+  resumes from its checkpoints) and must overwrite or remove anything it does not reuse;
 * a *per-item* stage implements ``items(ctx)`` (ordered item ids, e.g. image ids),
   ``process(ctx, item_ids) -> rows`` (writes the items' files and returns one status row per item)
   and ``finalize(ctx, rows) -> summary`` (writes the tables). The runner splits the items into
