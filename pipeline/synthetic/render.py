@@ -334,6 +334,31 @@ def surface_albedo(
     return albedo
 
 
+def shading_normals(scene: Scene, caster: BaseRayCaster, hits: Hits) -> np.ndarray:
+    """Unit shading normals of hits: the scene's corner normals interpolated at the hit point
+    (barycentric, float64), turned to the side of the geometric normal; the geometric normal
+    itself where the scene has no corner normals."""
+    if scene.corner_normals is None or len(hits.face) == 0:
+        return hits.normal
+    tri = np.take(caster._tris, hits.face, axis=0)  # (N, 3, 3)
+    e0, e1, ep = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], hits.point - tri[:, 0]
+    d00, d01, d11 = (np.einsum("ij,ij->i", a, b) for a, b in ((e0, e0), (e0, e1), (e1, e1)))
+    d20, d21 = np.einsum("ij,ij->i", ep, e0), np.einsum("ij,ij->i", ep, e1)
+    denom = d00 * d11 - d01 * d01
+    ok = np.abs(denom) > 1e-300
+    b1 = np.where(ok, (d11 * d20 - d01 * d21) / np.where(ok, denom, 1.0), 1.0 / 3.0)
+    b2 = np.where(ok, (d00 * d21 - d01 * d20) / np.where(ok, denom, 1.0), 1.0 / 3.0)
+    b1, b2 = np.clip(b1, 0.0, 1.0), np.clip(b2, 0.0, 1.0)
+    b0 = np.clip(1.0 - b1 - b2, 0.0, 1.0)
+    corners = np.take(scene.corner_normals, hits.face, axis=0)  # (N, 3, 3)
+    ns = b0[:, None] * corners[:, 0] + b1[:, None] * corners[:, 1] + b2[:, None] * corners[:, 2]
+    length = np.linalg.norm(ns, axis=1, keepdims=True)
+    ns = np.where(length > 1e-9, ns / np.maximum(length, 1e-300), hits.normal)
+    flip = np.einsum("ij,ij->i", ns, hits.normal) < 0
+    ns[flip] *= -1.0
+    return ns
+
+
 def _shade(
     scene: Scene,
     caster: BaseRayCaster,
@@ -349,7 +374,8 @@ def _shade(
     face = hits.face
     mat = scene.face_material[face].astype(np.int64)
     obj = scene.face_object[face].astype(np.int64)
-    p, n = hits.point, hits.normal
+    p, n_geo = hits.point, hits.normal
+    n = shading_normals(scene, caster, hits)
     raw_n = np.take(caster.face_normals, face, axis=0)
     albedo = surface_albedo(
         scene, mat, obj, p, raw_n, footprint=texture_footprint(p, raw_n, focal), texture_seed=texture_seed
@@ -361,7 +387,7 @@ def _shade(
     if lighting.shadows:
         idx = np.flatnonzero(lit)
         if idx.size:
-            start = np.take(p, idx, axis=0) + SECONDARY_OFFSET * np.take(n, idx, axis=0)
+            start = np.take(p, idx, axis=0) + SECONDARY_OFFSET * np.take(n_geo, idx, axis=0)
             blocked = caster.occluded(start, np.broadcast_to(sun, (idx.size, 3)))
             vis[idx[blocked]] = 0.0
     sun_rgb = np.asarray(lighting.sun_color)
@@ -385,10 +411,16 @@ def _shade(
     if idx.size:
         d = np.take(dirs, idx, axis=0)
         nn = np.take(n, idx, axis=0)
+        ng = np.take(n_geo, idx, axis=0)
         cos_v = np.clip(-np.einsum("ij,ij->i", d, nn), 0.0, 1.0)
         fresnel = r0[idx] + (1.0 - r0[idx]) * (1.0 - cos_v) ** 5
         refl = d + 2.0 * cos_v[:, None] * nn
-        ridx, rh = caster.cast_compact(np.take(p, idx, axis=0) + SECONDARY_OFFSET * nn, refl)
+        # A smooth normal can tilt the mirror ray below the actual facet: reflect off the facet there.
+        under = np.einsum("ij,ij->i", refl, ng) <= 1e-6
+        if under.any():
+            cos_g = -np.einsum("ij,ij->i", d[under], ng[under])
+            refl[under] = d[under] + 2.0 * cos_g[:, None] * ng[under]
+        ridx, rh = caster.cast_compact(np.take(p, idx, axis=0) + SECONDARY_OFFSET * ng, refl)
         refl_col = sky_color(refl, lighting)
         if ridx.size:
             refl_dirs = np.take(refl, ridx, axis=0)

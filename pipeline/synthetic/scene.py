@@ -23,6 +23,9 @@ class Scene:
     car_colors: np.ndarray  # (n_cars + 1, 3) float64
     sun_direction: np.ndarray = field(default_factory=lambda: np.array([0.4, -0.8, 0.45]))  # towards the sun
     ground_y: float = 1.65
+    # Shading normals at each face's three corners (F, 3, 3), or None for flat shading everywhere.
+    # Smooth surfaces (car bodies) interpolate them; flat faces repeat their face normal.
+    corner_normals: np.ndarray | None = None
 
     @classmethod
     def from_parts(
@@ -31,23 +34,75 @@ class Scene:
         car_colors: np.ndarray,
         **kwargs: object,
     ) -> "Scene":
-        """Concatenate ``(vertices, faces, material (one id or one per face), object id)`` parts."""
-        verts, faces, mats, objs, offset = [], [], [], [], 0
-        for v, f, material, obj in parts:
-            f = np.asarray(f, np.int64)
-            verts.append(np.asarray(v, np.float64).reshape(-1, 3))
-            faces.append(f.reshape(-1, 3) + offset)
+        """Concatenate ``(vertices, faces, material (one id or one per face), object id)`` parts.
+
+        A part may carry a fifth element, its corner normals (F, 3, 3); parts without them are
+        shaded flat."""
+        verts, faces, mats, objs, corners, offset = [], [], [], [], [], 0
+        for part in parts:
+            v, f, material, obj = part[:4]
+            f = np.asarray(f, np.int64).reshape(-1, 3)
+            v = np.asarray(v, np.float64).reshape(-1, 3)
+            verts.append(v)
+            faces.append(f + offset)
             mats.append(np.broadcast_to(np.asarray(material, np.int16), (len(f),)))
             objs.append(np.full(len(f), obj, np.int32))
-            offset += len(verts[-1])
+            corners.append(part[4] if len(part) > 4 and part[4] is not None else None)
+            offset += len(v)
         if not parts:
             verts, faces = [np.zeros((0, 3))], [np.zeros((0, 3), np.int64)]
             mats, objs = [np.zeros(0, np.int16)], [np.zeros(0, np.int32)]
+        corner_normals = None
+        if any(c is not None for c in corners):
+            filled = []
+            for v, f, c in zip(verts, faces, corners):
+                if c is None:  # flat: the face normal at all three corners
+                    tri = np.concatenate(verts)[f]
+                    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+                    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+                    c = np.repeat(n[:, None, :], 3, axis=1)
+                filled.append(np.asarray(c, np.float64))
+            corner_normals = np.concatenate(filled)
         return cls(np.concatenate(verts), np.concatenate(faces), np.concatenate(mats).astype(np.int16),
-                   np.concatenate(objs), np.asarray(car_colors, np.float64), **kwargs)
+                   np.concatenate(objs), np.asarray(car_colors, np.float64), corner_normals=corner_normals,
+                   **kwargs)
 
     def __post_init__(self) -> None:
         n_faces = len(self.faces)
         if not (len(self.face_material) == len(self.face_object) == n_faces):
             raise ValueError("face_material and face_object must have one entry per face")
         self.sun_direction = np.asarray(self.sun_direction, float) / np.linalg.norm(self.sun_direction)
+        if self.corner_normals is not None and self.corner_normals.shape != (n_faces, 3, 3):
+            raise ValueError(f"corner_normals must be (F, 3, 3) = ({n_faces}, 3, 3)")
+
+
+def crease_corner_normals(vertices: np.ndarray, faces: np.ndarray, crease_deg: float = 35.0) -> np.ndarray:
+    """Smooth shading normals at each face corner (F, 3, 3), kept sharp across creases.
+
+    The normal at corner (f, v) averages, weighted by area, the normals of the faces around vertex
+    v that turn by less than ``crease_deg`` from face f; so a smooth panel shades smoothly while a
+    sharp edge (a sill, a bumper corner) stays sharp.
+    """
+    faces = np.asarray(faces, np.int64)
+    tri = np.asarray(vertices, np.float64)[faces]
+    area_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
+    unit = area_n / np.maximum(np.linalg.norm(area_n, axis=1, keepdims=True), 1e-300)
+    n_vert = int(faces.max()) + 1 if len(faces) else 0
+    # Padded vertex -> incident faces table (V, K), -1 where a vertex has fewer faces.
+    flat_v = faces.ravel()
+    flat_f = np.repeat(np.arange(len(faces)), 3)
+    order = np.argsort(flat_v, kind="stable")
+    sv, sf = flat_v[order], flat_f[order]
+    counts = np.bincount(sv, minlength=n_vert)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(sv)) - starts[sv]
+    table = np.full((n_vert, max(int(counts.max()) if n_vert else 1, 1)), -1, np.int64)
+    table[sv, slot] = sf
+    around = table[faces]  # (F, 3, K) faces around each corner's vertex
+    valid = around >= 0
+    nbr = np.where(valid[..., None], area_n[np.maximum(around, 0)], 0.0)  # (F, 3, K, 3)
+    nbr_unit = np.where(valid[..., None], unit[np.maximum(around, 0)], 0.0)
+    smooth = valid & (np.einsum("fckj,fj->fck", nbr_unit, unit) >= np.cos(np.deg2rad(crease_deg)))
+    summed = np.einsum("fck,fckj->fcj", smooth.astype(np.float64), nbr)
+    length = np.linalg.norm(summed, axis=2, keepdims=True)
+    return np.where(length > 0, summed / np.maximum(length, 1e-300), unit[:, None, :])

@@ -28,9 +28,11 @@ from pipeline.kitti import LabelRecord
 from pipeline.synthetic import materials as M
 from pipeline.synthetic.lidar import LidarSpec, scan
 from pipeline.synthetic.render import RayCaster, render_view
-from pipeline.synthetic.scene import Scene
+from pipeline.synthetic.scene import Scene, crease_corner_normals
 from pipeline.synthetic.spec import WorldSpec
 from shape_prior.cars import CarMesh, CarParams, build_car_mesh, sample_car_params
+
+CAR_CREASE_DEG = 35.0  # dihedral angle above which a car mesh edge is shaded as a sharp crease
 
 # Paint colours of real car fleets, roughly by frequency (white, grey and black dominate).
 PAINT_PALETTE = np.array([
@@ -219,7 +221,9 @@ def build_scene(layout: Layout, spec: WorldSpec) -> tuple[Scene, list[CarMesh]]:
         mesh = build_car_mesh(car.params)
         cars.append(mesh)
         v = car_to_rect(mesh.mesh.vertices, car.x, g, car.z, car.ry)
-        parts.append((v, mesh.mesh.faces, mesh.face_material, k))
+        # Body panels shade smoothly (as real paint does); creases, wheels and lamps stay sharp.
+        normals = crease_corner_normals(v, mesh.mesh.faces, CAR_CREASE_DEG)
+        parts.append((v, mesh.mesh.faces, mesh.face_material, k, normals))
     colors = np.zeros((len(layout.cars) + 1, 3))
     for k, car in enumerate(layout.cars, start=1):
         colors[k] = car.color
