@@ -83,26 +83,27 @@ def crease_corner_normals(vertices: np.ndarray, faces: np.ndarray, crease_deg: f
     v that turn by less than ``crease_deg`` from face f; so a smooth panel shades smoothly while a
     sharp edge (a sill, a bumper corner) stays sharp.
     """
-    faces = np.asarray(faces, np.int64)
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
     tri = np.asarray(vertices, np.float64)[faces]
     area_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
     unit = area_n / np.maximum(np.linalg.norm(area_n, axis=1, keepdims=True), 1e-300)
-    n_vert = int(faces.max()) + 1 if len(faces) else 0
-    # Padded vertex -> incident faces table (V, K), -1 where a vertex has fewer faces.
-    flat_v = faces.ravel()
-    flat_f = np.repeat(np.arange(len(faces)), 3)
-    order = np.argsort(flat_v, kind="stable")
-    sv, sf = flat_v[order], flat_f[order]
-    counts = np.bincount(sv, minlength=n_vert)
+    if len(faces) == 0:
+        return np.zeros((0, 3, 3))
+    corner_v = faces.ravel()  # corner k = 3 f + c sits on vertex corner_v[k]
+    corner_f = np.repeat(np.arange(len(faces)), 3)
+    by_vertex = np.argsort(corner_v, kind="stable")
+    faces_by_vertex = corner_f[by_vertex]  # faces around each vertex, grouped by vertex
+    counts = np.bincount(corner_v)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    slot = np.arange(len(sv)) - starts[sv]
-    table = np.full((n_vert, max(int(counts.max()) if n_vert else 1, 1)), -1, np.int64)
-    table[sv, slot] = sf
-    around = table[faces]  # (F, 3, K) faces around each corner's vertex
-    valid = around >= 0
-    nbr = np.where(valid[..., None], area_n[np.maximum(around, 0)], 0.0)  # (F, 3, K, 3)
-    nbr_unit = np.where(valid[..., None], unit[np.maximum(around, 0)], 0.0)
-    smooth = valid & (np.einsum("fckj,fj->fck", nbr_unit, unit) >= np.cos(np.deg2rad(crease_deg)))
-    summed = np.einsum("fck,fckj->fcj", smooth.astype(np.float64), nbr)
+    # Every (corner, face around the corner's vertex) pair: sum over vertices of valence squared.
+    n_pairs = counts[corner_v]
+    pair_corner = np.repeat(np.arange(len(corner_v)), n_pairs)
+    first = np.concatenate([[0], np.cumsum(n_pairs)[:-1]])
+    j = np.arange(len(pair_corner)) - np.repeat(first, n_pairs)
+    partner = faces_by_vertex[starts[corner_v[pair_corner]] + j]
+    own = corner_f[pair_corner]
+    smooth = np.einsum("ij,ij->i", unit[partner], unit[own]) >= np.cos(np.deg2rad(crease_deg))
+    summed = np.stack([np.bincount(pair_corner, weights=smooth * area_n[partner, d], minlength=len(corner_v))
+                       for d in range(3)], axis=1).reshape(-1, 3, 3)
     length = np.linalg.norm(summed, axis=2, keepdims=True)
     return np.where(length > 0, summed / np.maximum(length, 1e-300), unit[:, None, :])
