@@ -257,7 +257,7 @@ def _box_corners_rect(car: CarPlacement, g: float) -> np.ndarray:
     return car_to_rect(np.stack([xs, ys, zs], 1), car.x, g, car.z, car.ry)
 
 
-def _silhouette_pixels(mesh_v: np.ndarray, faces: np.ndarray, calib: Calibration, spec: WorldSpec,
+def _silhouette_pixels(mesh_v: np.ndarray, faces: np.ndarray, calib: Calibration,
                        rect: tuple[int, int, int, int]) -> int:
     """Pixels of image_2 covered by the car alone (no occluders), by ray casting its own mesh."""
     u0, v0, u1, v1 = rect
@@ -298,7 +298,7 @@ def make_labels(layout: Layout, scene: Scene, cars: list[CarMesh], object_id_2: 
                 int(min(np.ceil(bu1), W - 1)), int(min(np.ceil(bv1), H - 1)))
         mesh_v = scene.vertices[scene.faces[scene.face_object == k]].reshape(-1, 3)
         faces = np.arange(len(mesh_v)).reshape(-1, 3)
-        silhouette = max(_silhouette_pixels(mesh_v, faces, calib, spec, rect), int(counts[k]))
+        silhouette = max(_silhouette_pixels(mesh_v, faces, calib, rect), int(counts[k]))
         visible = counts[k] / silhouette
         occluded = 0 if visible >= 0.95 else (1 if visible >= 0.5 else 2)
         dontcare = (bbox[3] - bbox[1] + 1) < spec.dontcare_height
