@@ -29,7 +29,7 @@ from pipeline.kitti import write_calib, write_image, write_label, write_png_uint
 from pipeline.stage import Stage, StageContext
 from pipeline.synthetic.spec import WorldSpec
 
-CODE_VERSION = 4
+CODE_VERSION = 5
 
 
 @dataclass(frozen=True)

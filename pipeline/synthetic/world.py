@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from pipeline.geometry import Calibration, alpha_from_ry
+from pipeline.geometry import Boxes3D, Calibration, alpha_from_ry, rotation_y
 from pipeline.kitti import LabelRecord
 from pipeline.synthetic import materials as M
 from pipeline.synthetic.lidar import LidarSpec, scan
@@ -65,14 +65,9 @@ class Layout:
 
 
 def _footprint(x: float, z: float, ry: float, length: float, width: float, margin: float) -> np.ndarray:
-    """Bird's-eye corners (4, 2) in (x, z) of a box heading ry."""
-    hl, hw = length / 2 + margin, width / 2 + margin
-    local = np.array([[hl, hw], [hl, -hw], [-hl, -hw], [-hl, hw]])
-    c, s = np.cos(ry), np.sin(ry)
-    # object x -> (cos, -sin) in (x, z); object z -> (sin, cos)
-    xs = local[:, 0] * c + local[:, 1] * s + x
-    zs = -local[:, 0] * s + local[:, 1] * c + z
-    return np.stack([xs, zs], axis=1)
+    """Bird's-eye corners (4, 2) in (x, z) of a box heading ry, grown by ``margin`` on every side."""
+    box = Boxes3D([[x, 0.0, z, 1.0, width + 2 * margin, length + 2 * margin, ry]])
+    return box.corners()[0, :4][:, [0, 2]]
 
 
 def _rects_overlap(a: np.ndarray, b: np.ndarray) -> bool:
@@ -165,7 +160,7 @@ def sample_layout(spec: WorldSpec, rng: np.random.Generator) -> Layout:
             continue
         color = PAINT_PALETTE[int(rng.integers(len(PAINT_PALETTE)))] * float(rng.uniform(0.9, 1.05))
         cars.append(CarPlacement(params, x, z, ry, tuple(np.clip(color, 0, 1).tolist()), str(role)))
-        footprints.append(_footprint(x, z, ry, params.length, params.width, 0.0))
+        footprints.append(fp)
 
     elev = np.deg2rad(rng.uniform(25.0, 60.0))
     azim = rng.uniform(-np.pi, np.pi)
@@ -175,9 +170,7 @@ def sample_layout(spec: WorldSpec, rng: np.random.Generator) -> Layout:
 
 def car_to_rect(vertices: np.ndarray, x: float, y: float, z: float, ry: float) -> np.ndarray:
     """Object frame (x along the length, y down, z across, bottom centre) -> rect camera frame."""
-    c, s = np.cos(ry), np.sin(ry)
-    R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-    return vertices @ R.T + np.array([x, y, z])
+    return vertices @ rotation_y(ry).T + np.array([x, y, z])
 
 
 def _quad(corners: np.ndarray, material: int) -> tuple:
@@ -249,14 +242,6 @@ class Frame:
     objects: list[dict] = field(default_factory=list)  # one row per labelled car
 
 
-def _box_corners_rect(car: CarPlacement, g: float) -> np.ndarray:
-    p = car.params
-    xs = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * p.length / 2
-    ys = np.array([0, 0, 0, 0, -1, -1, -1, -1]) * p.height
-    zs = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * p.width / 2
-    return car_to_rect(np.stack([xs, ys, zs], 1), car.x, g, car.z, car.ry)
-
-
 def _silhouette_pixels(mesh_v: np.ndarray, faces: np.ndarray, calib: Calibration,
                        rect: tuple[int, int, int, int]) -> int:
     """Pixels of image_2 covered by the car alone (no occluders), by ray casting its own mesh."""
@@ -287,10 +272,9 @@ def make_labels(layout: Layout, scene: Scene, cars: list[CarMesh], object_id_2: 
             continue
         rows, cols = np.nonzero(object_id_2 == k)
         bbox = (float(cols.min()), float(rows.min()), float(cols.max()), float(rows.max()))
-        corners = _box_corners_rect(car, g)
-        uv, _ = calib.rect_to_img(corners, camera=2)
-        bu0, bv0 = uv.min(0)
-        bu1, bv1 = uv.max(0)
+        p = car.params
+        box = Boxes3D([[car.x, g, car.z, p.height, p.width, p.length, car.ry]])
+        bu0, bv0, bu1, bv1 = box.project(calib, camera=2).array[0]  # unclipped: truncation needs it
         area = max((bu1 - bu0) * (bv1 - bv0), 1e-9)
         inside = max(0.0, min(bu1, W - 1) - max(bu0, 0)) * max(0.0, min(bv1, H - 1) - max(bv0, 0))
         truncation = float(np.clip(1.0 - inside / area, 0.0, 1.0))
