@@ -2,24 +2,24 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 
-def _synth_root(pipe) -> tuple[object, "Path"]:  # noqa: F821
-    res = pipe.resolve("synth-data")
-    if not pipe.store.is_complete("synth-data", res.version):
-        pipe.run("synth-data")
-    return res, pipe.store.version_dir("synth-data", res.version)
+def _synth_root(pipe) -> tuple[str, Path]:
+    """The profile's synth-data version and directory, generated first when missing."""
+    result = pipe.run("synth-data")[-1]
+    return result.version, result.path
 
 
 def synth_sgbm(pipe) -> dict:
     """OpenCV SGBM on the synthetic val pairs against the exact GT: background vs car pixels."""
     from pipeline.kitti import KittiLayout, read_image, read_label, read_png_uint16, read_split
-    from pipeline.stereo import disparity_errors, sgbm_disparity
+    from pipeline.stereo import error_summary, sgbm_disparity
 
-    res, root = _synth_root(pipe)
+    version, root = _synth_root(pipe)
     layout = KittiLayout(root)
     ids = read_split(layout.split_file("val"))
     acc: dict[str, list] = {"background": [], "car": []}
@@ -37,17 +37,11 @@ def synth_sgbm(pipe) -> dict:
             region = mask & (gt > 0)
             valid = region & (pred > 0)
             acc[name].append((np.abs(pred[valid] - gt[valid]), gt[valid], int(region.sum())))
-    out: dict = {"synth_data_version": res.version, "frames": len(ids), "sgbm_seconds_per_frame": float(np.median(seconds))}
-    for name, parts in acc.items():
+    out: dict = {"synth_data_version": version, "frames": len(ids), "sgbm_seconds_per_frame": float(np.median(seconds))}
+    for name, parts in acc.items():  # pooled over all pixels of the split, not averaged per frame
         err = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0)
         gt = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0)
-        total = sum(p[2] for p in parts)
-        out[name] = {
-            "pixels": total, "density": float(len(err) / max(total, 1)),
-            "epe": float(err.mean()) if len(err) else float("nan"),
-            "median": float(np.median(err)) if len(err) else float("nan"),
-            "d1": float(((err > 3) & (err > 0.05 * gt)).mean()) if len(err) else float("nan"),
-        }
+        out[name] = error_summary(err, gt, sum(p[2] for p in parts))
     return out
 
 

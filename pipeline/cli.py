@@ -75,13 +75,20 @@ def run_stage_command(name: str, profile: str, overrides: tuple[str, ...], artif
         click.echo(result.message)
 
 
+def run_options(fn: Any) -> Any:
+    """The execution options every stage command takes (they never change a stage's output)."""
+    fn = click.option("--no-upstream", is_flag=True, help="Fail instead of running missing upstream stages.")(fn)
+    fn = click.option("--merge", is_flag=True, help="Publish the union of finished shards.")(fn)
+    fn = click.option("--shard", default=None, metavar="I/N", help="Run only shard I of N (per-item stages).")(fn)
+    fn = click.option("--workers", type=int, default=1, show_default=True,
+                      help="Process pool size (per-item stages).")(fn)
+    return fn
+
+
 def _stage_command(name: str, help_text: str) -> None:
     @main.command(name, help=help_text)
     @profile_options
-    @click.option("--workers", type=int, default=1, show_default=True, help="Process pool size (per-item stages).")
-    @click.option("--shard", default=None, metavar="I/N", help="Run only shard I of N (per-item stages).")
-    @click.option("--merge", is_flag=True, help="Publish the union of finished shards.")
-    @click.option("--no-upstream", is_flag=True, help="Fail instead of running missing upstream stages.")
+    @run_options
     def command(profile: str, overrides: tuple[str, ...], artifacts: Path | None, workers: int,
                 shard: str | None, merge: bool, no_upstream: bool) -> None:
         run_stage_command(name, profile, overrides, artifacts, workers, shard, merge, no_upstream)
@@ -101,13 +108,11 @@ def register_stage_commands() -> None:
 @main.command("run")
 @profile_options
 @click.argument("stage")
-@click.option("--workers", type=int, default=1, show_default=True)
-@click.option("--shard", default=None, metavar="I/N")
-@click.option("--merge", is_flag=True)
+@run_options
 def run_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None, stage: str, workers: int,
-            shard: str | None, merge: bool) -> None:
+            shard: str | None, merge: bool, no_upstream: bool) -> None:
     """Run STAGE and whatever upstream of it is missing."""
-    run_stage_command(stage, profile, overrides, artifacts, workers, shard, merge, False)
+    run_stage_command(stage, profile, overrides, artifacts, workers, shard, merge, no_upstream)
 
 
 @main.command("dag")

@@ -164,7 +164,7 @@ class Pipeline:
         if self.store.is_complete(name, res.version):
             self.store.tidy(name, res.version)
             self.store.set_latest(name, res.version)
-            return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
+            return self._up_to_date(res)
         for up, v in res.inputs.items():
             if not self.store.is_complete(up, v):
                 raise RuntimeError(f"{name}: upstream {up}@{v} is not published; run `disprcnn {up}` "
@@ -175,7 +175,7 @@ class Pipeline:
             raise ValueError(f"stage {name} is not a per-item stage: --shard and --merge do not apply")
         with self.store.lock(name, res.version):
             if self.store.is_complete(name, res.version):
-                return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
+                return self._up_to_date(res)
             ctx = self.context(name)
             ctx.workdir.mkdir(parents=True, exist_ok=True)
             start = time.perf_counter()
@@ -183,6 +183,11 @@ class Pipeline:
             wall = time.perf_counter() - start
             self._publish(res, summary, wall, wall, None)
         return RunResult(name, res.version, "published", final, self._done_line(res, summary, wall), summary)
+
+    def _up_to_date(self, res: Resolved) -> RunResult:
+        name = res.stage.name
+        return RunResult(name, res.version, "up to date", self.store.version_dir(name, res.version),
+                         f"{name}@{res.version}: up to date")
 
     # -- per-item stages -------------------------------------------------------------------------
 
@@ -220,7 +225,7 @@ class Pipeline:
         with self.store.lock(name, res.version, shared=sharded, wait=60.0 if sharded else 0.0):
             with self.store.lock(name, res.version, name=shard_tag) if shard_tag else nullcontext():
                 if self.store.is_complete(name, res.version):  # another run published meanwhile
-                    return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
+                    return self._up_to_date(res)
                 ctx.workdir.mkdir(parents=True, exist_ok=True)
                 chunks = self._chunks(ctx, st)
                 done = self._done_chunks(ctx, chunks)
@@ -281,7 +286,7 @@ class Pipeline:
         final = self.store.version_dir(name, res.version)
         with self.store.lock(name, res.version):
             if self.store.is_complete(name, res.version):
-                return RunResult(name, res.version, "up to date", final, f"{name}@{res.version}: up to date")
+                return self._up_to_date(res)
             if not ctx.workdir.is_dir():
                 raise RuntimeError(f"{name}@{res.version}: nothing to merge (no shard has run for this version)")
             chunks = self._chunks(ctx, res.stage)
@@ -292,12 +297,7 @@ class Pipeline:
                 if require:
                     raise RuntimeError(msg)
                 return RunResult(name, res.version, "incomplete", final, msg)
-            rows: list[dict] = []
-            work = 0.0
-            for i in range(len(chunks)):
-                record = json.loads((ctx.workdir / CHUNKS_DIR / f"{i:05d}.json").read_text())
-                rows.extend(record["rows"])
-                work += float(record.get("seconds", 0.0))
+            rows, work = _collect_rows(ctx, len(chunks))
             t0 = time.perf_counter()
             summary = res.stage.finalize(ctx, rows) or {}
             work += time.perf_counter() - t0
@@ -341,6 +341,17 @@ class Pipeline:
         return "; ".join(parts)
 
 
+def _collect_rows(ctx: StageContext, n_chunks: int) -> tuple[list[dict], float]:
+    """The rows of every finished chunk in chunk order, and the seconds they took."""
+    rows: list[dict] = []
+    work = 0.0
+    for i in range(n_chunks):
+        record = json.loads((ctx.workdir / CHUNKS_DIR / f"{i:05d}.json").read_text())
+        rows.extend(record["rows"])
+        work += float(record.get("seconds", 0.0))
+    return rows, work
+
+
 def run_standalone(pipe: Pipeline, name: str, out_dir: Path, workers: int = 1) -> dict:
     """Run a per-item stage into ``out_dir`` outside the artifact store (e.g. ``synth-data --out``).
 
@@ -348,10 +359,9 @@ def run_standalone(pipe: Pipeline, name: str, out_dir: Path, workers: int = 1) -
     and ``_chunks/VERSION``), which is resumed; anything else is refused rather than mixed in.
     The markers are removed once the output is complete.
     """
-    import fcntl
     import shutil
 
-    from pipeline.store import atomic_write_text, remove_temp_files
+    from pipeline.store import atomic_write_text, file_lock, remove_temp_files
 
     st = pipe.stage(name)
     if not st.per_item:
@@ -364,21 +374,14 @@ def run_standalone(pipe: Pipeline, name: str, out_dir: Path, workers: int = 1) -
             why = (f"holds an interrupted run with other parameters ({name}@{found})" if found
                    else "is not empty")
             raise RuntimeError(f"{out_dir} {why}; choose an empty folder or remove it first")
-    (out_dir / CHUNKS_DIR).mkdir(parents=True, exist_ok=True)
-    with open(out_dir / CHUNKS_DIR / ".lock", "a+") as lock:
-        try:
-            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise RuntimeError(f"another run is writing {out_dir}") from None
+    with file_lock(out_dir / CHUNKS_DIR / ".lock", what=str(out_dir)):
         atomic_write_text(stamp, version + "\n")
         ctx = pipe.context(name, workdir=out_dir)
         chunks = pipe._chunks(ctx, st)
         done = pipe._done_chunks(ctx, chunks)
         todo = [i for i in range(len(chunks)) if i not in done]
         pipe._process_chunks(st, ctx, chunks, todo, RunOptions(workers=workers))
-        rows = []
-        for i in range(len(chunks)):
-            rows.extend(json.loads((out_dir / CHUNKS_DIR / f"{i:05d}.json").read_text())["rows"])
+        rows, _ = _collect_rows(ctx, len(chunks))
         summary = st.finalize(ctx, rows) or {}
         remove_temp_files(out_dir)
     shutil.rmtree(out_dir / CHUNKS_DIR, ignore_errors=True)

@@ -28,17 +28,16 @@ def sgbm_disparity(left_rgb: np.ndarray, right_rgb: np.ndarray, *, num_dispariti
     return raw
 
 
-def disparity_errors(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> dict:
-    """Errors of ``pred`` against ``gt`` on ``mask & gt > 0``; pixels where pred == 0 count as
-    missing (reported as density), not as errors. D1 = |err| > 3 px and > 5 % of gt (KITTI 2015)."""
-    region = mask & (gt > 0)
-    valid = region & (pred > 0)
-    err = np.abs(pred[valid] - gt[valid])
-    n = int(valid.sum())
+def error_summary(abs_err: np.ndarray, gt: np.ndarray, region_pixels: int) -> dict:
+    """EPE, median, D1 (|err| > 3 px and > 5 % of gt, KITTI 2015) and density of matched pixels.
+
+    ``abs_err`` and ``gt`` hold the matched pixels only; ``region_pixels`` counts every pixel of the
+    region, matched or not."""
+    n = len(abs_err)
     return {
-        "pixels": int(region.sum()),
-        "density": float(n / max(int(region.sum()), 1)),
-        "epe": float(err.mean()) if n else float("nan"),
-        "median": float(np.median(err)) if n else float("nan"),
-        "d1": float(((err > 3.0) & (err > 0.05 * gt[valid])).mean()) if n else float("nan"),
+        "pixels": int(region_pixels),
+        "density": float(n / max(int(region_pixels), 1)),
+        "epe": float(abs_err.mean()) if n else float("nan"),
+        "median": float(np.median(abs_err)) if n else float("nan"),
+        "d1": float(((abs_err > 3.0) & (abs_err > 0.05 * gt)).mean()) if n else float("nan"),
     }

@@ -143,28 +143,9 @@ class Store:
         ``wait`` seconds are spent retrying before giving up (shards wait out another shard's
         brief exclusive hold while it checks whether it can publish).
         """
-        self.stage_dir(stage).mkdir(parents=True, exist_ok=True)
         path = self.stage_dir(stage) / f".lock-{version}{name}"
-        fh = open(path, "a+")
-        try:
-            mode = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
-            deadline = time.monotonic() + wait
-            while True:
-                try:
-                    fcntl.flock(fh.fileno(), mode | fcntl.LOCK_NB)
-                    break
-                except OSError as err:
-                    if err.errno not in (errno.EAGAIN, errno.EACCES):
-                        raise
-                    if time.monotonic() >= deadline:
-                        raise LockedError(
-                            f"{stage}@{version} is being written by another run (lock {path}); "
-                            "wait for it or stop it"
-                        ) from None
-                    time.sleep(0.05)
+        with file_lock(path, shared=shared, wait=wait, what=f"{stage}@{version}"):
             yield
-        finally:
-            fh.close()
 
     def publish(self, stage: str, version: str, manifest: dict) -> Path:
         """Write the manifest into the partial directory and rename it into place.
@@ -187,6 +168,27 @@ class Store:
     def tidy(self, stage: str, version: str) -> None:
         """Remove chunk markers a kill right after publishing left in a complete version."""
         shutil.rmtree(self.version_dir(stage, version) / CHUNKS_DIR, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def file_lock(path: Path, shared: bool = False, wait: float = 0.0, what: str = "") -> Iterator[None]:
+    """flock on ``path``, retried for ``wait`` seconds; LockedError naming ``what`` if it stays taken."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        mode = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
+        deadline = time.monotonic() + wait
+        while True:
+            try:
+                fcntl.flock(fh.fileno(), mode | fcntl.LOCK_NB)
+                break
+            except OSError as err:
+                if err.errno not in (errno.EAGAIN, errno.EACCES):
+                    raise
+                if time.monotonic() >= deadline:
+                    raise LockedError(f"{what or path} is being written by another run (lock {path}); "
+                                      "wait for it or stop it") from None
+                time.sleep(0.05)
+        yield
 
 
 def remove_temp_files(root: Path) -> int:

@@ -149,14 +149,11 @@ STAGE = Stage(
 
 def standalone_command() -> click.Command:
     """``disprcnn synth-data``: a stage run, or ``--out DIR`` to write a dataset anywhere."""
-    from pipeline.cli import profile_options, run_stage_command
+    from pipeline.cli import profile_options, run_options, run_stage_command
 
     @click.command("synth-data", help=STAGE.description + " With --out, writes to DIR outside the store.")
     @profile_options
-    @click.option("--workers", type=int, default=1, show_default=True)
-    @click.option("--shard", default=None, metavar="I/N")
-    @click.option("--merge", is_flag=True)
-    @click.option("--no-upstream", is_flag=True, hidden=True)
+    @run_options
     @click.option("--out", type=click.Path(path_type=Path), default=None, help="Write the dataset here.")
     @click.option("--n-frames", type=int, default=None, help="Frames in all (2/3 train, 1/3 val).")
     @click.option("--seed", type=int, default=None)

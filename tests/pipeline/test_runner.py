@@ -152,10 +152,17 @@ def test_shards_then_merge_equal_unsharded_run_bytewise(tmp_path: Path) -> None:
 
 def test_explicit_merge_publishes_finished_shards(tmp_path: Path) -> None:
     pipe = make(tmp_path)
-    # Shards started with a held lock cannot publish; simulate with the two-shard run then --merge.
-    for i in range(2):
-        pipe.run("source", RunOptions(shard=(i, 2)))
-    assert pipe.run("source", RunOptions(merge=True))[0].status == "up to date"
+    v = pipe.resolve("source").version
+    # While another process holds the version (here: this test), no shard can publish ...
+    with pipe.store.lock("source", v, shared=True):
+        statuses = [pipe.run("source", RunOptions(shard=(i, 2), quiet=True))[0].status for i in range(2)]
+    assert statuses == ["shard done", "shard done"]
+    assert not pipe.store.is_complete("source", v)
+    # ... and --merge publishes the union afterwards.
+    n_calls = len(CALLS)
+    assert pipe.run("source", RunOptions(merge=True))[0].status == "published"
+    assert len(CALLS) == n_calls  # merging processes nothing again
+    assert pipe.store.manifest("source", v)["items"]["total"] == 10
 
 
 def test_workers_give_identical_bytes(tmp_path: Path) -> None:

@@ -274,8 +274,7 @@ def test_frame_lidar_points_in_a_labelled_box_lie_on_that_car_or_the_ground(root
             inside = Boxes3D.from_labels([rec]).points_in_boxes(pts)[:, 0]
             if not inside.any():
                 continue
-            surface = meshes[line].sample(60000, seed=1) if hasattr(meshes[line], "sample") else None
-            samples = np.asarray(surface if surface is not None else meshes[line].vertices)
+            samples = np.asarray(meshes[line].sample(60000, seed=1))  # ~2 cm apart on the surface
             dist, _ = cKDTree(samples).query(pts[inside])
             on_ground = np.abs(pts[inside, 1] - 1.65) < 0.08
             on_car = dist < 0.08 + 0.03  # 4 sigma of range noise + surface sampling spacing
