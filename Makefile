@@ -17,9 +17,10 @@ DISPRCNN := $(VENV)/bin/disprcnn
 STAMP := $(VENV)/.installed
 STAGE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)') --workers $(WORKERS)
 
-.PHONY: all test bench venv data synth-data dataset dag artifacts clean-artifacts
+.PHONY: all test bench venv data synth-data dataset cad-library shape-basis shape-prior dag artifacts clean-artifacts
 
-all: dataset
+# Every sink of the DAG (the runner builds what each needs).
+all: dataset shape-basis
 
 # The virtual environment: torch pinned to the builds this machine ships; pyproject keeps loose
 # ranges so GPU machines keep their own.
@@ -40,6 +41,14 @@ synth-data: $(STAMP)
 dataset: $(STAMP)
 	$(DISPRCNN) dataset $(STAGE_ARGS)
 
+cad-library: $(STAMP)
+	$(DISPRCNN) cad-library $(STAGE_ARGS)
+
+shape-basis: $(STAMP)
+	$(DISPRCNN) shape-basis $(STAGE_ARGS)
+
+shape-prior: shape-basis
+
 dag: $(STAMP)
 	$(DISPRCNN) dag --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
 
@@ -52,6 +61,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(DISPRCNN) bench synth-sgbm --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
 	$(DISPRCNN) bench synth-speed --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
+	$(DISPRCNN) bench tsdf --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
+	$(DISPRCNN) bench field-sampling --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
 
 clean-artifacts:
 	rm -rf artifacts/*/ artifacts/bench

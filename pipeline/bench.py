@@ -75,4 +75,69 @@ def synth_speed(pipe, n_frames: int = 6) -> dict:
             "median_seconds": {k: float(np.median(v)) for k, v in phases.items()}}
 
 
-BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed}
+def _library_meshes(pipe) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:
+    import trimesh
+
+    from stages.cad_library import load_models
+
+    result = pipe.run("cad-library")[-1]
+    meshes = []
+    for row in load_models(result.path):
+        if row["status"] == "ok":
+            m = trimesh.load(str(result.path / row["file"]), force="mesh", process=False)
+            meshes.append((np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)))
+    return result.version, meshes
+
+
+def _sdf_of(args: tuple) -> float:
+    from shape_prior.tsdf import mesh_sdf
+
+    vertices, faces, grid = args
+    t0 = time.perf_counter()
+    mesh_sdf(vertices, faces, grid)
+    return time.perf_counter() - t0
+
+
+def tsdf(pipe, workers: int = 2) -> dict:
+    """Meshes -> signed-distance volumes on the profile's grid: per phase in one process, then the
+    whole library with a pool of ``workers`` processes (how the shape-basis stage runs it)."""
+    import multiprocessing as mp
+
+    from shape_prior.tsdf import inside_mask, mesh_sdf, unsigned_distance
+
+    grid = pipe.config["shape_basis"].grid()
+    version, meshes = _library_meshes(pipe)
+    v0, f0 = meshes[0]
+    t0 = time.perf_counter()
+    mesh_sdf(v0, f0, grid)  # JIT compile (or load from numba's cache)
+    warmup = time.perf_counter() - t0
+    dist, sign = [], []
+    points = grid.points()
+    for v, f in meshes[: min(10, len(meshes))]:
+        t0 = time.perf_counter()
+        ud = unsigned_distance(points, v, f)
+        t1 = time.perf_counter()
+        inside_mask(v, f, grid, ud.reshape(grid.shape))
+        t2 = time.perf_counter()
+        dist.append(t1 - t0)
+        sign.append(t2 - t1)
+    ctx = mp.get_context("spawn")
+    t0 = time.perf_counter()
+    with ctx.Pool(workers) as pool:
+        pool.map(_sdf_of, [(v, f, grid) for v, f in meshes[:workers]])  # warm the workers' JIT
+        t1 = time.perf_counter()
+        pool.map(_sdf_of, [(v, f, grid) for v, f in meshes], chunksize=4)
+        t2 = time.perf_counter()
+    return {
+        "cad_library_version": version, "meshes": len(meshes), "grid_shape": list(grid.shape),
+        "mean_faces": float(np.mean([len(f) for _, f in meshes])),
+        "first_call_seconds": round(warmup, 3),
+        "one_process": {"distance_seconds": round(float(np.median(dist)), 4),
+                        "sign_seconds": round(float(np.median(sign)), 4),
+                        "per_mesh_seconds": round(float(np.median(np.add(dist, sign))), 4)},
+        "pool": {"workers": workers, "worker_start_seconds": round(t1 - t0, 2),
+                 "library_seconds": round(t2 - t1, 2), "meshes_per_second": round(len(meshes) / (t2 - t1), 2)},
+    }
+
+
+BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf}

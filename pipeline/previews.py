@@ -93,3 +93,112 @@ def draw_frame_boxes(root: Path, image_id: str | None, png: Path) -> str:
     if not ok:
         raise OSError(f"could not write {png}")
     return image_id
+
+
+def shade_mesh(vertices: np.ndarray, faces: np.ndarray, size: tuple[int, int] = (320, 200),
+               azimuth_deg: float = 35.0, elevation_deg: float = 25.0,
+               extent: float | None = None) -> np.ndarray:
+    """An orthographic, Lambert-shaded view of an object-frame mesh (x forward, y down, z across)
+    from the front-left and above, as an RGB (h, w, 3) uint8 image on white.
+
+    ``extent`` is the half-width in metres the view spans (default: fit the mesh); pass the same
+    value to compare several meshes at one scale.
+    """
+    from pipeline.synthetic.render import RayCaster
+    from pipeline.synthetic.scene import Scene
+
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    v = np.asarray(vertices, float)
+    if len(faces) == 0:
+        return img
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    # Viewing direction (from the camera into the scene) in the object frame; "up" is -y.
+    forward = -np.array([np.cos(el) * np.cos(az), -np.sin(el), np.cos(el) * np.sin(az)])
+    right = np.cross(forward, [0.0, -1.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    half = extent if extent is not None else 0.55 * float(np.max(v.max(axis=0) - v.min(axis=0)))
+    px = 2 * half / w
+    us, vs = np.meshgrid((np.arange(w) - w / 2 + 0.5) * px, (h / 2 - np.arange(h) - 0.5) * px)
+    origins = centre + us.reshape(-1, 1) * right + vs.reshape(-1, 1) * up - 10 * half * forward
+    scene = Scene.from_parts([(v, faces, 0, 1)], car_colors=np.zeros((2, 3)))
+    hits = RayCaster(scene).cast(origins, np.broadcast_to(forward, origins.shape).copy())
+    light = -forward + 0.6 * up
+    light /= np.linalg.norm(light)
+    lambert = np.clip(hits.normal @ light, 0, 1)
+    shade = (40 + 200 * lambert)[hits.mask]
+    flat = img.reshape(-1, 3)
+    flat[hits.mask] = np.stack([shade * 0.75, shade * 0.85, shade], axis=1).astype(np.uint8)
+    return img
+
+
+def mesh_gallery(meshes: list[tuple[np.ndarray, np.ndarray, str]], png: Path, cols: int = 4,
+                 size: tuple[int, int] = (320, 200)) -> None:
+    """Shaded views of several meshes at one scale, each titled, tiled into one PNG."""
+    if not meshes:
+        raise ValueError("no meshes to draw")
+    extent = max(0.55 * float(np.max(v.max(axis=0) - v.min(axis=0))) for v, f, _ in meshes if len(f)) \
+        if any(len(f) for _, f, _ in meshes) else 1.0
+    tiles = []
+    for v, f, title in meshes:
+        tile = shade_mesh(v, f, size, extent=extent)
+        cv2.putText(tile, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+        tiles.append(tile)
+    cols = min(cols, len(tiles))
+    while len(tiles) % cols:
+        tiles.append(np.full_like(tiles[0], 255))
+    rows = [np.concatenate(tiles[i:i + cols], axis=1) for i in range(0, len(tiles), cols)]
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), cv2.cvtColor(np.concatenate(rows, axis=0), cv2.COLOR_RGB2BGR))
+
+
+def _curve_panel(values: np.ndarray, size: tuple[int, int], title: str) -> np.ndarray:
+    """A line plot of values in [0, 1] against 1..n, with a grid, as an RGB tile."""
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    x0, x1, y0, y1 = 40, w - 12, h - 28, 26
+    for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+        y = int(y0 + (y1 - y0) * frac)
+        cv2.line(img, (x0, y), (x1, y), (225, 225, 225), 1)
+        cv2.putText(img, f"{frac:.2f}", (4, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
+    n = len(values)
+    xs = [int(x0 + (x1 - x0) * (i / max(n - 1, 1))) for i in range(n)]
+    ys = [int(y0 + (y1 - y0) * float(np.clip(v, 0, 1))) for v in values]
+    cv2.polylines(img, [np.array(list(zip(xs, ys)), np.int32)], False, (30, 90, 200), 2, cv2.LINE_AA)
+    for i, (x, y) in enumerate(zip(xs, ys)):
+        cv2.circle(img, (x, y), 3, (30, 90, 200), -1)
+        if i < 10 or i == n - 1:
+            cv2.putText(img, str(i + 1), (x - 4, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
+    cv2.putText(img, title, (x0, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+    return img
+
+
+def shape_basis_sheet(basis, png: Path, n_components: int = 3, size: tuple[int, int] = (300, 190)) -> None:
+    """The mean shape, mean -/+ 2 sigma along the first components (marching cubes, shaded) and
+    the cumulative explained variance, as one PNG."""
+    from shape_prior.surface import field_mesh
+
+    k = min(n_components, basis.n_components)
+    shapes = [("mean shape", np.zeros(k))]
+    for c in range(k):
+        for sign in (-2, 2):
+            z = np.zeros(k)
+            z[c] = sign * basis.sigma[c]
+            shapes.append((f"mean {'+' if sign > 0 else '-'} 2 sigma_{c + 1}", z))
+    meshes = [(*field_mesh(basis.field(z), basis.grid), title) for title, z in shapes]
+    extent = max(0.55 * float(np.max(v.max(axis=0) - v.min(axis=0))) for v, f, _ in meshes if len(f))
+    tiles = []
+    for v, f, title in meshes:
+        tile = shade_mesh(v, f, size, extent=extent)
+        cv2.putText(tile, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+        tiles.append(tile)
+    curve = _curve_panel(np.cumsum(basis.explained_variance_ratio[:20]), size,
+                         "cumulative explained variance")
+    # Row 1: the mean and the variance curve; then one row per component: -2 sigma, +2 sigma.
+    grid_rows = [np.concatenate([tiles[0], curve], axis=1)]
+    for c in range(k):
+        grid_rows.append(np.concatenate([tiles[1 + 2 * c], tiles[2 + 2 * c]], axis=1))
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), cv2.cvtColor(np.concatenate(grid_rows, axis=0), cv2.COLOR_RGB2BGR))

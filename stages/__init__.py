@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import click
 
-from stages import dataset, synth_data
+from stages import cad_library, dataset, shape_basis, synth_data
 
-STAGES = (synth_data.STAGE, dataset.STAGE)
+STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE)
 
 # Profile sections: one per stage (sections shared by several stages would be added here).
 SCHEMA: dict[str, type] = {st.section: st.params_cls for st in STAGES}

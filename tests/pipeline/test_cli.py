@@ -79,7 +79,15 @@ def test_makefile_has_a_target_per_stage_calling_that_stage() -> None:
         recipe = re.search(rf"^{re.escape(st.name)}:.*\n\t(.*)$", text, re.M)
         assert recipe, f"no Make target for stage {st.name}"
         assert f"$(DISPRCNN) {st.name} $(STAGE_ARGS)" in recipe.group(1)
-    assert re.search(r"^all: dataset$", text, re.M)
+    # `make all` (the README's first command) runs every sink of the DAG, hence all of it.
+    from pipeline.config import load_config
+    from stages import SCHEMA
+
+    config = load_config("demo", [], SCHEMA)
+    upstream = {u for st in STAGES for u in st.upstream_for(config)}
+    sinks = {st.name for st in STAGES} - upstream
+    all_line = re.search(r"^all:(.*)$", text, re.M)
+    assert all_line and set(all_line.group(1).split()) == sinks
     assert "pip install --quiet torch==2.14.1 torchvision==0.29.1" in text
 
 

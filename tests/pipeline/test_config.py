@@ -76,6 +76,18 @@ def test_literal_types_are_exact() -> None:
     assert coerce_value("pob", Literal["pob", "vob"], "k") == "pob"
 
 
+def test_fixed_length_tuples_check_each_element_against_its_type() -> None:
+    from pipeline.config import coerce_value
+
+    assert coerce_value([60, 40, 60], tuple[int, int, int], "k") == (60, 40, 60)
+    mixed = coerce_value([1, "a"], tuple[float, str], "k")
+    assert mixed == (1.0, "a") and type(mixed[0]) is float
+    with pytest.raises(ConfigError, match=r"k\[1\]: expected an integer"):
+        coerce_value([1, 2.5, 3], tuple[int, int, int], "k")
+    with pytest.raises(ConfigError, match="expected 3 values"):
+        coerce_value([1, 2], tuple[int, int, int], "k")
+
+
 def test_unknown_key_names_it_and_the_valid_keys(configs: Path) -> None:
     with pytest.raises(ConfigError) as err:
         load_config("base", ["toy.rat=2"], SCHEMA, configs)

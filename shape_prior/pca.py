@@ -1,0 +1,114 @@
+"""The PCA shape space over signed-distance volumes (Engelmann et al. 2016, as Disp R-CNN uses it).
+
+A shape is ``mean + sum_k z_k * components[k]`` with orthonormal components; ``sigma[k]`` is the
+standard deviation of the training shapes along component k, which the fitting objective's prior
+term ``L_z = sum_k (z_k / sigma_k)^2`` uses. All components are kept; how many a fit uses (K) is the
+caller's choice.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from shape_prior.grid import VoxelGrid
+
+FORMAT = "disprcnn-shape-basis/1"
+
+
+@dataclass(frozen=True)
+class ShapeBasis:
+    grid: VoxelGrid
+    mean: np.ndarray  # (N,) float32, N = grid.size, C order
+    components: np.ndarray  # (C, N) float32, orthonormal rows
+    sigma: np.ndarray  # (C,) float64: standard deviation of the training shapes' coefficients
+    explained_variance_ratio: np.ndarray  # (C,)
+    model_ids: tuple[str, ...]  # the shapes it was built from
+    truncation: float | None  # the SDF clamp the fields were built with (None: plain SDF)
+
+    @property
+    def n_components(self) -> int:
+        return len(self.sigma)
+
+    def field(self, coeffs: np.ndarray) -> np.ndarray:
+        """Volumes (..., *grid.shape) for coefficients (..., K), K <= n_components."""
+        z = np.asarray(coeffs, dtype=np.float64)
+        k = z.shape[-1]
+        if k > self.n_components:
+            raise ValueError(f"{k} coefficients given but the basis has {self.n_components} components")
+        flat = self.mean.astype(np.float64) + z @ self.components[:k].astype(np.float64)
+        return flat.reshape(*z.shape[:-1], *self.grid.shape)
+
+    def project(self, fields: np.ndarray, k: int) -> np.ndarray:
+        """Least-squares coefficients (M, k) of volumes (M, N) or (M, *grid.shape)."""
+        f = np.asarray(fields, dtype=np.float64).reshape(len(fields), -1)
+        return (f - self.mean) @ self.components[:k].astype(np.float64).T
+
+    def volumes(self, k: int) -> np.ndarray:
+        """(k + 1, *grid.shape) float32: the mean then the first k components (what samplers take)."""
+        return np.concatenate([self.mean[None], self.components[:k]]).reshape(k + 1, *self.grid.shape)
+
+    def save(self, path: Path) -> None:
+        from pipeline.arrays import save_npz
+
+        save_npz(
+            path,
+            format=np.array(FORMAT),
+            grid_shape=np.asarray(self.grid.shape, np.int64),
+            grid_voxel_size=np.float64(self.grid.voxel_size),
+            grid_lower=np.asarray(self.grid.lower, np.float64),
+            mean=self.mean.astype(np.float32),
+            components=self.components.astype(np.float32),
+            sigma=self.sigma.astype(np.float64),
+            explained_variance_ratio=self.explained_variance_ratio.astype(np.float64),
+            model_ids=np.asarray(self.model_ids, dtype=str),
+            truncation=np.float64(np.nan if self.truncation is None else self.truncation),
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> "ShapeBasis":
+        with np.load(path, allow_pickle=False) as z:
+            if "format" not in z or str(z["format"]) != FORMAT:
+                raise ValueError(f"{path}: not a shape basis written by this project (format {FORMAT})")
+            grid = VoxelGrid(tuple(z["grid_shape"].tolist()), float(z["grid_voxel_size"]), tuple(z["grid_lower"].tolist()))
+            trunc = float(z["truncation"])
+            return cls(grid=grid, mean=z["mean"], components=z["components"], sigma=z["sigma"],
+                       explained_variance_ratio=z["explained_variance_ratio"],
+                       model_ids=tuple(z["model_ids"].tolist()), truncation=None if np.isnan(trunc) else trunc)
+
+
+def fit_pca(fields: np.ndarray, grid: VoxelGrid, model_ids: list[str] | tuple[str, ...],
+            truncation: float | None = None) -> ShapeBasis:
+    """PCA of M volumes (M, N) or (M, *grid.shape): all M - 1 non-trivial components.
+
+    Component signs are fixed (the entry of largest magnitude is positive) so the same data always
+    give the same basis, whatever the SVD routine returns.
+    """
+    x = np.asarray(fields, dtype=np.float64).reshape(len(fields), -1)
+    m = len(x)
+    if x.shape[1] != grid.size:
+        raise ValueError(f"fields have {x.shape[1]} voxels but the grid has {grid.size}")
+    if m < 2:
+        raise ValueError(f"a PCA needs at least 2 shapes, got {m}")
+    if len(model_ids) != m:
+        raise ValueError(f"{len(model_ids)} model ids for {m} fields")
+    mean = x.mean(axis=0)
+    centred = x - mean
+    # M is small (hundreds) and N large: the SVD of the M x N matrix is cheap.
+    _, s, vt = np.linalg.svd(centred, full_matrices=False)
+    keep = min(m - 1, len(s))
+    s, vt = s[:keep], vt[:keep]
+    flip = np.sign(vt[np.arange(keep), np.argmax(np.abs(vt), axis=1)])
+    vt = vt * flip[:, None]
+    var = s**2 / (m - 1)
+    total = float(np.sum(centred**2) / (m - 1))
+    return ShapeBasis(
+        grid=grid,
+        mean=mean.astype(np.float32),
+        components=vt.astype(np.float32),
+        sigma=np.sqrt(var),
+        explained_variance_ratio=var / total if total > 0 else np.zeros_like(var),
+        model_ids=tuple(model_ids),
+        truncation=truncation,
+    )

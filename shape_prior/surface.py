@@ -1,0 +1,73 @@
+"""From fields back to surfaces, and how close two shapes are.
+
+``field_mesh`` extracts the zero level set with marching cubes (scikit-image) in object-frame
+metres. The quality measures compare a reconstructed field with a reference field and mesh:
+volumetric IoU of the inside voxels, mean absolute SDF error near the surface, and a chamfer distance
+computed point-to-surface (exact distances to the other mesh's triangles from points sampled on
+each), so no sampling floor hides in it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from shape_prior.grid import VoxelGrid
+
+
+def field_mesh(field: np.ndarray, grid: VoxelGrid, level: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Marching-cubes mesh (vertices in metres, faces) of ``field`` at ``level``, normals pointing
+    out (towards positive values). Empty arrays when the level set does not cross the grid."""
+    from skimage.measure import marching_cubes
+
+    f = np.asarray(field, dtype=np.float32).reshape(grid.shape)
+    if not (f.min() < level < f.max()):
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    verts, faces, _, _ = marching_cubes(f, level=level, spacing=(grid.voxel_size,) * 3,
+                                        gradient_direction="ascent")
+    verts = verts.astype(np.float64) + np.asarray(grid.lower) + 0.5 * grid.voxel_size
+    return verts, faces.astype(np.int64)
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """``n`` points uniform by area on the mesh (deterministic for a seed)."""
+    tri = np.asarray(vertices, float)[np.asarray(faces)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if len(tri) == 0 or area.sum() <= 0:
+        return np.zeros((0, 3))
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(tri), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    t = tri[pick]
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+
+
+def chamfer_distance(mesh_a: tuple[np.ndarray, np.ndarray], mesh_b: tuple[np.ndarray, np.ndarray],
+                     n_points: int = 20000, seed: int = 0) -> float:
+    """Symmetric chamfer distance in metres: the mean of the two directed mean point-to-surface
+    distances (points sampled on one mesh, exact distance to the other's triangles). inf when one
+    mesh is empty."""
+    from shape_prior.tsdf import unsigned_distance
+
+    (va, fa), (vb, fb) = mesh_a, mesh_b
+    if len(fa) == 0 or len(fb) == 0:
+        return float("inf")
+    pa = sample_surface(va, fa, n_points, seed)
+    pb = sample_surface(vb, fb, n_points, seed + 1)
+    return 0.5 * (float(unsigned_distance(pa, vb, fb).mean()) + float(unsigned_distance(pb, va, fa).mean()))
+
+
+def volumetric_iou(field_a: np.ndarray, field_b: np.ndarray) -> float:
+    """IoU of the inside (negative) voxels of two fields on the same grid."""
+    a, b = np.asarray(field_a) < 0, np.asarray(field_b) < 0
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b) / union) if union else 1.0
+
+
+def near_surface_mae(field: np.ndarray, reference: np.ndarray, band: float) -> float:
+    """Mean |field - reference| over voxels where |reference| < band (metres)."""
+    ref = np.asarray(reference, dtype=np.float64)
+    near = np.abs(ref) < band
+    if not near.any():
+        return float("nan")
+    return float(np.mean(np.abs(np.asarray(field, dtype=np.float64)[near] - ref[near])))

@@ -1,0 +1,224 @@
+"""``shape-basis``: signed-distance volumes of the CAD library and the PCA shape space over them.
+
+Per model (the per-item part, so ``--workers`` and ``--shard`` apply): the signed distance of its
+mesh on the grid of DESIGN.md §4 (``shape_prior.tsdf``: exact point-to-triangle distance, sign by a
+ray-parity vote robust to holes, double-sided faces and flipped normals), written to
+``fields/<model_id>.npz``. A model that cad-library marked unusable, that does not fit in the grid or
+whose field has no inside keeps a status row and stays out of the PCA.
+
+Then (finalize) the PCA over every usable field -> ``shape_basis.npz`` (see ``shape_prior.pca``),
+and the held-out quality table: the basis rebuilt on the library minus ``holdout`` of it, each
+held-out shape projected onto K = 1..``eval_k_max`` components and compared with its own field and
+mesh (mean |SDF error| within ``near_band`` of the surface, volumetric IoU, chamfer distance of the
+marching-cubes surface to the mesh) -> ``heldout.parquet`` and the manifest.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.arrays import save_npz, write_table
+from pipeline.stage import Stage, StageContext
+from shape_prior.grid import VoxelGrid
+
+CODE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ShapeBasisParams:
+    grid_shape: tuple[int, int, int]
+    voxel_size: float
+    grid_lower: tuple[float, float, float]
+    # metres; 0 = the plain signed distance (as Engelmann et al.'s reference mean shape)
+    truncation: float
+    holdout: float
+    eval_k_max: int
+    near_band: float
+    chamfer_points: int
+    seed: int
+    chunk_size: int
+
+    def __post_init__(self) -> None:
+        self.grid()  # validates the grid
+        if self.truncation < 0:
+            raise ValueError("truncation must be >= 0 (0 = no truncation)")
+        if not 0 < self.holdout < 1:
+            raise ValueError("holdout must be a fraction in (0, 1)")
+        if self.eval_k_max < 1 or self.chamfer_points < 100 or self.near_band <= 0 or self.chunk_size < 1:
+            raise ValueError("eval_k_max >= 1, chamfer_points >= 100, near_band > 0 and chunk_size >= 1 required")
+
+    def grid(self) -> VoxelGrid:
+        return VoxelGrid(self.grid_shape, self.voxel_size, self.grid_lower)
+
+
+def _models(ctx: StageContext) -> dict[str, dict]:
+    from stages.cad_library import load_models
+
+    return {r["model_id"]: r for r in load_models(ctx.inputs["cad-library"])}
+
+
+def _items(ctx: StageContext) -> list[str]:
+    return sorted(_models(ctx))
+
+
+def _load_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    m = trimesh.load(str(path), force="mesh", process=False)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    from shape_prior.tsdf import mesh_sdf
+
+    p = ctx.params
+    grid = p.grid()
+    models = _models(ctx)
+    (ctx.workdir / "fields").mkdir(parents=True, exist_ok=True)
+    span_lo = np.asarray(grid.lower) + grid.voxel_size
+    span_hi = np.asarray(grid.upper) - grid.voxel_size
+    rows = []
+    for model_id in ids:
+        model = models[model_id]
+        row = {"model_id": model_id, "status": "ok", "reason": "", "file": "", "seconds": 0.0,
+               "inside_voxels": 0, "volume_m3": 0.0, "sdf_min": 0.0, "sdf_max": 0.0}
+        rows.append(row)
+        if model["status"] != "ok":
+            row.update(status="skipped", reason=f"cad-library: {model['status']}: {model['reason']}")
+            continue
+        v, f = _load_mesh(ctx.inputs["cad-library"] / model["file"])
+        lo, hi = v[np.unique(f)].min(axis=0), v[np.unique(f)].max(axis=0)
+        if np.any(lo < span_lo) or np.any(hi > span_hi):
+            row.update(status="out_of_grid",
+                       reason=f"bounds {np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()} m leave the grid "
+                              f"{list(grid.lower)}..{list(grid.upper)} m less one voxel")
+            continue
+        t0 = time.perf_counter()
+        field = mesh_sdf(v, f, grid, truncation=p.truncation or None)
+        row["seconds"] = round(time.perf_counter() - t0, 4)
+        inside = int(np.count_nonzero(field < 0))
+        row.update(inside_voxels=inside, volume_m3=round(inside * grid.voxel_size**3, 4),
+                   sdf_min=float(field.min()), sdf_max=float(field.max()))
+        if inside == 0:
+            row.update(status="no_interior", reason="no voxel centre is inside the mesh (too thin, or open)")
+            continue
+        rel = Path("fields") / f"{model_id}.npz"
+        save_npz(ctx.workdir / rel, field=field.astype(np.float32))
+        row["file"] = rel.as_posix()
+    return rows
+
+
+def heldout_table(fields: np.ndarray, meshes: list[tuple[np.ndarray, np.ndarray]], ids: list[str],
+                  grid: VoxelGrid, holdout: float, k_max: int, near_band: float, chamfer_points: int,
+                  seed: int, truncation: float | None) -> list[dict]:
+    """Per held-out shape and K: the quality of its projection onto a basis built without it.
+
+    K = 0 is the mean shape alone; the row with ``k = -1`` compares the shape's own field (its
+    marching-cubes surface) with its mesh, the floor that voxelisation sets for the chamfer.
+    """
+    from shape_prior.pca import fit_pca
+    from shape_prior.surface import chamfer_distance, field_mesh, near_surface_mae, volumetric_iou
+
+    m = len(fields)
+    n_hold = max(1, int(round(holdout * m)))
+    if m - n_hold < 2:
+        return []
+    order = np.random.default_rng(seed).permutation(m)
+    held, train = np.sort(order[:n_hold]), np.sort(order[n_hold:])
+    basis = fit_pca(fields[train], grid, [ids[i] for i in train], truncation)
+    ks = list(range(0, min(k_max, basis.n_components) + 1))
+    rows = []
+    for i in held:
+        truth = fields[i]
+        coeffs = basis.project(truth[None], basis.n_components)[0]
+        for k in [-1] + ks:
+            rec = truth.reshape(grid.shape) if k < 0 else basis.field(coeffs[:k]).reshape(grid.shape)
+            rows.append({
+                "model_id": ids[i], "k": k,
+                "mae_near": near_surface_mae(rec, truth.reshape(grid.shape), near_band),
+                "iou": volumetric_iou(rec, truth.reshape(grid.shape)),
+                "chamfer": chamfer_distance(field_mesh(rec, grid), meshes[i], chamfer_points, seed=int(i)),
+            })
+    return rows
+
+
+def _summarise_heldout(rows: list[dict]) -> list[dict]:
+    out = []
+    for k in sorted({r["k"] for r in rows}):
+        sel = [r for r in rows if r["k"] == k]
+        out.append({"k": "own field" if k < 0 else k, "shapes": len(sel),
+                    "mae_near_m": round(float(np.mean([r["mae_near"] for r in sel])), 4),
+                    "iou": round(float(np.mean([r["iou"] for r in sel])), 4),
+                    "chamfer_cm": round(100 * float(np.mean([r["chamfer"] for r in sel])), 3)})
+    return out
+
+
+def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
+    from shape_prior.pca import fit_pca
+
+    p = ctx.params
+    grid = p.grid()
+    rows = sorted(rows, key=lambda r: r["model_id"])
+    write_table(ctx.workdir / "models.parquet", rows)
+    ok = [r for r in rows if r["status"] == "ok"]
+    statuses: dict[str, int] = {}
+    for r in rows:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    if len(ok) < 2:
+        raise ValueError(f"shape-basis: only {len(ok)} usable models of {len(rows)} ({statuses}); "
+                         "a PCA needs at least 2 (see models.parquet for the reasons)")
+    ids = [r["model_id"] for r in ok]
+    fields = np.stack([np.load(ctx.workdir / r["file"])["field"].reshape(-1) for r in ok])
+    truncation = p.truncation or None
+    basis = fit_pca(fields, grid, ids, truncation)
+    basis.save(ctx.workdir / "shape_basis.npz")
+
+    models = _models(ctx)
+    meshes = [_load_mesh(ctx.inputs["cad-library"] / models[i]["file"]) for i in ids]
+    t0 = time.perf_counter()
+    held = heldout_table(fields, meshes, ids, grid, p.holdout, p.eval_k_max, p.near_band,
+                         p.chamfer_points, p.seed, truncation)
+    write_table(ctx.workdir / "heldout.parquet", held)
+    table = _summarise_heldout(held)
+    cum = np.cumsum(basis.explained_variance_ratio)
+    at = {r["k"]: r for r in table}
+    summary = {
+        "models": len(rows), "models_used": len(ok), "statuses": statuses,
+        "components": basis.n_components,
+        "explained_variance_cumulative": [round(float(c), 4) for c in cum[:10]],
+        "sigma": [round(float(s), 4) for s in basis.sigma[:10]],
+        "mean_sdf_range_m": [round(float(basis.mean.min()), 3), round(float(basis.mean.max()), 3)],
+        "tsdf_seconds_per_model": round(float(np.mean([r["seconds"] for r in ok])), 4),
+        "heldout_shapes": at[0]["shapes"] if 0 in at else 0,
+        "heldout_seconds": round(time.perf_counter() - t0, 2),
+        "heldout": table,
+    }
+    if 5 in at:
+        summary.update(iou_k5=at[5]["iou"], chamfer_k5_cm=at[5]["chamfer_cm"], mae_near_k5_m=at[5]["mae_near_m"])
+    return summary
+
+
+def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    from pipeline.previews import shape_basis_sheet
+    from shape_prior.pca import ShapeBasis
+
+    shape_basis_sheet(ShapeBasis.load(version_dir / "shape_basis.npz"), png)
+
+
+STAGE = Stage(
+    name="shape-basis",
+    section="shape_basis",
+    params_cls=ShapeBasisParams,
+    code_version=CODE_VERSION,
+    upstream=("cad-library",),
+    items=_items,
+    process=_process,
+    finalize=_finalize,
+    preview=_preview,
+    chunk_size=lambda p: p.chunk_size,
+    unversioned=("chunk_size",),
+    description="Signed-distance volumes of the CAD library and their PCA shape space, with held-out quality.",
+)
