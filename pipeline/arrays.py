@@ -36,7 +36,10 @@ def save_npz(path: Path | str, compress: bool = True, **arrays: np.ndarray) -> N
         with zipfile.ZipFile(tmp, "w", compression=method) as zf:
             for name in sorted(arrays):
                 buf = io.BytesIO()
-                np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+                a = np.asarray(arrays[name])
+                # (np.ascontiguousarray would turn 0-d scalars into 1-element vectors)
+                a = a if a.flags.c_contiguous else np.ascontiguousarray(a)
+                np.lib.format.write_array(buf, a, allow_pickle=False)
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=_FIXED_TIME)
                 info.compress_type = method
                 info.external_attr = 0o644 << 16

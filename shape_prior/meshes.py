@@ -21,7 +21,7 @@ AXES_PRESETS = {
     "identity": "x,y,z",
     "shapenet": "-z,-y,-x",
     # y-up models facing +x (many 3D Warehouse exports)
-    "y-up-x-forward": "x,-y,z",
+    "y-up-x-forward": "x,-y,-z",
     # z-up models facing +x (Blender's default convention)
     "z-up-x-forward": "x,-z,y",
 }

@@ -1,0 +1,70 @@
+"""The PCA shape space against an independent eigen-decomposition, and its file round trip."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shape_prior.grid import VoxelGrid
+from shape_prior.pca import ShapeBasis, fit_pca
+
+GRID = VoxelGrid((6, 5, 4), 0.5, (-1.5, -2.0, -1.0))
+
+
+def fields(m: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    # Low-rank plus noise, like shape fields: a few modes dominate.
+    modes = rng.normal(size=(3, GRID.size))
+    return rng.normal(size=(m, 3)) * [3.0, 1.5, 0.5] @ modes + 0.01 * rng.normal(size=(m, GRID.size)) + 2.0
+
+
+def test_matches_the_covariance_eigen_decomposition() -> None:
+    x = fields(12)
+    basis = fit_pca(x, GRID, [f"m{i}" for i in range(12)])
+    assert basis.n_components == 11
+    centred = x - x.mean(axis=0)
+    evals, evecs = np.linalg.eigh(centred @ centred.T / (len(x) - 1))  # the Gram matrix: same spectrum
+    evals = evals[::-1][:11]
+    assert np.allclose(basis.sigma**2, evals, rtol=1e-8)
+    assert np.allclose(basis.explained_variance_ratio, evals / np.trace(np.cov(x.T)), rtol=1e-6)
+    comps = basis.components.astype(np.float64)
+    assert np.allclose(comps @ comps.T, np.eye(11), atol=1e-5)
+    # Components are eigenvectors of the covariance.
+    cov_c = (centred.T @ (centred @ comps[:3].T)) / (len(x) - 1)
+    assert np.allclose(cov_c, comps[:3].T * evals[:3], rtol=1e-4, atol=1e-4 * evals[0])
+
+
+def test_all_components_reconstruct_training_shapes_and_sigma_is_the_coefficient_spread() -> None:
+    x = fields(9)
+    basis = fit_pca(x, GRID, [str(i) for i in range(9)])
+    z = basis.project(x, basis.n_components)
+    assert np.allclose(basis.field(z).reshape(9, -1), x, atol=1e-4)
+    assert np.allclose(z.std(axis=0, ddof=1), basis.sigma, rtol=1e-4)
+    assert np.allclose(z.mean(axis=0), 0, atol=1e-4)
+    assert basis.field(np.zeros(2)).shape == GRID.shape
+    with pytest.raises(ValueError):
+        basis.field(np.zeros(20))
+
+
+def test_deterministic_signs_and_round_trip(tmp_path: Path) -> None:
+    x = fields(8)
+    a = fit_pca(x, GRID, list("abcdefgh"), truncation=0.5)
+    b = fit_pca(x[::-1], GRID, list("hgfedcba"), truncation=0.5)  # same data, other order
+    assert np.allclose(a.components, b.components, atol=1e-5)
+    big = np.argmax(np.abs(a.components), axis=1)
+    assert np.all(a.components[np.arange(len(big)), big] > 0)
+    a.save(tmp_path / "basis.npz")
+    c = ShapeBasis.load(tmp_path / "basis.npz")
+    assert c.grid == GRID and c.model_ids == a.model_ids and c.truncation == 0.5
+    assert np.array_equal(c.components, a.components) and np.array_equal(c.sigma, a.sigma)
+    assert (tmp_path / "basis.npz").read_bytes() == (a.save(tmp_path / "again.npz") or (tmp_path / "again.npz").read_bytes())
+
+
+def test_bad_inputs() -> None:
+    with pytest.raises(ValueError, match="at least 2"):
+        fit_pca(fields(1), GRID, ["a"])
+    with pytest.raises(ValueError, match="voxels"):
+        fit_pca(np.zeros((3, 10)), GRID, ["a", "b", "c"])
+    with pytest.raises(ValueError, match="model ids"):
+        fit_pca(fields(3), GRID, ["a"])
