@@ -140,4 +140,43 @@ def tsdf(pipe, workers: int = 2) -> dict:
     }
 
 
-BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf}
+def field_sampling(pipe, batch: int = 256, points: int = 1024, k: int = 5, repeats: int = 5) -> dict:
+    """Batched trilinear sampling of K-component fields (the shape solver's inner loop), against
+    the per-instance reference, on the profile's grid with random components."""
+    from shape_prior.field import basis_at_points, reference_sample_field, sample_field, trilinear_stencil
+
+    grid = pipe.config["shape_basis"].grid()
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=grid.size).astype(np.float32)
+    comps = rng.normal(size=(k, grid.size)).astype(np.float32)
+    lo, hi = np.asarray(grid.lower), np.asarray(grid.upper)
+    pts = lo + (hi - lo) * rng.random((batch, points, 3))
+    z = rng.normal(size=(batch, k))
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    out: dict = {"instances": batch, "points_per_instance": points, "k": k, "grid_shape": list(grid.shape)}
+    for name, dtype in (("float64", np.float64), ("float32", np.float32)):
+        stencil = trilinear_stencil(grid, pts, dtype=dtype)
+        out[name] = {
+            "stencil_seconds": round(best(lambda: trilinear_stencil(grid, pts, dtype=dtype)), 4),
+            "basis_at_points_seconds": round(best(lambda: basis_at_points(mean, comps, grid, pts, stencil=stencil, dtype=dtype)), 4),
+            "sample_field_with_gradient_seconds": round(best(lambda: sample_field(mean, comps, z, grid, pts, dtype=dtype)), 4),
+        }
+    small = (8, 128)
+    t_ref = best(lambda: reference_sample_field(mean, comps, z[: small[0]], grid, pts[: small[0], : small[1]]))
+    t_fast = out["float64"]["sample_field_with_gradient_seconds"]
+    out["reference_us_per_point"] = round(1e6 * t_ref / (small[0] * small[1]), 2)
+    out["fast_us_per_point"] = round(1e6 * t_fast / (batch * points), 3)
+    out["speedup"] = round(out["reference_us_per_point"] / out["fast_us_per_point"], 1)
+    return out
+
+
+BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
+                                   "field-sampling": field_sampling}
