@@ -21,9 +21,10 @@ def field_mesh(field: np.ndarray, grid: VoxelGrid, level: float = 0.0) -> tuple[
     f = np.asarray(field, dtype=np.float32).reshape(grid.shape)
     if not (f.min() < level < f.max()):
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    verts, faces, _, _ = marching_cubes(f, level=level, spacing=(grid.voxel_size,) * 3,
-                                        gradient_direction="ascent")
+    verts, faces, _, _ = marching_cubes(f, level=level, spacing=(grid.voxel_size,) * 3)
     verts = verts.astype(np.float64) + np.asarray(grid.lower) + 0.5 * grid.voxel_size
+    # (With its default gradient_direction, scikit-image winds the faces with normals towards
+    # higher values: outwards for a signed distance.)
     return verts, faces.astype(np.int64)
 
 

@@ -1,0 +1,105 @@
+"""The shape-basis stage on the tiny library: fields, PCA, held-out table, bad models left out."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import trimesh
+
+from conftest import tiny_pipeline
+from pipeline.runner import RunOptions
+from shape_prior.pca import ShapeBasis
+
+
+@pytest.fixture(scope="module")
+def tiny_basis(tmp_path_factory: pytest.TempPathFactory):
+    pipe = tiny_pipeline(tmp_path_factory.mktemp("artifacts"))
+    pipe.run("shape-basis", RunOptions(workers=2, quiet=True))
+    return pipe, pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
+
+
+def test_basis_holds_every_model_and_a_heldout_table(tiny_basis) -> None:
+    import json
+
+    pipe, out = tiny_basis
+    basis = ShapeBasis.load(out / "shape_basis.npz")
+    assert basis.grid.shape == (60, 40, 60) and basis.n_components == 11 and len(basis.model_ids) == 12
+    assert np.all(np.diff(basis.sigma) <= 1e-9) and basis.truncation is None
+    # The mean of plain SDFs: negative inside a car-sized region at the bottom centre, positive far away.
+    mean = basis.mean.reshape(basis.grid.shape)
+    centre = tuple(int(i) for i in np.round(basis.grid.to_voxel_coords([0.0, -0.7, 0.0])))
+    assert mean[centre] < -0.3 and mean[0, 0, 0] > 2.0
+    manifest = json.loads((out / "manifest.json").read_text())
+    summary = manifest["summary"]
+    assert summary["models_used"] == 12 and summary["heldout_shapes"] == 2
+    ks = [r["k"] for r in summary["heldout"]]
+    assert ks == ["own field"] + list(range(0, 10))
+    held = pq.read_table(out / "heldout.parquet").to_pylist()
+    # More components bring a held-out shape's projection closer in least squares, so the
+    # near-surface error with all of them is below the mean shape's.
+    mae = {k: np.mean([r["mae_near"] for r in held if r["k"] == k]) for k in range(0, 10)}
+    assert mae[9] < mae[0]
+    own = [r for r in held if r["k"] == -1]
+    assert all(r["iou"] == 1.0 and r["chamfer"] < 0.03 for r in own)  # the voxelisation floor
+
+
+def test_fields_match_the_library_and_the_stage_is_deterministic(tiny_basis, tmp_path: Path) -> None:
+    from shape_prior.tsdf import mesh_sdf
+
+    pipe, out = tiny_basis
+    rows = pq.read_table(out / "models.parquet").to_pylist()
+    assert all(r["status"] == "ok" and r["inside_voxels"] > 1000 for r in rows)
+    cad = pipe.store.version_dir("cad-library", pipe.resolve("cad-library").version)
+    m = trimesh.load(str(cad / "meshes" / f"{rows[0]['model_id']}.ply"), force="mesh", process=False)
+    field = np.load(out / rows[0]["file"])["field"]
+    assert np.array_equal(field, mesh_sdf(np.asarray(m.vertices), np.asarray(m.faces),
+                                          ShapeBasis.load(out / "shape_basis.npz").grid))
+    again = tiny_pipeline(tmp_path)
+    again.run("shape-basis", RunOptions(workers=1, quiet=True))
+    out2 = again.store.version_dir("shape-basis", again.resolve("shape-basis").version)
+    assert out2.name == out.name
+    assert (out2 / "shape_basis.npz").read_bytes() == (out / "shape_basis.npz").read_bytes()
+
+
+def test_preview_draws_the_modes(tiny_basis, tmp_path: Path) -> None:
+    import cv2
+
+    from stages.shape_basis import STAGE
+
+    _, out = tiny_basis
+    STAGE.preview(out, tmp_path / "basis.png")
+    img = cv2.imread(str(tmp_path / "basis.png"))
+    assert img is not None and img.shape[0] > 400 and (img < 250).any()
+
+
+def test_unusable_models_are_recorded_and_left_out(tmp_path: Path) -> None:
+    folder = tmp_path / "cad"
+    folder.mkdir()
+    for i, length in enumerate((3.9, 4.3, 4.6)):
+        trimesh.creation.box(extents=(length, 1.5, 1.8)).export(str(folder / f"box{i}.ply"))
+    trimesh.creation.box(extents=(8.0, 1.5, 1.8)).export(str(folder / "bus.ply"))  # longer than the grid
+    trimesh.creation.box(extents=(4.0, 1.5, 1.8)).export(str(folder / "nan.obj"))
+    text = (folder / "nan.obj").read_text().splitlines()
+    first_v = next(i for i, line in enumerate(text) if line.startswith("v "))
+    text[first_v] = "v nan 0 0"
+    (folder / "nan.obj").write_text("\n".join(text) + "\n")
+    pipe = tiny_pipeline(tmp_path / "art", (f"cad.dir={folder}", "cad.n_models=0", "cad.axes=identity",
+                                            "cad.size_rule=units", "shape_basis.holdout=0.34"))
+    pipe.run("shape-basis", RunOptions(quiet=True))
+    out = pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
+    status = {r["model_id"]: (r["status"], r["reason"]) for r in pq.read_table(out / "models.parquet").to_pylist()}
+    assert status["bus"][0] == "out_of_grid" and "leave the grid" in status["bus"][1]
+    assert status["nan"][0] == "skipped" and "nan_vertices" in status["nan"][1]
+    assert [s for s, _ in status.values()].count("ok") == 3
+    assert ShapeBasis.load(out / "shape_basis.npz").model_ids == ("box0", "box1", "box2")
+
+
+def test_too_few_usable_models_is_a_clear_error(tmp_path: Path) -> None:
+    folder = tmp_path / "cad"
+    folder.mkdir()
+    trimesh.creation.box(extents=(4.0, 1.5, 1.8)).export(str(folder / "one.ply"))
+    pipe = tiny_pipeline(tmp_path / "art", (f"cad.dir={folder}", "cad.axes=identity"))
+    with pytest.raises(ValueError, match="only 1 usable models"):
+        pipe.run("shape-basis", RunOptions(quiet=True))
