@@ -15,12 +15,16 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DISPRCNN := $(VENV)/bin/disprcnn
 STAMP := $(VENV)/.installed
-STAGE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)') --workers $(WORKERS)
+# VARIANT=vob|pob is a shorthand for SET='pseudo_gt.variant=...' (make pseudo-gt VARIANT=vob).
+VARIANT ?=
+PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIANT), --set 'pseudo_gt.variant=$(VARIANT)')
+STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
-.PHONY: all test bench venv data synth-data dataset cad-library shape-basis shape-prior dag artifacts clean-artifacts
+.PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
+	fit-shapes render-pseudo-gt pseudo-gt dag artifacts clean-artifacts
 
 # Every sink of the DAG (the runner builds what each needs).
-all: dataset shape-basis
+all: render-pseudo-gt
 
 # The virtual environment: torch pinned to the builds this machine ships; pyproject keeps loose
 # ranges so GPU machines keep their own.
@@ -41,6 +45,9 @@ synth-data: $(STAMP)
 dataset: $(STAMP)
 	$(DISPRCNN) dataset $(STAGE_ARGS)
 
+init-disparity: $(STAMP)
+	$(DISPRCNN) init-disparity $(STAGE_ARGS)
+
 cad-library: $(STAMP)
 	$(DISPRCNN) cad-library $(STAGE_ARGS)
 
@@ -49,8 +56,18 @@ shape-basis: $(STAMP)
 
 shape-prior: shape-basis
 
+fit-shapes: $(STAMP)
+	$(DISPRCNN) fit-shapes $(STAGE_ARGS)
+
+render-pseudo-gt: $(STAMP)
+	$(DISPRCNN) render-pseudo-gt $(STAGE_ARGS)
+
+# The product's headline: data -> cad-library -> shape-basis -> (init-disparity) -> fit-shapes ->
+# render-pseudo-gt, LiDAR-free by default (VARIANT=vob fits to LiDAR instead).
+pseudo-gt: render-pseudo-gt
+
 dag: $(STAMP)
-	$(DISPRCNN) dag --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
+	$(DISPRCNN) dag $(PROFILE_ARGS)
 
 artifacts: $(STAMP)
 	$(DISPRCNN) artifacts
@@ -59,10 +76,10 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
-	$(DISPRCNN) bench synth-sgbm --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
-	$(DISPRCNN) bench synth-speed --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
-	$(DISPRCNN) bench tsdf --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
-	$(DISPRCNN) bench field-sampling --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')
+	$(DISPRCNN) bench synth-sgbm $(PROFILE_ARGS)
+	$(DISPRCNN) bench synth-speed $(PROFILE_ARGS)
+	$(DISPRCNN) bench tsdf $(PROFILE_ARGS)
+	$(DISPRCNN) bench field-sampling $(PROFILE_ARGS)
 
 clean-artifacts:
 	rm -rf artifacts/*/ artifacts/bench

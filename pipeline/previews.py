@@ -202,3 +202,83 @@ def shape_basis_sheet(basis, png: Path, n_components: int = 3, size: tuple[int, 
         grid_rows.append(np.concatenate([tiles[1 + 2 * c], tiles[2 + 2 * c]], axis=1))
     png.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(png), cv2.cvtColor(np.concatenate(grid_rows, axis=0), cv2.COLOR_RGB2BGR))
+
+
+def _ortho_panel(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, dims: tuple[float, float, float],
+                 axes: tuple[int, int], depth_axis: int, title: str, size: tuple[int, int] = (520, 300),
+                 extent: tuple[float, float] = (6.0, 3.2)) -> np.ndarray:
+    """An orthographic object-frame view: the mesh (painter's algorithm, shaded by facing), the GT
+    box outline and the points; ``axes`` are the (horizontal, vertical) object axes."""
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    scale = min(w / extent[0], h / extent[1])
+
+    def px(p: np.ndarray) -> np.ndarray:
+        u = w / 2 + p[..., axes[0]] * scale
+        # y is down in the object frame, as in the image; z (across) is drawn upwards in the top view.
+        v = h / 2 + (p[..., axes[1]] + (dims[0] / 2 if axes[1] == 1 else 0.0)) * scale * (1 if axes[1] == 1 else -1)
+        return np.stack([u, v], axis=-1)
+
+    if len(faces):
+        tri = vertices[faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        shade = (120 + 110 * np.abs(n[:, depth_axis])).astype(int)
+        order = np.argsort(tri[:, :, depth_axis].mean(axis=1) * (-1 if depth_axis == 1 else 1))
+        polys = px(tri)
+        for i in order:
+            c = int(shade[i])
+            cv2.fillConvexPoly(img, np.round(polys[i] * 4).astype(np.int32), (c, c, min(255, c + 25)), cv2.LINE_AA, 2)
+    hh, ww, ll = dims
+    corners = {(0, 2): [(-ll / 2, 0, -ww / 2), (ll / 2, 0, -ww / 2), (ll / 2, 0, ww / 2), (-ll / 2, 0, ww / 2)],
+               (0, 1): [(-ll / 2, -hh, 0), (ll / 2, -hh, 0), (ll / 2, 0, 0), (-ll / 2, 0, 0)]}[axes]
+    cv2.polylines(img, [np.round(px(np.array(corners, float))).astype(np.int32)], True, (30, 160, 30), 2, cv2.LINE_AA)
+    for u, v in np.round(px(np.asarray(points, float).reshape(-1, 3))).astype(int):
+        cv2.circle(img, (int(u), int(v)), 2, (220, 30, 30), -1)
+    cv2.putText(img, title, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (20, 20, 20), 1, cv2.LINE_AA)
+    return img
+
+
+def fit_views(basis, z: np.ndarray, points: np.ndarray, dims: tuple[float, float, float], title: str,
+              png: Path) -> None:
+    """An instance's points (red) over its fitted shape and its GT box (green), from above and
+    from the side, in the object frame."""
+    from shape_prior.surface import field_mesh
+
+    v, f = field_mesh(basis.field(np.asarray(z, float)), basis.grid)
+    top = _ortho_panel(v, f, points, dims, (0, 2), 1, "from above (x forward, z left)")
+    side = _ortho_panel(v, f, points, dims, (0, 1), 2, "from the side (x forward, y down)")
+    banner = np.full((28, top.shape[1], 3), 255, np.uint8)
+    cv2.putText(banner, title, (8, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), cv2.cvtColor(np.concatenate([banner, top, side], axis=0), cv2.COLOR_RGB2BGR))
+
+
+def pseudo_gt_frame(root: Path, image_id: str, disparity: np.ndarray, instance: np.ndarray,
+                    rows: list[dict], png: Path) -> None:
+    """Left image with the pseudo-GT disparity colour-mapped over the object pixels, each mask's
+    outline and its left box (green); below, the right image with the right-view boxes (magenta)."""
+    layout = KittiLayout(root)
+    left = read_image(layout.image_2(image_id)).copy()
+    right = read_image(layout.image_3(image_id)).copy() if layout.image_3(image_id).exists() else np.zeros_like(left)
+    obj = instance > 0
+    if obj.any():
+        colour = colorize(disparity, vmax=float(np.percentile(disparity[obj], 99)))
+        left[obj] = (0.25 * left[obj] + 0.75 * colour[obj]).astype(np.uint8)
+    for r in rows:
+        mask = (instance == r["line"]).astype(np.uint8)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(left, contours, -1, (255, 255, 255), 1)
+        if np.isfinite(r["left_x1"]):
+            cv2.rectangle(left, (int(r["left_x1"]), int(r["left_y1"])), (int(r["left_x2"]), int(r["left_y2"])),
+                          (40, 220, 40), 1)
+            cv2.putText(left, str(r["line"]), (int(r["left_x1"]) + 2, int(r["left_y1"]) + 12),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.4, (40, 220, 40), 1, cv2.LINE_AA)
+        if np.isfinite(r["right_x1"]):
+            cv2.rectangle(right, (int(r["right_x1"]), int(r["right_y1"])), (int(r["right_x2"]), int(r["right_y2"])),
+                          (230, 40, 230), 1)
+    for img, text in ((left, f"{image_id} left: pseudo-GT disparity, masks, left boxes"),
+                      (right, "right: right-view boxes (meshes projected with P3)")):
+        cv2.putText(img, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), cv2.cvtColor(np.concatenate([left, right], axis=0), cv2.COLOR_RGB2BGR))

@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import click
 
-from stages import cad_library, dataset, shape_basis, synth_data
+from stages import cad_library, dataset, fit_shapes, init_disparity, render_pseudo_gt, shape_basis, synth_data
 
-STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE)
+STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE, init_disparity.STAGE,
+          fit_shapes.STAGE, render_pseudo_gt.STAGE)
 
-# Profile sections: one per stage (sections shared by several stages would be added here).
-SCHEMA: dict[str, type] = {st.section: st.params_cls for st in STAGES}
+# Profile sections: one per stage, plus [pseudo_gt] (the point source), read by fit-shapes and
+# render-pseudo-gt.
+SCHEMA: dict[str, type] = {st.section: st.params_cls for st in STAGES} | {"pseudo_gt": fit_shapes.PseudoGtParams}
 
 
 def standalone_commands() -> dict[str, click.Command]:

@@ -1,0 +1,199 @@
+"""The shape-fitting objective of Disp R-CNN §3.3, batched over instances.
+
+For an instance with points ``p_i`` (object frame, inside its GT box) and box dimensions (h, w, l),
+the shape code z (K coefficients of a ``ShapeBasis``) minimises
+
+    L(z) = w_pc L_pc + w_dim L_dim + w_z L_z
+    L_pc  = mean_i phi(p_i; z)^2                      the points lie on the surface
+    L_dim = sum_{v outside the box} min(phi(v; z), 0)^2   nothing of the shape outside its box
+    L_z   = sum_k (z_k / sigma_k)^2                    the PCA prior
+
+where phi is the shape's signed distance **in voxel units** (metres / voxel size), the usual unit of
+a TSDF. The unit matters: with phi in metres, a 2 cm misfit is 4e-4 against a prior term of order 1,
+and the paper's weights (w_pc = 10/3, w_dim = w_z = 1) would return the mean shape for every car;
+in voxel units the first components follow the points and the last stay near the prior, as intended.
+L_dim is a sum over voxel centres: a hinge that is zero until the shape pokes out of the box.
+
+As least squares: residuals ``sqrt(w_pc / n) phi(p_i)``, ``sqrt(w_dim) min(phi(v), 0)`` and
+``sqrt(w_z) z_k / sigma_k``, cost ``0.5 * sum r^2 = 0.5 L``. The point residuals are affine in z
+(the points are fixed in the object frame), so their block is a constant quadratic form; only the
+hinge changes with z, and only on voxels where some shape within ``reach_sigmas`` of the mean can be
+inside. ``ShapeFitProblem.compressed`` hands the solver an exactly equivalent linearisation of
+3K + 2 rows per instance (same cost, same J^T J and J^T r at every z), which is what makes thousands
+of instances one vectorised solve; ``ShapeFitProblem.full_residuals`` gives the uncompressed vectors
+that scipy and Ceres solve in the tests and benchmarks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from shape_prior.field import basis_at_points
+from shape_prior.pca import ShapeBasis
+
+
+@dataclass(frozen=True)
+class FitWeights:
+    w_pc: float
+    w_dim: float
+    w_z: float
+
+    def __post_init__(self) -> None:
+        if min(self.w_pc, self.w_dim, self.w_z) < 0:
+            raise ValueError(f"weights must be >= 0, got {self}")
+
+
+def _chol_rows(gram: np.ndarray) -> np.ndarray:
+    """Upper-triangular R with R^T R = gram for a batch of PSD (n, n) matrices (robust to rank
+    deficiency: eigen-decomposition, then QR of the square root)."""
+    vals, vecs = np.linalg.eigh(gram)
+    root = np.sqrt(np.clip(vals, 0, None))[..., :, None] * np.swapaxes(vecs, -1, -2)  # root^T root = gram
+    r = np.linalg.qr(root, mode="r")
+    return r
+
+
+class ShapeFitProblem:
+    """B shape fits sharing one basis: the objective, its terms and solver-ready residuals.
+
+    ``points[b]`` is instance b's (n_b, 3) points in its object frame (any n_b >= 0); ``dims`` is
+    (B, 3) as KITTI's (h, w, l). ``reach_sigmas`` bounds the hinge's voxel set (see the module
+    docstring); ``outside_reach_violation`` checks afterwards that no voxel beyond it went inside.
+    """
+
+    def __init__(self, basis: ShapeBasis, k: int, points: Sequence[np.ndarray], dims: np.ndarray,
+                 weights: FitWeights, reach_sigmas: float = 6.0) -> None:
+        if not 1 <= k <= basis.n_components:
+            raise ValueError(f"k must be in [1, {basis.n_components}], got {k}")
+        dims = np.asarray(dims, dtype=np.float64).reshape(-1, 3)
+        if len(points) != len(dims):
+            raise ValueError(f"{len(points)} point sets for {len(dims)} boxes")
+        self.basis, self.k, self.weights, self.n = basis, k, weights, len(dims)
+        self.dims = dims
+        scale = 1.0 / basis.grid.voxel_size  # metres -> voxel units
+        self.sigma = np.asarray(basis.sigma[:k], np.float64)
+        comps = basis.components[:k].astype(np.float64) * scale
+        mean = basis.mean.astype(np.float64) * scale
+        # Voxels some shape within reach_sigmas of the mean can be inside: the hinge's support.
+        lowest = mean - reach_sigmas * (self.sigma[:, None] * np.abs(comps)).sum(axis=0)
+        self.reach = np.flatnonzero(lowest < 0)
+        self._mean_r = mean[self.reach]
+        self._comps_r = comps[:, self.reach]  # (K, R)
+        self._mean_all, self._comps_all = mean, comps
+        centres = basis.grid.points()
+        self._centres_r = centres[self.reach]
+        self._outside_r = self._outside(self._centres_r)  # (B, R)
+        self.n_points = np.array([len(p) for p in points], np.int64)
+        self._point_gram = self._point_quadratic_forms(points, scale)
+
+    def _outside(self, centres: np.ndarray) -> np.ndarray:
+        h, w, l = self.dims[:, 0:1], self.dims[:, 1:2], self.dims[:, 2:3]
+        x, y, z = centres[None, :, 0], centres[None, :, 1], centres[None, :, 2]
+        inside = (np.abs(x) <= l / 2) & (np.abs(z) <= w / 2) & (y >= -h) & (y <= 0)
+        return ~inside
+
+    def _point_quadratic_forms(self, points: Sequence[np.ndarray], scale: float) -> np.ndarray:
+        """Per instance the (K+1, K+1) matrix G with L_pc(z) = [z, 1] G [z, 1]^T: the mean outer
+        product of [phi's Jacobian | phi at z = 0] over its points (zeros without points)."""
+        k1 = self.k + 1
+        gram = np.zeros((self.n, k1, k1))
+        nonempty = [b for b in range(self.n) if len(points[b])]
+        if not nonempty:
+            return gram
+        allp = np.concatenate([np.asarray(points[b], np.float64).reshape(-1, 3) for b in nonempty])
+        owner = np.repeat(nonempty, [len(points[b]) for b in nonempty])
+        cols = basis_at_points(self.basis.mean, self.basis.components, self.basis.grid, allp[None], k=self.k)[0]
+        # Column order [components..., mean]: the constant is G's last row and column.
+        a = np.concatenate([cols[:, 1:], cols[:, :1]], axis=1) * scale
+        for lo in range(0, len(a), 262144):  # bounded memory for the (N, K+1, K+1) outer products
+            hi = min(len(a), lo + 262144)
+            np.add.at(gram, owner[lo:hi], a[lo:hi, :, None] * a[lo:hi, None, :])
+        return gram / np.maximum(self.n_points, 1)[:, None, None]
+
+    # -- the objective ------------------------------------------------------------------------
+    def _hinge(self, z: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """min(phi, 0) on the reach voxels outside each box, (b, R)."""
+        phi = self._mean_r[None] + z @ self._comps_r
+        return np.where(self._outside_r[idx] & (phi < 0), phi, 0.0)
+
+    def terms(self, z: np.ndarray, idx: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The unweighted terms L_pc, L_dim, L_z and the weighted total L, each (b,)."""
+        idx = np.arange(self.n) if idx is None else np.asarray(idx)
+        z = np.asarray(z, np.float64).reshape(len(idx), self.k)
+        zz = np.concatenate([z, np.ones((len(idx), 1))], axis=1)
+        l_pc = np.einsum("bi,bij,bj->b", zz, self._point_gram[idx], zz)
+        l_dim = np.sum(self._hinge(z, idx) ** 2, axis=1)
+        l_z = np.sum((z / self.sigma) ** 2, axis=1)
+        w = self.weights
+        return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z,
+                "total": w.w_pc * l_pc + w.w_dim * l_dim + w.w_z * l_z}
+
+    def compressed(self, z: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (b, 3K+2) and Jacobian (b, 3K+2, K) equivalent to the full ones at z:
+        0.5 |r|^2 = 0.5 L(z), and the same J^T J and J^T r."""
+        k, w = self.k, self.weights
+        b = len(idx)
+        z = np.asarray(z, np.float64)
+        # Points: R^T R = w_pc G (constant), so the rows are R [z; 1] and the Jacobian R[:, :K].
+        rp = self._point_rows[idx]
+        zz = np.concatenate([z, np.ones((b, 1))], axis=1)
+        r_pc = np.einsum("bij,bj->bi", rp, zz)
+        j_pc = rp[:, :, :k]
+        # Hinge: only active voxels have rows; [J_dim | r_dim] compressed through its Gram matrix.
+        h = self._hinge(z, idx)
+        gram = np.zeros((b, k + 1, k + 1))
+        rows, cols = np.nonzero(h < 0)
+        if len(rows):
+            aug = np.concatenate([self._comps_r[:, cols].T, h[rows, cols][:, None]], axis=1) * np.sqrt(w.w_dim)
+            np.add.at(gram, rows, aug[:, :, None] * aug[:, None, :])
+        rd = _chol_rows(gram)
+        sw = np.sqrt(w.w_z)
+        r = np.concatenate([r_pc, rd[:, :, k], sw * z / self.sigma], axis=1)
+        jac = np.concatenate([j_pc, rd[:, :, :k], np.broadcast_to(np.diag(sw / self.sigma), (b, k, k))], axis=1)
+        return r, jac
+
+    @property
+    def _point_rows(self) -> np.ndarray:
+        if not hasattr(self, "_rows_cache"):
+            self._rows_cache = _chol_rows(self.weights.w_pc * self._point_gram)
+        return self._rows_cache
+
+    def full_residuals(self, b: int, points: np.ndarray):
+        """For instance b, ``fun(z) -> (r, J)`` with every residual row (points, reach voxels
+        outside the box, prior) uncompressed: what a one-problem solver (scipy, Ceres) is given."""
+        w, k = self.weights, self.k
+        scale = 1.0 / self.basis.grid.voxel_size
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        cols = basis_at_points(self.basis.mean, self.basis.components, self.basis.grid, pts[None], k=k)[0] * scale
+        wp = np.sqrt(w.w_pc / max(len(pts), 1))
+        outside = self._outside_r[b]
+        mean_o, comps_o = self._mean_r[outside], self._comps_r[:, outside]
+        sw, sz = np.sqrt(w.w_dim), np.sqrt(w.w_z)
+
+        def fun(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            phi_p = cols[:, 0] + cols[:, 1:] @ z
+            phi_v = mean_o + z @ comps_o
+            act = phi_v < 0
+            r = np.concatenate([wp * phi_p, sw * np.where(act, phi_v, 0.0), sz * z / self.sigma])
+            jac = np.concatenate([wp * cols[:, 1:], sw * np.where(act[:, None], comps_o.T, 0.0),
+                                  np.diag(sz / self.sigma)])
+            return r, jac
+
+        return fun
+
+    def outside_reach_violation(self, z: np.ndarray) -> np.ndarray:
+        """(B,) the most negative phi (voxel units) at voxels outside each box and beyond the reach
+        set: 0 when the reach set held every voxel that matters (the expected case)."""
+        z = np.asarray(z, np.float64).reshape(self.n, self.k)
+        beyond = np.ones(self.basis.grid.size, bool)
+        beyond[self.reach] = False
+        idx = np.flatnonzero(beyond)
+        mean, comps = self._mean_all[idx], self._comps_all[:, idx]
+        outside = self._outside(self.basis.grid.points()[idx])
+        out = np.zeros(self.n)
+        for lo in range(0, self.n, 64):  # bounded memory: (64, voxels)
+            hi = min(self.n, lo + 64)
+            phi = mean[None] + z[lo:hi] @ comps
+            out[lo:hi] = np.minimum(0.0, np.where(outside[lo:hi], phi, 0.0).min(axis=1))
+        return out

@@ -1,0 +1,77 @@
+"""Depth rendering of fitted shapes: every instance of an image in one ray-cast z-buffer.
+
+Each instance's marching-cubes mesh, moved into the rect camera frame by its box, joins one Embree
+scene; a ray per pixel centre of camera 2 returns the nearest surface, so occlusions between
+instances are resolved exactly by depth. Rays are cast only inside the image rectangle the meshes
+project to, which is most of the saving on a 1242x375 frame with a few cars.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class InstanceRender:
+    depth: np.ndarray  # (H, W) float64 rect-frame Z of the nearest instance surface, 0 where none
+    instance: np.ndarray  # (H, W) uint16: the instance id of that surface, 0 where none
+
+
+def project_box(vertices_rect: np.ndarray, P: np.ndarray, width: int, height: int,
+                min_depth: float) -> tuple[float, float, float, float] | None:
+    """The image box (x1, y1, x2, y2), clipped to the image, of the vertices in front of the camera
+    (Z > min_depth) projected with P; None when nothing projects into the image."""
+    v = np.asarray(vertices_rect, float)
+    v = v[v[:, 2] > min_depth]
+    if not len(v):
+        return None
+    uvw = v @ P[:, :3].T + P[:, 3]
+    uv = uvw[:, :2] / uvw[:, 2:3]
+    x1, y1 = max(0.0, float(uv[:, 0].min())), max(0.0, float(uv[:, 1].min()))
+    x2, y2 = min(width - 1.0, float(uv[:, 0].max())), min(height - 1.0, float(uv[:, 1].max()))
+    if x2 < x1 or y2 < y1:
+        return None
+    return x1, y1, x2, y2
+
+
+def render_instances(meshes: list[tuple[np.ndarray, np.ndarray, int]], P: np.ndarray, width: int, height: int,
+                     min_depth: float = 0.5) -> InstanceRender:
+    """Render ``(vertices in the rect frame, faces, instance id >= 1)`` meshes with camera P."""
+    from pipeline.synthetic.render import RayCaster, camera_center
+    from pipeline.synthetic.scene import Scene
+
+    depth = np.zeros((height, width))
+    instance = np.zeros((height, width), np.uint16)
+    parts = [(v, f, 0, int(i)) for v, f, i in meshes if len(f)]
+    boxes = [project_box(v, P, width, height, min_depth) for v, f, _ in meshes if len(f)]
+    boxes = [b for b in boxes if b is not None]
+    if not parts or not boxes:
+        return InstanceRender(depth, instance)
+    u0 = int(np.floor(min(b[0] for b in boxes)))
+    v0 = int(np.floor(min(b[1] for b in boxes)))
+    u1 = int(np.ceil(max(b[2] for b in boxes)))
+    v1 = int(np.ceil(max(b[3] for b in boxes)))
+    uu, vv = np.meshgrid(np.arange(u0, u1 + 1, dtype=np.float64), np.arange(v0, v1 + 1, dtype=np.float64))
+    m_inv = np.linalg.inv(P[:, :3])
+    dirs = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1) @ m_inv.T
+    dirs *= np.sign(np.linalg.det(P[:, :3])) / np.linalg.norm(dirs, axis=1, keepdims=True)
+    scene = Scene.from_parts(parts, car_colors=np.zeros((max(part[3] for part in parts) + 1, 3)))
+    idx, hits = RayCaster(scene).cast_compact(camera_center(P), dirs)
+    z = hits.point[:, 2]
+    front = z > min_depth
+    idx, z, face = idx[front], z[front], hits.face[front]
+    rows = (vv.ravel()[idx]).astype(int)
+    cols = (uu.ravel()[idx]).astype(int)
+    depth[rows, cols] = z
+    instance[rows, cols] = scene.face_object[face].astype(np.uint16)
+    return InstanceRender(depth, instance)
+
+
+def mask_box(instance: np.ndarray, instance_id: int) -> tuple[float, float, float, float] | None:
+    """(x1, y1, x2, y2) of the pixels of one instance, inclusive pixel indices (as the synthetic
+    labels' boxes), or None when it has none."""
+    rows, cols = np.nonzero(instance == instance_id)
+    if not len(rows):
+        return None
+    return float(cols.min()), float(rows.min()), float(cols.max()), float(rows.max())

@@ -1,0 +1,301 @@
+"""``fit-shapes``: a shape code z per labelled car, fitted to its points (Disp R-CNN §3.3).
+
+Points come from LiDAR (``pseudo_gt.variant = "vob"``) or from the init-disparity map back-projected
+inside the car's 2D box (``"pob"``, no LiDAR at all); either way those inside the GT 3D box
+(enlarged by ``box_enlarge``, bottom raised by ``ground_clearance``), in the box's object frame. z
+minimises w_pc L_pc + w_dim L_dim + w_z L_z (``shape_prior.objective``) with the batched
+Levenberg-Marquardt solver (``shape_prior.solver``): every instance of a chunk of frames in one
+vectorised solve. Fewer than ``min_points`` points: the mean shape (z = 0), as in the paper.
+
+Every label line except DontCare gets a row: status ``ok``, ``mean_shape`` (too few points),
+``no_points``, ``diverged`` (the solver failed or went outside the basis's reach), ``bad_box`` (a
+zero or non-finite size) or ``unsupported_class`` (a class the basis does not model).
+
+Output: ``instances.parquet`` (one row per instance: image id, label line, class, status, the K
+coefficients, every loss term before and after, iterations, termination, points used, fit time),
+``points/<image_id>.npz`` (the object-frame points each instance was fitted to).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline.arrays import save_npz, write_table
+from pipeline.stage import Stage, StageContext
+
+CODE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class PseudoGtParams:
+    """Shared by fit-shapes and render-pseudo-gt: where the points come from."""
+
+    variant: Literal["pob", "vob"]
+
+
+@dataclass(frozen=True)
+class FitShapesParams:
+    k: int
+    w_pc: float
+    w_dim: float
+    w_z: float
+    min_points: int
+    max_points: int
+    box_enlarge: float
+    ground_clearance: float
+    classes: tuple[str, ...]
+    max_iterations: int
+    reach_sigmas: float
+    seed: int
+    chunk_size: int
+
+    def __post_init__(self) -> None:
+        if self.k < 1 or self.min_points < 0 or self.max_points < max(1, self.min_points):
+            raise ValueError("k >= 1 and 0 <= min_points <= max_points required")
+        if min(self.w_pc, self.w_dim, self.w_z) < 0 or self.w_pc == 0:
+            raise ValueError("weights must be >= 0 and w_pc > 0")
+        if self.box_enlarge < 0 or self.max_iterations < 1 or self.reach_sigmas <= 0 or self.chunk_size < 1:
+            raise ValueError("box_enlarge >= 0, max_iterations >= 1, reach_sigmas > 0, chunk_size >= 1 required")
+
+
+def _upstream(config) -> tuple[str, ...]:
+    up = ("dataset", "shape-basis")
+    return up + (("init-disparity",) if config["pseudo_gt"].variant == "pob" else ())
+
+
+def _frames(ctx: StageContext) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    return pq.read_table(ctx.inputs["dataset"] / "frames.parquet").to_pylist()
+
+
+def _items(ctx: StageContext) -> list[str]:
+    return [f["image_id"] for f in _frames(ctx) if f["status"] == "ok"]
+
+
+def _basis(ctx: StageContext):
+    from shape_prior.pca import ShapeBasis
+
+    basis = ShapeBasis.load(ctx.inputs["shape-basis"] / "shape_basis.npz")
+    if ctx.params.k > basis.n_components:
+        raise ValueError(f"fit_shapes.k = {ctx.params.k} but the shape basis has {basis.n_components} components")
+    return basis
+
+
+def _row(image_id: str, line: int, rec, k: int) -> dict:
+    return {"image_id": image_id, "line": line, "type": rec.type, "status": "ok", "reason": "",
+            "h": float(rec.dimensions[0]), "w": float(rec.dimensions[1]), "l": float(rec.dimensions[2]),
+            "loc_x": float(rec.location[0]), "loc_y": float(rec.location[1]), "loc_z": float(rec.location[2]),
+            "ry": float(rec.rotation_y),
+            "n_points": 0, "n_points_in_box": 0, "z": [0.0] * k,
+            "l_pc_initial": 0.0, "l_dim_initial": 0.0, "l_z_initial": 0.0, "loss_initial": 0.0,
+            "l_pc": 0.0, "l_dim": 0.0, "l_z": 0.0, "loss": 0.0,
+            "iterations": 0, "termination": "", "fit_seconds": 0.0}
+
+
+def _instance_points(ctx: StageContext, image_id: str, calib, records) -> tuple[list, list]:
+    """(rect points of the frame for vob | the disparity map for pob) -> per-record point arrays."""
+    from pipeline.geometry import Boxes3D
+    from pipeline.instance_points import disparity_points, points_in_object_frame, subsample
+    from pipeline.kitti import KittiLayout, read_velodyne
+    from stages.dataset import dataset_root
+
+    p, variant = ctx.params, ctx.extra["pseudo_gt"].variant
+    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    rect = disp = None
+    if variant == "vob":
+        velo = layout.velodyne(image_id)
+        rect = calib.velo_to_rect(read_velodyne(velo)[:, :3]) if velo.exists() else np.zeros((0, 3))
+    else:
+        from stages.init_disparity import load_disparity
+
+        disp = load_disparity(ctx.inputs["init-disparity"], image_id)
+    kept, in_box = [], []
+    for line, rec in records:
+        box = Boxes3D([[*rec.location, *rec.dimensions, rec.rotation_y]])
+        src = rect if variant == "vob" else disparity_points(disp, calib, rec.bbox)
+        obj = points_in_object_frame(src, box, p.box_enlarge, p.ground_clearance)
+        in_box.append(len(obj))
+        kept.append(subsample(obj, p.max_points, [p.seed, int(image_id), line]))
+    return kept, in_box
+
+
+def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    from pipeline.kitti import KittiFormatError, KittiLayout, read_calib, read_label
+    from stages.dataset import dataset_root
+
+    p = ctx.params
+    basis = _basis(ctx)
+    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    (ctx.workdir / "points").mkdir(parents=True, exist_ok=True)
+    frames, rows, fit_rows, fit_points = [], [], [], []
+    for image_id in ids:
+        frame = {"image_id": image_id, "status": "ok", "error": "", "instances": []}
+        frames.append(frame)
+        calib = read_calib(layout.calib(image_id))
+        labels = read_label(layout.label_2(image_id)) if layout.label_2(image_id).exists() else []
+        fittable = []
+        for line, rec in enumerate(labels, start=1):
+            if rec.type == "DontCare":
+                continue
+            row = _row(image_id, line, rec, p.k)
+            rows.append(row)
+            frame["instances"].append(row)
+            dims, loc = np.asarray(rec.dimensions), np.asarray(rec.location)
+            if rec.type not in p.classes:
+                row.update(status="unsupported_class", reason=f"the shape basis models {', '.join(p.classes)}")
+            elif not (np.all(np.isfinite(dims)) and np.all(dims > 0) and np.all(np.isfinite(loc))):
+                row.update(status="bad_box", reason=f"box size (h, w, l) = {dims.tolist()} must be positive")
+            else:
+                fittable.append((line, rec, row))
+        try:
+            pts, in_box = _instance_points(ctx, image_id, calib, [(ln, rec) for ln, rec, _ in fittable])
+        except (KittiFormatError, OSError, ValueError) as err:
+            for _, _, row in fittable:
+                row.update(status="no_points", reason=f"points unreadable: {err}")
+            frame.update(status="error", error=str(err))
+            pts, in_box, fittable = [], [], []
+        offsets = [0]
+        for (line, rec, row), obj, n_box in zip(fittable, pts, in_box):
+            row.update(n_points=len(obj), n_points_in_box=int(n_box))
+            offsets.append(offsets[-1] + len(obj))
+            if len(obj) == 0:
+                row.update(status="no_points", reason="no point inside the box: the mean shape")
+            elif len(obj) < p.min_points:
+                row.update(status="mean_shape", reason=f"{len(obj)} points < min_points = {p.min_points}: the mean shape")
+            else:
+                fit_rows.append(row)
+                fit_points.append(obj)
+        save_npz(ctx.workdir / "points" / f"{image_id}.npz",
+                 points=np.concatenate(pts).astype(np.float32) if pts else np.zeros((0, 3), np.float32),
+                 offsets=np.asarray(offsets, np.int64),
+                 lines=np.asarray([ln for ln, _, _ in fittable], np.int64))
+
+    _solve(ctx, basis, [r for r in rows if r["status"] in ("ok", "mean_shape", "no_points")],
+           dict(zip(map(id, fit_rows), fit_points)))
+    return frames
+
+
+def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.ndarray]) -> None:
+    """Fill in the rows of ``boxed`` instances: the terms at the mean shape (where every fit
+    starts), then one batched solve of those with enough points (``points_of``, keyed by row id)."""
+    from shape_prior.objective import FitWeights, ShapeFitProblem
+    from shape_prior.solver import TERMINATION, least_squares_batched
+
+    p = ctx.params
+    if not boxed:
+        return
+    pts = [points_of.get(id(r), np.zeros((0, 3))) for r in boxed]
+    dims = np.array([[r["h"], r["w"], r["l"]] for r in boxed])
+    problem = ShapeFitProblem(basis, p.k, pts, dims, FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas)
+    start = problem.terms(np.zeros((len(boxed), p.k)))
+    for i, r in enumerate(boxed):
+        initial = {"l_pc": float(start["l_pc"][i]), "l_dim": float(start["l_dim"][i]), "l_z": 0.0,
+                   "loss": float(start["total"][i])}
+        r.update(initial, **{f"{key}_initial": v for key, v in initial.items()})
+    sel = np.flatnonzero([id(r) in points_of for r in boxed])
+    if not len(sel):
+        return
+    t0 = time.perf_counter()
+    res = least_squares_batched(lambda z, idx: problem.compressed(z, sel[idx]), np.zeros((len(sel), p.k)),
+                                max_iterations=p.max_iterations)
+    seconds = (time.perf_counter() - t0) / len(sel)
+    end = problem.terms(res.x, sel)
+    z_all = np.zeros((len(boxed), p.k))
+    z_all[sel] = res.x
+    beyond = problem.outside_reach_violation(z_all)
+    for j, i in enumerate(sel):
+        r = boxed[i]
+        r.update(z=[float(v) for v in res.x[j]], l_pc=float(end["l_pc"][j]), l_dim=float(end["l_dim"][j]),
+                 l_z=float(end["l_z"][j]), loss=float(end["total"][j]), iterations=int(res.iterations[j]),
+                 termination=TERMINATION[int(res.termination[j])], fit_seconds=seconds)
+        if not res.usable[j] or not np.isfinite(end["total"][j]):
+            r.update(status="diverged", reason=res.message(j))
+        elif beyond[i] < -0.5:
+            r.update(status="diverged",
+                     reason=f"the shape is {-beyond[i]:.2f} voxels inside at a voxel beyond the basis's reach "
+                            f"({p.reach_sigmas} sigma): raise fit_shapes.reach_sigmas")
+
+
+def _finalize(ctx: StageContext, frames: list[dict]) -> dict:
+    rows = sorted((r for f in frames for r in f["instances"]), key=lambda r: (r["image_id"], r["line"]))
+    write_table(ctx.workdir / "instances.parquet", rows)
+    write_table(ctx.workdir / "frames.parquet",
+                [{k: v for k, v in f.items() if k != "instances"} | {"instances": len(f["instances"])} for f in frames])
+    statuses: dict[str, int] = {}
+    for r in rows:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    fitted = [r for r in rows if r["status"] == "ok"]
+    summary: dict = {"variant": ctx.extra["pseudo_gt"].variant, "instances": len(rows), "statuses": statuses}
+    if fitted:
+        summary.update(
+            points_median=float(np.median([r["n_points"] for r in fitted])),
+            iterations_mean=round(float(np.mean([r["iterations"] for r in fitted])), 2),
+            loss_initial_mean=round(float(np.mean([r["loss_initial"] for r in fitted])), 4),
+            loss_mean=round(float(np.mean([r["loss"] for r in fitted])), 4),
+            l_pc_mean=round(float(np.mean([r["l_pc"] for r in fitted])), 4),
+            l_dim_mean=round(float(np.mean([r["l_dim"] for r in fitted])), 4),
+            l_z_mean=round(float(np.mean([r["l_z"] for r in fitted])), 4),
+            fit_ms_per_instance=round(1000 * float(np.mean([r["fit_seconds"] for r in fitted])), 3),
+        )
+    return summary
+
+
+def load_instances(version_dir: Path) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    return pq.read_table(version_dir / "instances.parquet").to_pylist()
+
+
+def load_points(version_dir: Path, image_id: str) -> dict[int, np.ndarray]:
+    """Label line -> the object-frame points that instance was fitted to."""
+    with np.load(version_dir / "points" / f"{image_id}.npz") as z:
+        pts, off, lines = z["points"], z["offsets"], z["lines"]
+    return {int(ln): pts[off[i]:off[i + 1]] for i, ln in enumerate(lines)}
+
+
+def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    import json
+
+    from pipeline.previews import fit_views
+    from shape_prior.pca import ShapeBasis
+
+    rows = [r for r in load_instances(version_dir) if r["status"] == "ok"]
+    if instance:
+        image_id, _, line = instance.partition(":")
+        rows = [r for r in load_instances(version_dir) if r["image_id"] == image_id and str(r["line"]) == line]
+        if not rows:
+            raise KeyError(f"no instance {instance!r} (IMAGE_ID:LINE, e.g. 000004:2) in {version_dir / 'instances.parquet'}")
+    elif item:
+        rows = [r for r in rows if r["image_id"] == item]
+    if not rows:
+        raise KeyError(f"no fitted instance to draw in {version_dir}")
+    row = max(rows, key=lambda r: r["n_points"]) if not instance else rows[0]
+    manifest = json.loads((version_dir / "manifest.json").read_text())
+    basis_dir = version_dir.parent.parent / "shape-basis" / manifest["inputs"]["shape-basis"]
+    basis = ShapeBasis.load(basis_dir / "shape_basis.npz")
+    pts = load_points(version_dir, row["image_id"]).get(row["line"], np.zeros((0, 3)))
+    fit_views(basis, np.asarray(row["z"]), pts, (row["h"], row["w"], row["l"]),
+              f"{row['image_id']}:{row['line']}  {row['status']}  {row['n_points']} points  loss {row['loss_initial']:.3f} -> {row['loss']:.3f}",
+              png)
+
+
+STAGE = Stage(
+    name="fit-shapes",
+    section="fit_shapes",
+    params_cls=FitShapesParams,
+    code_version=CODE_VERSION,
+    upstream=_upstream,
+    reads=("pseudo_gt",),
+    items=_items,
+    process=_process,
+    finalize=_finalize,
+    preview=_preview,
+    chunk_size=lambda p: p.chunk_size,
+    unversioned=("chunk_size",),
+    description="Per-car shape codes fitted to LiDAR (vob) or stereo (pob) points with a batched LM solver.",
+)

@@ -1,0 +1,247 @@
+"""``init-disparity``: the full-frame left disparity that the LiDAR-free pseudo-GT ("pob") lifts to points.
+
+Per frame of the dataset (frames whose dataset status is not ``ok`` get a ``skipped`` row carrying the
+dataset's error), either
+
+* ``source = ""``: OpenCV SGBM on the rectified pair (``pipeline.stereo.sgbm_disparity``), and with
+  ``lr_check`` a left-right consistency check against the right view's SGBM disparity
+  (``left_right_check``: |d_L(x) - d_R(round(x - d_L(x)))| <= ``lr_max_diff``, nearest pixel).
+  OpenCV's own ``disp12MaxDiff`` is always off: its 3-way SGBM mode ignores it, and one check in one
+  place keeps ``lr_rejected`` meaningful; or
+* ``source = DIR``: the maps of any other stereo method, ``DIR/<image_id>.png`` in KITTI's 16-bit
+  format, taken as they are. A missing file is status ``missing``, an unreadable one or one whose size
+  differs from image_2 is ``error``; the message names the file. The folder's content is
+  fingerprinted, so editing a map gives a new version.
+
+Output: ``disparity/<image_id>.png`` (KITTI 16-bit, value * 256, 0 = invalid) for every ``ok`` frame,
+``frames.parquet`` (image_id, status, error, width, height, density = valid fraction of the image,
+lr_rejected = fraction of the image SGBM matched but the check rejected, so density + lr_rejected is
+SGBM's own density; seconds), and summary metrics. The stage reads no ground truth: its quality
+against the synthetic GT is the evaluation's business (and the tests').
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.arrays import write_table
+from pipeline.config import ConfigError
+from pipeline.kitti import (KittiFormatError, KittiLayout, read_disparity_png, read_image, read_png_uint16,
+                            write_png_uint16)
+from pipeline.stage import Stage, StageContext
+from pipeline.stereo import left_right_check, sgbm_disparity, sgbm_disparity_right
+from stages.dataset import dataset_root
+
+CODE_VERSION = 1
+DISPARITY_DIR = "disparity"
+
+FRAMES_SCHEMA = pa.schema([
+    ("image_id", pa.string()), ("status", pa.string()), ("error", pa.string()), ("width", pa.int64()),
+    ("height", pa.int64()), ("density", pa.float64()), ("lr_rejected", pa.float64()), ("seconds", pa.float64()),
+])  # fmt: skip
+
+
+@dataclass(frozen=True)
+class InitDisparityParams:
+    # "" = compute with SGBM; else a folder of KITTI 16-bit disparity PNGs <image_id>.png.
+    source: str
+    num_disparities: int
+    block_size: int
+    uniqueness: int
+    speckle_window: int
+    speckle_range: int
+    p1_scale: int
+    p2_scale: int
+    lr_check: bool
+    lr_max_diff: float
+    chunk_size: int
+
+    def __post_init__(self) -> None:
+        # A multiple of 16 (OpenCV would round up silently) and <= 256 (KITTI's 16-bit PNG range).
+        if self.num_disparities % 16 or not 16 <= self.num_disparities <= 256:
+            raise ValueError("num_disparities must be a multiple of 16 in 16..256")
+        if self.block_size < 1 or self.block_size % 2 == 0:
+            raise ValueError("block_size must be odd and >= 1")
+        if self.uniqueness < 0 or self.speckle_window < 0 or self.speckle_range < 0:
+            raise ValueError("uniqueness, speckle_window and speckle_range must be >= 0")
+        if not 0 < self.p1_scale < self.p2_scale:
+            raise ValueError("need 0 < p1_scale < p2_scale (SGBM requires P1 < P2)")
+        if self.lr_max_diff < 0:
+            raise ValueError("lr_max_diff must be >= 0 pixels")
+        if self.chunk_size < 1:
+            raise ValueError("chunk_size must be >= 1")
+
+    def sgbm_kwargs(self) -> dict:
+        return {"num_disparities": self.num_disparities, "block_size": self.block_size,
+                "uniqueness": self.uniqueness, "speckle_window": self.speckle_window,
+                "speckle_range": self.speckle_range, "p1_scale": self.p1_scale, "p2_scale": self.p2_scale,
+                "lr_max_diff": -1}
+
+
+def fingerprint_source(params: InitDisparityParams) -> str | None:
+    """Content hash of the source folder's ``*.png`` files (names and bytes). Unlike the dataset's
+    images these maps are the stage's whole input and an edit may keep a file's size, so the bytes
+    are read: about a second per GB, i.e. a few seconds for all of KITTI."""
+    if not params.source:
+        return None
+    root = Path(params.source).resolve()
+    if not root.is_dir():
+        raise ConfigError(f"init_disparity.source {params.source!r} is not a directory")
+    h = hashlib.sha256()
+    for path in sorted(root.glob("*.png")):
+        h.update(f"{path.name}\0{path.stat().st_size}\0".encode())
+        with path.open("rb") as f:
+            while block := f.read(1 << 20):
+                h.update(block)
+    return h.hexdigest()[:16]
+
+
+def disparity_path(version_dir: Path, image_id: str) -> Path:
+    return version_dir / DISPARITY_DIR / f"{image_id}.png"
+
+
+def load_disparity(version_dir: Path, image_id: str) -> np.ndarray:
+    """The published HxW float32 disparity of one frame in pixels, 0 = invalid (for downstream stages).
+
+    Raises FileNotFoundError for a frame without a map (its status in frames.parquet says why)."""
+    return read_disparity_png(disparity_path(version_dir, image_id))
+
+
+def _dataset_frames(dataset_dir: Path) -> dict[str, dict]:
+    rows = pq.read_table(dataset_dir / "frames.parquet",
+                         columns=["image_id", "status", "error", "width", "height", "has_image_3"]).to_pylist()
+    return {r["image_id"]: r for r in rows}
+
+
+def _items(ctx: StageContext) -> list[str]:
+    return list(_dataset_frames(ctx.inputs["dataset"]))
+
+
+def _from_sgbm(params: InitDisparityParams, layout: KittiLayout, image_id: str,
+               frame: dict) -> tuple[np.ndarray, float]:
+    """(uint16 KITTI map, lr_rejected fraction) computed from the stereo pair."""
+    if not frame["has_image_3"]:
+        raise FileNotFoundError(f"{layout.image_3(image_id)}: no right image, SGBM needs the pair")
+    left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
+    disp = sgbm_disparity(left, right, **params.sgbm_kwargs())
+    rejected = 0.0
+    if params.lr_check:
+        keep = left_right_check(disp, sgbm_disparity_right(left, right, **params.sgbm_kwargs()), params.lr_max_diff)
+        rejected = float(((disp > 0) & ~keep).mean())
+        disp = np.where(keep, disp, 0.0)
+    # SGBM's 1/16 px steps are exact in KITTI's 1/256 px scale, so the PNG loses nothing.
+    return np.round(disp * 256.0).astype(np.uint16), rejected
+
+
+def _from_source(params: InitDisparityParams, image_id: str, frame: dict) -> np.ndarray:
+    path = Path(params.source).resolve() / f"{image_id}.png"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such disparity map")
+    raw = read_png_uint16(path)  # the integer map, copied bit for bit
+    if raw.shape != (frame["height"], frame["width"]):
+        raise KittiFormatError(path, f"size {raw.shape[1]}x{raw.shape[0]} differs from image_2's "
+                                     f"{frame['width']}x{frame['height']}")
+    return raw
+
+
+def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    params: InitDisparityParams = ctx.params
+    frames = _dataset_frames(ctx.inputs["dataset"])
+    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    rows = []
+    for image_id in ids:
+        frame = frames[image_id]
+        row = {"image_id": image_id, "status": "ok", "error": "", "width": int(frame["width"] or 0),
+               "height": int(frame["height"] or 0), "density": 0.0, "lr_rejected": 0.0, "seconds": 0.0}
+        rows.append(row)
+        if frame["status"] != "ok":
+            row["status"], row["error"] = "skipped", f"dataset status {frame['status']}: {frame['error']}"
+            continue
+        start = time.perf_counter()
+        try:
+            if params.source:
+                raw, rejected = _from_source(params, image_id, frame), 0.0
+            else:
+                raw, rejected = _from_sgbm(params, layout, image_id, frame)
+            write_png_uint16(disparity_path(ctx.workdir, image_id), raw)
+        except FileNotFoundError as err:
+            row["status"], row["error"] = "missing", str(err)
+            continue
+        except (KittiFormatError, OSError, ValueError) as err:
+            row["status"], row["error"] = "error", str(err)
+            continue
+        row["density"], row["lr_rejected"] = float((raw > 0).mean()), rejected
+        row["seconds"] = time.perf_counter() - start
+    return rows
+
+
+def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
+    write_table(ctx.workdir / "frames.parquet", rows, schema=FRAMES_SCHEMA)
+    bad = [r for r in rows if r["status"] != "ok"]
+    for r in bad[:20]:
+        print(f"init-disparity: frame {r['image_id']} {r['status']}: {r['error']}", file=sys.stderr)
+    if len(bad) > 20:
+        print(f"init-disparity: ... and {len(bad) - 20} more frames without a map (see frames.parquet)",
+              file=sys.stderr)
+    ok = [r for r in rows if r["status"] == "ok"]
+
+    def mean(key: str) -> float:
+        return float(np.mean([r[key] for r in ok])) if ok else float("nan")
+
+    counts = {s: sum(1 for r in rows if r["status"] == s) for s in ("ok", "skipped", "missing", "error")}
+    return {
+        "source": "dir" if ctx.params.source else "sgbm",
+        "frames": len(rows),
+        "density_mean": mean("density"),
+        "seconds_per_frame": mean("seconds"),
+        "lr_rejected_mean": mean("lr_rejected"),
+        **{f"frames_{s}": n for s, n in counts.items()},
+    }
+
+
+def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    """The left image above its colour-mapped disparity (black = invalid)."""
+    from pipeline.kitti import write_image
+    from pipeline.previews import colorize
+
+    rows = {r["image_id"]: r for r in pq.read_table(version_dir / "frames.parquet").to_pylist()}
+    if item is None:
+        item = next((i for i, r in rows.items() if r["status"] == "ok"), None)
+        if item is None:
+            raise ValueError(f"{version_dir}: no frame has a disparity map")
+    elif item not in rows:
+        raise ValueError(f"{version_dir}: no frame {item!r}")
+    elif rows[item]["status"] != "ok":
+        raise ValueError(f"frame {item} has no disparity map: {rows[item]['status']}: {rows[item]['error']}")
+    manifest = json.loads((version_dir / "manifest.json").read_text())
+    dataset_dir = version_dir.parent.parent / "dataset" / manifest["inputs"]["dataset"]
+    image = read_image(KittiLayout(dataset_root(dataset_dir)).image_2(item))
+    disp = load_disparity(version_dir, item)
+    if png.suffix.lower() != ".png":
+        raise ValueError(f"preview path {png} must end in .png")
+    write_image(png, np.concatenate([image, colorize(disp, invalid=disp <= 0)], axis=0))
+
+
+STAGE = Stage(
+    name="init-disparity",
+    section="init_disparity",
+    params_cls=InitDisparityParams,
+    code_version=CODE_VERSION,
+    upstream=("dataset",),
+    items=_items,
+    process=_process,
+    finalize=_finalize,
+    fingerprint=fingerprint_source,
+    preview=_preview,
+    chunk_size=lambda p: p.chunk_size,
+    unversioned=("chunk_size",),
+    description="Full-frame disparity for the LiDAR-free pseudo-GT: SGBM with a left-right check, or a folder of maps.",
+)

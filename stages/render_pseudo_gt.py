@@ -1,0 +1,224 @@
+"""``render-pseudo-gt``: dense instance disparity and masks from the fitted shapes (Disp R-CNN §3.3).
+
+Per image: each fitted instance's field (marching cubes) is placed by its GT box in the rect frame,
+and all of the image's instances are ray cast together from camera 2 (``shape_prior.render``), so
+occlusions between them are resolved by depth. That gives the disparity f·B/Z on object pixels, the
+instance map (ids = label line numbers, as KITTI's label order), each instance's left 2D box from its
+rendered mask, and its right-view box (the mesh projected with P3): KITTI ships no right-view
+labels, and the stereo detector needs them. Instances fit-shapes left at the mean shape (too few
+points) are rendered with it, as in the paper; diverged ones and unsupported classes are not.
+
+Output: ``pseudo_gt/<image_id>.npz`` (``disparity`` float32, 0 = no object; ``instance`` uint16),
+``instances.parquet`` (per instance: pixel count, left and right boxes, mean disparity, the
+fraction of mesh vertices inside the GT box) and ``frames.parquet``.
+
+On the synthetic world the finalize step also measures the pseudo-GT against the exact GT on the GT
+car pixels (paper Table 2 definitions, ``pipeline.disparity_metrics``), and, for pob, the SGBM maps
+it was fitted to on the same pixels. That reads the synthetic-only GT after the pseudo-GT is made;
+nothing it produces depends on it.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.arrays import save_npz, write_table
+from pipeline.stage import Stage, StageContext
+
+CODE_VERSION = 2
+RENDERED = ("ok", "mean_shape", "no_points")
+
+
+@dataclass(frozen=True)
+class RenderPseudoGtParams:
+    # Render instances with fewer than fit_shapes.min_points points as the mean shape (the paper).
+    render_mean_shapes: bool
+    min_depth: float
+    chunk_size: int
+
+    def __post_init__(self) -> None:
+        if self.min_depth <= 0 or self.chunk_size < 1:
+            raise ValueError("min_depth > 0 and chunk_size >= 1 required")
+
+
+def _upstream(config) -> tuple[str, ...]:
+    up = ("dataset", "shape-basis", "fit-shapes")
+    return up + (("init-disparity",) if config["pseudo_gt"].variant == "pob" else ())
+
+
+def _instances_by_frame(ctx: StageContext) -> dict[str, list[dict]]:
+    from stages.fit_shapes import load_instances
+
+    out: dict[str, list[dict]] = {}
+    for r in load_instances(ctx.inputs["fit-shapes"]):
+        out.setdefault(r["image_id"], []).append(r)
+    return out
+
+
+def _items(ctx: StageContext) -> list[str]:
+    import pyarrow.parquet as pq
+
+    frames = pq.read_table(ctx.inputs["dataset"] / "frames.parquet").to_pylist()
+    return [f["image_id"] for f in frames if f["status"] == "ok"]
+
+
+def _renders(row: dict, params: RenderPseudoGtParams) -> bool:
+    return row["status"] == "ok" or (params.render_mean_shapes and row["status"] in ("mean_shape", "no_points"))
+
+
+def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    from pipeline.geometry import Boxes3D
+    from pipeline.kitti import KittiLayout, read_calib, read_image
+    from shape_prior.pca import ShapeBasis
+    from shape_prior.render import mask_box, project_box, render_instances
+    from shape_prior.surface import field_mesh
+    from stages.dataset import dataset_root
+
+    p = ctx.params
+    basis = ShapeBasis.load(ctx.inputs["shape-basis"] / "shape_basis.npz")
+    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    by_frame = _instances_by_frame(ctx)
+    (ctx.workdir / "pseudo_gt").mkdir(parents=True, exist_ok=True)
+    mean_mesh = field_mesh(basis.field(np.zeros(1)), basis.grid)
+    rows = []
+    for image_id in ids:
+        t0 = time.perf_counter()
+        calib = read_calib(layout.calib(image_id))
+        height, width = read_image(layout.image_2(image_id)).shape[:2]
+        insts = [r for r in by_frame.get(image_id, []) if _renders(r, p)]
+        meshes, records = [], []
+        for r in insts:
+            z = np.asarray(r["z"], float)
+            v, f = mean_mesh if r["status"] != "ok" else field_mesh(basis.field(z), basis.grid)
+            box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+            h, w, l = r["h"], r["w"], r["l"]
+            inside = ((np.abs(v[:, 0]) <= l / 2) & (np.abs(v[:, 2]) <= w / 2) & (v[:, 1] >= -h) & (v[:, 1] <= 0))
+            rect = box.object_to_rect(v, 0) if len(v) else v
+            meshes.append((rect, f, r["line"]))
+            records.append((r, rect, float(inside.mean()) if len(v) else 0.0))
+        rendered = render_instances(meshes, calib.P2, width, height, p.min_depth)
+        disparity = np.where(rendered.depth > 0, calib.fu * calib.baseline / np.maximum(rendered.depth, 1e-9), 0.0)
+        save_npz(ctx.workdir / "pseudo_gt" / f"{image_id}.npz", disparity=disparity.astype(np.float32),
+                 instance=rendered.instance)
+        instances = []
+        for r, rect, inside in records:
+            mask = rendered.instance == r["line"]
+            left = mask_box(rendered.instance, r["line"])
+            right = project_box(rect, calib.P3, width, height, p.min_depth)
+            nan4 = (float("nan"),) * 4
+            instances.append({
+                "image_id": image_id, "line": r["line"], "fit_status": r["status"],
+                "pixels": int(mask.sum()),
+                **dict(zip(("left_x1", "left_y1", "left_x2", "left_y2"), left or nan4)),
+                **dict(zip(("right_x1", "right_y1", "right_x2", "right_y2"), right or nan4)),
+                "mean_disparity": float(disparity[mask].mean()) if mask.any() else 0.0,
+                "vertices_inside_box": inside,
+            })
+        rows.append({"image_id": image_id, "status": "ok", "instances_rendered": len(records),
+                     "object_pixels": int((rendered.instance > 0).sum()),
+                     "seconds": round(time.perf_counter() - t0, 4), "instances": instances})
+    return rows
+
+
+def evaluate_against_gt(version_dir: Path, root: Path, frames: list[str], sgbm_dir: Path | None) -> dict:
+    """Pseudo-GT (and the SGBM it was fitted to) against the synthetic world's exact disparity on
+    the GT car pixels, two ways:
+
+    * ``instance``: instance disparity, as iDispNet trains on it: car k's pseudo-GT on the pixels
+      where the rendered mask of k and the GT mask of k agree (mask disagreement is what ``mask_iou``
+      and ``density`` measure);
+    * ``full_frame``: the pseudo-GT disparity map, whichever instance it shows, on every GT car
+      pixel: a pixel where a neighbour's rendered shape overlaps car k counts with the neighbour's
+      disparity, so occlusion boundaries add their depth jumps.
+
+    SGBM is measured on the same pixel sets.
+    """
+    from pipeline.disparity_metrics import DisparityAccumulator, mask_iou, mean_mask_iou
+    from pipeline.kitti import KittiLayout, read_calib, read_label, read_png_uint16
+
+    layout = KittiLayout(root)
+    names = ("instance", "full_frame") + (("sgbm_instance", "sgbm_full_frame") if sgbm_dir is not None else ())
+    acc = {name: DisparityAccumulator() for name in names}
+    ious = []
+    for image_id in frames:
+        gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+        gt_inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
+        cars = [i for i, rec in enumerate(read_label(layout.label_2(image_id)), start=1) if rec.type == "Car"]
+        car_inst = np.where(np.isin(gt_inst, cars), gt_inst, 0)
+        calib = read_calib(layout.calib(image_id))
+        fb = calib.fu * calib.baseline
+        with np.load(version_dir / "pseudo_gt" / f"{image_id}.npz") as z:
+            pgt, inst = z["disparity"], z["instance"]
+        matched = (inst == car_inst) & (car_inst > 0)
+        acc["instance"].add(pgt, gt, car_inst, fb, valid_pred=matched)
+        acc["full_frame"].add(pgt, gt, car_inst, fb)
+        ious.append(mask_iou(np.where(np.isin(inst, cars), inst, 0), car_inst, match="id"))
+        if sgbm_dir is not None:
+            from stages.init_disparity import load_disparity
+
+            sgbm = load_disparity(sgbm_dir, image_id)
+            acc["sgbm_instance"].add(sgbm, gt, car_inst, fb, valid_pred=matched)
+            acc["sgbm_full_frame"].add(sgbm, gt, car_inst, fb)
+    out: dict = {"frames": len(frames)}
+    out.update({name: a.summary() for name, a in acc.items()})
+    out["mask_iou"] = mean_mask_iou(ious)
+    return out
+
+
+def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
+    from stages.dataset import dataset_root
+
+    rows = sorted(rows, key=lambda r: r["image_id"])
+    instances = [i for r in rows for i in r["instances"]]
+    write_table(ctx.workdir / "frames.parquet", [{k: v for k, v in r.items() if k != "instances"} for r in rows])
+    write_table(ctx.workdir / "instances.parquet", instances)
+    inside = np.array([i["vertices_inside_box"] for i in instances if i["fit_status"] == "ok"])
+    summary: dict = {
+        "variant": ctx.extra["pseudo_gt"].variant, "frames": len(rows), "instances": len(instances),
+        "instances_with_pixels": sum(1 for i in instances if i["pixels"] > 0),
+        "seconds_per_frame": round(float(np.mean([r["seconds"] for r in rows])), 4) if rows else 0.0,
+        # Paper §4.2: the share of fitted instances with more than 70 % of the mesh inside the box.
+        "share_vertices_inside_box_gt_70": round(float(np.mean(inside > 0.7)), 4) if len(inside) else None,
+        "vertices_inside_box_mean": round(float(inside.mean()), 4) if len(inside) else None,
+    }
+    root = dataset_root(ctx.inputs["dataset"])
+    if (root / "training" / "disparity_gt_2").is_dir():
+        quality = evaluate_against_gt(ctx.workdir, root, [r["image_id"] for r in rows], ctx.inputs.get("init-disparity"))
+        summary["quality_vs_exact_gt"] = quality
+    return summary
+
+
+def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    from pipeline.previews import pseudo_gt_frame
+    from stages.dataset import dataset_root
+    import json
+    import pyarrow.parquet as pq
+
+    manifest = json.loads((version_dir / "manifest.json").read_text())
+    root = dataset_root(version_dir.parent.parent / "dataset" / manifest["inputs"]["dataset"])
+    frames = pq.read_table(version_dir / "frames.parquet").to_pylist()
+    if item is None:
+        item = max(frames, key=lambda f: (f["instances_rendered"], f["object_pixels"]))["image_id"]
+    rows = [r for r in pq.read_table(version_dir / "instances.parquet").to_pylist() if r["image_id"] == item]
+    with np.load(version_dir / "pseudo_gt" / f"{item}.npz") as z:
+        pseudo_gt_frame(root, item, z["disparity"], z["instance"], rows, png)
+
+
+STAGE = Stage(
+    name="render-pseudo-gt",
+    section="render_pseudo_gt",
+    params_cls=RenderPseudoGtParams,
+    code_version=CODE_VERSION,
+    upstream=_upstream,
+    reads=("pseudo_gt",),
+    items=_items,
+    process=_process,
+    finalize=_finalize,
+    preview=_preview,
+    chunk_size=lambda p: p.chunk_size,
+    unversioned=("chunk_size",),
+    description="Instance disparity, masks and left/right boxes rendered from the fitted shapes.",
+)

@@ -1,0 +1,174 @@
+"""init-disparity on the tiny synthetic world (SGBM + left-right check against the exact GT), from a
+folder of maps with bad files in it, and on real KITTI frames that have no right image."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import tiny_pipeline
+from pipeline.kitti import read_image, read_png_uint16, write_disparity_png, write_png_uint16
+from pipeline.runner import Pipeline, RunOptions
+from stages.dataset import dataset_root
+from stages.init_disparity import load_disparity
+
+
+@pytest.fixture(scope="module")
+def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A private copy of the session's store (synth-data + dataset), so this module's versions stay here."""
+    root = tmp_path_factory.mktemp("init_disparity") / "artifacts"
+    shutil.copytree(tiny_run.store.root, root, symlinks=True)
+    return root
+
+
+def run_stage(store: Path, *overrides: str) -> tuple[Pipeline, Path]:
+    pipe = tiny_pipeline(store, overrides)
+    result = pipe.run("init-disparity", RunOptions(quiet=True))[-1]
+    assert result.status in ("published", "up to date"), result.message
+    return pipe, result.path
+
+
+def frames_of(out: Path) -> dict[str, dict]:
+    return {r["image_id"]: r for r in pq.read_table(out / "frames.parquet").to_pylist()}
+
+
+def synth_root(out: Path) -> Path:
+    """The KITTI root behind a published init-disparity version (through its dataset input)."""
+    version = json.loads((out / "manifest.json").read_text())["inputs"]["dataset"]
+    return dataset_root(out.parent.parent / "dataset" / version)
+
+
+def gt_of(root: Path, image_id: str) -> tuple[np.ndarray, np.ndarray]:
+    gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+    return gt, read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
+
+
+@pytest.fixture(scope="module")
+def sgbm_runs(store_copy: Path) -> dict[str, Path]:
+    return {"lr": run_stage(store_copy)[1], "plain": run_stage(store_copy, "init_disparity.lr_check=false")[1]}
+
+
+def test_every_frame_gets_a_map_close_to_the_gt_on_the_background(sgbm_runs: dict[str, Path]) -> None:
+    out = sgbm_runs["lr"]
+    root = synth_root(out)
+    frames = frames_of(out)
+    assert len(frames) == 5 and all(r["status"] == "ok" and r["error"] == "" for r in frames.values())
+    errors, region = [], 0
+    for image_id, row in frames.items():
+        disp = load_disparity(out, image_id)
+        image = read_image(root / "training" / "image_2" / f"{image_id}.png")
+        assert disp.dtype == np.float32 and disp.shape == image.shape[:2] == (row["height"], row["width"])
+        assert row["density"] == pytest.approx((disp > 0).mean())
+        gt, inst = gt_of(root, image_id)
+        bg = (inst == 0) & (gt > 0)
+        valid = bg & (disp > 0)
+        errors.append(np.abs(disp[valid] - gt[valid]))
+        region += int(bg.sum())
+    err = np.concatenate(errors)
+    # Measured on the tiny set: background EPE 0.41 px, density 0.84 of the GT background pixels.
+    assert err.mean() < 0.6 and np.median(err) < 0.4
+    assert len(err) / region > 0.75
+    summary = json.loads((out / "manifest.json").read_text())["summary"]
+    assert summary["frames"] == summary["frames_ok"] == 5 and summary["source"] == "sgbm"
+    assert summary["density_mean"] == pytest.approx(np.mean([r["density"] for r in frames.values()]))
+    assert summary["seconds_per_frame"] > 0
+
+
+def test_left_right_check_rejects_some_pixels_and_lowers_the_error(sgbm_runs: dict[str, Path]) -> None:
+    lr, plain = sgbm_runs["lr"], sgbm_runs["plain"]
+    assert lr != plain  # lr_check is part of the version
+    root = synth_root(lr)
+    lr_rows, plain_rows = frames_of(lr), frames_of(plain)
+    kept_err, all_err = [], []
+    for image_id in lr_rows:
+        d_lr, d_plain = load_disparity(lr, image_id), load_disparity(plain, image_id)
+        kept = d_lr > 0
+        # The check only removes pixels: what it keeps is SGBM's value unchanged.
+        assert (d_plain[kept] == d_lr[kept]).all()
+        assert lr_rows[image_id]["density"] + lr_rows[image_id]["lr_rejected"] == \
+            pytest.approx(plain_rows[image_id]["density"])
+        assert plain_rows[image_id]["lr_rejected"] == 0.0
+        gt, _ = gt_of(root, image_id)
+        has_gt = gt > 0
+        kept_err.append(np.abs(d_lr - gt)[kept & has_gt])
+        all_err.append(np.abs(d_plain - gt)[(d_plain > 0) & has_gt])
+    kept_e, all_e = np.concatenate(kept_err), np.concatenate(all_err)
+    # Measured: 0.484 -> 0.455 px over all GT pixels, > 3 px outliers 0.92 % -> 0.65 %,
+    # 2.2 % of the matched GT pixels rejected (car pixels alone: 1.39 -> 1.20 px).
+    assert 0.005 < 1 - len(kept_e) / len(all_e) < 0.2
+    assert kept_e.mean() < all_e.mean() - 0.01
+    assert (kept_e > 3).mean() < 0.85 * (all_e > 3).mean()
+
+
+def test_preview_stacks_the_image_over_its_disparity(sgbm_runs: dict[str, Path], tmp_path: Path) -> None:
+    from pipeline.inspect import write_preview
+    from pipeline.store import Store
+
+    out = sgbm_runs["lr"]
+    png = write_preview(Store(out.parent.parent), "init-disparity", out.name, tmp_path / "p.png", item="000002")
+    panel = read_image(png)
+    image = read_image(synth_root(out) / "training" / "image_2" / "000002.png")
+    h = image.shape[0]
+    assert panel.shape == (2 * h, image.shape[1], 3)
+    assert (panel[:h] == image).all()
+    invalid = load_disparity(out, "000002") <= 0
+    assert (panel[h:][invalid] == 0).all() and (panel[h:][~invalid] != 0).any(axis=-1).all()
+
+
+def test_a_folder_of_maps_with_bad_files(sgbm_runs: dict[str, Path], store_copy: Path, tmp_path: Path) -> None:
+    src = tmp_path / "maps"
+    shutil.copytree(sgbm_runs["lr"] / "disparity", src)
+    (src / "000001.png").unlink()
+    truncated = src / "000002.png"
+    truncated.write_bytes(truncated.read_bytes()[: truncated.stat().st_size // 2])
+    write_disparity_png(src / "000003.png", np.full((10, 20), 5.0))
+    pipe, out = run_stage(store_copy, f"init_disparity.source={src}")
+    rows = frames_of(out)
+    assert {i: r["status"] for i, r in rows.items()} == \
+        {"000000": "ok", "000001": "missing", "000002": "error", "000003": "error", "000004": "ok"}
+    assert str(src / "000001.png") in rows["000001"]["error"]
+    assert "000002.png" in rows["000002"]["error"] and "truncated" in rows["000002"]["error"]
+    assert "000003.png" in rows["000003"]["error"] and "20x10 differs from image_2's 414x125" in rows["000003"]["error"]
+    for image_id in ("000000", "000004"):
+        copied = read_png_uint16(out / "disparity" / f"{image_id}.png")
+        assert (copied == read_png_uint16(src / f"{image_id}.png")).all()
+    assert not (out / "disparity" / "000001.png").exists()
+    summary = pipe.store.manifest("init-disparity", pipe.resolve("init-disparity").version)["summary"]
+    assert summary["source"] == "dir" and summary["frames_ok"] == 2 and summary["frames_error"] == 2
+    assert summary["frames_missing"] == 1
+
+    # The folder's content is part of the version: an edited map is a new version, the original the old one.
+    before = tiny_pipeline(store_copy, (f"init_disparity.source={src}",)).resolve("init-disparity").version
+    original = (src / "000004.png").read_bytes()
+    edited = read_png_uint16(src / "000004.png")
+    edited[0, -1] += 1
+    write_png_uint16(src / "000004.png", edited)
+    after = tiny_pipeline(store_copy, (f"init_disparity.source={src}",)).resolve("init-disparity").version
+    (src / "000004.png").write_bytes(original)
+    reverted = tiny_pipeline(store_copy, (f"init_disparity.source={src}",)).resolve("init-disparity").version
+    assert before != after and reverted == before
+
+
+def test_missing_source_folder_is_a_config_error(store_copy: Path, tmp_path: Path) -> None:
+    from pipeline.config import ConfigError
+
+    with pytest.raises(ConfigError, match="init_disparity.source .* is not a directory"):
+        tiny_pipeline(store_copy, (f"init_disparity.source={tmp_path / 'nope'}",)).resolve("init-disparity")
+
+
+def test_real_frames_without_a_right_image_and_a_bad_dataset_frame(kitti_fixtures: Path, tmp_path: Path) -> None:
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti_fixtures, root)
+    for p in root.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    (root / "training" / "calib" / "000004.txt").unlink()  # the dataset stage marks it an error
+    _, out = run_stage(tmp_path / "artifacts", f"dataset.root={root}")
+    rows = frames_of(out)
+    assert rows["000004"]["status"] == "skipped" and "000004.txt" in rows["000004"]["error"]
+    others = [r for i, r in rows.items() if i != "000004"]
+    assert others and all(r["status"] == "missing" and "image_3" in r["error"] for r in others)
+    assert not (out / "disparity").exists()
