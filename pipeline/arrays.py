@@ -26,8 +26,11 @@ def _atomic_target(path: Path) -> tuple[int, str]:
     return tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
 
 
-def save_npz(path: Path | str, compress: bool = True, **arrays: np.ndarray) -> None:
-    """Write ``arrays`` as an NPZ file byte-for-byte reproducibly, replacing ``path`` atomically."""
+def save_npz(path: Path | str, compress: bool | int = True, **arrays: np.ndarray) -> None:
+    """Write ``arrays`` as an NPZ file byte-for-byte reproducibly, replacing ``path`` atomically.
+
+    ``compress``: True (zlib level 6), False (stored), or a zlib level 1..9 (1 is several times
+    faster for large, mostly-empty maps)."""
     path = Path(path)
     fd, tmp = _atomic_target(path)
     os.close(fd)
@@ -43,7 +46,8 @@ def save_npz(path: Path | str, compress: bool = True, **arrays: np.ndarray) -> N
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=_FIXED_TIME)
                 info.compress_type = method
                 info.external_attr = 0o644 << 16
-                zf.writestr(info, buf.getvalue())
+                zf.writestr(info, buf.getvalue(),
+                            compresslevel=None if isinstance(compress, bool) else int(compress))
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

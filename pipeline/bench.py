@@ -178,5 +178,127 @@ def field_sampling(pipe, batch: int = 256, points: int = 1024, k: int = 5, repea
     return out
 
 
+def _fit_problem(pipe):
+    """The profile's fitted instances (status ok) with the points they were fitted to, as one
+    ShapeFitProblem: the residuals every solver below is given."""
+    from shape_prior.objective import FitWeights, ShapeFitProblem
+    from shape_prior.pca import ShapeBasis
+    from stages.fit_shapes import load_instances, load_points
+
+    result = pipe.run("fit-shapes")[-1]
+    p = pipe.config["fit_shapes"]
+    manifest = pipe.store.manifest("fit-shapes", result.version)
+    basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", manifest["inputs"]["shape-basis"]) / "shape_basis.npz")
+    rows = [r for r in load_instances(result.path) if r["status"] == "ok"]
+    points, cache = [], {}
+    for r in rows:
+        if r["image_id"] not in cache:
+            cache.clear()
+            cache[r["image_id"]] = load_points(result.path, r["image_id"])
+        points.append(cache[r["image_id"]][r["line"]])
+    t0 = time.perf_counter()
+    problem = ShapeFitProblem(basis, p.k, points, np.array([[r["h"], r["w"], r["l"]] for r in rows]),
+                              FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas)
+    return result.version, problem, points, p, time.perf_counter() - t0
+
+
+def shape_solver(pipe, n_reference: int = 0) -> dict:
+    """The batched LM solver against Ceres (pyceres, DENSE_QR, one problem per instance) and
+    scipy's 'lm' on the profile's fitted instances: the same residuals and Jacobians, the same
+    start (the mean shape), measured side by side. Ceres and scipy get every residual row
+    (points, hinge voxels, prior); ours the exactly equivalent compressed rows. ``n_reference``
+    limits the reference solvers to the first N instances (0 = all)."""
+    from shape_prior.solver import least_squares_batched, solve_ceres, solve_scipy
+
+    version, problem, points, p, setup = _fit_problem(pipe)
+    n = problem.n
+    idx = np.arange(n)
+    t0 = time.perf_counter()
+    res = least_squares_batched(lambda z, i: problem.compressed(z, idx[i]), np.zeros((n, p.k)),
+                                max_iterations=p.max_iterations, chunk_size=512)
+    ours_seconds = time.perf_counter() - t0
+    ours_cost = 0.5 * problem.terms(res.x)["total"]
+    m = n if n_reference <= 0 else min(n, n_reference)
+    # Built one at a time (each holds a dense hinge Jacobian block), outside the timed solves.
+    sample = [problem.full_residuals(b, points[b]) for b in range(min(m, 200))]
+    out: dict = {"fit_shapes_version": version, "instances": n, "k": p.k,
+                 "residual_rows_full_median": int(np.median([len(f(np.zeros(p.k))[0]) for f in sample])),
+                 "problem_setup_seconds": round(setup, 3)}
+    solve_scipy(sample[0], np.zeros(p.k))
+    solve_ceres(sample[0], np.zeros(p.k), max_iterations=p.max_iterations)  # warm up imports
+    del sample
+    for name, solve in (("ceres", lambda f: solve_ceres(f, np.zeros(p.k), max_iterations=p.max_iterations)),
+                        ("scipy", lambda f: solve_scipy(f, np.zeros(p.k)))):
+        costs, seconds = np.zeros(m), 0.0
+        for b in range(m):
+            f = problem.full_residuals(b, points[b])
+            t0 = time.perf_counter()
+            costs[b] = solve(f)[1]
+            seconds += time.perf_counter() - t0
+        rel = (ours_cost[:m] - costs) / np.maximum(costs, 1e-300)
+        out[name] = {"instances": m, "seconds": round(seconds, 3),
+                     "instances_per_second": round(m / seconds, 1),
+                     "share_ours_equal_or_lower_1e-6": round(float(np.mean(rel <= 1e-6)), 5),
+                     "max_relative_excess": float(rel.max()), "median_relative_difference": float(np.median(rel))}
+    out["ours"] = {"instances": n, "seconds": round(ours_seconds, 3),
+                   "instances_per_second": round(n / ours_seconds, 1),
+                   "iterations_mean": round(float(res.iterations.mean()), 2),
+                   "terminations": {str(k): int(v) for k, v in zip(*np.unique(res.termination, return_counts=True))}}
+    out["speedup_vs_ceres"] = round(out["ours"]["instances_per_second"] / out["ceres"]["instances_per_second"], 1)
+    out["speedup_vs_scipy"] = round(out["ours"]["instances_per_second"] / out["scipy"]["instances_per_second"], 1)
+    return out
+
+
+FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
+
+
+def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
+    """vob pseudo-GT on real KITTI frames (``root``: the shared fixtures by default): for each
+    labelled car, the rendered depth against the LiDAR points that project into its rendered mask
+    (median absolute depth error), with the profile's shape basis."""
+    from pipeline.kitti import KittiLayout, read_calib, read_velodyne
+    import dataclasses
+
+    from pipeline.config import Config
+    from pipeline.runner import Pipeline, RunOptions
+    from stages import STAGES
+    from stages.fit_shapes import load_instances
+
+    if not root.is_dir():
+        raise FileNotFoundError(f"no KITTI frames at {root}")
+    sections = dict(pipe.config.sections)
+    sections["dataset"] = dataclasses.replace(sections["dataset"], root=str(root))
+    sections["pseudo_gt"] = dataclasses.replace(sections["pseudo_gt"], variant="vob")
+    real = Pipeline(STAGES, Config(pipe.config.profile, sections), pipe.store)
+    results = real.run("render-pseudo-gt", RunOptions(quiet=True))
+    render = results[-1].path
+    fit = real.store.version_dir("fit-shapes", real.resolve("fit-shapes").version)
+    layout = KittiLayout(root)
+    cars = []
+    for r in load_instances(fit):
+        if r["type"] != "Car":
+            continue
+        calib = read_calib(layout.calib(r["image_id"]))
+        with np.load(render / "pseudo_gt" / f"{r['image_id']}.npz") as z:
+            disp, inst = z["disparity"], z["instance"]
+        pts = calib.velo_to_rect(read_velodyne(layout.velodyne(r["image_id"]))[:, :3])
+        pts = pts[pts[:, 2] > 0.5]
+        uv, depth = calib.rect_to_img(pts, 2)
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = (u >= 0) & (v >= 0) & (u < inst.shape[1]) & (v < inst.shape[0])
+        u, v, depth = u[ok], v[ok], depth[ok]
+        hit = inst[v, u] == r["line"]
+        rendered = calib.fu * calib.baseline / disp[v[hit], u[hit]]
+        err = np.abs(rendered - depth[hit])
+        cars.append({"image_id": r["image_id"], "line": r["line"], "depth_m": round(r["loc_z"], 2),
+                     "fit_status": r["status"], "points_fitted": r["n_points"], "lidar_in_mask": int(hit.sum()),
+                     "median_abs_depth_error_m": round(float(np.median(err)), 4) if hit.any() else None})
+    errs = [c["median_abs_depth_error_m"] for c in cars if c["median_abs_depth_error_m"] is not None]
+    return {"root": str(root), "render_pseudo_gt_version": results[-1].version, "cars": cars,
+            "median_of_medians_m": round(float(np.median(errs)), 4) if errs else None,
+            "cars_below_10cm": sum(e < 0.10 for e in errs)}
+
+
 BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
-                                   "field-sampling": field_sampling}
+                                   "field-sampling": field_sampling, "shape-solver": shape_solver,
+                                   "real-pseudo-gt": real_pseudo_gt}

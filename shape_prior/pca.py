@@ -7,6 +7,7 @@ caller's choice.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,6 +68,13 @@ class ShapeBasis:
         )
 
     @classmethod
+    def load_cached(cls, path: Path) -> "ShapeBasis":
+        """``load``, memoised per process on the file's path and modification time: per-item stages
+        call it once per chunk, and a published basis never changes."""
+        p = Path(path).resolve()
+        return _load_cached(str(p), p.stat().st_mtime_ns)
+
+    @classmethod
     def load(cls, path: Path) -> "ShapeBasis":
         with np.load(path, allow_pickle=False) as z:
             if "format" not in z or str(z["format"]) != FORMAT:
@@ -76,6 +84,11 @@ class ShapeBasis:
             return cls(grid=grid, mean=z["mean"], components=z["components"], sigma=z["sigma"],
                        explained_variance_ratio=z["explained_variance_ratio"],
                        model_ids=tuple(z["model_ids"].tolist()), truncation=None if np.isnan(trunc) else trunc)
+
+
+@functools.lru_cache(maxsize=4)
+def _load_cached(path: str, mtime_ns: int) -> ShapeBasis:
+    return ShapeBasis.load(Path(path))
 
 
 def fit_pca(fields: np.ndarray, grid: VoxelGrid, model_ids: list[str] | tuple[str, ...],

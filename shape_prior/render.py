@@ -48,21 +48,22 @@ def render_instances(meshes: list[tuple[np.ndarray, np.ndarray, int]], P: np.nda
     boxes = [b for b in boxes if b is not None]
     if not parts or not boxes:
         return InstanceRender(depth, instance)
-    u0 = int(np.floor(min(b[0] for b in boxes)))
-    v0 = int(np.floor(min(b[1] for b in boxes)))
-    u1 = int(np.ceil(max(b[2] for b in boxes)))
-    v1 = int(np.ceil(max(b[3] for b in boxes)))
-    uu, vv = np.meshgrid(np.arange(u0, u1 + 1, dtype=np.float64), np.arange(v0, v1 + 1, dtype=np.float64))
+    # One ray per pixel centre inside any instance's projected box (a pixel outside all of them
+    # cannot see an instance).
+    covered = np.zeros((height, width), bool)
+    for x1, y1, x2, y2 in boxes:
+        covered[int(np.floor(y1)):int(np.ceil(y2)) + 1, int(np.floor(x1)):int(np.ceil(x2)) + 1] = True
+    vv, uu = np.nonzero(covered)
+    uu, vv = uu.astype(np.float64), vv.astype(np.float64)
     m_inv = np.linalg.inv(P[:, :3])
-    dirs = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1) @ m_inv.T
+    dirs = np.stack([uu, vv, np.ones(uu.size)], axis=1) @ m_inv.T
     dirs *= np.sign(np.linalg.det(P[:, :3])) / np.linalg.norm(dirs, axis=1, keepdims=True)
     scene = Scene.from_parts(parts, car_colors=np.zeros((max(part[3] for part in parts) + 1, 3)))
-    idx, hits = RayCaster(scene).cast_compact(camera_center(P), dirs)
+    idx, hits = RayCaster(scene, indexed=True).cast_compact(camera_center(P), dirs)
     z = hits.point[:, 2]
     front = z > min_depth
     idx, z, face = idx[front], z[front], hits.face[front]
-    rows = (vv.ravel()[idx]).astype(int)
-    cols = (uu.ravel()[idx]).astype(int)
+    rows, cols = vv[idx].astype(int), uu[idx].astype(int)
     depth[rows, cols] = z
     instance[rows, cols] = scene.face_object[face].astype(np.uint16)
     return InstanceRender(depth, instance)

@@ -18,6 +18,7 @@ coefficients, every loss term before and after, iterations, termination, points 
 from __future__ import annotations
 
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -27,7 +28,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 1
+CODE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,7 @@ def _items(ctx: StageContext) -> list[str]:
 def _basis(ctx: StageContext):
     from shape_prior.pca import ShapeBasis
 
-    basis = ShapeBasis.load(ctx.inputs["shape-basis"] / "shape_basis.npz")
+    basis = ShapeBasis.load_cached(ctx.inputs["shape-basis"] / "shape_basis.npz")
     if ctx.params.k > basis.n_components:
         raise ValueError(f"fit_shapes.k = {ctx.params.k} but the shape basis has {basis.n_components} components")
     return basis
@@ -97,19 +98,41 @@ def _row(image_id: str, line: int, rec, k: int) -> dict:
             "iterations": 0, "termination": "", "fit_seconds": 0.0}
 
 
-def _instance_points(ctx: StageContext, image_id: str, calib, records) -> tuple[list, list]:
-    """(rect points of the frame for vob | the disparity map for pob) -> per-record point arrays."""
+def _read_lidar(path: Path) -> tuple[np.ndarray, int]:
+    """(N, 3) LiDAR-frame xyz of a velodyne .bin without its non-finite rows, and how many were
+    dropped: a NaN or inf return is one bad point, not a reason to lose every instance of the frame
+    (``read_velodyne`` refuses the file). A file of the wrong size still raises KittiFormatError."""
+    from pipeline.kitti import KittiFormatError, read_velodyne
+
+    try:
+        return read_velodyne(path)[:, :3], 0
+    except KittiFormatError as err:
+        if not (err.field or "").startswith("point["):
+            raise
+    pts = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    finite = np.all(np.isfinite(pts), axis=1)
+    return pts[finite, :3], int(np.sum(~finite))
+
+
+def _instance_points(ctx: StageContext, image_id: str, calib, records) -> tuple[list, list, int]:
+    """(rect points of the frame for vob | the disparity map for pob) -> per-record point arrays,
+    their counts inside the box before subsampling, and the non-finite LiDAR rows dropped."""
     from pipeline.geometry import Boxes3D
     from pipeline.instance_points import disparity_points, points_in_object_frame, subsample
-    from pipeline.kitti import KittiLayout, read_velodyne
+    from pipeline.kitti import KittiLayout
     from stages.dataset import dataset_root
 
     p, variant = ctx.params, ctx.extra["pseudo_gt"].variant
     layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
     rect = disp = None
+    dropped = 0
     if variant == "vob":
         velo = layout.velodyne(image_id)
-        rect = calib.velo_to_rect(read_velodyne(velo)[:, :3]) if velo.exists() else np.zeros((0, 3))
+        if velo.exists():
+            xyz, dropped = _read_lidar(velo)
+            rect = calib.velo_to_rect(xyz)
+        else:
+            rect = np.zeros((0, 3))
     else:
         from stages.init_disparity import load_disparity
 
@@ -120,8 +143,8 @@ def _instance_points(ctx: StageContext, image_id: str, calib, records) -> tuple[
         src = rect if variant == "vob" else disparity_points(disp, calib, rec.bbox)
         obj = points_in_object_frame(src, box, p.box_enlarge, p.ground_clearance)
         in_box.append(len(obj))
-        kept.append(subsample(obj, p.max_points, [p.seed, int(image_id), line]))
-    return kept, in_box
+        kept.append(subsample(obj, p.max_points, [p.seed, zlib.crc32(image_id.encode()), line]))
+    return kept, in_box, dropped
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
@@ -134,7 +157,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     (ctx.workdir / "points").mkdir(parents=True, exist_ok=True)
     frames, rows, fit_rows, fit_points = [], [], [], []
     for image_id in ids:
-        frame = {"image_id": image_id, "status": "ok", "error": "", "instances": []}
+        frame = {"image_id": image_id, "status": "ok", "error": "", "lidar_nonfinite_dropped": 0, "instances": []}
         frames.append(frame)
         calib = read_calib(layout.calib(image_id))
         labels = read_label(layout.label_2(image_id)) if layout.label_2(image_id).exists() else []
@@ -153,7 +176,8 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             else:
                 fittable.append((line, rec, row))
         try:
-            pts, in_box = _instance_points(ctx, image_id, calib, [(ln, rec) for ln, rec, _ in fittable])
+            pts, in_box, frame["lidar_nonfinite_dropped"] = _instance_points(
+                ctx, image_id, calib, [(ln, rec) for ln, rec, _ in fittable])
         except (KittiFormatError, OSError, ValueError) as err:
             for _, _, row in fittable:
                 row.update(status="no_points", reason=f"points unreadable: {err}")
@@ -202,7 +226,7 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
         return
     t0 = time.perf_counter()
     res = least_squares_batched(lambda z, idx: problem.compressed(z, sel[idx]), np.zeros((len(sel), p.k)),
-                                max_iterations=p.max_iterations)
+                                max_iterations=p.max_iterations, chunk_size=512)
     seconds = (time.perf_counter() - t0) / len(sel)
     end = problem.terms(res.x, sel)
     z_all = np.zeros((len(boxed), p.k))

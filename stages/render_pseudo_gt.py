@@ -71,23 +71,26 @@ def _renders(row: dict, params: RenderPseudoGtParams) -> bool:
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     from pipeline.geometry import Boxes3D
-    from pipeline.kitti import KittiLayout, read_calib, read_image
+    import pyarrow.parquet as pq
+
+    from pipeline.kitti import KittiLayout, read_calib
     from shape_prior.pca import ShapeBasis
     from shape_prior.render import mask_box, project_box, render_instances
     from shape_prior.surface import field_mesh
     from stages.dataset import dataset_root
 
     p = ctx.params
-    basis = ShapeBasis.load(ctx.inputs["shape-basis"] / "shape_basis.npz")
+    basis = ShapeBasis.load_cached(ctx.inputs["shape-basis"] / "shape_basis.npz")
     layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
     by_frame = _instances_by_frame(ctx)
     (ctx.workdir / "pseudo_gt").mkdir(parents=True, exist_ok=True)
     mean_mesh = field_mesh(basis.field(np.zeros(1)), basis.grid)
+    sizes = {f["image_id"]: (f["height"], f["width"]) for f in pq.read_table(ctx.inputs["dataset"] / "frames.parquet").to_pylist()}
     rows = []
     for image_id in ids:
         t0 = time.perf_counter()
         calib = read_calib(layout.calib(image_id))
-        height, width = read_image(layout.image_2(image_id)).shape[:2]
+        height, width = sizes[image_id]
         insts = [r for r in by_frame.get(image_id, []) if _renders(r, p)]
         meshes, records = [], []
         for r in insts:
@@ -101,7 +104,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             records.append((r, rect, float(inside.mean()) if len(v) else 0.0))
         rendered = render_instances(meshes, calib.P2, width, height, p.min_depth)
         disparity = np.where(rendered.depth > 0, calib.fu * calib.baseline / np.maximum(rendered.depth, 1e-9), 0.0)
-        save_npz(ctx.workdir / "pseudo_gt" / f"{image_id}.npz", disparity=disparity.astype(np.float32),
+        save_npz(ctx.workdir / "pseudo_gt" / f"{image_id}.npz", compress=1, disparity=disparity.astype(np.float32),
                  instance=rendered.instance)
         instances = []
         for r, rect, inside in records:

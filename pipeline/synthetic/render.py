@@ -149,13 +149,19 @@ class BaseRayCaster:
 class RayCaster(BaseRayCaster):
     """Embree ray caster built once per Scene (about 7M rays/s on one core)."""
 
-    def __init__(self, scene: Scene) -> None:
+    def __init__(self, scene: Scene, indexed: bool = False) -> None:
         super().__init__(scene)
         self._embree = _rtcs.EmbreeScene()
         self._mesh = None
         if self.n_faces:
-            # Keep a reference to the geometry so it lives as long as the Embree scene.
-            self._mesh = _mc.TriangleMesh(self._embree, self._tris.astype(np.float32))
+            # Keep a reference to the geometry so it lives as long as the Embree scene. ``indexed``
+            # hands Embree shared vertices, which builds about twice as fast; the triangle soup
+            # stays the default so the synthetic world's renders stay as they were.
+            if indexed:
+                self._mesh = _mc.TriangleMesh(self._embree, np.asarray(scene.vertices, np.float32),
+                                              np.asarray(scene.faces, np.int32))
+            else:
+                self._mesh = _mc.TriangleMesh(self._embree, self._tris.astype(np.float32))
 
     def _raw(self, origins: np.ndarray, dirs: np.ndarray, t_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         dists = np.minimum(t_max, 1e37).astype(np.float32)

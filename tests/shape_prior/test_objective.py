@@ -1,0 +1,213 @@
+"""The shape-fitting objective (shape_prior.objective) against independent computations.
+
+A small synthetic basis (PCA of exact signed-distance fields of car-sized boxes on a coarse grid)
+keeps this fast; the checks are the same ones the paper's 60x40x60 basis has to pass:
+
+* ``compressed`` is exactly the full residual vector in disguise (cost, J^T J, J^T r);
+* ``terms`` is the objective as written in the paper, recomputed by brute force over every voxel;
+* solving the compressed problem in batch reaches scipy's minimum on the full residuals.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.interpolate import RegularGridInterpolator
+
+from shape_prior.grid import VoxelGrid
+from shape_prior.objective import FitWeights, ShapeFitProblem
+from shape_prior.pca import ShapeBasis, fit_pca
+from shape_prior.solver import least_squares_batched, solve_scipy
+from shape_prior.surface import field_mesh, sample_surface
+
+K = 5
+PAPER = FitWeights(10.0 / 3.0, 1.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def basis() -> ShapeBasis:
+    """PCA of 10 box SDFs (l 3.4-4.6 m, w 1.5-1.9 m, h 1.3-1.7 m, bottom at y = 0) on 40x20x24
+    voxels of 0.15 m: the object-frame conventions of the real basis, at a fraction of its size."""
+    import trimesh
+
+    from shape_prior.tsdf import mesh_sdf
+
+    grid = VoxelGrid.from_bounds((-3.0, -2.4, -1.8), (3.0, 0.6, 1.8), 0.15)
+    rng = np.random.default_rng(3)
+    fields = []
+    for _ in range(10):
+        l, w, h = rng.uniform(3.4, 4.6), rng.uniform(1.5, 1.9), rng.uniform(1.3, 1.7)
+        box = trimesh.creation.box((l, h, w))  # extents along x, y, z of the object frame
+        box.apply_translation((0.0, -h / 2, 0.0))
+        fields.append(mesh_sdf(box.vertices, box.faces, grid))
+    return fit_pca(np.array(fields), grid, [f"box{i}" for i in range(10)])
+
+
+def surface_points(basis: ShapeBasis, z: np.ndarray, n: int, seed: int) -> np.ndarray:
+    v, f = field_mesh(basis.field(z), basis.grid)
+    assert len(f), "the test shape has no surface"
+    return sample_surface(v, f, n, seed)
+
+
+def brute_terms(basis: ShapeBasis, z: np.ndarray, points: np.ndarray, dims: np.ndarray) -> dict[str, float]:
+    """The paper's L_pc, L_dim and L_z for one instance, from the field volume itself: scipy's
+    trilinear interpolation at the points, and the hinge over every voxel of the grid."""
+    grid = basis.grid
+    phi = basis.field(z) / grid.voxel_size  # voxel units
+    axes = tuple(grid.axis_centres(a) for a in range(3))
+    if len(points):
+        at = RegularGridInterpolator(axes, phi, method="linear", bounds_error=True)(points)
+        l_pc = float(np.mean(at**2))
+    else:
+        l_pc = 0.0
+    h, w, l = dims
+    c = grid.points()
+    inside = (np.abs(c[:, 0]) <= l / 2) & (np.abs(c[:, 2]) <= w / 2) & (c[:, 1] >= -h) & (c[:, 1] <= 0)
+    flat = phi.reshape(-1)
+    l_dim = float(np.sum(np.minimum(flat[~inside], 0.0) ** 2))
+    l_z = float(np.sum((np.asarray(z) / basis.sigma[: len(z)]) ** 2))
+    return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z, "active": int(np.sum(flat[~inside] < 0))}
+
+
+@pytest.fixture(scope="module")
+def problem_set(basis: ShapeBasis):
+    """Four instances: a roomy box, a box much smaller than every shape (many hinge voxels
+    active), a box without points, a thin box; and z samples within the basis's reach."""
+    rng = np.random.default_rng(11)
+    sigma = basis.sigma[:K]
+    z_shapes = [rng.normal(size=K) * sigma * 0.8 for _ in range(4)]
+    points = [surface_points(basis, z, 300, seed=i) for i, z in enumerate(z_shapes)]
+    points[2] = np.zeros((0, 3))
+    dims = np.array([[2.0, 2.2, 5.0], [1.0, 1.2, 2.6], [1.5, 1.7, 4.0], [1.4, 0.8, 4.2]])
+    problem = ShapeFitProblem(basis, K, points, dims, PAPER, reach_sigmas=6.0)
+    zs = [np.zeros(K)] + [np.clip(rng.normal(size=K), -2.5, 2.5) * sigma for _ in range(5)]
+    return problem, points, dims, zs
+
+
+def _close(a: np.ndarray, b: np.ndarray, rtol: float = 1e-9) -> None:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * max(1.0, float(np.abs(b).max(initial=0.0))))
+
+
+def test_compressed_residuals_are_exactly_the_full_ones(problem_set) -> None:
+    problem, points, dims, zs = problem_set
+    active_seen = 0
+    for z in zs:
+        for b in range(problem.n):
+            r_c, j_c = problem.compressed(z[None], np.array([b]))
+            assert r_c.shape == (1, 3 * K + 2) and j_c.shape == (1, 3 * K + 2, K)
+            r_c, j_c = r_c[0], j_c[0]
+            r_f, j_f = problem.full_residuals(b, points[b])(z)
+            assert len(r_f) > len(r_c) or len(points[b]) == 0
+            _close(0.5 * r_c @ r_c, 0.5 * r_f @ r_f)
+            _close(j_c.T @ j_c, j_f.T @ j_f)
+            _close(j_c.T @ r_c, j_f.T @ r_f)
+            total = problem.terms(z[None], np.array([b]))["total"][0]
+            _close(total, r_f @ r_f)
+            active_seen = max(active_seen, brute_terms(problem.basis, z, points[b], dims[b])["active"])
+    # The small box (instance 1) really exercised the hinge: many voxels outside it are inside the shape.
+    assert active_seen > 100
+
+
+def test_compressed_batch_equals_one_at_a_time(problem_set) -> None:
+    problem, _, _, zs = problem_set
+    z = np.stack(zs[1:1 + problem.n])
+    idx = np.arange(problem.n)[::-1].copy()
+    r, j = problem.compressed(z, idx)
+    for row, b in enumerate(idx):
+        r1, j1 = problem.compressed(z[row][None], np.array([b]))
+        _close(r[row] @ r[row], r1[0] @ r1[0])
+        _close(j[row].T @ j[row], j1[0].T @ j1[0])
+
+
+def test_terms_match_a_brute_force_evaluation(problem_set) -> None:
+    problem, points, dims, zs = problem_set
+    for z in zs:
+        terms = problem.terms(np.tile(z, (problem.n, 1)))
+        for b in range(problem.n):
+            ref = brute_terms(problem.basis, z, points[b], dims[b])
+            for name in ("l_pc", "l_dim", "l_z"):
+                _close(terms[name][b], ref[name], rtol=1e-8)
+            w = problem.weights
+            _close(terms["total"][b], w.w_pc * ref["l_pc"] + w.w_dim * ref["l_dim"] + w.w_z * ref["l_z"], rtol=1e-8)
+    # No points: no point term, whatever z is.
+    assert np.all(problem.terms(np.stack(zs[:problem.n]))["l_pc"][2] == 0.0)
+
+
+def test_hinge_is_zero_for_a_shape_inside_its_box(basis: ShapeBasis) -> None:
+    z = np.zeros(K)
+    v, _ = field_mesh(basis.field(z), basis.grid)
+    dims = np.array([[-v[:, 1].min() + 0.2, 2 * np.abs(v[:, 2]).max() + 0.2, 2 * np.abs(v[:, 0]).max() + 0.2]])
+    problem = ShapeFitProblem(basis, K, [v[:50]], dims, PAPER)
+    terms = problem.terms(z[None])
+    assert terms["l_dim"][0] == 0.0 and terms["l_z"][0] == 0.0
+    assert terms["l_pc"][0] < 1e-2  # marching-cubes vertices sit on the zero level set (up to interpolation)
+
+
+@pytest.fixture(scope="module")
+def fits(basis: ShapeBasis):
+    """Six instances with points on the surface of a known shape z_true: four in a box that holds
+    the shape, two in boxes that cut into it (the hinge is active at the optimum)."""
+    rng = np.random.default_rng(5)
+    sigma = basis.sigma[:K]
+    z_true = np.array([rng.normal(size=K) * sigma * 0.7 for _ in range(6)])
+    points, dims = [], []
+    for i, z in enumerate(z_true):
+        points.append(surface_points(basis, z, 400, seed=100 + i))
+        v, _ = field_mesh(basis.field(z), basis.grid)
+        h, w, l = -v[:, 1].min(), 2 * np.abs(v[:, 2]).max(), 2 * np.abs(v[:, 0]).max()
+        shrink = 0.75 if i >= 4 else 1.0
+        dims.append([h * shrink + 0.05, w + 0.05, l * shrink + 0.05])
+    weights = FitWeights(10.0 / 3.0, 1.0, 1e-6)  # a weak prior: the points decide
+    problem = ShapeFitProblem(basis, K, points, np.array(dims), weights)
+    sel = np.arange(len(points))
+    res = least_squares_batched(lambda z, idx: problem.compressed(z, sel[idx]), np.zeros((len(sel), K)),
+                                max_iterations=200)
+    return problem, points, z_true, res
+
+
+def test_batched_compressed_solve_reaches_scipys_minimum_on_full_residuals(fits) -> None:
+    problem, points, _, res = fits
+    assert np.all(res.usable)
+    batched = problem.terms(res.x)["total"]
+    np.testing.assert_allclose(0.5 * batched, res.final_cost, rtol=1e-9)
+    for b in range(problem.n):
+        x_s, cost_s = solve_scipy(problem.full_residuals(b, points[b]), np.zeros(K))
+        r_f, _ = problem.full_residuals(b, points[b])(res.x[b])
+        cost_b = 0.5 * float(r_f @ r_f)
+        assert cost_b <= cost_s * (1 + 1e-6) + 1e-12, (b, cost_b, cost_s)
+        # The objective is convex (quadratic + convex hinge + quadratic): one minimum, same place.
+        np.testing.assert_allclose(res.x[b], x_s, atol=1e-3 * float(np.linalg.norm(x_s)) + 1e-6)
+
+
+def test_weak_prior_recovers_the_true_shape(fits) -> None:
+    problem, points, z_true, res = fits
+    sigma, basis = problem.sigma, problem.basis
+    for b in range(4):  # the instances whose box holds the whole shape
+        # The main components are pinned down by the surface; the last ones (sigma < 1 voxel of
+        # change over the whole grid) barely move it, so they are judged through the surface.
+        err = np.abs(res.x[b] - z_true[b]) / sigma
+        assert err[:3].max() < 0.1, (b, res.x[b], z_true[b])
+        assert np.abs(res.x[b] - z_true[b]).max() < 0.05 * sigma[0]
+        axes = tuple(basis.grid.axis_centres(a) for a in range(3))
+        at = RegularGridInterpolator(axes, basis.field(res.x[b]) / basis.grid.voxel_size)(points[b])
+        assert np.sqrt(np.mean(at**2)) < 0.05  # the points lie on the fitted surface (voxel units)
+        assert problem.terms(res.x[b:b + 1], np.array([b]))["l_dim"][0] < 1e-6
+    for b in (4, 5):  # boxes that cut into the shape: the fit gives way, the hinge pays
+        assert np.abs(res.x[b] - z_true[b]).max() > 0.05 * sigma[0]
+
+
+def test_no_voxel_beyond_the_reach_set_is_inside_after_normal_fits(fits) -> None:
+    problem, _, _, res = fits
+    assert np.all(problem.outside_reach_violation(res.x) == 0.0)
+    # Beyond the basis's reach the check does fire: a shape scaled far out of its range.
+    far = np.tile(40 * problem.sigma, (problem.n, 1))
+    assert min(problem.outside_reach_violation(far).min(), problem.outside_reach_violation(-far).min()) < 0
+
+
+def test_bad_arguments_raise(basis: ShapeBasis) -> None:
+    with pytest.raises(ValueError, match="k must be in"):
+        ShapeFitProblem(basis, basis.n_components + 1, [np.zeros((0, 3))], np.ones((1, 3)), PAPER)
+    with pytest.raises(ValueError, match="point sets for"):
+        ShapeFitProblem(basis, K, [np.zeros((0, 3))] * 2, np.ones((1, 3)), PAPER)
+    with pytest.raises(ValueError, match="weights must be >= 0"):
+        FitWeights(-1.0, 1.0, 1.0)

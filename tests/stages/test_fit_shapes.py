@@ -1,0 +1,302 @@
+"""fit-shapes on the tiny synthetic world (LiDAR "vob" and stereo "pob" points), on a KITTI root with
+broken instances in it, after a kill -9, and its preview."""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import tiny_pipeline
+from pipeline.geometry import Boxes3D
+from pipeline.kitti import read_calib, read_label, write_velodyne
+from pipeline.runner import Pipeline, RunOptions
+from stages.dataset import dataset_root
+from stages.fit_shapes import STAGE, load_instances, load_points
+from testutil import REPO, tree_digest
+
+STATUSES = {"ok", "mean_shape", "no_points", "diverged", "bad_box", "unsupported_class"}
+WITH_POINTS = {"ok", "mean_shape", "no_points", "diverged"}  # rows whose points are stored
+
+
+@pytest.fixture(scope="module")
+def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A private copy of the session's store (synth-data + dataset), so this module's versions stay here."""
+    root = tmp_path_factory.mktemp("fit_shapes") / "artifacts"
+    shutil.copytree(tiny_run.store.root, root, symlinks=True)
+    return root
+
+
+def run_fit(store: Path, *overrides: str) -> tuple[Pipeline, Path]:
+    pipe = tiny_pipeline(store, overrides)
+    result = pipe.run("fit-shapes", RunOptions(quiet=True))[-1]
+    assert result.status in ("published", "up to date"), result.message
+    return pipe, result.path
+
+
+@pytest.fixture(scope="module")
+def runs(store_copy: Path) -> dict[str, tuple[Pipeline, Path]]:
+    return {v: run_fit(store_copy, f"pseudo_gt.variant={v}") for v in ("vob", "pob")}
+
+
+def label_lines(root: Path, image_id: str) -> list[tuple[int, object]]:
+    return [(i, r) for i, r in enumerate(read_label(root / "training" / "label_2" / f"{image_id}.txt"), start=1)
+            if r.type != "DontCare"]
+
+
+def check_points(out: Path, rows: list[dict], params) -> None:
+    """points/<id>.npz: exactly n_points object-frame points per instance, inside the enlarged box
+    and above the ground clearance."""
+    e, gc = params.box_enlarge, params.ground_clearance
+    for image_id in sorted({r["image_id"] for r in rows}):
+        stored = load_points(out, image_id)
+        frame_rows = [r for r in rows if r["image_id"] == image_id]
+        assert set(stored) == {r["line"] for r in frame_rows if r["status"] in WITH_POINTS}
+        for r in frame_rows:
+            if r["line"] not in stored:
+                continue
+            p = stored[r["line"]]
+            assert p.shape == (r["n_points"], 3) and p.dtype == np.float32
+            assert r["n_points"] <= r["n_points_in_box"]
+            assert np.all(np.isfinite(p))
+            tol = 1e-4  # float32 storage
+            assert np.all(np.abs(p[:, 0]) <= r["l"] / 2 + e + tol)
+            assert np.all(np.abs(p[:, 2]) <= r["w"] / 2 + e + tol)
+            assert np.all(p[:, 1] >= -r["h"] - e - tol) and np.all(p[:, 1] <= -gc + tol)
+
+
+@pytest.mark.parametrize("variant", ["vob", "pob"])
+def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) -> None:
+    pipe, out = runs[variant]
+    params = pipe.config["fit_shapes"]
+    rows = load_instances(out)
+    root = dataset_root(pipe.store.version_dir("dataset", pipe.resolve("dataset").version))
+    frames = [f["image_id"] for f in pq.read_table(out / "frames.parquet").to_pylist()]
+    assert len(frames) == 5
+    expected = [(i, ln) for i in frames for ln, _ in label_lines(root, i)]
+    assert [(r["image_id"], r["line"]) for r in rows] == expected
+    for r in rows:
+        assert r["status"] in STATUSES, r
+        assert len(r["z"]) == params.k and np.all(np.isfinite(r["z"]))
+        for key in ("loss", "loss_initial", "l_pc", "l_dim", "l_z"):
+            assert np.isfinite(r[key]) and r[key] >= 0
+        if r["status"] == "ok":
+            assert r["loss"] <= r["loss_initial"] + 1e-12
+            assert r["iterations"] >= 1 and r["termination"] in ("CONVERGENCE", "NO_CONVERGENCE")
+            assert r["n_points"] >= params.min_points
+            total = params.w_pc * r["l_pc"] + params.w_dim * r["l_dim"] + params.w_z * r["l_z"]
+            assert r["loss"] == pytest.approx(total, rel=1e-9, abs=1e-12)
+        elif r["status"] in ("mean_shape", "no_points"):
+            assert r["z"] == [0.0] * params.k and r["iterations"] == 0
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) >= len(rows) - 2, "nearly every synthetic car has enough points for a fit"
+    # The fit did something: on average well below the mean shape's loss.
+    assert np.mean([r["loss"] for r in ok]) < 0.8 * np.mean([r["loss_initial"] for r in ok])
+    check_points(out, rows, params)
+    summary = pipe.store.manifest("fit-shapes", pipe.resolve("fit-shapes").version)["summary"]
+    assert summary["variant"] == variant and summary["instances"] == len(rows)
+    assert sum(summary["statuses"].values()) == len(rows)
+
+
+def test_the_variants_take_points_from_different_sources(runs) -> None:
+    (vob, vob_out), (pob, pob_out) = runs["vob"], runs["pob"]
+    assert "init-disparity" in pob.resolve("fit-shapes").inputs
+    assert "init-disparity" not in vob.resolve("fit-shapes").inputs
+    a, b = load_instances(vob_out), load_instances(pob_out)
+    assert [r["n_points_in_box"] for r in a] != [r["n_points_in_box"] for r in b]
+
+
+# ---- bad inputs ---------------------------------------------------------------------------------
+
+def _label(kind: str, h: float, w: float, l: float, x: float, y: float, z: float, ry: float = 0.0) -> str:
+    return f"{kind} 0.00 0 0.00 100.00 40.00 140.00 70.00 {h:.2f} {w:.2f} {l:.2f} {x:.2f} {y:.2f} {z:.2f} {ry:.2f}"
+
+
+def _box_surface(h: float, w: float, l: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n object-frame points on the sides and top of a box 10 % smaller than (h, w, l)."""
+    h, w, l = 0.9 * h, 0.9 * w, 0.9 * l
+    face = rng.integers(0, 5, n)
+    p = np.stack([rng.uniform(-l / 2, l / 2, n), rng.uniform(-h, -0.15, n), rng.uniform(-w / 2, w / 2, n)], axis=1)
+    p[face == 0, 0], p[face == 1, 0] = l / 2, -l / 2
+    p[face == 2, 2], p[face == 3, 2] = w / 2, -w / 2
+    p[face == 4, 1] = -h
+    return p
+
+
+CAR = (1.5, 1.7, 4.2)
+
+
+@pytest.fixture(scope="module")
+def bad_root(runs, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """A copy of the tiny root whose first frame holds one broken case per label line, with a
+    velodyne file written point by point."""
+    pipe, _ = runs["vob"]
+    src = dataset_root(pipe.store.version_dir("dataset", pipe.resolve("dataset").version))
+    root = tmp_path_factory.mktemp("bad_kitti") / "kitti"
+    shutil.copytree(src, root, ignore=shutil.ignore_patterns("manifest.json", "*.parquet"))
+    image_id = "000000"
+    calib = read_calib(root / "training" / "calib" / f"{image_id}.txt")
+    rng = np.random.default_rng(0)
+    h, w, l = CAR
+    cases = [  # (label line, object-frame points of that box or None)
+        (_label("Car", h, w, l, -9.0, 1.6, 12.0), None),                            # 1: no points
+        (_label("Car", h, w, l, -4.0, 1.6, 12.0), _box_surface(h, w, l, 3, rng)),     # 2: 3 points
+        (_label("Car", h, w, l, 1.0, 1.6, 12.0, 0.3), _box_surface(h, w, l, 9, rng)),  # 3: 9 points
+        (_label("Car", h, w, l, 6.0, 1.6, 12.0, -0.4), _box_surface(h, w, l, 300, rng)),  # 4: fine + NaN rows
+        (_label("Car", 0.0, w, l, -6.0, 1.6, 20.0), _box_surface(1.0, w, l, 50, rng)),  # 5: h = 0
+        ("DontCare -1.00 -1 -10.00 10.00 10.00 20.00 20.00 -1.00 -1.00 -1.00 -1000.00 -1000.00 -1000.00 -10.00",
+         None),                                                                      # 6: no row
+        (_label("Car", h, w, l, -2.0, 1.6, 20.0, 1.2), None),                         # 7: coplanar points
+        (_label("Truck", 3.0, 2.5, 8.0, 3.0, 1.6, 24.0), _box_surface(3.0, 2.5, 8.0, 100, rng)),  # 8
+        (_label("Pedestrian", 1.8, 0.6, 0.8, -6.0, 1.6, 28.0), _box_surface(1.8, 0.6, 0.8, 60, rng)),  # 9
+    ]
+    # 7: 150 points of one plane (all on y = -0.7 in the object frame).
+    plane = np.stack([rng.uniform(-1.8, 1.8, 150), np.full(150, -0.7), rng.uniform(-0.7, 0.7, 150)], axis=1)
+    cases[6] = (cases[6][0], plane)
+    (root / "training" / "label_2" / f"{image_id}.txt").write_text("\n".join(c[0] for c in cases) + "\n")
+    rect = []
+    for text, obj in cases:
+        if obj is None or text.startswith("DontCare"):
+            continue
+        rec = read_label_line(text)
+        dims = [max(d, 1.0) for d in rec.dimensions]  # (the zero-size box: its points as if 1 m high)
+        box = Boxes3D([[*rec.location, *dims, rec.rotation_y]])
+        rect.append(box.object_to_rect(obj, 0))
+    rect = np.concatenate(rect)
+    velo = np.concatenate([calib.rect_to_velo(rect), np.full((len(rect), 1), 0.5)], axis=1)
+    nan_rows = np.array([[np.nan, 0, 0, 0.5], [np.nan] * 4, [1.0, np.inf, 0, 0.5], [5.0, 0, -np.inf, 0.1]])
+    velo = np.concatenate([velo[:100], nan_rows, velo[100:]])
+    write_velodyne(root / "training" / "velodyne" / f"{image_id}.bin", velo)
+    return root, image_id
+
+
+def read_label_line(text: str):
+    from pipeline.kitti import parse_label_line
+
+    return parse_label_line(text)
+
+
+def test_broken_instances_end_in_a_recorded_status(runs, bad_root, store_copy: Path) -> None:
+    root, image_id = bad_root
+    pipe, out = run_fit(store_copy, f"dataset.root={root}", "pseudo_gt.variant=vob")
+    rows = {r["line"]: r for r in load_instances(out) if r["image_id"] == image_id}
+    assert sorted(rows) == [1, 2, 3, 4, 5, 7, 8, 9]  # DontCare gets no row
+    assert rows[1]["status"] == "no_points" and rows[1]["n_points"] == 0
+    assert rows[2]["status"] == "mean_shape" and rows[2]["n_points"] == 3
+    assert rows[3]["status"] == "mean_shape" and rows[3]["n_points"] == 9
+    # NaN and inf rows of the .bin are dropped; the other points of the frame are used.
+    assert rows[4]["status"] == "ok" and rows[4]["n_points"] == 300, rows[4]["reason"]
+    assert rows[4]["loss"] < rows[4]["loss_initial"]
+    assert rows[5]["status"] == "bad_box" and "positive" in rows[5]["reason"]
+    assert rows[7]["status"] in ("ok", "mean_shape") and rows[7]["n_points"] == 150
+    assert np.all(np.isfinite(rows[7]["z"])) and np.isfinite(rows[7]["loss"])
+    assert rows[8]["status"] == rows[9]["status"] == "unsupported_class"
+    for r in rows.values():
+        assert r["reason"] or r["status"] == "ok"
+    check_points(out, list(rows.values()), pipe.config["fit_shapes"])
+    frames = {f["image_id"]: f for f in pq.read_table(out / "frames.parquet").to_pylist()}
+    assert frames[image_id]["status"] == "ok" and frames[image_id]["instances"] == 8
+    # The other frames of the copy are untouched and fit as in the synthetic run.
+    _, synth_out = runs["vob"]
+    others = [r for r in load_instances(out) if r["image_id"] != image_id]
+    same = [r for r in load_instances(synth_out) if r["image_id"] != image_id]
+    assert [(r["image_id"], r["line"], r["status"], r["n_points"]) for r in others] == \
+        [(r["image_id"], r["line"], r["status"], r["n_points"]) for r in same]
+
+
+def test_a_missing_velodyne_file_gives_no_points(bad_root, store_copy: Path, tmp_path: Path) -> None:
+    root, image_id = bad_root
+    copy = tmp_path / "kitti"
+    shutil.copytree(root, copy)
+    (copy / "training" / "velodyne" / f"{image_id}.bin").unlink()
+    _, out = run_fit(store_copy, f"dataset.root={copy}", "pseudo_gt.variant=vob")
+    rows = [r for r in load_instances(out) if r["image_id"] == image_id]
+    assert {r["line"]: r["status"] for r in rows} == {1: "no_points", 2: "no_points", 3: "no_points",
+                                                       4: "no_points", 5: "bad_box", 7: "no_points",
+                                                       8: "unsupported_class", 9: "unsupported_class"}
+
+
+# ---- kill -9 and resume -------------------------------------------------------------------------
+
+# The real CLI, with each chunk's points file followed by a pause, so that the kill reliably lands
+# after the first chunk is recorded and while a later chunk has written files but no marker yet.
+SLOW_CLI = ("import time, stages.fit_shapes as fs\n"
+            "_save = fs.save_npz\n"
+            "def slow(*a, **k):\n"
+            "    _save(*a, **k)\n"
+            "    time.sleep(0.4)\n"
+            "fs.save_npz = slow\n"
+            "from pipeline.cli import main\n"
+            "main()\n")
+
+
+def _store_with_upstream(src: Path, dst: Path) -> None:
+    for stage in ("synth-data", "dataset", "cad-library", "shape-basis"):
+        shutil.copytree(src / stage, dst / stage, symlinks=True, ignore=shutil.ignore_patterns(".partial-*", ".lock*"))
+
+
+def _comparable(out: Path) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "fit_seconds"} for r in load_instances(out)]
+
+
+def test_kill_9_then_resume_equals_an_uninterrupted_run(runs, store_copy: Path, tmp_path: Path) -> None:
+    overrides = ("pseudo_gt.variant=vob", "fit_shapes.chunk_size=1")
+    clean_root, killed_root = tmp_path / "clean", tmp_path / "killed"
+    for dst in (clean_root, killed_root):
+        _store_with_upstream(store_copy, dst)
+    clean, clean_out = run_fit(clean_root, *overrides)
+    version = clean.resolve("fit-shapes").version
+    assert version == runs["vob"][0].resolve("fit-shapes").version  # chunk_size is unversioned
+
+    cmd = [sys.executable, "-c", SLOW_CLI, "fit-shapes", "--profile", "tiny", "--artifacts", str(killed_root),
+           "--no-upstream"] + [a for o in overrides for a in ("--set", o)]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    chunks = killed_root / "fit-shapes" / f".partial-{version}" / "_chunks"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if chunks.is_dir() and len(list(chunks.glob("0*.json"))) >= 1:
+            os.kill(proc.pid, signal.SIGKILL)
+            break
+        time.sleep(0.01)
+    _, err = proc.communicate()
+    assert proc.returncode == -signal.SIGKILL, f"the run was not killed mid-way: {err.decode()[-2000:]}"
+    done = sorted(p.name for p in chunks.glob("0*.json"))
+    assert 1 <= len(done) < 5, done
+
+    resumed = tiny_pipeline(killed_root, overrides)
+    assert not resumed.store.is_complete("fit-shapes", version)
+    assert resumed.run("fit-shapes", RunOptions(quiet=True))[-1].status == "published"
+    killed_out = resumed.store.version_dir("fit-shapes", version)
+    assert _comparable(killed_out) == _comparable(clean_out)
+    a, b = tree_digest(killed_out), tree_digest(clean_out)
+    a.pop("instances.parquet"), b.pop("instances.parquet")  # (fit_seconds differ)
+    assert a == b and "frames.parquet" in a and len([k for k in a if k.startswith("points/")]) == 5
+    # Chunking never changes a fit: the module's run did all five frames in one batch.
+    for x, y in zip(_comparable(killed_out), _comparable(runs["vob"][1])):
+        assert x["status"] == y["status"] and x["n_points"] == y["n_points"]
+        np.testing.assert_allclose(x["z"], y["z"], rtol=1e-7, atol=1e-9)
+
+
+# ---- preview ------------------------------------------------------------------------------------
+
+def test_preview_draws_an_instance_and_refuses_an_unknown_one(runs, tmp_path: Path) -> None:
+    _, out = runs["vob"]
+    ok = next(r for r in load_instances(out) if r["status"] == "ok")
+    png = tmp_path / "fit.png"
+    STAGE.preview(out, png, instance=f"{ok['image_id']}:{ok['line']}")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 1000
+    default = tmp_path / "default.png"
+    STAGE.preview(out, default)
+    assert default.is_file()
+    with pytest.raises(KeyError, match="no instance"):
+        STAGE.preview(out, tmp_path / "nope.png", instance="999999:1")
+    with pytest.raises(KeyError):
+        STAGE.preview(out, tmp_path / "nope.png", instance=f"{ok['image_id']}:99")
+    assert not (tmp_path / "nope.png").exists()

@@ -1,0 +1,208 @@
+"""render-pseudo-gt on the tiny synthetic world: maps and boxes against independent recomputations
+(marching cubes -> rect frame -> P3; a brute-force ray cast for depth), the quality table against
+the exact GT, and the preview."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import tiny_pipeline
+from pipeline.geometry import Boxes3D
+from pipeline.kitti import read_calib
+from pipeline.runner import Pipeline, RunOptions
+from shape_prior.pca import ShapeBasis
+from shape_prior.surface import field_mesh
+from stages.dataset import dataset_root
+from stages.fit_shapes import load_instances
+from stages.render_pseudo_gt import STAGE
+
+RENDERED = ("ok", "mean_shape", "no_points")  # with render_mean_shapes = true (the tiny profile)
+
+
+@pytest.fixture(scope="module")
+def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A private copy of the session's store (synth-data + dataset), so this module's versions stay here."""
+    root = tmp_path_factory.mktemp("render_pseudo_gt") / "artifacts"
+    shutil.copytree(tiny_run.store.root, root, symlinks=True)
+    return root
+
+
+class Run:
+    def __init__(self, store: Path, variant: str) -> None:
+        self.pipe = tiny_pipeline(store, (f"pseudo_gt.variant={variant}",))
+        result = self.pipe.run("render-pseudo-gt", RunOptions(quiet=True))[-1]
+        assert result.status in ("published", "up to date"), result.message
+        self.out = result.path
+        self.manifest = json.loads((self.out / "manifest.json").read_text())
+        v = self.pipe.resolve
+        self.root = dataset_root(self.pipe.store.version_dir("dataset", v("dataset").version))
+        self.fit_dir = self.pipe.store.version_dir("fit-shapes", v("fit-shapes").version)
+        self.basis = ShapeBasis.load(self.pipe.store.version_dir("shape-basis", v("shape-basis").version)
+                                     / "shape_basis.npz")
+        self.frames = pq.read_table(self.out / "frames.parquet").to_pylist()
+        self.instances = pq.read_table(self.out / "instances.parquet").to_pylist()
+        dataset_frames = pq.read_table(self.pipe.store.version_dir("dataset", v("dataset").version)
+                                       / "frames.parquet").to_pylist()
+        self.size = {f["image_id"]: (f["height"], f["width"]) for f in dataset_frames}
+        self.fits = load_instances(self.fit_dir)
+
+    def maps(self, image_id: str) -> tuple[np.ndarray, np.ndarray]:
+        with np.load(self.out / "pseudo_gt" / f"{image_id}.npz") as z:
+            return z["disparity"], z["instance"]
+
+    def meshes(self, image_id: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Line -> the rendered instance's mesh in the rect frame, rebuilt from the fit table."""
+        out = {}
+        for r in self.fits:
+            if r["image_id"] != image_id or r["status"] not in RENDERED:
+                continue
+            z = np.asarray(r["z"], float) if r["status"] == "ok" else np.zeros(1)
+            v, f = field_mesh(self.basis.field(z), self.basis.grid)
+            box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+            out[r["line"]] = (box.object_to_rect(v, 0), f)
+        return out
+
+
+@pytest.fixture(scope="module")
+def runs(store_copy: Path) -> dict[str, Run]:
+    return {v: Run(store_copy, v) for v in ("vob", "pob")}
+
+
+def test_maps_masks_and_boxes_of_every_frame(runs: dict[str, Run]) -> None:
+    run = runs["vob"]
+    assert len(run.frames) == 5 and all(f["status"] == "ok" for f in run.frames)
+    by_frame: dict[str, list[dict]] = {}
+    for i in run.instances:
+        by_frame.setdefault(i["image_id"], []).append(i)
+    n_checked = 0
+    for frame in run.frames:
+        image_id = frame["image_id"]
+        height, width = run.size[image_id]
+        disparity, instance = run.maps(image_id)
+        assert disparity.dtype == np.float32 and instance.dtype == np.uint16
+        assert disparity.shape == instance.shape == (height, width)
+        assert np.all(np.isfinite(disparity))
+        assert np.array_equal(disparity > 0, instance > 0)
+        fitted = {r["line"]: r for r in run.fits if r["image_id"] == image_id}
+        rendered = {ln for ln, r in fitted.items() if r["status"] in RENDERED}
+        rows = {i["line"]: i for i in by_frame.get(image_id, [])}
+        assert set(rows) == rendered and frame["instances_rendered"] == len(rendered)
+        ids = set(np.unique(instance).tolist()) - {0}
+        assert ids <= rendered
+        assert frame["object_pixels"] == int((instance > 0).sum())
+        calib = read_calib(run.root / "training" / "calib" / f"{image_id}.txt")
+        meshes = run.meshes(image_id)
+        min_depth = run.pipe.config["render_pseudo_gt"].min_depth
+        for line, row in rows.items():
+            assert row["fit_status"] == fitted[line]["status"]
+            vs, us = np.nonzero(instance == line)
+            assert row["pixels"] == len(us)
+            left = [row[k] for k in ("left_x1", "left_y1", "left_x2", "left_y2")]
+            if len(us):
+                assert left == [us.min(), vs.min(), us.max(), vs.max()]
+                assert row["mean_disparity"] == pytest.approx(float(disparity[vs, us].mean()), rel=1e-6)
+            else:
+                assert np.all(np.isnan(left))
+            # The right box: the mesh through P3, in front of the near plane, clipped to the image.
+            v, _ = meshes[line]
+            v = v[v[:, 2] > min_depth]
+            uvw = np.c_[v, np.ones(len(v))] @ calib.P3.T
+            u, w = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+            expect = [max(0.0, u.min()), max(0.0, w.min()), min(width - 1.0, u.max()), min(height - 1.0, w.max())]
+            right = [row[k] for k in ("right_x1", "right_y1", "right_x2", "right_y2")]
+            np.testing.assert_allclose(right, expect, rtol=1e-9, atol=1e-6)
+            # The right box is the left one shifted by about the disparity (same rows, cars in view).
+            if len(us) and 0 < left[0] and left[2] < width - 1 and 0 < expect[0]:
+                assert abs((left[0] - right[0]) - row["mean_disparity"]) < 0.5 * (left[2] - left[0])
+            n_checked += 1
+    assert n_checked >= 10
+
+
+def test_depth_matches_a_brute_force_ray_cast(runs: dict[str, Run]) -> None:
+    from pipeline.synthetic.render import ReferenceRayCaster
+    from pipeline.synthetic.scene import Scene
+
+    run = runs["vob"]
+    frame = max(run.frames, key=lambda f: (f["instances_rendered"], f["object_pixels"]))
+    image_id = frame["image_id"]
+    assert frame["instances_rendered"] >= 2  # occlusion between instances can show up
+    disparity, instance = run.maps(image_id)
+    calib = read_calib(run.root / "training" / "calib" / f"{image_id}.txt")
+    meshes = run.meshes(image_id)
+    parts = [(v, f, 0, line) for line, (v, f) in meshes.items()]
+    scene = Scene.from_parts(parts, car_colors=np.zeros((max(meshes) + 1, 3)))
+    # Object pixels away from silhouettes (their 3x3 neighbourhood is one instance), where a
+    # float32 (Embree) and a float64 caster must agree on which surface is hit.
+    pad = np.pad(instance, 1)
+    same = np.ones(instance.shape, bool)
+    for dv in (0, 1, 2):
+        for du in (0, 1, 2):
+            same &= pad[dv:dv + instance.shape[0], du:du + instance.shape[1]] == instance
+    vs, us = np.nonzero((instance > 0) & same)
+    # Up to 100 pixels of each instance (the nearest car would otherwise take most of them).
+    rng = np.random.default_rng(0)
+    ids = instance[vs, us]
+    pick = np.concatenate([rng.permutation(np.flatnonzero(ids == i))[:100] for i in np.unique(ids)])
+    assert len(pick) >= 200 and len(np.unique(ids[pick])) >= 3
+    vs, us = vs[pick], us[pick]
+    # Rays through pixel centres from camera 2's centre C (P2 [C; 1] = 0).
+    m = calib.P2[:, :3]
+    centre = -np.linalg.solve(m, calib.P2[:, 3])
+    dirs = np.linalg.solve(m, np.stack([us, vs, np.ones(len(us))]).astype(float)).T
+    dirs *= np.sign(np.linalg.det(m))
+    hits = ReferenceRayCaster(scene, chunk=64).cast(centre, dirs)
+    assert np.all(hits.mask), "every object pixel's ray hits a rendered mesh"
+    depth = hits.point[:, 2]
+    assert np.array_equal(scene.face_object[hits.face], instance[vs, us].astype(scene.face_object.dtype))
+    expect = calib.fu * calib.baseline / depth
+    np.testing.assert_allclose(disparity[vs, us], expect, rtol=0, atol=1e-4)
+    # And nothing is hit where the map is empty (a sample of background pixels in the meshes' boxes).
+    bv, bu = np.nonzero(instance == 0)
+    pick = np.random.default_rng(1).choice(len(bu), size=min(300, len(bu)), replace=False)
+    bdirs = np.linalg.solve(m, np.stack([bu[pick], bv[pick], np.ones(len(pick))]).astype(float)).T
+    bdirs *= np.sign(np.linalg.det(m))
+    bg = ReferenceRayCaster(scene, chunk=64).cast(centre, bdirs)
+    near_edge = ~same[bv[pick], bu[pick]]
+    assert not np.any(bg.mask & ~near_edge)
+
+
+def test_quality_table_against_the_exact_gt(runs: dict[str, Run]) -> None:
+    for variant, run in runs.items():
+        summary = run.manifest["summary"]
+        assert summary["variant"] == variant
+        assert summary["frames"] == 5 and summary["instances"] == len(run.instances)
+        quality = summary["quality_vs_exact_gt"]
+        expected = {"frames", "instance", "full_frame", "mask_iou"}
+        if variant == "pob":
+            expected |= {"sgbm_instance", "sgbm_full_frame"}
+        assert set(quality) == expected
+        for name in expected - {"frames", "mask_iou"}:
+            table = quality[name]
+            assert {"pixel_epe", "object_epe", "d1", "density", "pixels", "valid_pixels"} <= set(table)
+            assert table["pixels"] > 0 and 0 < table["density"] <= 1
+            assert table["instances"] - table["instances_unmatched"] >= 1
+        assert quality["frames"] == 5
+        assert 0.5 < quality["mask_iou"]["mean_iou"] <= 1 and quality["mask_iou"]["instances"] >= 10
+        # Shapes fitted to the points follow the cars closely: well under a pixel of disparity error.
+        assert quality["instance"]["object_epe"] < 0.5
+    pob = runs["pob"].manifest["summary"]["quality_vs_exact_gt"]
+    # The point of pseudo-GT: fitted shapes beat the SGBM they were fitted to, on the same pixels.
+    assert pob["instance"]["object_epe"] < pob["sgbm_instance"]["object_epe"]
+    assert pob["instance"]["pixel_epe"] < pob["sgbm_instance"]["pixel_epe"]
+    assert pob["instance"]["pixels"] == pob["sgbm_instance"]["pixels"]
+
+
+def test_preview_writes_a_png(runs: dict[str, Run], tmp_path: Path) -> None:
+    run = runs["vob"]
+    png = tmp_path / "frame.png"
+    STAGE.preview(run.out, png)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 1000
+    item = run.frames[0]["image_id"]
+    png2 = tmp_path / "item.png"
+    STAGE.preview(run.out, png2, item=item)
+    assert png2.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
