@@ -255,11 +255,18 @@ FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
 def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
     """vob pseudo-GT on real KITTI frames (``root``: the shared fixtures by default): for each
     labelled car, the rendered depth against the LiDAR points that project into its rendered mask
-    (median absolute depth error), with the profile's shape basis."""
+    (median absolute depth error), with the profile's shape basis.
+
+    Two point sets: every LiDAR point projecting into the mask, and those of them inside the car's
+    box (enlarged as fit-shapes enlarges it). The LiDAR sits 0.27 m behind and 0.08 m above camera
+    2, so it sees road and walls the car hides from the camera; those project into the mask too
+    and are not observations of the car."""
     from pipeline.kitti import KittiLayout, read_calib, read_velodyne
     import dataclasses
 
     from pipeline.config import Config
+    from pipeline.geometry import Boxes3D
+    from pipeline.instance_points import points_in_object_frame
     from pipeline.runner import Pipeline, RunOptions
     from stages import STAGES
     from stages.fit_shapes import load_instances
@@ -287,16 +294,30 @@ def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
         u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
         ok = (u >= 0) & (v >= 0) & (u < inst.shape[1]) & (v < inst.shape[0])
         u, v, depth = u[ok], v[ok], depth[ok]
+        pts = pts[ok]
         hit = inst[v, u] == r["line"]
-        rendered = calib.fu * calib.baseline / disp[v[hit], u[hit]]
-        err = np.abs(rendered - depth[hit])
-        cars.append({"image_id": r["image_id"], "line": r["line"], "depth_m": round(r["loc_z"], 2),
-                     "fit_status": r["status"], "points_fitted": r["n_points"], "lidar_in_mask": int(hit.sum()),
-                     "median_abs_depth_error_m": round(float(np.median(err)), 4) if hit.any() else None})
-    errs = [c["median_abs_depth_error_m"] for c in cars if c["median_abs_depth_error_m"] is not None]
-    return {"root": str(root), "render_pseudo_gt_version": results[-1].version, "cars": cars,
-            "median_of_medians_m": round(float(np.median(errs)), 4) if errs else None,
-            "cars_below_10cm": sum(e < 0.10 for e in errs)}
+        box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+        fp = real.config["fit_shapes"]
+        obj = box.rect_to_object(pts, 0)
+        in_box = np.zeros(len(pts), bool)
+        if r["h"] > 0 and r["w"] > 0 and r["l"] > 0:
+            kept = points_in_object_frame(pts, box, fp.box_enlarge, fp.ground_clearance)
+            in_box = np.isin(obj.view([("", obj.dtype)] * 3).ravel(), kept.view([("", kept.dtype)] * 3).ravel())
+        err = np.abs(calib.fu * calib.baseline / np.where(hit, disp[v, u], 1.0) - depth)
+        row = {"image_id": r["image_id"], "line": r["line"], "depth_m": round(r["loc_z"], 2),
+               "fit_status": r["status"], "points_fitted": r["n_points"],
+               "lidar_in_mask": int(hit.sum()), "lidar_in_mask_and_box": int((hit & in_box).sum())}
+        for key, sel in (("median_abs_depth_error_m", hit & in_box), ("median_abs_depth_error_all_in_mask_m", hit)):
+            row[key] = round(float(np.median(err[sel])), 4) if sel.any() else None
+        cars.append(row)
+    out: dict = {"root": str(root), "render_pseudo_gt_version": results[-1].version, "cars": cars}
+    for key in ("median_abs_depth_error_m", "median_abs_depth_error_all_in_mask_m"):
+        errs = [c[key] for c in cars if c[key] is not None]
+        name = "car_points" if key == "median_abs_depth_error_m" else "all_in_mask"
+        out[f"{name}_median_of_car_medians_m"] = round(float(np.median(errs)), 4) if errs else None
+        out[f"{name}_cars_below_10cm"] = sum(e < 0.10 for e in errs)
+    out["cars"] = cars
+    return out
 
 
 BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,

@@ -164,19 +164,33 @@ def parse_axes(spec: str) -> np.ndarray:
     return rot
 
 
-def to_object_frame(vertices: np.ndarray, faces: np.ndarray, rotation: np.ndarray, unit_scale: float,
-                    length: float | None) -> tuple[np.ndarray, float]:
-    """Rotate into the object frame, scale to metres and place the origin at the bottom centre.
+def to_object_frame(vertices: np.ndarray, faces: np.ndarray, rotation: np.ndarray, unit_scale: float
+                    ) -> np.ndarray:
+    """Rotate into the object frame, scale to metres (``unit_scale`` metres per file unit) and place
+    the origin at the bottom centre. Only vertices used by faces count for the bounds."""
+    v = np.asarray(vertices, float) @ np.asarray(rotation, float).T * float(unit_scale)
+    return _bottom_centred(v, faces)
 
-    ``unit_scale`` is metres per file unit; ``length``, when given, instead scales uniformly so the
-    extent along x (the car's length) is that many metres. Returns (vertices, scale applied).
-    Only vertices used by faces count for the bounds.
-    """
-    v = np.asarray(vertices, float) @ np.asarray(rotation, float).T
+
+def _bottom_centred(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
     used = v[np.unique(faces)]
     lo, hi = used.min(axis=0), used.max(axis=0)
-    scale = float(unit_scale) if length is None else float(length) / float(hi[0] - lo[0])
-    v = v * scale
-    lo, hi = lo * scale, hi * scale
     # x and z centred; y down, so the bottom is the largest y and goes to 0.
-    return v - np.array([(lo[0] + hi[0]) / 2, hi[1], (lo[2] + hi[2]) / 2]), scale
+    return v - np.array([(lo[0] + hi[0]) / 2, hi[1], (lo[2] + hi[2]) / 2])
+
+
+def rescale(vertices: np.ndarray, faces: np.ndarray, length: float | None = None,
+            dims: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """An object-frame mesh scaled uniformly to ``length`` (its x extent), or per axis to ``dims``
+    = (length, width, height) along (x, z, y), re-centred at the bottom. Returns (vertices, the
+    (x, y, z) scale factors applied)."""
+    v = np.asarray(vertices, float)
+    used = v[np.unique(faces)]
+    ext = used.max(axis=0) - used.min(axis=0)
+    if dims is not None:
+        factors = np.array([dims[0] / ext[0], dims[2] / ext[1], dims[1] / ext[2]])
+    elif length is not None:
+        factors = np.full(3, length / ext[0])
+    else:
+        factors = np.ones(3)
+    return _bottom_centred(v * factors, faces), factors

@@ -5,9 +5,11 @@ a seed stream the scenes never use (scene cars draw seeds below 2**31; these sta
 paper's Google 3D Warehouse models differ from KITTI's cars. With ``cad.dir`` set, a user's folder of
 ``.obj/.off/.ply/.glb/.gltf/.stl`` files instead (ShapeNet's ``<synset>/<model>/models/
 model_normalized.obj`` layout included), rotated by ``cad.axes`` into the object frame and brought to
-metric size by ``cad.size_rule``: ``units`` multiplies by ``cad.unit_scale`` (metres per file unit);
-``length`` scales each model so its length is drawn from N(length_mean, length_std), clipped to
-two sigma, seeded per model id (ShapeNet models are unit-normalised, so they need this).
+metric size by ``cad.unit_scale`` (metres per file unit). Then ``cad.size_rule``, for both sources:
+``native`` keeps that size; ``length`` scales each model uniformly to a length drawn from
+N(length_mean, length_std); ``dims`` scales per axis to a length, width and height drawn from their
+normals (a KITTI-like population from any library). Draws are clipped to two sigma and seeded per
+model id. ShapeNet models are unit-normalised, so they need ``length`` or ``dims``.
 
 A mesh that cannot be read or used gets a status row and a reason (see ``shape_prior.meshes``) and
 no file; the stage goes on.
@@ -30,7 +32,8 @@ import numpy as np
 from pipeline.arrays import write_table
 from pipeline.config import ConfigError
 from pipeline.stage import Stage, StageContext
-from shape_prior.meshes import check_mesh, find_mesh_files, parse_axes, read_mesh, MeshReadError, to_object_frame
+from shape_prior.meshes import (MeshReadError, check_mesh, find_mesh_files, parse_axes, read_mesh, rescale,
+                                to_object_frame)
 
 CODE_VERSION = 1
 # Scene cars draw their seeds from rng.integers(2**31 - 1); the library's never collide with them.
@@ -44,18 +47,26 @@ class CadParams:
     seed: int
     format: Literal["ply", "obj"]
     axes: str
-    size_rule: Literal["units", "length"]
+    size_rule: Literal["native", "length", "dims"]
     unit_scale: float
     length_mean: float
     length_std: float
+    width_mean: float
+    width_std: float
+    height_mean: float
+    height_std: float
     strict: bool
     chunk_size: int
 
     def __post_init__(self) -> None:
         if self.n_models < 0 or (not self.dir and self.n_models < 2):
             raise ValueError("n_models must be >= 2 for the procedural library (0 = every file of cad.dir)")
-        if self.unit_scale <= 0 or self.length_mean <= 0 or self.length_std < 0:
-            raise ValueError("unit_scale and length_mean must be positive and length_std >= 0")
+        means = (self.length_mean, self.width_mean, self.height_mean)
+        stds = (self.length_std, self.width_std, self.height_std)
+        if self.unit_scale <= 0 or min(means) <= 0 or min(stds) < 0:
+            raise ValueError("unit_scale and the size means must be positive, the size stds >= 0")
+        if max(2 * s / m for s, m in zip(stds, means)) >= 1:
+            raise ValueError("a size std must be below half its mean (draws are clipped to 2 sigma)")
         if self.chunk_size < 1:
             raise ValueError("chunk_size must be >= 1")
         parse_axes(self.axes)  # a bad mapping fails when the profile loads
@@ -103,10 +114,20 @@ def _items(ctx: StageContext) -> list[str]:
     return [model_id for model_id, _ in _folder_models(p)]
 
 
-def _model_length(params: CadParams, model_id: str) -> float:
+def _apply_size_rule(params: CadParams, model_id: str, vertices: np.ndarray, faces: np.ndarray
+                     ) -> tuple[np.ndarray, float]:
+    """The mesh at the size ``cad.size_rule`` gives, and its length scale factor."""
+    if params.size_rule == "native":
+        return vertices, 1.0
     rng = np.random.default_rng([params.seed, zlib.crc32(model_id.encode())])
-    z = float(np.clip(rng.standard_normal(), -2.0, 2.0))
-    return params.length_mean + params.length_std * z
+    z = np.clip(rng.standard_normal(3), -2.0, 2.0)
+    length = params.length_mean + params.length_std * z[0]
+    if params.size_rule == "length":
+        v, factors = rescale(vertices, faces, length=length)
+    else:
+        v, factors = rescale(vertices, faces, dims=(length, params.width_mean + params.width_std * z[1],
+                                                    params.height_mean + params.height_std * z[2]))
+    return v, float(factors[0])
 
 
 def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -154,6 +175,8 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             row.update(car_class=car.params.car_class, seed=seed)
             v, f = np.asarray(car.mesh.vertices, float), np.asarray(car.mesh.faces, np.int64)
             check, v, f = check_mesh(v, f, strict=p.strict)
+            if check.status == "ok":
+                v, row["scale"] = _apply_size_rule(p, model_id, v, f)
             _finish_row(row, ctx, v, f, check)
             rows.append(row)
         return rows
@@ -171,8 +194,8 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             continue
         check, v, f = check_mesh(v, f, strict=p.strict)
         if check.status == "ok":
-            length = _model_length(p, model_id) if p.size_rule == "length" else None
-            v, row["scale"] = to_object_frame(v, f, rotation, p.unit_scale, length)
+            v, row["scale"] = _apply_size_rule(p, model_id, to_object_frame(v, f, rotation, p.unit_scale), f)
+            row["scale"] *= p.unit_scale
         _finish_row(row, ctx, v, f, check)
         rows.append(row)
     return rows

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from shape_prior.meshes import (AXES_PRESETS, MeshReadError, check_mesh, find_mesh_files, parse_axes, read_mesh,
-                                to_object_frame)
+                                rescale, to_object_frame)
 
 
 def box() -> tuple[np.ndarray, np.ndarray]:
@@ -103,9 +103,12 @@ def test_object_frame_places_the_bottom_centre_at_the_origin_and_scales() -> Non
     # A ShapeNet-like box: unit-normalised, y up, long along z.
     m = trimesh.creation.box(extents=(0.4, 0.35, 1.0))
     v = np.asarray(m.vertices) + [0.1, 0.2, 0.3]
-    out, scale = to_object_frame(v, m.faces, parse_axes("shapenet"), 1.0, length=4.2)
+    out, factors = rescale(to_object_frame(v, m.faces, parse_axes("shapenet"), 1.0), m.faces, length=4.2)
     lo, hi = out.min(axis=0), out.max(axis=0)
-    assert np.isclose(scale, 4.2) and np.allclose(hi - lo, [4.2, 0.35 * 4.2, 0.4 * 4.2])
+    assert np.allclose(factors, 4.2) and np.allclose(hi - lo, [4.2, 0.35 * 4.2, 0.4 * 4.2])
     assert np.allclose([lo[0] + hi[0], hi[1], lo[2] + hi[2]], 0.0) and lo[1] < 0  # y down: the car is above 0
-    out, scale = to_object_frame(v * 1000, m.faces, parse_axes("shapenet"), 0.001, length=None)
-    assert np.isclose(scale, 0.001) and np.allclose(out.max(axis=0) - out.min(axis=0), [1.0, 0.35, 0.4])
+    out = to_object_frame(v * 1000, m.faces, parse_axes("shapenet"), 0.001)
+    assert np.allclose(out.max(axis=0) - out.min(axis=0), [1.0, 0.35, 0.4])
+    # Per axis: (length, width, height) along (x, z, y).
+    out, factors = rescale(out, m.faces, dims=(3.9, 1.6, 1.5))
+    assert np.allclose(out.max(axis=0) - out.min(axis=0), [3.9, 1.5, 1.6]) and np.isclose(out.max(axis=0)[1], 0)

@@ -60,7 +60,7 @@ def write_folder(root: Path) -> None:
 def test_user_folder_orients_scales_and_records_bad_meshes(tmp_path: Path) -> None:
     folder = tmp_path / "cad"
     write_folder(folder)
-    _, out, rows = run(tmp_path / "art", f"cad.dir={folder}", "cad.n_models=0")
+    _, out, rows = run(tmp_path / "art", f"cad.dir={folder}", "cad.n_models=0", "cad.size_rule=length")
     by_id = {r["model_id"]: r for r in rows}
     assert set(by_id) == {"good", "double_sided", "nan", "broken", "points"}
     good = by_id["good"]
@@ -74,7 +74,20 @@ def test_user_folder_orients_scales_and_records_bad_meshes(tmp_path: Path) -> No
     assert by_id["points"]["status"] in ("unreadable", "empty")
     assert all(r["file"] == "" for r in rows if r["status"] != "ok")
     _, _, lenient = run(tmp_path / "art2", f"cad.dir={folder}", "cad.n_models=0", "cad.strict=false")
+    native = {r["model_id"]: r for r in lenient}["good"]
+    assert np.isclose(native["length"], 1.0) and native["scale"] == 1.0  # the file's own size
     assert {r["model_id"]: r["status"] for r in lenient}["double_sided"] == "ok"
+
+
+def test_dims_rule_gives_a_kitti_like_population(tmp_path: Path) -> None:
+    _, _, native = run(tmp_path / "n")
+    _, out, rows = run(tmp_path / "d", "cad.size_rule=dims")
+    for dim, mean, std in (("length", 3.88, 0.43), ("width", 1.63, 0.10), ("height", 1.53, 0.14)):
+        vals = np.array([r[dim] for r in rows])
+        assert np.all(np.abs(vals - mean) <= 2 * std + 1e-9), dim
+    # Same procedural cars, other sizes: the seeds are the native library's.
+    assert [r["seed"] for r in rows] == [r["seed"] for r in native]
+    assert any(abs(a["length"] - b["length"]) > 0.05 for a, b in zip(rows, native))
 
 
 def test_editing_a_mesh_in_the_folder_changes_the_version(tmp_path: Path) -> None:

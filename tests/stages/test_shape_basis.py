@@ -86,7 +86,7 @@ def test_unusable_models_are_recorded_and_left_out(tmp_path: Path) -> None:
     text[first_v] = "v nan 0 0"
     (folder / "nan.obj").write_text("\n".join(text) + "\n")
     pipe = tiny_pipeline(tmp_path / "art", (f"cad.dir={folder}", "cad.n_models=0", "cad.axes=identity",
-                                            "cad.size_rule=units", "shape_basis.holdout=0.34"))
+                                            "cad.size_rule=native", "shape_basis.holdout=0.34"))
     pipe.run("shape-basis", RunOptions(quiet=True))
     out = pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
     status = {r["model_id"]: (r["status"], r["reason"]) for r in pq.read_table(out / "models.parquet").to_pylist()}
