@@ -320,6 +320,60 @@ def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
     return out
 
 
+def _process_chunk(args: tuple) -> tuple[int, float]:
+    """Worker: one stage's process() on a chunk of frames in a scratch directory."""
+    profile, sections, store_root, stage, ids, workdir = args
+    from pipeline.config import Config
+    from pipeline.runner import Pipeline
+    from pipeline.store import Store
+    from stages import STAGES
+
+    pipe = Pipeline(STAGES, Config(profile, sections), Store(Path(store_root)))
+    ctx = pipe.context(stage, Path(workdir))
+    Path(workdir).mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rows = pipe.stage(stage).process(ctx, ids)
+    n = sum(len(r.get("instances", [])) for r in rows)
+    return n, time.perf_counter() - t0
+
+
+def pseudo_gt_throughput(pipe, n_frames: int = 120, workers: int = 2, target: int = 28000) -> dict:
+    """fit-shapes then render-pseudo-gt on ``n_frames`` frames with a pool of ``workers`` processes
+    (how the stages run), timed per stage after the workers have warmed up, and the rate
+    extrapolated to ``target`` instances (KITTI's training-set cars)."""
+    import multiprocessing as mp
+    import tempfile
+
+    import pyarrow.parquet as pq
+
+    pipe.run("render-pseudo-gt")  # inputs of both stages exist
+    frames = pq.read_table(pipe.store.version_dir("dataset", pipe.resolve("dataset").version) / "frames.parquet")
+    ids = [f["image_id"] for f in frames.to_pylist() if f["status"] == "ok"][:n_frames]
+    chunks = [ids[i:i + 10] for i in range(0, len(ids), 10)]
+    import os
+
+    from pipeline.runner import WORKER_THREAD_VARS
+
+    out: dict = {"frames": len(ids), "workers": workers, "variant": pipe.config["pseudo_gt"].variant}
+    os.environ.update({k: "1" for k in WORKER_THREAD_VARS})  # as the runner's workers
+    with tempfile.TemporaryDirectory() as tmp, mp.get_context("spawn").Pool(workers) as pool:
+        common = (pipe.config.profile, dict(pipe.config.sections), str(pipe.store.root))
+        total = 0.0
+        for stage in ("fit-shapes", "render-pseudo-gt"):
+            warm = [(*common, stage, chunks[0][:1], f"{tmp}/{stage}-warm{w}") for w in range(workers)]
+            pool.map(_process_chunk, warm)
+            t0 = time.perf_counter()
+            res = pool.map(_process_chunk, [(*common, stage, c, f"{tmp}/{stage}") for c in chunks], chunksize=1)
+            wall = time.perf_counter() - t0
+            n = sum(r[0] for r in res)
+            total += wall
+            out[stage] = {"instances": n, "wall_seconds": round(wall, 2), "instances_per_second": round(n / wall, 1)}
+        n = out["fit-shapes"]["instances"]
+    out["combined_instances_per_second"] = round(n / total, 1)
+    out[f"minutes_for_{target}_instances"] = round(target / (n / total) / 60, 2)
+    return out
+
+
 BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
-                                   "real-pseudo-gt": real_pseudo_gt}
+                                   "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput}

@@ -26,6 +26,28 @@ def points_in_object_frame(rect_points: np.ndarray, box: Boxes3D, enlarge: float
     return obj[keep]
 
 
+class FramePoints:
+    """A frame's rect-frame points, sorted once along x so that each box only looks at the points
+    near it (a vertical cylinder around the box; the result is the points in their original order,
+    exactly those ``points_in_object_frame`` would keep from all of them)."""
+
+    def __init__(self, rect_points: np.ndarray) -> None:
+        p = np.asarray(rect_points, np.float64).reshape(-1, 3)
+        self.points = p[np.all(np.isfinite(p), axis=1)]
+        self._order = np.argsort(self.points[:, 0], kind="stable")
+        self._xs = self.points[self._order, 0]
+
+    def near(self, box: Boxes3D, enlarge: float) -> np.ndarray:
+        h, w, l = box.dimensions[0]
+        x, _, z = box.location[0]
+        r = float(np.hypot(l / 2 + enlarge, w / 2 + enlarge))
+        lo = int(np.searchsorted(self._xs, x - r, side="left"))
+        hi = int(np.searchsorted(self._xs, x + r, side="right"))
+        idx = self._order[lo:hi]
+        idx = np.sort(idx[np.abs(self.points[idx, 2] - z) <= r])
+        return self.points[idx]
+
+
 def disparity_points(disparity: np.ndarray, calib: Calibration, bbox: tuple[float, float, float, float]) -> np.ndarray:
     """Rect-frame points of the valid (> 0, finite) disparity pixels inside a 2D box (x1, y1, x2,
     y2 in image_2 pixels, pixel centres at integer coordinates as KITTI's boxes)."""

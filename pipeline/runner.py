@@ -76,6 +76,10 @@ def _run_chunk(process: Callable, ctx: StageContext, chunk_index: int, item_ids:
     return chunk_index, seconds
 
 
+# Thread pools each worker process keeps to one thread: one process per core.
+WORKER_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
 def _worker_init() -> None:
     # One process per core: keep each worker's BLAS/OpenCV single-threaded.
     try:
@@ -258,7 +262,7 @@ class Pipeline:
                     _run_chunk(st.process, ctx, i, chunks[i])
                     bar.update(len(chunks[i]))
                 return
-            saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+            saved = {k: os.environ.get(k) for k in WORKER_THREAD_VARS}
             os.environ.update({k: "1" for k in saved})
             try:
                 mp = multiprocessing.get_context("spawn")

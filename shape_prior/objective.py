@@ -75,6 +75,7 @@ class ShapeFitProblem:
         if len(points) != len(dims):
             raise ValueError(f"{len(points)} point sets for {len(dims)} boxes")
         self.basis, self.k, self.weights, self.n = basis, k, weights, len(dims)
+        self.reach_sigmas = float(reach_sigmas)
         self.dims = dims
         scale = 1.0 / basis.grid.voxel_size  # metres -> voxel units
         self.sigma = np.asarray(basis.sigma[:k], np.float64)
@@ -166,7 +167,8 @@ class ShapeFitProblem:
         z = np.asarray(z, np.float64).reshape(len(idx), self.k)
         zz = np.concatenate([z, np.ones((len(idx), 1))], axis=1)
         l_pc = np.einsum("bi,bij,bj->b", zz, self._point_gram[idx], zz)
-        l_dim = np.sum(self._hinge(z, idx) ** 2, axis=1)
+        owner, _, phi = self._active_hinge(z, idx)
+        l_dim = np.bincount(owner, weights=phi**2, minlength=len(idx))
         l_z = np.sum((z / self.sigma) ** 2, axis=1)
         w = self.weights
         return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z,
@@ -230,14 +232,19 @@ class ShapeFitProblem:
         """(B,) the most negative phi (voxel units) at voxels outside each box and beyond the reach
         set: 0 when the reach set held every voxel that matters (the expected case)."""
         z = np.asarray(z, np.float64).reshape(self.n, self.k)
+        out = np.zeros(self.n)
+        # Within the reach box (|z_k| <= reach_sigmas sigma_k) no voxel beyond reach can be inside:
+        # that is how the reach set was chosen. Only instances outside it need looking at.
+        check = np.flatnonzero(np.any(np.abs(z) > self.reach_sigmas * self.sigma, axis=1))
+        if not len(check):
+            return out
         beyond = np.ones(self.basis.grid.size, bool)
         beyond[self.reach] = False
         idx = np.flatnonzero(beyond)
         mean, comps = self._mean_all[idx], self._comps_all[:, idx]
-        outside = self._outside(self.basis.grid.points()[idx])
-        out = np.zeros(self.n)
-        for lo in range(0, self.n, 64):  # bounded memory: (64, voxels)
-            hi = min(self.n, lo + 64)
-            phi = mean[None] + z[lo:hi] @ comps
-            out[lo:hi] = np.minimum(0.0, np.where(outside[lo:hi], phi, 0.0).min(axis=1))
+        centres = self.basis.grid.points()[idx]
+        for lo in range(0, len(check), 64):  # bounded memory: (64, voxels)
+            sel = check[lo:lo + 64]
+            phi = mean[None] + z[sel] @ comps
+            out[sel] = np.minimum(0.0, np.where(self._outside(centres, sel), phi, 0.0).min(axis=1))
         return out

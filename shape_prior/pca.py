@@ -38,13 +38,21 @@ class ShapeBasis:
         k = z.shape[-1]
         if k > self.n_components:
             raise ValueError(f"{k} coefficients given but the basis has {self.n_components} components")
-        flat = self.mean.astype(np.float64) + z @ self.components[:k].astype(np.float64)
+        flat = self._mean64 + z @ self._components64[:k]
         return flat.reshape(*z.shape[:-1], *self.grid.shape)
+
+    @functools.cached_property
+    def _mean64(self) -> np.ndarray:
+        return self.mean.astype(np.float64)
+
+    @functools.cached_property
+    def _components64(self) -> np.ndarray:
+        return self.components.astype(np.float64)
 
     def project(self, fields: np.ndarray, k: int) -> np.ndarray:
         """Least-squares coefficients (M, k) of volumes (M, N) or (M, *grid.shape)."""
         f = np.asarray(fields, dtype=np.float64).reshape(len(fields), -1)
-        return (f - self.mean) @ self.components[:k].astype(np.float64).T
+        return (f - self._mean64) @ self._components64[:k].T
 
     def volumes(self, k: int) -> np.ndarray:
         """(k + 1, *grid.shape) float32: the mean then the first k components (what samplers take)."""

@@ -76,3 +76,14 @@ def mask_box(instance: np.ndarray, instance_id: int) -> tuple[float, float, floa
     if not len(rows):
         return None
     return float(cols.min()), float(rows.min()), float(cols.max()), float(rows.max())
+
+
+def mask_boxes(instance: np.ndarray) -> dict[int, tuple[float, float, float, float]]:
+    """``mask_box`` of every instance id > 0 present, in one pass over the map."""
+    from scipy import ndimage
+
+    out = {}
+    for i, sl in enumerate(ndimage.find_objects(np.asarray(instance, np.int64)), start=1):
+        if sl is not None:
+            out[i] = (float(sl[1].start), float(sl[0].start), float(sl[1].stop - 1), float(sl[0].stop - 1))
+    return out

@@ -19,10 +19,17 @@ def field_mesh(field: np.ndarray, grid: VoxelGrid, level: float = 0.0) -> tuple[
     from skimage.measure import marching_cubes
 
     f = np.asarray(field, dtype=np.float32).reshape(grid.shape)
-    if not (f.min() < level < f.max()):
+    below = f < level
+    if not below.any() or below.all():
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    verts, faces, _, _ = marching_cubes(f, level=level, spacing=(grid.voxel_size,) * 3)
-    verts = verts.astype(np.float64) + np.asarray(grid.lower) + 0.5 * grid.voxel_size
+    # Only the cells around the inside matter: crop to its bounding box plus one voxel (the same
+    # triangles, about half the work on a car-sized shape).
+    idx = np.argwhere(below)
+    lo = np.maximum(idx.min(axis=0) - 1, 0)
+    hi = np.minimum(idx.max(axis=0) + 2, grid.shape)
+    sub = f[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    verts, faces, _, _ = marching_cubes(sub, level=level, spacing=(grid.voxel_size,) * 3)
+    verts = verts.astype(np.float64) + np.asarray(grid.lower) + (lo + 0.5) * grid.voxel_size
     # (With its default gradient_direction, scikit-image winds the faces with normals towards
     # higher values: outwards for a signed distance.)
     return verts, faces.astype(np.int64)

@@ -118,7 +118,7 @@ def _instance_points(ctx: StageContext, image_id: str, calib, records) -> tuple[
     """(rect points of the frame for vob | the disparity map for pob) -> per-record point arrays,
     their counts inside the box before subsampling, and the non-finite LiDAR rows dropped."""
     from pipeline.geometry import Boxes3D
-    from pipeline.instance_points import disparity_points, points_in_object_frame, subsample
+    from pipeline.instance_points import FramePoints, disparity_points, points_in_object_frame, subsample
     from pipeline.kitti import KittiLayout
     from stages.dataset import dataset_root
 
@@ -130,9 +130,9 @@ def _instance_points(ctx: StageContext, image_id: str, calib, records) -> tuple[
         velo = layout.velodyne(image_id)
         if velo.exists():
             xyz, dropped = _read_lidar(velo)
-            rect = calib.velo_to_rect(xyz)
+            rect = FramePoints(calib.velo_to_rect(xyz))
         else:
-            rect = np.zeros((0, 3))
+            rect = FramePoints(np.zeros((0, 3)))
     else:
         from stages.init_disparity import load_disparity
 
@@ -140,7 +140,7 @@ def _instance_points(ctx: StageContext, image_id: str, calib, records) -> tuple[
     kept, in_box = [], []
     for line, rec in records:
         box = Boxes3D([[*rec.location, *rec.dimensions, rec.rotation_y]])
-        src = rect if variant == "vob" else disparity_points(disp, calib, rec.bbox)
+        src = rect.near(box, p.box_enlarge) if variant == "vob" else disparity_points(disp, calib, rec.bbox)
         obj = points_in_object_frame(src, box, p.box_enlarge, p.ground_clearance)
         in_box.append(len(obj))
         kept.append(subsample(obj, p.max_points, [p.seed, zlib.crc32(image_id.encode()), line]))

@@ -75,7 +75,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 
     from pipeline.kitti import KittiLayout, read_calib
     from shape_prior.pca import ShapeBasis
-    from shape_prior.render import mask_box, project_box, render_instances
+    from shape_prior.render import mask_boxes, project_box, render_instances
     from shape_prior.surface import field_mesh
     from stages.dataset import dataset_root
 
@@ -107,17 +107,22 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         save_npz(ctx.workdir / "pseudo_gt" / f"{image_id}.npz", compress=1, disparity=disparity.astype(np.float32),
                  instance=rendered.instance)
         instances = []
+        boxes = mask_boxes(rendered.instance)
+        flat = rendered.instance.ravel().astype(np.int64)
+        counts = np.bincount(flat, minlength=int(flat.max()) + 1)
+        sums = np.bincount(flat, weights=disparity.ravel(), minlength=len(counts))
         for r, rect, inside in records:
-            mask = rendered.instance == r["line"]
-            left = mask_box(rendered.instance, r["line"])
+            line = r["line"]
+            n_px = int(counts[line]) if line < len(counts) else 0
+            left = boxes.get(line)
             right = project_box(rect, calib.P3, width, height, p.min_depth)
             nan4 = (float("nan"),) * 4
             instances.append({
                 "image_id": image_id, "line": r["line"], "fit_status": r["status"],
-                "pixels": int(mask.sum()),
+                "pixels": n_px,
                 **dict(zip(("left_x1", "left_y1", "left_x2", "left_y2"), left or nan4)),
                 **dict(zip(("right_x1", "right_y1", "right_x2", "right_y2"), right or nan4)),
-                "mean_disparity": float(disparity[mask].mean()) if mask.any() else 0.0,
+                "mean_disparity": float(sums[line] / n_px) if n_px else 0.0,
                 "vertices_inside_box": inside,
             })
         rows.append({"image_id": image_id, "status": "ok", "instances_rendered": len(records),
