@@ -80,6 +80,9 @@ bench: $(STAMP)
 	$(DISPRCNN) bench synth-speed $(PROFILE_ARGS)
 	$(DISPRCNN) bench tsdf $(PROFILE_ARGS)
 	$(DISPRCNN) bench field-sampling $(PROFILE_ARGS)
+	$(DISPRCNN) bench shape-solver $(PROFILE_ARGS)
+	$(DISPRCNN) bench pseudo-gt-throughput $(PROFILE_ARGS)
+	$(DISPRCNN) bench real-pseudo-gt $(PROFILE_ARGS)
 
 clean-artifacts:
 	rm -rf artifacts/*/ artifacts/bench

@@ -255,7 +255,9 @@ FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
 def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
     """vob pseudo-GT on real KITTI frames (``root``: the shared fixtures by default): for each
     labelled car, the rendered depth against the LiDAR points that project into its rendered mask
-    (median absolute depth error), with the profile's shape basis.
+    (median absolute depth error). The profile's settings, except: dataset.root = ``root``,
+    pseudo_gt.variant = vob, and a procedural CAD library scaled to KITTI's car sizes
+    (cad.size_rule = dims, as the paper profile has it) unless the profile names a cad.dir.
 
     Two point sets: every LiDAR point projecting into the mask, and those of them inside the car's
     box (enlarged as fit-shapes enlarges it). The LiDAR sits 0.27 m behind and 0.08 m above camera
@@ -276,6 +278,8 @@ def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
     sections = dict(pipe.config.sections)
     sections["dataset"] = dataclasses.replace(sections["dataset"], root=str(root))
     sections["pseudo_gt"] = dataclasses.replace(sections["pseudo_gt"], variant="vob")
+    if not sections["cad"].dir:
+        sections["cad"] = dataclasses.replace(sections["cad"], size_rule="dims")
     real = Pipeline(STAGES, Config(pipe.config.profile, sections), pipe.store)
     results = real.run("render-pseudo-gt", RunOptions(quiet=True))
     render = results[-1].path
