@@ -21,10 +21,10 @@ PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIA
 STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
-	fit-shapes render-pseudo-gt pseudo-gt dag artifacts clean-artifacts
+	fit-shapes render-pseudo-gt pseudo-gt evaluate dag artifacts clean-artifacts
 
 # Every sink of the DAG (the runner builds what each needs).
-all: render-pseudo-gt
+all: evaluate
 
 # The virtual environment: torch pinned to the builds this machine ships; pyproject keeps loose
 # ranges so GPU machines keep their own.
@@ -65,6 +65,9 @@ render-pseudo-gt: $(STAMP)
 # The product's headline: data -> cad-library -> shape-basis -> (init-disparity) -> fit-shapes ->
 # render-pseudo-gt, LiDAR-free by default (VARIANT=vob fits to LiDAR instead).
 pseudo-gt: render-pseudo-gt
+
+evaluate: $(STAMP)
+	$(DISPRCNN) evaluate $(STAGE_ARGS)
 
 dag: $(STAMP)
 	$(DISPRCNN) dag $(PROFILE_ARGS)

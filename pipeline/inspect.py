@@ -102,6 +102,9 @@ def inspect_version(store: Store, stage: str, version: str) -> str:
     for path in sorted(root.glob("*.npz")):
         with np.load(path) as data:
             lines.append(f"  arrays {path.name}: " + ", ".join(f"{k} {data[k].dtype}{list(data[k].shape)}" for k in data.files))
+    report = root / "report.md"
+    if report.is_file():  # a stage that writes a report (evaluate) shows its tables as written
+        lines += ["", report.read_text().rstrip()]
     return "\n".join(lines)
 
 

@@ -1,0 +1,245 @@
+"""``evaluate``: the numbers the project claims, in one artifact with a report.
+
+- **Disparity** on object pixels (paper Table 2 definitions, ``pipeline.disparity_metrics``) of every
+  disparity the pipeline made (the init-disparity SGBM maps, the pseudo-GT; iDispNet's when its stage
+  lands) against every reference the dataset has: the synthetic world's exact disparity, LiDAR
+  projected into image_2 (nearest return per pixel), and the pseudo-GT itself for the other methods.
+  The object pixels are the GT car masks on the synthetic world, the pseudo-GT masks elsewhere
+  (real KITTI ships no masks). Pseudo-GT is measured as instance disparity (car k's map on the pixels
+  where its mask and the reference mask of k agree) and as a full-frame map.
+- **KITTI AP** (``pipeline.kitti_eval``, the devkit's rules) once a stage writes 3D detections.
+- **Runtime**: each upstream stage's wall time per frame (or per model), from the manifests.
+
+Output: ``disparity.parquet``, ``runtime.parquet``, ``report.md`` and a self-contained
+``report.html`` (tables and the PNG previews inlined). ``disprcnn inspect evaluate`` prints them.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.arrays import write_table
+from pipeline.stage import Stage, StageContext
+
+CODE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    split: str  # the frames evaluated: a split of the dataset (val), or "all"
+    lidar_min_depth: float  # metres: LiDAR returns closer than this are not projected
+
+    def __post_init__(self) -> None:
+        if not self.split or self.lidar_min_depth <= 0:
+            raise ValueError("split must be named and lidar_min_depth > 0")
+
+
+def _upstream(config) -> tuple[str, ...]:
+    up = ("dataset", "render-pseudo-gt")
+    return up + (("init-disparity",) if config["pseudo_gt"].variant == "pob" else ())
+
+
+def lidar_disparity(points_rect: np.ndarray, calib, height: int, width: int, min_depth: float) -> np.ndarray:
+    """Sparse image_2 disparity from rect-frame LiDAR points: f*B/Z at the pixel each point projects
+    to (rounded), the nearest return where several share a pixel, 0 elsewhere."""
+    p = points_rect[points_rect[:, 2] > min_depth]
+    uv, z = calib.rect_to_img(p, 2)
+    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    ok = (u >= 0) & (v >= 0) & (u < width) & (v < height)
+    u, v, z = u[ok], v[ok], z[ok]
+    order = np.argsort(-z, kind="stable")  # far first: the nearest is written last and wins
+    disp = np.zeros((height, width))
+    disp[v[order], u[order]] = calib.fu * calib.baseline / z[order]
+    return disp
+
+
+def _frames(ctx: StageContext) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    frames = [f for f in pq.read_table(ctx.inputs["dataset"] / "frames.parquet").to_pylist() if f["status"] == "ok"]
+    if ctx.params.split != "all":
+        frames = [f for f in frames if ctx.params.split in f["split"].split(",")]
+    if not frames:
+        raise ValueError(f"evaluate: no usable frame in split {ctx.params.split!r}")
+    return frames
+
+
+def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
+    from pipeline.disparity_metrics import DisparityAccumulator
+    from pipeline.kitti import KittiLayout, read_calib, read_label, read_png_uint16, read_velodyne
+    from stages.dataset import dataset_root
+
+    root = dataset_root(ctx.inputs["dataset"])
+    layout = KittiLayout(root)
+    synthetic = (root / "training" / "disparity_gt_2").is_dir()
+    acc: dict[tuple[str, str, str], DisparityAccumulator] = {}
+
+    def add(method: str, reference: str, region: str, pred, ref, masks, fb, valid=None) -> None:
+        acc.setdefault((method, reference, region), DisparityAccumulator()).add(pred, ref, masks, fb, valid)
+
+    for f in frames:
+        image_id = f["image_id"]
+        calib = read_calib(layout.calib(image_id))
+        fb = calib.fu * calib.baseline
+        with np.load(ctx.inputs["render-pseudo-gt"] / "pseudo_gt" / f"{image_id}.npz") as z:
+            pgt, pinst = z["disparity"].astype(np.float64), z["instance"].astype(np.int64)
+        refs: dict[str, np.ndarray] = {}
+        if synthetic:
+            refs["exact"] = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+            gt_inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png").astype(np.int64)
+            cars = [i for i, rec in enumerate(read_label(layout.label_2(image_id)), start=1) if rec.type == "Car"]
+            masks = np.where(np.isin(gt_inst, cars), gt_inst, 0)
+        else:
+            masks = pinst
+        if layout.velodyne(image_id).exists():
+            pts = calib.velo_to_rect(read_velodyne(layout.velodyne(image_id))[:, :3])
+            refs["lidar"] = lidar_disparity(pts, calib, f["height"], f["width"], ctx.params.lidar_min_depth)
+        methods = {"pseudo_gt": pgt}
+        if "init-disparity" in ctx.inputs:
+            from stages.init_disparity import load_disparity
+
+            methods["sgbm"] = load_disparity(ctx.inputs["init-disparity"], image_id)
+        for ref_name, ref in refs.items():
+            for name, pred in methods.items():
+                add(name, ref_name, "full_frame", pred, ref, masks, fb)
+                if name == "pseudo_gt":
+                    add(name, ref_name, "instance", pred, ref, masks, fb, valid=(pinst == masks))
+        if "sgbm" in methods:  # the pseudo-GT as the reference, on its own masks
+            add("sgbm", "pseudo_gt", "full_frame", methods["sgbm"], pgt, pinst, fb)
+    rows = []
+    for (method, reference, region), a in sorted(acc.items()):
+        rows.append({"method": method, "reference": reference, "region": region, **a.summary()})
+    return rows
+
+
+def _runtime_table(ctx: StageContext, stages_dir: Path) -> list[dict]:
+    """Wall seconds per item of every stage this evaluation depends on, from their manifests."""
+    rows, seen = [], set()
+    todo = list(ctx.inputs.items())
+    while todo:
+        name, path = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        manifest = json.loads((Path(path) / "manifest.json").read_text())
+        items = (manifest.get("items") or {}).get("total") or 0
+        wall = float(manifest.get("wall_seconds", 0.0))
+        rows.append({"stage": name, "version": manifest["version"], "items": int(items), "wall_seconds": wall,
+                     "seconds_per_item": wall / items if items else None})
+        for up, version in manifest.get("inputs", {}).items():
+            todo.append((up, stages_dir / up / version))
+    order = {n: i for i, n in enumerate(["synth-data", "dataset", "cad-library", "shape-basis", "init-disparity",
+                                         "fit-shapes", "render-pseudo-gt"])}
+    return sorted(rows, key=lambda r: order.get(r["stage"], 99))
+
+
+def _markdown_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
+    head = "| " + " | ".join(title for _, title, _ in columns) + " |"
+    rule = "|" + "|".join("---" for _ in columns) + "|"
+    body = []
+    for r in rows:
+        cells = []
+        for key, _, fmt in columns:
+            v = r.get(key)
+            cells.append("" if v is None or (isinstance(v, float) and np.isnan(v)) else format(v, fmt))
+        body.append("| " + " | ".join(cells) + " |")
+    return "\n".join([head, rule, *body])
+
+
+DISPARITY_COLUMNS = [("method", "method", ""), ("reference", "reference", ""), ("region", "pixels", ""),
+                     ("object_epe", "object EPE (px)", ".3f"), ("pixel_epe", "pixel EPE (px)", ".3f"),
+                     ("depth_rmse", "depth RMSE (m)", ".3f"), ("d1", "D1", ".2%"), ("density", "density", ".3f"),
+                     ("instances", "instances", "d")]
+RUNTIME_COLUMNS = [("stage", "stage", ""), ("version", "version", ""), ("items", "items", "d"),
+                   ("wall_seconds", "wall (s)", ".1f"), ("seconds_per_item", "s per item", ".3f")]
+
+
+def _run(ctx: StageContext) -> dict:
+    t0 = time.perf_counter()
+    frames = _frames(ctx)
+    disparity = _disparity_table(ctx, frames)
+    runtime = _runtime_table(ctx, Path(ctx.inputs["dataset"]).parent.parent)
+    ctx.workdir.mkdir(parents=True, exist_ok=True)
+    write_table(ctx.workdir / "disparity.parquet", disparity)
+    write_table(ctx.workdir / "runtime.parquet", runtime)
+    md = [f"# Evaluation ({ctx.params.split}: {len(frames)} frames)", "",
+          "## Disparity on object pixels", "",
+          "Object EPE: mean error per car, then over cars; pixel EPE: over all pixels; D1: error > 3 px "
+          "and > 5 %. `instance`: a car's pseudo-GT where its mask agrees with the reference mask; "
+          "`full_frame`: the map whatever instance it shows.", "",
+          _markdown_table(disparity, DISPARITY_COLUMNS), "",
+          "## Runtime", "", _markdown_table(runtime, RUNTIME_COLUMNS), ""]
+    (ctx.workdir / "report.md").write_text("\n".join(md))
+    _write_html(ctx, md)
+    best = {(r["method"], r["reference"], r["region"]): r for r in disparity}
+    summary: dict = {"split": ctx.params.split, "frames": len(frames), "seconds": round(time.perf_counter() - t0, 2)}
+    for key in (("pseudo_gt", "exact", "instance"), ("sgbm", "exact", "full_frame"),
+                ("pseudo_gt", "lidar", "instance"), ("sgbm", "lidar", "full_frame")):
+        if key in best:
+            summary["_".join(key) + "_object_epe"] = round(best[key]["object_epe"], 4)
+    return summary
+
+
+def _write_html(ctx: StageContext, md_lines: list[str]) -> None:
+    """A self-contained page: the Markdown tables as HTML and a pseudo-GT preview inlined."""
+    import html
+
+    from stages.render_pseudo_gt import STAGE as RENDER
+
+    png = ctx.workdir / "pseudo_gt_preview.png"
+    RENDER.preview(Path(ctx.inputs["render-pseudo-gt"]), png)
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>Disp R-CNN evaluation</title>",
+             "<style>body{font-family:sans-serif;max-width:1300px;margin:2em auto}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}</style></head><body>"]
+    in_table = False
+    for line in md_lines:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if set(line) <= set("|-"):
+                continue
+            if not in_table:
+                parts.append("<table>")
+                in_table = True
+                parts.append("<tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cells) + "</tr>")
+            else:
+                parts.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+            continue
+        if in_table:
+            parts.append("</table>")
+            in_table = False
+        if line.startswith("## "):
+            parts.append(f"<h2>{html.escape(line[3:])}</h2>")
+        elif line.startswith("# "):
+            parts.append(f"<h1>{html.escape(line[2:])}</h1>")
+        elif line:
+            parts.append(f"<p>{html.escape(line)}</p>")
+    if in_table:
+        parts.append("</table>")
+    data = base64.b64encode(png.read_bytes()).decode()
+    parts.append(f"<h2>Pseudo-GT preview</h2><img style='max-width:100%' src='data:image/png;base64,{data}'>")
+    parts.append("</body></html>")
+    (ctx.workdir / "report.html").write_text("\n".join(parts))
+
+
+def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    import shutil
+
+    shutil.copyfile(version_dir / "pseudo_gt_preview.png", png)
+
+
+STAGE = Stage(
+    name="evaluate",
+    section="evaluate",
+    params_cls=EvaluateParams,
+    code_version=CODE_VERSION,
+    upstream=_upstream,
+    reads=("pseudo_gt",),
+    run=_run,
+    preview=_preview,
+    description="Disparity quality on object pixels against every reference, KITTI AP, runtime; report.",
+)

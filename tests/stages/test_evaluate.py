@@ -1,0 +1,87 @@
+"""The evaluate stage on the tiny profile: tables against an independent recomputation, the report."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import tiny_pipeline
+from pipeline.runner import RunOptions
+from stages.evaluate import lidar_disparity
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory: pytest.TempPathFactory):
+    pipe = tiny_pipeline(tmp_path_factory.mktemp("artifacts"))
+    pipe.run("evaluate", RunOptions(quiet=True))
+    return pipe, pipe.store.version_dir("evaluate", pipe.resolve("evaluate").version)
+
+
+def test_lidar_projection_keeps_the_nearest_return() -> None:
+    from pipeline.geometry import Calibration
+
+    calib = Calibration.from_stereo(fu=700.0, cu=300.0, cv=100.0, baseline=0.5)
+    # Two points on the same ray (same pixel), the near one second; one point behind the camera.
+    pts = np.array([[0.0, 0.0, 20.0], [0.0, 0.0, 10.0], [0.0, 0.0, -5.0], [1.0, 0.5, 14.0]])
+    disp = lidar_disparity(pts, calib, 200, 600, 1.0)
+    fb = calib.fu * calib.baseline
+    assert np.isclose(disp[100, 300], fb / 10.0)
+    u, v = 300 + 700 * 1.0 / 14.0, 100 + 700 * 0.5 / 14.0
+    assert np.isclose(disp[int(round(v)), int(round(u))], fb / 14.0)
+    assert np.count_nonzero(disp) == 2
+
+
+def test_tables_match_an_independent_recomputation(evaluated) -> None:
+    from pipeline.kitti import KittiLayout, read_label, read_png_uint16
+    from stages.dataset import dataset_root
+
+    pipe, out = evaluated
+    rows = {(r["method"], r["reference"], r["region"]): r for r in pq.read_table(out / "disparity.parquet").to_pylist()}
+    assert {("pseudo_gt", "exact", "instance"), ("sgbm", "exact", "full_frame"), ("pseudo_gt", "lidar", "full_frame"),
+            ("sgbm", "pseudo_gt", "full_frame")} <= set(rows)
+    # Recompute the pseudo-GT's object EPE against the exact GT by plain loops over cars.
+    root = dataset_root(pipe.store.version_dir("dataset", pipe.resolve("dataset").version))
+    render = pipe.store.version_dir("render-pseudo-gt", pipe.resolve("render-pseudo-gt").version)
+    layout = KittiLayout(root)
+    per_car = []
+    for image_id in layout.ids():
+        gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+        inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
+        with np.load(render / "pseudo_gt" / f"{image_id}.npz") as z:
+            pgt, pinst = z["disparity"], z["instance"]
+        for line, rec in enumerate(read_label(layout.label_2(image_id)), start=1):
+            if rec.type != "Car":
+                continue
+            sel = (inst == line) & (gt > 0) & (pgt > 0) & (pinst == line)
+            if sel.any():
+                per_car.append(float(np.mean(np.abs(pgt[sel] - gt[sel]))))
+    assert np.isclose(rows[("pseudo_gt", "exact", "instance")]["object_epe"], np.mean(per_car), rtol=1e-9)
+    # The pseudo-GT is far better than the SGBM it was fitted to, on the same GT.
+    assert rows[("pseudo_gt", "exact", "instance")]["object_epe"] < rows[("sgbm", "exact", "full_frame")]["object_epe"]
+
+
+def test_runtime_and_report(evaluated) -> None:
+    _, out = evaluated
+    runtime = {r["stage"]: r for r in pq.read_table(out / "runtime.parquet").to_pylist()}
+    assert {"dataset", "shape-basis", "fit-shapes", "render-pseudo-gt", "init-disparity", "synth-data"} <= set(runtime)
+    assert all(r["wall_seconds"] >= 0 and r["items"] > 0 for r in runtime.values())
+    md = (out / "report.md").read_text()
+    assert "| pseudo_gt | exact | instance |" in md and "## Runtime" in md
+    page = (out / "report.html").read_text()
+    assert "<table>" in page and "data:image/png;base64," in page and "src='http" not in page
+
+
+def test_inspect_prints_the_tables(evaluated) -> None:
+    from pipeline.inspect import inspect_version
+
+    pipe, out = evaluated
+    text = inspect_version(pipe.store, "evaluate", out.name)
+    assert "| method | reference |" in text and "## Runtime" in text
+
+
+def test_an_empty_split_is_a_clear_error(tmp_path: Path) -> None:
+    pipe = tiny_pipeline(tmp_path, ("evaluate.split=test",))
+    with pytest.raises(ValueError, match="no usable frame in split 'test'"):
+        pipe.run("evaluate", RunOptions(quiet=True))
