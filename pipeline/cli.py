@@ -200,4 +200,42 @@ def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Pa
     click.echo(f"written to {out}")
 
 
+@main.command("evaluate-kitti")
+@click.option("--gt", "gt_dir", type=click.Path(path_type=Path), required=True, help="KITTI label_2 folder.")
+@click.option("--pred", "pred_dir", type=click.Path(path_type=Path), required=True,
+              help="Folder of <id>.txt detections (16 fields, score last).")
+@click.option("--split", type=click.Path(path_type=Path), default=None,
+              help="ImageSets file of the frames to evaluate (default: every GT file).")
+@click.option("--classes", default="Car,Pedestrian,Cyclist", show_default=True, help="Comma-separated classes.")
+@click.option("--out", type=click.Path(path_type=Path), default=None, help="Write the APs as JSON here.")
+@click.option("--plots", type=click.Path(path_type=Path), default=None, help="Write precision-recall PNGs here.")
+def evaluate_kitti_cmd(gt_dir: Path, pred_dir: Path, split: Path | None, classes: str, out: Path | None,
+                       plots: Path | None) -> None:
+    """Official KITTI object evaluation (2D, BEV, 3D, AOS; R11 and R40 APs) of any two label folders."""
+    from pipeline import kitti_eval
+
+    known = {c.lower(): c for c in kitti_eval.CLASSES}  # case-insensitive, as the devkit compares
+    names = [known.get(c.strip().lower(), c.strip()) for c in classes.split(",") if c.strip()]
+    bad = [c for c in names if c not in kitti_eval.CLASSES]
+    if bad or not names:
+        raise click.BadParameter(f"unknown class {bad[0] if bad else classes!r}; choose from "
+                                 f"{', '.join(kitti_eval.CLASSES)}", param_hint="--classes")
+    try:
+        gt, pred, warnings = kitti_eval.load_folders(gt_dir, pred_dir, split)
+        for line in warnings:
+            click.echo(f"warning: {line}", err=True)
+        result = kitti_eval.evaluate_with_curves(gt, pred, names)
+        click.echo(f"{result.n_frames} frames; AOS {'computed' if result.compute_aos else 'not computed (alpha -10)'}")
+        click.echo(kitti_eval.format_table(result.ap))
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(result.ap, indent=2) + "\n")
+            click.echo(f"written to {out}")
+        if plots is not None:
+            kitti_eval.write_plots(result, plots)
+            click.echo(f"plots written to {plots}")
+    except (*USER_ERRORS, ValueError, OSError) as err:
+        _fail(err)
+
+
 register_stage_commands()
