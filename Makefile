@@ -86,6 +86,7 @@ bench: $(STAMP)
 	$(DISPRCNN) bench shape-solver $(PROFILE_ARGS)
 	$(DISPRCNN) bench pseudo-gt-throughput $(PROFILE_ARGS)
 	$(DISPRCNN) bench real-pseudo-gt $(PROFILE_ARGS)
+	$(DISPRCNN) bench kitti-eval $(PROFILE_ARGS)
 
 clean-artifacts:
 	rm -rf artifacts/*/ artifacts/bench

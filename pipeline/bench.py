@@ -378,6 +378,65 @@ def pseudo_gt_throughput(pipe, n_frames: int = 120, workers: int = 2, target: in
     return out
 
 
+def _random_label_folders(root: Path, n_frames: int, per_frame: int, seed: int) -> None:
+    """KITTI-format GT and prediction folders of random cars, pedestrians and cyclists with
+    noisy detections of them plus false positives (for timing the evaluation at KITTI's size)."""
+    from pipeline.kitti import LabelRecord, write_label
+
+    rng = np.random.default_rng(seed)
+    classes = ["Car"] * 6 + ["Pedestrian", "Cyclist", "Van", "DontCare"]
+    (root / "gt").mkdir(parents=True)
+    (root / "pred").mkdir()
+    for f in range(n_frames):
+        gts, preds = [], []
+        for _ in range(max(1, rng.poisson(per_frame / 2))):
+            cls = classes[rng.integers(len(classes))]
+            x1, y1 = rng.uniform(0, 1100), rng.uniform(100, 300)
+            w, h = rng.uniform(15, 200), rng.uniform(15, 120)
+            if cls == "DontCare":
+                gts.append(LabelRecord("DontCare", -1, -1, -10, (x1, y1, x1 + w, y1 + h), (-1, -1, -1),
+                                       (-1000, -1000, -1000), -10))
+                continue
+            loc = (rng.uniform(-15, 15), rng.uniform(1.4, 1.8), rng.uniform(5, 60))
+            dims = (rng.uniform(1.4, 1.7), rng.uniform(1.5, 1.8), rng.uniform(3.5, 4.5))
+            ry = rng.uniform(-np.pi, np.pi)
+            gts.append(LabelRecord(cls, float(rng.choice([0.0, 0.2, 0.4])), int(rng.integers(0, 3)), 0.0,
+                                   (x1, y1, x1 + w, y1 + h), dims, loc, ry))
+            if rng.random() < 0.85:
+                jitter = rng.normal(0, 0.3, 3)
+                preds.append(LabelRecord(cls, -1, -1, 0.1, (x1 + rng.normal(0, 3), y1, x1 + w, y1 + h), dims,
+                                         tuple(np.add(loc, jitter)), ry + rng.normal(0, 0.1),
+                                         score=float(rng.random())))
+        while len(preds) < per_frame:
+            x1, y1 = rng.uniform(0, 1100), rng.uniform(100, 300)
+            preds.append(LabelRecord("Car", -1, -1, 0.0, (x1, y1, x1 + 60, y1 + 40), (1.5, 1.6, 3.9),
+                                     (rng.uniform(-15, 15), 1.6, rng.uniform(5, 60)), 0.0, score=float(rng.random())))
+        write_label(root / "gt" / f"{f:06d}.txt", gts)
+        write_label(root / "pred" / f"{f:06d}.txt", preds)
+
+
+def kitti_eval(pipe, n_frames: int = 3769, per_frame: int = 15) -> dict:
+    """The KITTI evaluation (all classes, both overlap settings, R11 and R40, 2D/BEV/3D/AOS) on
+    KITTI's val size: 3,769 frames with about 15 predictions each, read from label folders."""
+    import tempfile
+
+    from pipeline import kitti_eval as ke
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        _random_label_folders(root, n_frames, per_frame, seed=0)
+        t0 = time.perf_counter()
+        gt, pred, _ = ke.load_folders(root / "gt", root / "pred", None)
+        t1 = time.perf_counter()
+        result = ke.evaluate_with_curves(gt, pred)
+        t2 = time.perf_counter()
+    n_pred = sum(len(v) for v in pred.values())
+    return {"frames": len(gt), "predictions": n_pred, "read_seconds": round(t1 - t0, 2),
+            "evaluate_seconds": round(t2 - t1, 2), "total_seconds": round(t2 - t0, 2),
+            "car_0.7_R40_3d": [round(v, 2) for v in result.ap["Car"]["0.7"]["R40"]["3d"]]}
+
+
 BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
-                                   "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput}
+                                   "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,
+                                   "kitti-eval": kitti_eval}
