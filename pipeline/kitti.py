@@ -127,6 +127,7 @@ def _number(token: str, field: str) -> float:
 # ---- labels -------------------------------------------------------------------------------------
 
 KITTI_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
+_CLASS_BY_LOWER = {c.lower(): c for c in KITTI_CLASSES}
 
 _LABEL_FIELDS = (
     "type", "truncated", "occluded", "alpha",
@@ -163,7 +164,11 @@ class LabelRecord:
 
     def __post_init__(self) -> None:
         if self.type not in KITTI_CLASSES:
-            raise _FieldError("type", f"unknown class {self.type!r}, expected one of {', '.join(KITTI_CLASSES)}")
+            # The devkit compares class names case-insensitively ("car", "dontcare").
+            canonical = _CLASS_BY_LOWER.get(str(self.type).lower())
+            if canonical is None:
+                raise _FieldError("type", f"unknown class {self.type!r}, expected one of {', '.join(KITTI_CLASSES)}")
+            object.__setattr__(self, "type", canonical)
         set_ = object.__setattr__
         set_(self, "truncated", _finite(self.truncated, "truncated"))
         set_(self, "alpha", _finite(self.alpha, "alpha"))
@@ -191,7 +196,9 @@ class LabelRecord:
             raise _FieldError("bbox.x2", f"x2 = {x2} is left of x1 = {x1}")
         if y2 < y1:
             raise _FieldError("bbox.y2", f"y2 = {y2} is above y1 = {y1}")
-        if self.type != "DontCare":
+        # A 2D-only detection carries the DontCare sentinels for its 3D box (size -1, location -1000).
+        two_d_only = self.score is not None and self.dimensions == (-1.0, -1.0, -1.0)
+        if self.type != "DontCare" and not two_d_only:
             for name, value in zip(("h", "w", "l"), self.dimensions):
                 if value < 0:
                     raise _FieldError(f"dimensions.{name}", f"expected a non-negative size, got {value}")

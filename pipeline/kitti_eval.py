@@ -20,9 +20,9 @@ Rules, as in the devkit:
   valid one that does), counts a TP only for a valid GT and a valid detection, FN for valid GT
   left alone, FP for unassigned valid detections, minus those lying in a DontCare region
   (``overlap(det, dontcare, criterion=0) > min_overlap``). The devkit computes that overlap with
-  the metric's own function, and DontCare lines carry location -1000 and size -1, so only the 2D
-  metric (and AOS, from the 2D pass) ever discounts them; BEV and 3D count such detections as
-  false positives. Followed exactly. It also sums the orientation similarity
+  the metric's own function: the 2D boxes for 2D (and AOS), the DontCare's 3D box for BEV and 3D,
+  which for KITTI's DontCare lines (location -1000, size -1) is 0, so there only 2D discounts
+  them. Followed exactly. It also sums the orientation similarity
   ``(1 + cos(gt_alpha - det_alpha)) / 2`` over the TPs (FPs add 0).
 * Precision ``tp / (tp + fp)`` and AOS ``similarity / (tp + fp)`` pooled over frames per
   threshold, then ``precision[i] = max(precision[i:])``.
@@ -41,7 +41,8 @@ Decisions where the devkit leaves a choice or has an accident:
   left out of the result. A difficulty without valid GT of a reported class gets AP 0 (the
   devkit's empty thresholds give an all-zero curve).
 * The devkit evaluates a metric for a class only when some detection of the class carries it
-  (2d: ``x1 >= 0``; bev: location x != -1000; 3d: location y != -1000). That is followed for a class
+  (2d: ``x1 >= 0``; bev: x and z != -1000 and w, l > 0; 3d: x, y, z != -1000 and h, w, l > 0).
+  That is followed for a class
   that has detections; a class with GT but no detections at all is reported with AP 0 everywhere
   (the devkit would silently leave it out, hiding a total miss).
 * A threshold at which ``tp + fp == 0`` (possible when every detection above it lands on ignored
@@ -134,10 +135,11 @@ class _Flat:
     det_x1: np.ndarray
     det_loc: np.ndarray  # (D,3)
     compute_aos: bool
+    det_dims: np.ndarray = field(default=None)  # type: ignore[assignment]  # (D,3) h, w, l
     ov_off: np.ndarray = field(default=None)  # type: ignore[assignment]  # offsets of GT x det blocks
     dcov_off: np.ndarray = field(default=None)  # type: ignore[assignment]  # offsets of det x DC blocks
     overlaps: dict[str, np.ndarray] = field(default_factory=dict)  # metric -> flat blocks
-    dc_overlap: np.ndarray = field(default=None)  # type: ignore[assignment]
+    dc_overlap: dict[str, np.ndarray] = field(default_factory=dict)  # metric -> flat det x DC blocks
 
 
 def _record_rows(records: Sequence[LabelRecord]) -> list[tuple]:
@@ -196,7 +198,7 @@ def _flatten(gt_frames: Mapping[str, Sequence[LabelRecord]], pred_frames: Mappin
         gt_alpha=np.ascontiguousarray(gt_v[:, 2]),
         det_type=det_t, det_height=np.trunc(np.abs(det_v[:, 4] - det_v[:, 6])),
         det_alpha=np.ascontiguousarray(det_v[:, 2]), det_score=np.ascontiguousarray(det_v[:, 14]),
-        det_x1=det_v[:, 3], det_loc=det_v[:, 10:13], compute_aos=compute_aos,
+        det_x1=det_v[:, 3], det_loc=det_v[:, 10:13], det_dims=det_v[:, 7:10], compute_aos=compute_aos,
     )  # fmt: skip
     _compute_overlaps(flat, gt_v, det_v, dc_v, gt_counts, det_counts, dc_counts)
     return flat
@@ -213,7 +215,8 @@ def _compute_overlaps(flat: _Flat, gt_v: np.ndarray, det_v: np.ndarray, dc_v: np
     gt_box2, det_box2, dc_box2 = gt_v[:, 3:7], det_v[:, 3:7], dc_v[:, 3:7]
     gt_box3, det_box3 = _box3d(gt_v), _box3d(det_v)
     bufs = {m: np.zeros(int(flat.ov_off[-1])) for m in METRICS}
-    dcbuf = np.zeros(int(flat.dcov_off[-1]))
+    dcbufs = {m: np.zeros(int(flat.dcov_off[-1])) for m in METRICS}
+    dc_box3 = _box3d(dc_v)
     fns = {"2d": iou_2d, "bev": iou_bev, "3d": iou_3d}
     for f in range(flat.n_frames):
         g0, g1 = flat.gt_off[f], flat.gt_off[f + 1]
@@ -228,9 +231,33 @@ def _compute_overlaps(flat: _Flat, gt_v: np.ndarray, det_v: np.ndarray, dc_v: np
         c0, c1 = flat.dc_off[f], flat.dc_off[f + 1]
         if c1 > c0:
             q0, q1 = flat.dcov_off[f], flat.dcov_off[f + 1]
-            dcbuf[q0:q1] = iou_2d(det_box2[d0:d1], dc_box2[c0:c1], criterion=0).ravel()
+            dcbufs["2d"][q0:q1] = iou_2d(det_box2[d0:d1], dc_box2[c0:c1], criterion=0).ravel()
+            bev, vol = _dontcare_cover(det_box3[d0:d1], dc_box3[c0:c1])
+            dcbufs["bev"][q0:q1], dcbufs["3d"][q0:q1] = bev.ravel(), vol.ravel()
     flat.overlaps = bufs
-    flat.dc_overlap = dcbuf
+    flat.dc_overlap = dcbufs
+
+
+def _dontcare_cover(det: np.ndarray, dc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The devkit's ``overlap(det, dontcare, criterion=0)`` for BEV and 3D: the share of each
+    detection's footprint (volume) inside each DontCare's 3D box. KITTI's DontCare lines carry
+    size -1 at location -1000, so this is 0 for them; a DontCare with a real box counts."""
+    from pipeline.box_iou import bev_overlap
+
+    out_bev = np.zeros((len(det), len(dc)))
+    out_3d = np.zeros((len(det), len(dc)))
+    real = np.all(dc[:, 3:6] > 0, axis=1)
+    ok = np.all(det[:, 3:6] > 0, axis=1)
+    if not real.any() or not ok.any():
+        return out_bev, out_3d
+    di, ci = np.flatnonzero(ok), np.flatnonzero(real)
+    inter = bev_overlap(det[di], dc[ci])
+    area = (det[di, 4] * det[di, 5])[:, None]
+    dy = np.clip(np.minimum(det[di, 1][:, None], dc[ci, 1][None]) -
+                 np.maximum((det[di, 1] - det[di, 3])[:, None], (dc[ci, 1] - dc[ci, 3])[None]), 0, None)
+    out_bev[np.ix_(di, ci)] = inter / area
+    out_3d[np.ix_(di, ci)] = inter * dy / (area * det[di, 3][:, None])
+    return out_bev, out_3d
 
 
 def _clean_data(flat: _Flat, cls: str, diff: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -511,10 +538,12 @@ def _class_metrics(flat: _Flat, cls: str) -> list[str]:
     mine = flat.det_type == cls
     if not np.any(mine):
         return list(METRICS)
+    loc, dims = flat.det_loc[mine], flat.det_dims[mine]
     flags = {
         "2d": np.any(flat.det_x1[mine] >= 0),
-        "bev": np.any(flat.det_loc[mine, 0] != _NO_LOCATION),
-        "3d": np.any(flat.det_loc[mine, 1] != _NO_LOCATION),
+        # eval_ground: x and z known, w and l positive; eval_3d: x, y, z known, h, w, l positive
+        "bev": np.any((loc[:, 0] != _NO_LOCATION) & (loc[:, 2] != _NO_LOCATION) & (dims[:, 1] > 0) & (dims[:, 2] > 0)),
+        "3d": np.any(np.all(loc != _NO_LOCATION, axis=1) & np.all(dims > 0, axis=1)),
     }
     return [m for m in METRICS if flags[m]]
 
@@ -531,8 +560,8 @@ def _eval_one(flat: _Flat, cleaned: tuple[np.ndarray, np.ndarray, int], metric: 
     # One set of thresholds serves both definitions (they sample the same 41-point curve).
     per_def = {name: _thresholds_kernel(v_desc, float(n_gt), float(N_SAMPLE_PTS)) for name in AP_DEFINITIONS}
     all_thr = np.concatenate(list(per_def.values())) if per_def else np.zeros(0)
-    # DontCare regions discount detections in the 2D metric only (see the module docstring).
-    dcov = flat.dc_overlap if metric == "2d" else np.zeros_like(flat.dc_overlap)
+    # Each metric measures DontCare coverage with its own overlap, as the devkit does.
+    dcov = flat.dc_overlap[metric]
     tp, fp, fn, sim = _pr_kernel(flat.gt_off, flat.det_off, flat.dc_off, flat.ov_off, ov, flat.dcov_off,
                                  dcov, ignored_gt, ignored_det, flat.det_score, flat.gt_alpha,
                                  flat.det_alpha, float(min_overlap), all_thr, bool(with_aos))

@@ -196,7 +196,15 @@ def test_label_error_message_format(tmp_path: Path) -> None:
 
 def test_record_construction_validates() -> None:
     with pytest.raises(ValueError, match="'type'"):
-        LabelRecord("car", 0, 0, 0, (0, 0, 1, 1), (1, 1, 1), (0, 0, 1), 0)
+        LabelRecord("Lorry", 0, 0, 0, (0, 0, 1, 1), (1, 1, 1), (0, 0, 1), 0)
+    # Class names are case-insensitive, as the devkit compares them, and stored canonically.
+    assert LabelRecord("car", 0, 0, 0, (0, 0, 1, 1), (1, 1, 1), (0, 0, 1), 0).type == "Car"
+    assert LabelRecord("person_sitting", 0, 0, 0, (0, 0, 1, 1), (1, 1, 1), (0, 0, 1), 0).type == "Person_sitting"
+    # A 2D-only detection carries size -1 and location -1000; a GT line may not.
+    two_d = LabelRecord("Car", -1, -1, -10, (0, 0, 1, 1), (-1, -1, -1), (-1000, -1000, -1000), -10, score=0.5)
+    assert two_d.dimensions == (-1.0, -1.0, -1.0)
+    with pytest.raises(ValueError, match="dimensions.h"):
+        LabelRecord("Car", 0, 0, 0, (0, 0, 1, 1), (-1, -1, -1), (-1000, -1000, -1000), -10)
     with pytest.raises(ValueError, match="'score'"):
         LabelRecord("Car", 0, 0, 0, (0, 0, 1, 1), (1, 1, 1), (0, 0, 1), 0, score=float("nan"))
 

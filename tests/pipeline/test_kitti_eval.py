@@ -1,6 +1,7 @@
 """The KITTI object evaluation: hand-computed cases, a loop-based reference on random data, the CLI."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import random
@@ -575,3 +576,22 @@ def test_cli_other_bad_input(tmp_path: Path) -> None:
     (gt_dir / f"{fid(2)}.txt").write_text("Car 0 0 0 1 2 3\n")
     res = invoke("evaluate-kitti", "--gt", str(gt_dir), "--pred", str(pred_dir))
     assert res.exit_code == 2 and f"{fid(2)}.txt:1: field 'bbox.y2': missing" in res.output
+
+
+def test_devkit_edge_cases_found_against_the_compiled_devkit() -> None:
+    """Rules the cross-check against the official devkit binary turned up (values from that run)."""
+    car = LabelRecord("Car", 0.0, 0, 0.1, (100, 100, 200, 180), (1.5, 1.6, 3.9), (0.0, 1.6, 10.0), 0.1)
+    # A DontCare line with a real 3D box discounts BEV and 3D false positives inside it (the devkit
+    # measures the cover with the metric's own overlap): devkit R11 9.09 for BEV and 3D.
+    dc = LabelRecord("DontCare", -1, -1, -10, (600, 100, 800, 200), (1.5, 1.6, 3.9), (5.0, 1.6, 20.0), 0.0)
+    tp = dataclasses.replace(car, truncated=-1, occluded=-1, score=0.5)
+    fp = LabelRecord("Car", -1, -1, 0.1, (900, 100, 990, 180), (1.5, 1.6, 3.9), (5.0, 1.6, 20.0), 0.0, score=0.9)
+    ap = ke.evaluate({"000000": [car, dc]}, {"000000": [tp, fp]})
+    for metric in ("bev", "3d"):
+        assert ap["Car"]["0.7"]["R11"][metric] == pytest.approx([100 / 11] * 3, abs=1e-6)
+    # A 2D-only detection (size -1, location -1000) is read, and only 2D and AOS are evaluated.
+    two_d = LabelRecord("Car", -1, -1, 0.1, (100, 100, 200, 180), (-1, -1, -1), (-1000, -1000, -1000), -10, score=0.5)
+    assert set(ke.evaluate({"000000": [car]}, {"000000": [two_d]})["Car"]["0.7"]["R11"]) == {"2d", "aos"}
+    # Sizes of 0 do not carry a 3D box either (eval_ground / eval_3d need w, l (and h) > 0).
+    flat = dataclasses.replace(tp, dimensions=(0.0, 0.0, 0.0), location=(0.0, 0.0, 0.0), rotation_y=0.0)
+    assert set(ke.evaluate({"000000": [car]}, {"000000": [flat]})["Car"]["0.7"]["R11"]) == {"2d", "aos"}
