@@ -1,0 +1,1 @@
+"""Neural networks of Disp R-CNN: iDispNet (the instance disparity network, a PSMNet)."""
