@@ -223,3 +223,32 @@ def test_eval_takes_a_single_crop(tiny: tuple[IDispNetConfig, IDispNet]) -> None
         out = model(left, right)
     model.train()
     assert out.disparity.shape == (1, 32, 32) and torch.isfinite(out.disparity).all()
+
+
+def test_the_network_learns_eight_rois() -> None:
+    """Issue 6's learnability check: on 8 stereo RoIs of known instance disparity, training drives
+    the masked loss close to zero."""
+    import torch
+
+    from networks.idispnet import IDispNet, IDispNetConfig, masked_smooth_l1
+
+    torch.manual_seed(0)
+    cfg = IDispNetConfig.tiny()
+    net = IDispNet.from_config(cfg)
+    b, h, w = 8, 32, 32
+    left = torch.rand(b, 3, h, w)
+    d = torch.randint(-4, 5, (b,))
+    # right(x) = left(x + d): the left pixel x matches the right pixel x - d
+    right = torch.stack([torch.roll(left[i], shifts=-int(d[i]), dims=-1) for i in range(b)])
+    target = d.float()[:, None, None].expand(b, h, w).clone()
+    mask = torch.zeros(b, h, w, dtype=torch.bool)
+    mask[:, 8:24, 8:24] = True  # away from the wrapped-around columns
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(80):
+        loss = masked_smooth_l1(net(left, right), target, mask, cfg.loss_weights)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[0] > 1.0 and min(losses[-10:]) < 0.02 * losses[0] and min(losses[-10:]) < 0.05
