@@ -76,17 +76,10 @@ def synth_speed(pipe, n_frames: int = 6) -> dict:
 
 
 def _library_meshes(pipe) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:
-    import trimesh
-
-    from stages.cad_library import load_models
+    from stages.cad_library import load_mesh, load_models
 
     result = pipe.run("cad-library")[-1]
-    meshes = []
-    for row in load_models(result.path):
-        if row["status"] == "ok":
-            m = trimesh.load(str(result.path / row["file"]), force="mesh", process=False)
-            meshes.append((np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)))
-    return result.version, meshes
+    return result.version, [load_mesh(result.path, row) for row in load_models(result.path) if row["status"] == "ok"]
 
 
 def _sdf_of(args: tuple) -> float:
@@ -268,7 +261,7 @@ def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
 
     from pipeline.config import Config
     from pipeline.geometry import Boxes3D
-    from pipeline.instance_points import points_in_object_frame
+    from pipeline.instance_points import in_box_mask
     from pipeline.runner import Pipeline, RunOptions
     from stages import STAGES
     from stages.fit_shapes import load_instances
@@ -300,13 +293,11 @@ def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
         u, v, depth = u[ok], v[ok], depth[ok]
         pts = pts[ok]
         hit = inst[v, u] == r["line"]
-        box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
         fp = real.config["fit_shapes"]
-        obj = box.rect_to_object(pts, 0)
         in_box = np.zeros(len(pts), bool)
         if r["h"] > 0 and r["w"] > 0 and r["l"] > 0:
-            kept = points_in_object_frame(pts, box, fp.box_enlarge, fp.ground_clearance)
-            in_box = np.isin(obj.view([("", obj.dtype)] * 3).ravel(), kept.view([("", kept.dtype)] * 3).ravel())
+            box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+            in_box = in_box_mask(pts, box, fp.box_enlarge, fp.ground_clearance)[0]
         err = np.abs(calib.fu * calib.baseline / np.where(hit, disp[v, u], 1.0) - depth)
         row = {"image_id": r["image_id"], "line": r["line"], "depth_m": round(r["loc_z"], 2),
                "fit_status": r["status"], "points_fitted": r["n_points"],

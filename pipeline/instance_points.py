@@ -12,17 +12,25 @@ import numpy as np
 from pipeline.geometry import Boxes3D, Calibration
 
 
+def in_box_mask(rect_points: np.ndarray, box: Boxes3D, enlarge: float, ground_clearance: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(keep (N,) bool, the points in the box's object frame (N, 3)) for rect-frame points and one
+    box: inside it with every half-extent enlarged by ``enlarge`` metres and the bottom raised by
+    ``ground_clearance``. Non-finite points are never kept."""
+    p = np.asarray(rect_points, np.float64).reshape(-1, 3)
+    with np.errstate(invalid="ignore"):
+        obj = box.rect_to_object(np.where(np.isfinite(p), p, 0.0), 0)
+        h, w, l = box.dimensions[0]
+        keep = (np.all(np.isfinite(p), axis=1) & (np.abs(obj[:, 0]) <= l / 2 + enlarge)
+                & (np.abs(obj[:, 2]) <= w / 2 + enlarge) & (obj[:, 1] >= -h - enlarge)
+                & (obj[:, 1] <= -ground_clearance))
+    return keep, obj
+
+
 def points_in_object_frame(rect_points: np.ndarray, box: Boxes3D, enlarge: float,
                            ground_clearance: float) -> np.ndarray:
-    """Rect-frame points (N, 3) inside ``box`` (one box; every half-extent enlarged by ``enlarge``
-    metres, the bottom raised by ``ground_clearance``), in its object frame. Non-finite points are
-    never kept."""
-    p = np.asarray(rect_points, np.float64).reshape(-1, 3)
-    p = p[np.all(np.isfinite(p), axis=1)]
-    obj = box.rect_to_object(p, 0)
-    h, w, l = box.dimensions[0]
-    keep = ((np.abs(obj[:, 0]) <= l / 2 + enlarge) & (np.abs(obj[:, 2]) <= w / 2 + enlarge)
-            & (obj[:, 1] >= -h - enlarge) & (obj[:, 1] <= -ground_clearance))
+    """The points ``in_box_mask`` keeps, in the box's object frame."""
+    keep, obj = in_box_mask(rect_points, box, enlarge, ground_clearance)
     return obj[keep]
 
 

@@ -134,24 +134,33 @@ def shade_mesh(vertices: np.ndarray, faces: np.ndarray, size: tuple[int, int] = 
     return img
 
 
-def mesh_gallery(meshes: list[tuple[np.ndarray, np.ndarray, str]], png: Path, cols: int = 4,
-                 size: tuple[int, int] = (320, 200)) -> None:
-    """Shaded views of several meshes at one scale, each titled, tiled into one PNG."""
-    if not meshes:
-        raise ValueError("no meshes to draw")
-    extent = max(0.55 * float(np.max(v.max(axis=0) - v.min(axis=0))) for v, f, _ in meshes if len(f)) \
-        if any(len(f) for _, f, _ in meshes) else 1.0
+def _titled_views(meshes: list[tuple[np.ndarray, np.ndarray, str]], size: tuple[int, int]) -> list[np.ndarray]:
+    """One shaded view per (vertices, faces, title), all at one scale so sizes compare."""
+    spans = [0.55 * float(np.max(v.max(axis=0) - v.min(axis=0))) for v, f, _ in meshes if len(f)]
+    extent = max(spans) if spans else 1.0
     tiles = []
     for v, f, title in meshes:
         tile = shade_mesh(v, f, size, extent=extent)
         cv2.putText(tile, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
         tiles.append(tile)
+    return tiles
+
+
+def _write_tiles(tiles: list[np.ndarray], cols: int, png: Path) -> None:
+    """Equal-size RGB tiles, row by row, ``cols`` to a row (the last padded with white), as a PNG."""
     cols = min(cols, len(tiles))
-    while len(tiles) % cols:
-        tiles.append(np.full_like(tiles[0], 255))
+    tiles = tiles + [np.full_like(tiles[0], 255)] * (-len(tiles) % cols)
     rows = [np.concatenate(tiles[i:i + cols], axis=1) for i in range(0, len(tiles), cols)]
     png.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(png), cv2.cvtColor(np.concatenate(rows, axis=0), cv2.COLOR_RGB2BGR))
+
+
+def mesh_gallery(meshes: list[tuple[np.ndarray, np.ndarray, str]], png: Path, cols: int = 4,
+                 size: tuple[int, int] = (320, 200)) -> None:
+    """Shaded views of several meshes at one scale, each titled, tiled into one PNG."""
+    if not meshes:
+        raise ValueError("no meshes to draw")
+    _write_tiles(_titled_views(meshes, size), cols, png)
 
 
 def _curve_panel(values: np.ndarray, size: tuple[int, int], title: str) -> np.ndarray:
@@ -187,21 +196,11 @@ def shape_basis_sheet(basis, png: Path, n_components: int = 3, size: tuple[int, 
             z = np.zeros(k)
             z[c] = sign * basis.sigma[c]
             shapes.append((f"mean {'+' if sign > 0 else '-'} 2 sigma_{c + 1}", z))
-    meshes = [(*field_mesh(basis.field(z), basis.grid), title) for title, z in shapes]
-    extent = max(0.55 * float(np.max(v.max(axis=0) - v.min(axis=0))) for v, f, _ in meshes if len(f))
-    tiles = []
-    for v, f, title in meshes:
-        tile = shade_mesh(v, f, size, extent=extent)
-        cv2.putText(tile, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
-        tiles.append(tile)
+    views = _titled_views([(*field_mesh(basis.field(z), basis.grid), title) for title, z in shapes], size)
     curve = _curve_panel(np.cumsum(basis.explained_variance_ratio[:20]), size,
                          "cumulative explained variance")
     # Row 1: the mean and the variance curve; then one row per component: -2 sigma, +2 sigma.
-    grid_rows = [np.concatenate([tiles[0], curve], axis=1)]
-    for c in range(k):
-        grid_rows.append(np.concatenate([tiles[1 + 2 * c], tiles[2 + 2 * c]], axis=1))
-    png.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(png), cv2.cvtColor(np.concatenate(grid_rows, axis=0), cv2.COLOR_RGB2BGR))
+    _write_tiles([views[0], curve, *views[1:]], 2, png)
 
 
 def _ortho_panel(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, dims: tuple[float, float, float],

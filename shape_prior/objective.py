@@ -128,14 +128,10 @@ class ShapeFitProblem:
         return gram / np.maximum(self.n_points, 1)[:, None, None]
 
     # -- the objective ------------------------------------------------------------------------
-    def _hinge(self, z: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """min(phi, 0) on the reach voxels outside each box, (b, R)."""
-        phi = self._mean_r[None] + z @ self._comps_r
-        return np.where(self._outside(self._centres_r, idx) & (phi < 0), phi, 0.0)
-
     def _active_hinge(self, z: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The active hinge rows at z, flat: (owner position in idx, reach-voxel index, phi < 0),
-        owners ascending. Exactly the nonzeros of ``_hinge``, found through two screening sets:
+        owners ascending: exactly the reach voxels outside each box where phi < 0 (the tests hold
+        it to the hinge summed over every voxel), found through two screening sets:
         the reach voxels with mean < 3 rho |c_v| (all an instance can touch while |z| < 3 rho),
         and per instance the narrow set valid within rho of its centre, rebuilt from the former
         (or from every reach voxel, when |z| >= 3 rho) when a step leaves that ball.

@@ -54,10 +54,6 @@ class ShapeBasis:
         f = np.asarray(fields, dtype=np.float64).reshape(len(fields), -1)
         return (f - self._mean64) @ self._components64[:k].T
 
-    def volumes(self, k: int) -> np.ndarray:
-        """(k + 1, *grid.shape) float32: the mean then the first k components (what samplers take)."""
-        return np.concatenate([self.mean[None], self.components[:k]]).reshape(k + 1, *self.grid.shape)
-
     def save(self, path: Path) -> None:
         from pipeline.arrays import save_npz
 

@@ -69,17 +69,9 @@ def render_instances(meshes: list[tuple[np.ndarray, np.ndarray, int]], P: np.nda
     return InstanceRender(depth, instance)
 
 
-def mask_box(instance: np.ndarray, instance_id: int) -> tuple[float, float, float, float] | None:
-    """(x1, y1, x2, y2) of the pixels of one instance, inclusive pixel indices (as the synthetic
-    labels' boxes), or None when it has none."""
-    rows, cols = np.nonzero(instance == instance_id)
-    if not len(rows):
-        return None
-    return float(cols.min()), float(rows.min()), float(cols.max()), float(rows.max())
-
-
 def mask_boxes(instance: np.ndarray) -> dict[int, tuple[float, float, float, float]]:
-    """``mask_box`` of every instance id > 0 present, in one pass over the map."""
+    """Instance id (> 0, present) -> the (x1, y1, x2, y2) box of its pixels, inclusive pixel
+    indices as the synthetic labels' boxes, in one pass over the map."""
     from scipy import ndimage
 
     out = {}

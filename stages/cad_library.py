@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import os
 import zlib
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -204,9 +205,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     write_table(ctx.workdir / "models.parquet", rows)
     ok = [r for r in rows if r["status"] == "ok"]
-    statuses: dict[str, int] = {}
-    for r in rows:
-        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    statuses = dict(Counter(r["status"] for r in rows))
     summary: dict = {"source": "folder" if ctx.params.dir else "procedural", "models": len(rows),
                      "models_ok": len(ok), "statuses": statuses}
     if ok:
@@ -230,19 +229,20 @@ def load_models(version_dir: Path) -> list[dict]:
     return pq.read_table(version_dir / "models.parquet").to_pylist()
 
 
+def load_mesh(version_dir: Path, row: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of a usable model of a published version (a ``models.parquet`` row)."""
+    return read_mesh(version_dir / row["file"])
+
+
 def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
     from pipeline.previews import mesh_gallery
-    import trimesh
 
     rows = [r for r in load_models(version_dir) if r["status"] == "ok"]
     if item:
         rows = [r for r in rows if r["model_id"] == item]
         if not rows:
             raise KeyError(f"no usable model {item!r} in {version_dir / 'models.parquet'}")
-    meshes = []
-    for r in rows[:16]:
-        m = trimesh.load(str(version_dir / r["file"]), force="mesh", process=False)
-        meshes.append((np.asarray(m.vertices), np.asarray(m.faces), f"{r['model_id']} {r['car_class']}".strip()))
+    meshes = [(*load_mesh(version_dir, r), f"{r['model_id']} {r['car_class']}".strip()) for r in rows[:16]]
     mesh_gallery(meshes, png)
 
 

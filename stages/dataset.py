@@ -93,6 +93,15 @@ def dataset_root(dataset_dir: Path) -> Path:
     return Path(info["root"])
 
 
+def load_frames(dataset_dir: Path, ok_only: bool = False) -> list[dict]:
+    """The rows of a published ``frames.parquet`` (for downstream stages); ``ok_only`` keeps the
+    frames whose status is ``ok``, the ones later stages work on."""
+    import pyarrow.parquet as pq
+
+    frames = pq.read_table(dataset_dir / "frames.parquet").to_pylist()
+    return [f for f in frames if f["status"] == "ok"] if ok_only else frames
+
+
 def _split_membership(layout: KittiLayout) -> dict[str, list[str]]:
     member: dict[str, list[str]] = {}
     for name in SPLIT_NAMES:

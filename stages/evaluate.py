@@ -40,8 +40,9 @@ class EvaluateParams:
 
 
 def _upstream(config) -> tuple[str, ...]:
-    up = ("dataset", "render-pseudo-gt")
-    return up + (("init-disparity",) if config["pseudo_gt"].variant == "pob" else ())
+    from stages.fit_shapes import point_source_upstream
+
+    return ("dataset", "render-pseudo-gt") + point_source_upstream(config)
 
 
 def lidar_disparity(points_rect: np.ndarray, calib, height: int, width: int, min_depth: float) -> np.ndarray:
@@ -59,9 +60,9 @@ def lidar_disparity(points_rect: np.ndarray, calib, height: int, width: int, min
 
 
 def _frames(ctx: StageContext) -> list[dict]:
-    import pyarrow.parquet as pq
+    from stages.dataset import load_frames
 
-    frames = [f for f in pq.read_table(ctx.inputs["dataset"] / "frames.parquet").to_pylist() if f["status"] == "ok"]
+    frames = load_frames(ctx.inputs["dataset"], ok_only=True)
     if ctx.params.split != "all":
         frames = [f for f in frames if ctx.params.split in f["split"].split(",")]
     if not frames:
@@ -71,12 +72,13 @@ def _frames(ctx: StageContext) -> list[dict]:
 
 def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
     from pipeline.disparity_metrics import DisparityAccumulator
-    from pipeline.kitti import KittiLayout, read_calib, read_label, read_png_uint16, read_velodyne
+    from pipeline.kitti import KittiLayout, read_calib, read_velodyne
     from stages.dataset import dataset_root
+    from stages.synth_data import exact_car_truth, has_exact_gt
 
     root = dataset_root(ctx.inputs["dataset"])
     layout = KittiLayout(root)
-    synthetic = (root / "training" / "disparity_gt_2").is_dir()
+    synthetic = has_exact_gt(root)
     acc: dict[tuple[str, str, str], DisparityAccumulator] = {}
 
     def add(method: str, reference: str, region: str, pred, ref, masks, fb, valid=None) -> None:
@@ -90,10 +92,7 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
             pgt, pinst = z["disparity"].astype(np.float64), z["instance"].astype(np.int64)
         refs: dict[str, np.ndarray] = {}
         if synthetic:
-            refs["exact"] = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
-            gt_inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png").astype(np.int64)
-            cars = [i for i, rec in enumerate(read_label(layout.label_2(image_id)), start=1) if rec.type == "Car"]
-            masks = np.where(np.isin(gt_inst, cars), gt_inst, 0)
+            refs["exact"], masks, _ = exact_car_truth(root, image_id)
         else:
             masks = pinst
         if layout.velodyne(image_id).exists():

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 import zlib
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -63,19 +64,20 @@ class FitShapesParams:
             raise ValueError("box_enlarge >= 0, max_iterations >= 1, reach_sigmas > 0, chunk_size >= 1 required")
 
 
+def point_source_upstream(config) -> tuple[str, ...]:
+    """The stage the points come from, for every stage that reads them: init-disparity for the
+    stereo variant (pob), none for LiDAR (vob), which dataset already indexes."""
+    return ("init-disparity",) if config["pseudo_gt"].variant == "pob" else ()
+
+
 def _upstream(config) -> tuple[str, ...]:
-    up = ("dataset", "shape-basis")
-    return up + (("init-disparity",) if config["pseudo_gt"].variant == "pob" else ())
-
-
-def _frames(ctx: StageContext) -> list[dict]:
-    import pyarrow.parquet as pq
-
-    return pq.read_table(ctx.inputs["dataset"] / "frames.parquet").to_pylist()
+    return ("dataset", "shape-basis") + point_source_upstream(config)
 
 
 def _items(ctx: StageContext) -> list[str]:
-    return [f["image_id"] for f in _frames(ctx) if f["status"] == "ok"]
+    from stages.dataset import load_frames
+
+    return [f["image_id"] for f in load_frames(ctx.inputs["dataset"], ok_only=True)]
 
 
 def _basis(ctx: StageContext):
@@ -114,16 +116,13 @@ def _read_lidar(path: Path) -> tuple[np.ndarray, int]:
     return pts[finite, :3], int(np.sum(~finite))
 
 
-def _instance_points(ctx: StageContext, image_id: str, calib, records) -> tuple[list, list, int]:
+def _instance_points(ctx: StageContext, layout, image_id: str, calib, records) -> tuple[list, list, int]:
     """(rect points of the frame for vob | the disparity map for pob) -> per-record point arrays,
     their counts inside the box before subsampling, and the non-finite LiDAR rows dropped."""
     from pipeline.geometry import Boxes3D
     from pipeline.instance_points import FramePoints, disparity_points, points_in_object_frame, subsample
-    from pipeline.kitti import KittiLayout
-    from stages.dataset import dataset_root
 
     p, variant = ctx.params, ctx.extra["pseudo_gt"].variant
-    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
     rect = disp = None
     dropped = 0
     if variant == "vob":
@@ -177,7 +176,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
                 fittable.append((line, rec, row))
         try:
             pts, in_box, frame["lidar_nonfinite_dropped"] = _instance_points(
-                ctx, image_id, calib, [(ln, rec) for ln, rec, _ in fittable])
+                ctx, layout, image_id, calib, [(ln, rec) for ln, rec, _ in fittable])
         except (KittiFormatError, OSError, ValueError) as err:
             for _, _, row in fittable:
                 row.update(status="no_points", reason=f"points unreadable: {err}")
@@ -250,9 +249,7 @@ def _finalize(ctx: StageContext, frames: list[dict]) -> dict:
     write_table(ctx.workdir / "instances.parquet", rows)
     write_table(ctx.workdir / "frames.parquet",
                 [{k: v for k, v in f.items() if k != "instances"} | {"instances": len(f["instances"])} for f in frames])
-    statuses: dict[str, int] = {}
-    for r in rows:
-        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    statuses = dict(Counter(r["status"] for r in rows))
     fitted = [r for r in rows if r["status"] == "ok"]
     summary: dict = {"variant": ctx.extra["pseudo_gt"].variant, "instances": len(rows), "statuses": statuses}
     if fitted:
@@ -269,10 +266,12 @@ def _finalize(ctx: StageContext, frames: list[dict]) -> dict:
     return summary
 
 
-def load_instances(version_dir: Path) -> list[dict]:
+def load_instances(version_dir: Path, image_ids: list[str] | None = None) -> list[dict]:
+    """The rows of a published ``instances.parquet``, all or those of ``image_ids``."""
     import pyarrow.parquet as pq
 
-    return pq.read_table(version_dir / "instances.parquet").to_pylist()
+    filters = None if image_ids is None else [("image_id", "in", list(image_ids))]
+    return pq.read_table(version_dir / "instances.parquet", filters=filters).to_pylist()
 
 
 def load_points(version_dir: Path, image_id: str) -> dict[int, np.ndarray]:
@@ -288,17 +287,16 @@ def _preview(version_dir: Path, png: Path, item: str | None = None, instance: st
     from pipeline.previews import fit_views
     from shape_prior.pca import ShapeBasis
 
-    rows = [r for r in load_instances(version_dir) if r["status"] == "ok"]
-    if instance:
+    if instance:  # that instance, whatever its status
         image_id, _, line = instance.partition(":")
-        rows = [r for r in load_instances(version_dir) if r["image_id"] == image_id and str(r["line"]) == line]
+        rows = [r for r in load_instances(version_dir, [image_id]) if str(r["line"]) == line]
         if not rows:
             raise KeyError(f"no instance {instance!r} (IMAGE_ID:LINE, e.g. 000004:2) in {version_dir / 'instances.parquet'}")
-    elif item:
-        rows = [r for r in rows if r["image_id"] == item]
-    if not rows:
-        raise KeyError(f"no fitted instance to draw in {version_dir}")
-    row = max(rows, key=lambda r: r["n_points"]) if not instance else rows[0]
+    else:  # the fitted instance with the most points (of frame ``item``, when given)
+        rows = [r for r in load_instances(version_dir, [item] if item else None) if r["status"] == "ok"]
+        if not rows:
+            raise KeyError(f"no fitted instance to draw in {version_dir}")
+    row = max(rows, key=lambda r: r["n_points"])
     manifest = json.loads((version_dir / "manifest.json").read_text())
     basis_dir = version_dir.parent.parent / "shape-basis" / manifest["inputs"]["shape-basis"]
     basis = ShapeBasis.load(basis_dir / "shape_basis.npz")

@@ -45,24 +45,25 @@ class RenderPseudoGtParams:
 
 
 def _upstream(config) -> tuple[str, ...]:
-    up = ("dataset", "shape-basis", "fit-shapes")
-    return up + (("init-disparity",) if config["pseudo_gt"].variant == "pob" else ())
+    from stages.fit_shapes import point_source_upstream
+
+    # init-disparity (pob) only for the SGBM rows of the quality table
+    return ("dataset", "shape-basis", "fit-shapes") + point_source_upstream(config)
 
 
-def _instances_by_frame(ctx: StageContext) -> dict[str, list[dict]]:
+def _instances_by_frame(ctx: StageContext, image_ids: list[str]) -> dict[str, list[dict]]:
     from stages.fit_shapes import load_instances
 
     out: dict[str, list[dict]] = {}
-    for r in load_instances(ctx.inputs["fit-shapes"]):
+    for r in load_instances(ctx.inputs["fit-shapes"], image_ids):
         out.setdefault(r["image_id"], []).append(r)
     return out
 
 
 def _items(ctx: StageContext) -> list[str]:
-    import pyarrow.parquet as pq
+    from stages.dataset import load_frames
 
-    frames = pq.read_table(ctx.inputs["dataset"] / "frames.parquet").to_pylist()
-    return [f["image_id"] for f in frames if f["status"] == "ok"]
+    return [f["image_id"] for f in load_frames(ctx.inputs["dataset"], ok_only=True)]
 
 
 def _renders(row: dict, params: RenderPseudoGtParams) -> bool:
@@ -71,21 +72,19 @@ def _renders(row: dict, params: RenderPseudoGtParams) -> bool:
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     from pipeline.geometry import Boxes3D
-    import pyarrow.parquet as pq
-
     from pipeline.kitti import KittiLayout, read_calib
     from shape_prior.pca import ShapeBasis
     from shape_prior.render import mask_boxes, project_box, render_instances
     from shape_prior.surface import field_mesh
-    from stages.dataset import dataset_root
+    from stages.dataset import dataset_root, load_frames
 
     p = ctx.params
     basis = ShapeBasis.load_cached(ctx.inputs["shape-basis"] / "shape_basis.npz")
     layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
-    by_frame = _instances_by_frame(ctx)
+    by_frame = _instances_by_frame(ctx, ids)
     (ctx.workdir / "pseudo_gt").mkdir(parents=True, exist_ok=True)
     mean_mesh = field_mesh(basis.field(np.zeros(1)), basis.grid)
-    sizes = {f["image_id"]: (f["height"], f["width"]) for f in pq.read_table(ctx.inputs["dataset"] / "frames.parquet").to_pylist()}
+    sizes = {f["image_id"]: (f["height"], f["width"]) for f in load_frames(ctx.inputs["dataset"])}
     rows = []
     for image_id in ids:
         t0 = time.perf_counter()
@@ -145,17 +144,15 @@ def evaluate_against_gt(version_dir: Path, root: Path, frames: list[str], sgbm_d
     SGBM is measured on the same pixel sets.
     """
     from pipeline.disparity_metrics import DisparityAccumulator, mask_iou, mean_mask_iou
-    from pipeline.kitti import KittiLayout, read_calib, read_label, read_png_uint16
+    from pipeline.kitti import KittiLayout, read_calib
+    from stages.synth_data import exact_car_truth
 
     layout = KittiLayout(root)
     names = ("instance", "full_frame") + (("sgbm_instance", "sgbm_full_frame") if sgbm_dir is not None else ())
     acc = {name: DisparityAccumulator() for name in names}
     ious = []
     for image_id in frames:
-        gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
-        gt_inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
-        cars = [i for i, rec in enumerate(read_label(layout.label_2(image_id)), start=1) if rec.type == "Car"]
-        car_inst = np.where(np.isin(gt_inst, cars), gt_inst, 0)
+        gt, car_inst, cars = exact_car_truth(root, image_id)
         calib = read_calib(layout.calib(image_id))
         fb = calib.fu * calib.baseline
         with np.load(version_dir / "pseudo_gt" / f"{image_id}.npz") as z:
@@ -178,6 +175,7 @@ def evaluate_against_gt(version_dir: Path, root: Path, frames: list[str], sgbm_d
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     from stages.dataset import dataset_root
+    from stages.synth_data import has_exact_gt
 
     rows = sorted(rows, key=lambda r: r["image_id"])
     instances = [i for r in rows for i in r["instances"]]
@@ -193,7 +191,7 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
         "vertices_inside_box_mean": round(float(inside.mean()), 4) if len(inside) else None,
     }
     root = dataset_root(ctx.inputs["dataset"])
-    if (root / "training" / "disparity_gt_2").is_dir():
+    if has_exact_gt(root):
         quality = evaluate_against_gt(ctx.workdir, root, [r["image_id"] for r in rows], ctx.inputs.get("init-disparity"))
         summary["quality_vs_exact_gt"] = quality
     return summary

@@ -15,6 +15,7 @@ marching-cubes surface to the mesh) -> ``heldout.parquet`` and the manifest.
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,15 +65,9 @@ def _items(ctx: StageContext) -> list[str]:
     return sorted(_models(ctx))
 
 
-def _load_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
-    m = trimesh.load(str(path), force="mesh", process=False)
-    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
-
-
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     from shape_prior.tsdf import mesh_sdf
+    from stages.cad_library import load_mesh
 
     p = ctx.params
     grid = p.grid()
@@ -89,7 +84,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         if model["status"] != "ok":
             row.update(status="skipped", reason=f"cad-library: {model['status']}: {model['reason']}")
             continue
-        v, f = _load_mesh(ctx.inputs["cad-library"] / model["file"])
+        v, f = load_mesh(ctx.inputs["cad-library"], model)
         lo, hi = v[np.unique(f)].min(axis=0), v[np.unique(f)].max(axis=0)
         if np.any(lo < span_lo) or np.any(hi > span_hi):
             row.update(status="out_of_grid",
@@ -158,15 +153,14 @@ def _summarise_heldout(rows: list[dict]) -> list[dict]:
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     from shape_prior.pca import fit_pca
+    from stages.cad_library import load_mesh
 
     p = ctx.params
     grid = p.grid()
     rows = sorted(rows, key=lambda r: r["model_id"])
     write_table(ctx.workdir / "models.parquet", rows)
     ok = [r for r in rows if r["status"] == "ok"]
-    statuses: dict[str, int] = {}
-    for r in rows:
-        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    statuses = dict(Counter(r["status"] for r in rows))
     if len(ok) < 2:
         raise ValueError(f"shape-basis: only {len(ok)} usable models of {len(rows)} ({statuses}); "
                          "a PCA needs at least 2 (see models.parquet for the reasons)")
@@ -177,7 +171,7 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     basis.save(ctx.workdir / "shape_basis.npz")
 
     models = _models(ctx)
-    meshes = [_load_mesh(ctx.inputs["cad-library"] / models[i]["file"]) for i in ids]
+    meshes = [load_mesh(ctx.inputs["cad-library"], models[i]) for i in ids]
     t0 = time.perf_counter()
     held = heldout_table(fields, meshes, ids, grid, p.holdout, p.eval_k_max, p.near_band,
                          p.chamfer_points, p.seed, truncation)

@@ -76,6 +76,23 @@ def write_frame(root: Path, image_id: str, frame) -> None:
     write_png_uint16(t / "instance_gt_3" / f"{image_id}.png", frame.instance_3)
 
 
+def has_exact_gt(root: Path) -> bool:
+    """Whether a KITTI root carries the synthetic world's exact GT (read only by evaluation)."""
+    return (Path(root) / "training" / "disparity_gt_2").is_dir()
+
+
+def exact_car_truth(root: Path, image_id: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """A synthetic frame's exact image_2 disparity, its instance map kept to the Car label lines
+    (others 0), and those lines: what the pseudo-GT and disparity evaluations measure against."""
+    from pipeline.kitti import KittiLayout, read_label, read_png_uint16
+
+    t = Path(root) / "training"
+    disparity = np.load(t / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+    instance = read_png_uint16(t / "instance_gt_2" / f"{image_id}.png").astype(np.int64)
+    cars = [i for i, rec in enumerate(read_label(KittiLayout(root).label_2(image_id)), start=1) if rec.type == "Car"]
+    return disparity, np.where(np.isin(instance, cars), instance, 0), cars
+
+
 def _items(ctx: StageContext) -> list[str]:
     return frame_ids(ctx.params)
 

@@ -54,12 +54,15 @@ def test_unreadable_and_faceless_files_raise_read_errors(tmp_path: Path) -> None
     with pytest.raises(MeshReadError) as err:
         read_mesh(tmp_path / "junk.ply")
     assert "junk.ply" in str(err.value)
+    # Vertices without faces: refused when read, or (some trimesh versions) read as a faceless
+    # mesh that the check then calls empty; never a usable mesh.
     (tmp_path / "cloud.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
-    with pytest.raises(MeshReadError):
+    try:
         v, f = read_mesh(tmp_path / "cloud.obj")
-        if len(f) == 0:  # some trimesh versions read it as an empty mesh: the check then says "empty"
-            assert check_mesh(v, f, strict=True)[0].status == "empty"
-            raise MeshReadError(tmp_path / "cloud.obj", "empty")
+    except MeshReadError as err:
+        assert "cloud.obj" in str(err)
+    else:
+        assert len(f) == 0 and check_mesh(v, f, strict=True)[0].status == "empty"
 
 
 def test_formats_round_trip(tmp_path: Path) -> None:

@@ -58,7 +58,8 @@ def test_deterministic_signs_and_round_trip(tmp_path: Path) -> None:
     c = ShapeBasis.load(tmp_path / "basis.npz")
     assert c.grid == GRID and c.model_ids == a.model_ids and c.truncation == 0.5
     assert np.array_equal(c.components, a.components) and np.array_equal(c.sigma, a.sigma)
-    assert (tmp_path / "basis.npz").read_bytes() == (a.save(tmp_path / "again.npz") or (tmp_path / "again.npz").read_bytes())
+    a.save(tmp_path / "again.npz")
+    assert (tmp_path / "basis.npz").read_bytes() == (tmp_path / "again.npz").read_bytes()  # byte-stable
 
 
 def test_bad_inputs() -> None:

@@ -195,7 +195,7 @@ def test_broken_instances_end_in_a_recorded_status(runs, bad_root, store_copy: P
     assert rows[4]["status"] == "ok" and rows[4]["n_points"] == 300, rows[4]["reason"]
     assert rows[4]["loss"] < rows[4]["loss_initial"]
     assert rows[5]["status"] == "bad_box" and "positive" in rows[5]["reason"]
-    assert rows[7]["status"] in ("ok", "mean_shape") and rows[7]["n_points"] == 150
+    assert rows[7]["status"] == "ok" and rows[7]["n_points"] == 150  # 150 >= min_points: fitted
     assert np.all(np.isfinite(rows[7]["z"])) and np.isfinite(rows[7]["loss"])
     assert rows[8]["status"] == rows[9]["status"] == "unsupported_class"
     for r in rows.values():
@@ -203,6 +203,7 @@ def test_broken_instances_end_in_a_recorded_status(runs, bad_root, store_copy: P
     check_points(out, list(rows.values()), pipe.config["fit_shapes"])
     frames = {f["image_id"]: f for f in pq.read_table(out / "frames.parquet").to_pylist()}
     assert frames[image_id]["status"] == "ok" and frames[image_id]["instances"] == 8
+    assert frames[image_id]["lidar_nonfinite_dropped"] == 4  # the four NaN / inf rows, counted
     # The other frames of the copy are untouched and fit as in the synthetic run.
     _, synth_out = runs["vob"]
     others = [r for r in load_instances(out) if r["image_id"] != image_id]
