@@ -21,7 +21,8 @@ PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIA
 STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
-	fit-shapes render-pseudo-gt pseudo-gt evaluate dag artifacts clean-artifacts
+	fit-shapes render-pseudo-gt pseudo-gt train-idisp predict-idisp train-fullframe predict-fullframe evaluate \
+	dag artifacts clean-artifacts
 
 # Every sink of the DAG (the runner builds what each needs).
 all: evaluate
@@ -66,6 +67,23 @@ render-pseudo-gt: $(STAMP)
 # render-pseudo-gt, LiDAR-free by default (VARIANT=vob fits to LiDAR instead).
 pseudo-gt: render-pseudo-gt
 
+# iDispNet on the pseudo-GT (NPROC=2 trains under torchrun with DistributedDataParallel); a killed
+# run resumes from its newest checkpoint.
+NPROC ?=
+TRAIN_ARGS = $(STAGE_ARGS)$(if $(NPROC), --set 'train_idisp.nproc=$(NPROC)')
+train-idisp: $(STAMP)
+	$(DISPRCNN) train-idisp $(TRAIN_ARGS)
+
+predict-idisp: $(STAMP)
+	$(DISPRCNN) predict-idisp $(TRAIN_ARGS)
+
+# The full-frame baseline of Table 2 (same architecture, LiDAR targets).
+train-fullframe: $(STAMP)
+	$(DISPRCNN) train-fullframe $(STAGE_ARGS)$(if $(NPROC), --set 'train_fullframe.nproc=$(NPROC)')
+
+predict-fullframe: $(STAMP)
+	$(DISPRCNN) predict-fullframe $(STAGE_ARGS)
+
 evaluate: $(STAMP)
 	$(DISPRCNN) evaluate $(STAGE_ARGS)
 
@@ -87,6 +105,7 @@ bench: $(STAMP)
 	$(DISPRCNN) bench pseudo-gt-throughput $(PROFILE_ARGS)
 	$(DISPRCNN) bench real-pseudo-gt $(PROFILE_ARGS)
 	$(DISPRCNN) bench kitti-eval $(PROFILE_ARGS)
+	$(DISPRCNN) bench idisp-runtime $(PROFILE_ARGS)
 
 clean-artifacts:
 	rm -rf artifacts/*/ artifacts/bench

@@ -427,7 +427,70 @@ def kitti_eval(pipe, n_frames: int = 3769, per_frame: int = 15) -> dict:
             "car_0.7_R40_3d": [round(v, 2) for v in result.ap["Car"]["0.7"]["R40"]["3d"]]}
 
 
-BENCHMARKS: dict[str, Callable] = {"synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
+def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
+    """Per frame: iDispNet on all of a frame's car RoIs (crop-and-align, the network, the map back
+    to the image) against the full-frame network on the whole padded frame, both with the
+    profile's width and depth (train_idisp.network; train_fullframe.network and max_disp), on the
+    synthetic val frames with the most cars. The RoIs are the labelled cars' 3D boxes projected
+    into both cameras. Runtime does not depend on the weights, so both networks are freshly built."""
+    import torch
+
+    from networks.idispnet import IDispNet
+    from networks.instance_data import frame_rois, image_tensor, normalise
+    from networks.roi_align import crop_pair, to_full_frame
+    from networks.tasks import network_config, predict_full_frame
+    from pipeline.geometry import Boxes3D
+    from pipeline.kitti import KittiLayout, read_calib, read_image, read_label, read_split
+    from shape_prior.render import project_box
+
+    torch.set_num_threads(threads)
+    _, root = _synth_root(pipe)
+    layout = KittiLayout(root)
+    cfg_roi = network_config(pipe.config["train_idisp"].network)
+    ff = pipe.config["train_fullframe"]
+    cfg_full = network_config(ff.network, min_disp=0, max_disp=ff.max_disp)
+    roi_net, full_net = IDispNet.from_config(cfg_roi).eval(), IDispNet.from_config(cfg_full).eval()
+
+    def cars(image_id: str) -> list:
+        return [r for r in read_label(layout.label_2(image_id)) if r.type == "Car"]
+
+    ids = sorted(read_split(layout.split_file("val")), key=lambda i: -len(cars(i)))[:n_frames]
+    roi_s, full_s, n_rois = [], [], []
+    with torch.no_grad():
+        for image_id in ids:
+            calib = read_calib(layout.calib(image_id))
+            left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
+            h, w = left.shape[:2]
+            usable = []
+            for rec in cars(image_id):
+                corners = Boxes3D([[*rec.location, *rec.dimensions, rec.rotation_y]]).corners()[0]
+                lb, rb = project_box(corners, calib.P2, w, h, 0.5), project_box(corners, calib.P3, w, h, 0.5)
+                if lb and rb and lb[2] > lb[0] and rb[2] > rb[0] and lb[3] > lb[1]:
+                    usable.append({"left_box": list(lb), "right_box": list(rb)})
+            lt_img, rt_img = image_tensor(left), image_tensor(right)
+            t0 = time.perf_counter()
+            if usable:
+                rois = frame_rois(usable, h, w)
+                lc, rc = crop_pair(lt_img, rt_img, rois, (cfg_roi.roi_size, cfg_roi.roi_size))
+                pred = roi_net(normalise(lc.round()), normalise(rc.round())).disparity
+                to_full_frame(pred, rois)
+            t1 = time.perf_counter()
+            predict_full_frame(full_net, lt_img.to(torch.uint8), rt_img.to(torch.uint8), "cpu")
+            t2 = time.perf_counter()
+            roi_s.append(t1 - t0)
+            full_s.append(t2 - t1)
+            n_rois.append(len(usable))
+    roi_mean, full_mean = float(np.mean(roi_s)), float(np.mean(full_s))
+    return {"frames": len(ids), "image_size": [int(h), int(w)], "threads": threads,
+            "rois_per_frame": round(float(np.mean(n_rois)), 2),
+            "idispnet": {"network": pipe.config["train_idisp"].network, "roi_size": cfg_roi.roi_size,
+                         "disparities": cfg_roi.num_disparities, "seconds_per_frame": round(roi_mean, 4)},
+            "full_frame": {"network": ff.network, "disparities": cfg_full.num_disparities,
+                           "seconds_per_frame": round(full_mean, 4)},
+            "speedup": round(full_mean / roi_mean, 2) if roi_mean else None}
+
+
+BENCHMARKS: dict[str, Callable] = {"idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
                                    "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,
                                    "kitti-eval": kitti_eval}

@@ -281,3 +281,48 @@ def pseudo_gt_frame(root: Path, image_id: str, disparity: np.ndarray, instance: 
         cv2.putText(img, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     png.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(png), cv2.cvtColor(np.concatenate([left, right], axis=0), cv2.COLOR_RGB2BGR))
+
+
+def _series_panel(x: np.ndarray, y: np.ndarray, size: tuple[int, int], title: str, log: bool) -> np.ndarray:
+    """A line plot of y against x (log10 y with ``log``), axis ends labelled, as an RGB tile."""
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    x0, x1, y0, y1 = 56, w - 12, h - 28, 26
+    ok = np.isfinite(y) & ((y > 0) if log else True)
+    cv2.putText(img, title, (x0, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+    if ok.sum() < 1:
+        return img
+    xs, ys = x[ok].astype(float), y[ok].astype(float)
+    vs = np.log10(ys) if log else ys
+    lo, hi = float(vs.min()), float(vs.max())
+    hi = hi if hi > lo else lo + 1.0
+    px = x0 + (x1 - x0) * (xs - xs.min()) / max(xs.max() - xs.min(), 1.0)
+    py = y0 + (y1 - y0) * (vs - lo) / (hi - lo)
+    cv2.line(img, (x0, y0), (x1, y0), (200, 200, 200), 1)
+    cv2.line(img, (x0, y0), (x0, y1), (200, 200, 200), 1)
+    for v, yy in ((lo, y0), (hi, y1)):
+        label = f"{10 ** v:.3g}" if log else f"{v:.3g}"
+        cv2.putText(img, label, (2, int(yy) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
+    for v, xx in ((xs.min(), x0), (xs.max(), x1 - 30)):
+        cv2.putText(img, f"{v:.0f}", (int(xx), h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
+    cv2.polylines(img, [np.stack([px, py], 1).round().astype(np.int32)], False, (30, 90, 200), 2, cv2.LINE_AA)
+    if len(px) < 30:
+        for a, b in zip(px, py):
+            cv2.circle(img, (int(round(a)), int(round(b))), 3, (30, 90, 200), -1)
+    return img
+
+
+def loss_curves(log_parquet: Path, png: Path, size: tuple[int, int] = (420, 240)) -> None:
+    """A training log (``networks.training``): the loss (log scale), the learning rate and every
+    ``val_*`` metric against the step, one panel each."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(log_parquet).to_pydict()
+    if not table.get("step"):
+        raise ValueError(f"{log_parquet}: the training log is empty")
+    step = np.asarray(table["step"], float)
+    panels = [_series_panel(step, np.asarray(table["loss"], float), size, "training loss", True),
+              _series_panel(step, np.asarray(table["lr"], float), size, "learning rate", False)]
+    for key in sorted(k for k in table if k.startswith("val_")):
+        panels.append(_series_panel(step, np.asarray(table[key], float), size, f"{key} (px)", False))
+    _write_tiles(panels, 2, png)

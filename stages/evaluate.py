@@ -1,12 +1,16 @@
 """``evaluate``: the numbers the project claims, in one artifact with a report.
 
 - **Disparity** on object pixels (paper Table 2 definitions, ``pipeline.disparity_metrics``) of every
-  disparity the pipeline made (the init-disparity SGBM maps, the pseudo-GT; iDispNet's when its stage
-  lands) against every reference the dataset has: the synthetic world's exact disparity, LiDAR
-  projected into image_2 (nearest return per pixel), and the pseudo-GT itself for the other methods.
-  The object pixels are the GT car masks on the synthetic world, the pseudo-GT masks elsewhere
-  (real KITTI ships no masks). Pseudo-GT is measured as instance disparity (car k's map on the pixels
-  where its mask and the reference mask of k agree) and as a full-frame map.
+  disparity the pipeline made -- the init-disparity SGBM maps, the pseudo-GT, iDispNet's
+  (predict-idisp) and the full-frame network's (predict-fullframe) -- against every reference the
+  dataset has: the synthetic world's exact disparity, LiDAR projected into image_2 (nearest return
+  per pixel), and the pseudo-GT itself for the other methods. The object pixels are the GT car
+  masks on the synthetic world, the pseudo-GT masks elsewhere (real KITTI ships no masks). Three
+  readings: ``full_frame`` (a method's map, whatever instance it shows, on every reference car
+  pixel), ``instance`` (for the instance methods: car k's map where its mask and the reference mask
+  of k agree) and ``idisp_pixels`` (every method on the pixels where iDispNet predicted the
+  reference car: the same pixels for all, paper Table 2). The frames are the split's frames that
+  predict-fullframe covers.
 - **KITTI AP** (``pipeline.kitti_eval``, the devkit's rules) once a stage writes 3D detections.
 - **Runtime**: each upstream stage's wall time per frame (or per model), from the manifests.
 
@@ -26,7 +30,7 @@ import numpy as np
 from pipeline.arrays import write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 1
+CODE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -40,9 +44,8 @@ class EvaluateParams:
 
 
 def _upstream(config) -> tuple[str, ...]:
-    from stages.fit_shapes import point_source_upstream
-
-    return ("dataset", "render-pseudo-gt") + point_source_upstream(config)
+    # init-disparity is Table 2's SGBM row, whichever point source the pseudo-GT used.
+    return ("dataset", "render-pseudo-gt", "init-disparity", "predict-idisp", "predict-fullframe")
 
 
 def lidar_disparity(points_rect: np.ndarray, calib, height: int, width: int, min_depth: float) -> np.ndarray:
@@ -65,6 +68,12 @@ def _frames(ctx: StageContext) -> list[dict]:
     frames = load_frames(ctx.inputs["dataset"], ok_only=True)
     if ctx.params.split != "all":
         frames = [f for f in frames if ctx.params.split in f["split"].split(",")]
+    if "predict-fullframe" in ctx.inputs:  # every method on the same frames
+        import pyarrow.parquet as pq
+
+        covered = set(pq.read_table(ctx.inputs["predict-fullframe"] / "frames.parquet", columns=["image_id"])
+                      .column("image_id").to_pylist())
+        frames = [f for f in frames if f["image_id"] in covered]
     if not frames:
         raise ValueError(f"evaluate: no usable frame in split {ctx.params.split!r}")
     return frames
@@ -103,13 +112,30 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
             from stages.init_disparity import load_disparity
 
             methods["sgbm"] = load_disparity(ctx.inputs["init-disparity"], image_id)
+        idisp_inst = None
+        if "predict-idisp" in ctx.inputs:
+            from stages.predict_idisp import load_prediction
+
+            pred = load_prediction(ctx.inputs["predict-idisp"], image_id)
+            methods["idispnet"], idisp_inst = pred["disparity"].astype(np.float64), pred["instance"].astype(np.int64)
+        if "predict-fullframe" in ctx.inputs:
+            from stages.init_disparity import load_disparity
+
+            methods["fullframe_net"] = load_disparity(ctx.inputs["predict-fullframe"], image_id)
+        refs["pseudo_gt"] = pgt
         for ref_name, ref in refs.items():
+            ref_masks = pinst if ref_name == "pseudo_gt" else masks
             for name, pred in methods.items():
-                add(name, ref_name, "full_frame", pred, ref, masks, fb)
-                if name == "pseudo_gt":
-                    add(name, ref_name, "instance", pred, ref, masks, fb, valid=(pinst == masks))
-        if "sgbm" in methods:  # the pseudo-GT as the reference, on its own masks
-            add("sgbm", "pseudo_gt", "full_frame", methods["sgbm"], pgt, pinst, fb)
+                if name == "pseudo_gt" and ref_name == "pseudo_gt":
+                    continue
+                add(name, ref_name, "full_frame", pred, ref, ref_masks, fb)
+                if name in ("pseudo_gt", "idispnet"):
+                    inst = pinst if name == "pseudo_gt" else idisp_inst
+                    add(name, ref_name, "instance", pred, ref, ref_masks, fb, valid=(inst == ref_masks))
+                if idisp_inst is not None:
+                    # Table 2: every method on the same pixels, those of each reference car where
+                    # iDispNet predicted that car.
+                    add(name, ref_name, "idisp_pixels", pred, ref, ref_masks, fb, valid=(idisp_inst == ref_masks))
     rows = []
     for (method, reference, region), a in sorted(acc.items()):
         rows.append({"method": method, "reference": reference, "region": region, **a.summary()})
@@ -132,8 +158,9 @@ def _runtime_table(ctx: StageContext, stages_dir: Path) -> list[dict]:
                      "seconds_per_item": wall / items if items else None})
         for up, version in manifest.get("inputs", {}).items():
             todo.append((up, stages_dir / up / version))
-    order = {n: i for i, n in enumerate(["synth-data", "dataset", "cad-library", "shape-basis", "init-disparity",
-                                         "fit-shapes", "render-pseudo-gt"])}
+    from stages import STAGES
+
+    order = {st.name: i for i, st in enumerate(STAGES)}
     return sorted(rows, key=lambda r: order.get(r["stage"], 99))
 
 
@@ -154,6 +181,9 @@ DISPARITY_COLUMNS = [("method", "method", ""), ("reference", "reference", ""), (
                      ("object_epe", "object EPE (px)", ".3f"), ("pixel_epe", "pixel EPE (px)", ".3f"),
                      ("depth_rmse", "depth RMSE (m)", ".3f"), ("d1", "D1", ".2%"), ("density", "density", ".3f"),
                      ("instances", "instances", "d")]
+TABLE2_COLUMNS = [("reference", "reference", ""), ("method", "method", ""), ("object_epe", "object EPE (px)", ".3f"),
+                  ("pixel_epe", "pixel EPE (px)", ".3f"), ("depth_rmse", "depth RMSE (m)", ".3f"),
+                  ("d1", "D1", ".2%"), ("density", "density", ".3f"), ("instances", "instances", "d")]
 RUNTIME_COLUMNS = [("stage", "stage", ""), ("version", "version", ""), ("items", "items", "d"),
                    ("wall_seconds", "wall (s)", ".1f"), ("seconds_per_item", "s per item", ".3f")]
 
@@ -166,8 +196,13 @@ def _run(ctx: StageContext) -> dict:
     ctx.workdir.mkdir(parents=True, exist_ok=True)
     write_table(ctx.workdir / "disparity.parquet", disparity)
     write_table(ctx.workdir / "runtime.parquet", runtime)
+    table2 = table2_rows(disparity)
     md = [f"# Evaluation ({ctx.params.split}: {len(frames)} frames)", "",
-          "## Disparity on object pixels", "",
+          "## Table 2: disparity on the same object pixels", "",
+          "Every method on the pixels of each reference car where iDispNet predicted that car "
+          "(`idisp_pixels`). References: the synthetic world's exact disparity, the pseudo-GT, LiDAR.", "",
+          _markdown_table(table2, TABLE2_COLUMNS), "",
+          "## Disparity on object pixels, every reading", "",
           "Object EPE: mean error per car, then over cars; pixel EPE: over all pixels; D1: error > 3 px "
           "and > 5 %. `instance`: a car's pseudo-GT where its mask agrees with the reference mask; "
           "`full_frame`: the map whatever instance it shows.", "",
@@ -181,7 +216,33 @@ def _run(ctx: StageContext) -> dict:
                 ("pseudo_gt", "lidar", "instance"), ("sgbm", "lidar", "full_frame")):
         if key in best:
             summary["_".join(key) + "_object_epe"] = round(best[key]["object_epe"], 4)
+    for r in table2:
+        summary[f"table2_{r['method']}_{r['reference']}_object_epe"] = round(r["object_epe"], 4)
+    for reference in ("exact", "pseudo_gt", "lidar"):
+        gain = idisp_gain(table2, reference)
+        if gain is not None:
+            summary[f"table2_idispnet_gain_vs_best_full_frame_{reference}"] = round(gain, 4)
     return summary
+
+
+FULL_FRAME_METHODS = ("sgbm", "fullframe_net")
+
+
+def table2_rows(disparity: list[dict]) -> list[dict]:
+    """The ``idisp_pixels`` rows, ordered by reference then method (paper Table 2's layout)."""
+    order = {m: i for i, m in enumerate(("idispnet", *FULL_FRAME_METHODS, "pseudo_gt"))}
+    refs = {r: i for i, r in enumerate(("exact", "pseudo_gt", "lidar"))}
+    rows = [r for r in disparity if r["region"] == "idisp_pixels"]
+    return sorted(rows, key=lambda r: (refs.get(r["reference"], 9), order.get(r["method"], 9)))
+
+
+def idisp_gain(table2: list[dict], reference: str) -> float | None:
+    """1 - iDispNet's object EPE / the best full-frame method's, against one reference."""
+    by = {r["method"]: r["object_epe"] for r in table2 if r["reference"] == reference}
+    base = [by[m] for m in FULL_FRAME_METHODS if m in by and np.isfinite(by[m])]
+    if "idispnet" not in by or not base:
+        return None
+    return 1.0 - by["idispnet"] / min(base)
 
 
 def _write_html(ctx: StageContext, md_lines: list[str]) -> None:

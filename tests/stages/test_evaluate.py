@@ -62,6 +62,46 @@ def test_tables_match_an_independent_recomputation(evaluated) -> None:
     assert rows[("pseudo_gt", "exact", "instance")]["object_epe"] < rows[("sgbm", "exact", "full_frame")]["object_epe"]
 
 
+def test_table2_compares_every_method_on_idispnet_pixels(evaluated) -> None:
+    """Table 2's rows, and SGBM's and the full-frame network's object EPE recomputed by loops over
+    cars on the pixels where iDispNet predicted each car."""
+    from pipeline.kitti import KittiLayout, read_label, read_png_uint16
+    from stages.dataset import dataset_root
+    from stages.init_disparity import load_disparity
+    from stages.predict_idisp import load_prediction
+
+    pipe, out = evaluated
+    rows = {(r["method"], r["reference"]): r for r in pq.read_table(out / "disparity.parquet").to_pylist()
+            if r["region"] == "idisp_pixels"}
+    methods = ("idispnet", "sgbm", "fullframe_net")
+    assert {(m, ref) for m in methods for ref in ("exact", "lidar", "pseudo_gt")} <= set(rows)
+    v = pipe.resolve
+    root = dataset_root(pipe.store.version_dir("dataset", v("dataset").version))
+    dirs = {name: pipe.store.version_dir(name, v(name).version)
+            for name in ("init-disparity", "predict-fullframe", "predict-idisp")}
+    layout = KittiLayout(root)
+    per_car: dict[str, list[float]] = {"sgbm": [], "fullframe_net": []}
+    for image_id in layout.ids():
+        gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+        inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
+        idisp_inst = load_prediction(dirs["predict-idisp"], image_id)["instance"]
+        maps = {"sgbm": load_disparity(dirs["init-disparity"], image_id),
+                "fullframe_net": load_disparity(dirs["predict-fullframe"], image_id)}
+        for line, rec in enumerate(read_label(layout.label_2(image_id)), start=1):
+            for name, pred in maps.items():
+                sel = (inst == line) & (gt > 0) & (pred > 0) & (idisp_inst == line)
+                if rec.type == "Car" and sel.any():
+                    per_car[name].append(float(np.mean(np.abs(pred[sel] - gt[sel]))))
+    for name, values in per_car.items():
+        assert values and np.isclose(rows[(name, "exact")]["object_epe"], np.mean(values), rtol=1e-6)
+    md = (out / "report.md").read_text()
+    assert "## Table 2" in md and "| exact | idispnet |" in md
+    summary = pipe.store.manifest("evaluate", out.name)["summary"]
+    best = min(rows[(m, "exact")]["object_epe"] for m in ("sgbm", "fullframe_net"))
+    assert np.isclose(summary["table2_idispnet_gain_vs_best_full_frame_exact"],
+                      1 - rows[("idispnet", "exact")]["object_epe"] / best, atol=1e-4)
+
+
 def test_runtime_and_report(evaluated) -> None:
     _, out = evaluated
     runtime = {r["stage"]: r for r in pq.read_table(out / "runtime.parquet").to_pylist()}

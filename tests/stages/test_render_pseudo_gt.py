@@ -111,11 +111,19 @@ def test_maps_masks_and_boxes_of_every_frame(runs: dict[str, Run]) -> None:
             # The right box: the mesh through P3, in front of the near plane, clipped to the image.
             v, _ = meshes[line]
             v = v[v[:, 2] > min_depth]
-            uvw = np.c_[v, np.ones(len(v))] @ calib.P3.T
-            u, w = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-            expect = [max(0.0, u.min()), max(0.0, w.min()), min(width - 1.0, u.max()), min(height - 1.0, w.max())]
+
+            def projected(P: np.ndarray) -> list[float]:
+                uvw = np.c_[v, np.ones(len(v))] @ P.T
+                u, w = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+                return [max(0.0, u.min()), max(0.0, w.min()), min(width - 1.0, u.max()), min(height - 1.0, w.max())]
+
+            expect = projected(calib.P3)
             right = [row[k] for k in ("right_x1", "right_y1", "right_x2", "right_y2")]
             np.testing.assert_allclose(right, expect, rtol=1e-9, atol=1e-6)
+            amodal = [row[k] for k in ("amodal_x1", "amodal_y1", "amodal_x2", "amodal_y2")]
+            np.testing.assert_allclose(amodal, projected(calib.P2), rtol=1e-9, atol=1e-6)
+            if len(us):  # the visible mask lies within the whole shape's projection (pixel centres)
+                assert amodal[0] - 1 <= left[0] and left[2] <= amodal[2] + 1
             # The right box is the left one shifted by about the disparity (same rows, cars in view).
             if len(us) and 0 < left[0] and left[2] < width - 1 and 0 < expect[0]:
                 assert abs((left[0] - right[0]) - row["mean_disparity"]) < 0.5 * (left[2] - left[0])

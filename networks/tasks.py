@@ -1,0 +1,261 @@
+"""What the two disparity networks train on, as ``networks.training.TrainTask`` objects, and the one
+launcher that runs them in this process or under ``torchrun``.
+
+* :class:`RoITask`: iDispNet on stereo RoI crops of the pseudo-GT (instance disparity on mask pixels).
+* :class:`FullFrameTask`: the same architecture on random full-frame crops with sparse LiDAR targets
+  (the paper's full-frame PSMNet row).
+
+:func:`launch` trains a task in this process (``nproc = 1``) or writes its payload and spec into the
+work directory and starts ``python -m torch.distributed.run --standalone --nproc_per_node N -m
+networks.tasks SPEC``: every rank rebuilds the same task from the payload and calls the same
+``networks.training.train``, so one code path serves both (gloo on CPU, NCCL on GPU).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from networks.idispnet import IDispNet, IDispNetConfig, masked_smooth_l1
+from networks.instance_data import RoISet, normalise, pad_to_multiple, random_crop_origin
+from networks.roi_align import photometric_jitter
+from networks.training import TrainResult, TrainSchedule, train
+
+PAYLOAD = "payload.pt"
+SPEC = "spec.json"
+
+
+def network_config(preset: str, **overrides) -> IDispNetConfig:
+    """``IDispNetConfig.<preset>()`` (tiny, demo or paper) with some fields replaced."""
+    if preset not in ("tiny", "demo", "paper"):
+        raise ValueError(f"network preset must be tiny, demo or paper, got {preset!r}")
+    base = getattr(IDispNetConfig, preset)()
+    return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def _unwrap(model: nn.Module) -> nn.Module:
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
+class RoITask:
+    """iDispNet on RoI samples; validation reports EPE in image pixels (crop EPE times w / S)."""
+
+    kind = "roi"
+
+    def __init__(self, config: IDispNetConfig, train_set: RoISet, val_set: RoISet, jitter: float,
+                 eval_batch: int = 16) -> None:
+        if not len(train_set):
+            raise ValueError("no training RoI: every instance was rejected (see rois.parquet)")
+        self.config, self.train_set, self.val_set = config, train_set, val_set
+        self.jitter, self.eval_batch = jitter, eval_batch
+
+    def build_model(self) -> nn.Module:
+        return IDispNet.from_config(self.config)
+
+    def num_samples(self) -> int:
+        return len(self.train_set)
+
+    def loss(self, model: nn.Module, indices: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        device = next(model.parameters()).device
+        s = self.train_set
+        left, right = s.left[indices].to(torch.float32), s.right[indices].to(torch.float32)
+        if self.jitter > 0:
+            left, right = photometric_jitter(left, right, generator, brightness=self.jitter, contrast=self.jitter,
+                                             value_range=(0.0, 255.0))
+        out = model(normalise(left).to(device), normalise(right).to(device))
+        return masked_smooth_l1(out, s.target[indices].to(device), s.valid[indices].to(device), self.config.loss_weights)
+
+    def validate(self, model: nn.Module) -> dict[str, float]:
+        if not len(self.val_set):
+            return {}
+        device = next(model.parameters()).device
+        pixel_sum, pixels, per_roi = 0.0, 0, []
+        s = self.val_set
+        for start in range(0, len(s), self.eval_batch):
+            sl = slice(start, start + self.eval_batch)
+            pred = model(normalise(s.left[sl]).to(device), normalise(s.right[sl]).to(device)).disparity.cpu()
+            err = (pred - s.target[sl]).abs().to(torch.float64) * s.scale[sl][:, None, None]
+            for e, v in zip(err, s.valid[sl]):
+                if v.any():
+                    pixel_sum += float(e[v].sum())
+                    pixels += int(v.sum())
+                    per_roi.append(float(e[v].mean()))
+        return {"pixel_epe": pixel_sum / max(pixels, 1), "object_epe": sum(per_roi) / max(len(per_roi), 1)}
+
+
+@dataclass
+class FullFrameSet:
+    """Full-frame pairs with sparse disparity: images uint8 (N, 3, H, W); the targets as flat
+    (frame, row, col, disparity) lists so that 300 KITTI frames stay small."""
+
+    left: torch.Tensor
+    right: torch.Tensor
+    frame: torch.Tensor  # (M,) int64
+    row: torch.Tensor  # (M,) int64
+    col: torch.Tensor  # (M,) int64
+    disparity: torch.Tensor  # (M,) float32
+
+    def __len__(self) -> int:
+        return int(self.left.shape[0])
+
+    def dense(self, k: int) -> torch.Tensor:
+        """Frame k's target, (H, W) float32, 0 = no measurement."""
+        h, w = self.left.shape[-2:]
+        out = torch.zeros((h, w))
+        sel = self.frame == k
+        out[self.row[sel], self.col[sel]] = self.disparity[sel]
+        return out
+
+
+class FullFrameTask:
+    """The full-frame network on random ``crop`` windows (PSMNet trains on 256 x 512 crops);
+    validation runs whole frames, padded to a multiple of 16, against their sparse targets."""
+
+    kind = "full_frame"
+
+    def __init__(self, config: IDispNetConfig, train_set: FullFrameSet, val_set: FullFrameSet,
+                 crop: tuple[int, int], jitter: float) -> None:
+        if not len(train_set):
+            raise ValueError("no training frame for the full-frame network")
+        if config.min_disp != 0:
+            raise ValueError("the full-frame network's disparity range must start at 0")
+        self.config, self.train_set, self.val_set = config, train_set, val_set
+        self.crop, self.jitter = tuple(crop), jitter
+        self._dense: dict[int, torch.Tensor] = {}
+
+    def build_model(self) -> nn.Module:
+        return IDispNet.from_config(self.config)
+
+    def num_samples(self) -> int:
+        return len(self.train_set)
+
+    def _target(self, k: int) -> torch.Tensor:
+        if k not in self._dense:
+            self._dense[k] = self.train_set.dense(k)
+        return self._dense[k]
+
+    def loss(self, model: nn.Module, indices: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        device = next(model.parameters()).device
+        h, w = self.train_set.left.shape[-2:]
+        ch, cw = self.crop
+        lefts, rights, targets = [], [], []
+        for k in indices.tolist():
+            top, x0 = random_crop_origin(h, w, self.crop, generator)
+            lefts.append(self.train_set.left[k, :, top:top + ch, x0:x0 + cw])
+            rights.append(self.train_set.right[k, :, top:top + ch, x0:x0 + cw])
+            targets.append(self._target(k)[top:top + ch, x0:x0 + cw])
+        left, right = torch.stack(lefts).to(torch.float32), torch.stack(rights).to(torch.float32)
+        if self.jitter > 0:
+            left, right = photometric_jitter(left, right, generator, brightness=self.jitter, contrast=self.jitter,
+                                             value_range=(0.0, 255.0))
+        target = torch.stack(targets)
+        valid = (target > 0) & (target < self.config.max_disp - 1)
+        out = model(normalise(left).to(device), normalise(right).to(device))
+        return masked_smooth_l1(out, target.to(device), valid.to(device), self.config.loss_weights)
+
+    def validate(self, model: nn.Module) -> dict[str, float]:
+        if not len(self.val_set):
+            return {}
+        device = next(model.parameters()).device
+        err_sum, n = 0.0, 0
+        for k in range(len(self.val_set)):
+            pred = predict_full_frame(model, self.val_set.left[k:k + 1], self.val_set.right[k:k + 1], device)[0]
+            target = self.val_set.dense(k)
+            v = target > 0
+            err_sum += float((pred[v] - target[v]).abs().sum())
+            n += int(v.sum())
+        return {"pixel_epe": err_sum / max(n, 1)}
+
+
+def predict_full_frame(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: torch.device | str) -> torch.Tensor:
+    """Disparity (B, H, W) of uint8 full frames (B, 3, H, W), padded to a multiple of 16 and cropped back."""
+    from networks.idispnet import INPUT_MULTIPLE
+
+    lp, (h, w) = pad_to_multiple(normalise(left), INPUT_MULTIPLE)
+    rp, _ = pad_to_multiple(normalise(right), INPUT_MULTIPLE)
+    return model(lp.to(device), rp.to(device)).disparity[:, :h, :w].cpu()
+
+
+# ------------------------------------------------------------------------------------------------
+# One launcher, one or N processes
+# ------------------------------------------------------------------------------------------------
+
+
+def _task_from_payload(payload: dict):
+    config = IDispNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()})
+    if payload["kind"] == "roi":
+        return RoITask(config, RoISet(**payload["train"]), RoISet(**payload["val"]), payload["jitter"])
+    return FullFrameTask(config, FullFrameSet(**payload["train"]), FullFrameSet(**payload["val"]),
+                         tuple(payload["crop"]), payload["jitter"])
+
+
+def _payload(task) -> dict:
+    out = {"kind": task.kind, "config": dataclasses.asdict(task.config), "jitter": task.jitter,
+           "train": dataclasses.asdict(task.train_set), "val": dataclasses.asdict(task.val_set)}
+    if task.kind == "full_frame":
+        out["crop"] = list(task.crop)
+    return out
+
+
+def launch(task, schedule: TrainSchedule, out_dir: Path, nproc: int = 1, progress: bool = True,
+           description: str = "train") -> dict:
+    """Train ``task`` into ``out_dir`` with ``nproc`` processes; returns the log's last row plus
+    ``steps``, ``resumed_from`` and ``seconds``. With ``nproc > 1`` the payload (the samples) is
+    written once to ``out_dir/payload.pt`` and removed when training ends."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if nproc < 1:
+        raise ValueError(f"nproc must be >= 1, got {nproc}")
+    if nproc == 1:
+        return _result_summary(train(task, schedule, out_dir, progress=progress, description=description))
+    payload_path = out_dir / PAYLOAD
+    tmp = payload_path.with_suffix(".tmp")
+    torch.save(_payload(task), tmp)
+    os.replace(tmp, payload_path)
+    spec = {"schedule": dataclasses.asdict(schedule), "out_dir": str(out_dir), "progress": progress,
+            "description": description}
+    (out_dir / SPEC).write_text(json.dumps(spec, indent=1))
+    env = dict(os.environ)
+    # One BLAS thread per rank: the ranks share the machine's cores.
+    env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // nproc)))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+           "-m", "networks.tasks", str(out_dir / SPEC)]
+    done = subprocess.run(cmd, env=env)
+    if done.returncode != 0:
+        raise RuntimeError(f"torchrun with {nproc} processes failed (exit {done.returncode}): {' '.join(cmd)}")
+    summary = json.loads((out_dir / "result.json").read_text())
+    payload_path.unlink()
+    return summary
+
+
+def _result_summary(result: TrainResult) -> dict:
+    last = result.log[-1] if result.log else {}
+    return {**{k: v for k, v in last.items() if k != "step"}, "steps": result.steps,
+            "resumed_from": result.resumed_from, "seconds": round(result.seconds, 2),
+            "checkpoint": result.checkpoint.name}
+
+
+def _main(spec_path: str) -> None:
+    from networks.training import distributed_env
+
+    spec = json.loads(Path(spec_path).read_text())
+    out_dir = Path(spec["out_dir"])
+    payload = torch.load(out_dir / PAYLOAD, weights_only=False)
+    task = _task_from_payload(payload)
+    result = train(task, TrainSchedule(**spec["schedule"]), out_dir, progress=spec["progress"],
+                   description=spec["description"])
+    rank, _, _ = distributed_env()
+    if rank == 0:
+        tmp = out_dir / "result.json.tmp"
+        tmp.write_text(json.dumps(_result_summary(result)))
+        os.replace(tmp, out_dir / "result.json")
+
+
+if __name__ == "__main__":
+    _main(sys.argv[1])

@@ -1,0 +1,102 @@
+"""``predict-fullframe``: the full-frame baseline network's disparity over whole frames of a split.
+
+Each frame is padded to a multiple of 16 (bottom and right), run once, and cropped back. Output as
+init-disparity's, so that every consumer reads both the same way: ``disparity/<image_id>.png``
+(KITTI 16-bit, value * 256, 0 = invalid) and ``frames.parquet`` (image_id, status, error, seconds).
+``max_frames`` > 0 keeps the first frames of the split only (a full-frame pass is the slow part
+of the demo on a CPU); the evaluation compares every method on the frames this stage covers.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.arrays import write_table
+from pipeline.stage import Stage, StageContext
+
+CODE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class PredictFullFrameParams:
+    split: str
+    max_frames: int  # 0 = every frame of the split
+    chunk_size: int
+
+    def __post_init__(self) -> None:
+        if not self.split or self.max_frames < 0 or self.chunk_size < 1:
+            raise ValueError("split must be named, max_frames >= 0 and chunk_size >= 1")
+
+
+_MODEL: dict[str, tuple] = {}
+
+
+def _items(ctx: StageContext) -> list[str]:
+    from stages.train_idisp import frames_of_split
+
+    ids = [f["image_id"] for f in frames_of_split(ctx.inputs["dataset"], ctx.params.split) if f["has_image_3"]]
+    return ids[: ctx.params.max_frames] if ctx.params.max_frames else ids
+
+
+def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    import torch
+
+    from networks.instance_data import image_tensor
+    from networks.tasks import predict_full_frame
+    from pipeline.kitti import KittiLayout, read_image, write_png_uint16
+    from stages.dataset import dataset_root
+    from stages.init_disparity import disparity_path
+    from stages.train_idisp import load_network
+
+    key = str(ctx.inputs["train-fullframe"])
+    if key not in _MODEL:
+        _MODEL.clear()
+        _MODEL[key] = load_network(ctx.inputs["train-fullframe"])
+    _, model = _MODEL[key]
+    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    rows = []
+    for image_id in ids:
+        t0 = time.perf_counter()
+        left = image_tensor(read_image(layout.image_2(image_id))).to(torch.uint8)
+        right = image_tensor(read_image(layout.image_3(image_id))).to(torch.uint8)
+        with torch.no_grad():
+            disp = predict_full_frame(model, left, right, "cpu")[0].numpy()
+        raw = np.round(np.clip(disp, 0, 65535 / 256.0) * 256.0).astype(np.uint16)
+        write_png_uint16(disparity_path(ctx.workdir, image_id), raw)
+        rows.append({"image_id": image_id, "status": "ok", "error": "", "width": disp.shape[1],
+                     "height": disp.shape[0], "density": float((raw > 0).mean()),
+                     "seconds": round(time.perf_counter() - t0, 4)})
+    return rows
+
+
+def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
+    rows = sorted(rows, key=lambda r: r["image_id"])
+    write_table(ctx.workdir / "frames.parquet", rows)
+    seconds = [r["seconds"] for r in rows]
+    return {"split": ctx.params.split, "frames": len(rows),
+            "seconds_per_frame": round(float(np.mean(seconds)), 4) if seconds else 0.0}
+
+
+def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    from stages.init_disparity import STAGE as INIT
+
+    INIT.preview(version_dir, png, item=item)
+
+
+STAGE = Stage(
+    name="predict-fullframe",
+    section="predict_fullframe",
+    params_cls=PredictFullFrameParams,
+    code_version=CODE_VERSION,
+    upstream=("dataset", "train-fullframe"),
+    items=_items,
+    process=_process,
+    finalize=_finalize,
+    preview=_preview,
+    chunk_size=lambda p: p.chunk_size,
+    unversioned=("chunk_size",),
+    description="The full-frame baseline network's disparity over whole frames (Table 2's PSMNet row).",
+)

@@ -1,0 +1,195 @@
+"""``predict-idisp``: iDispNet's instance disparity -> full-frame disparity on the instance masks ->
+instance point clouds, for the frames of the ``splits`` named (train and val: the 3D detector trains
+on predicted points, as the paper does).
+
+Per frame, every instance render-pseudo-gt rendered gives a stereo RoI (amodal left box, right
+box; the stereo detector of a later issue will supply boxes and masks at inference) and a mask
+(its pseudo-GT instance pixels). The network's crop-grid output ``D'_i`` goes back to the image
+with ``networks.roi_align.to_full_frame`` (``D_f = D'_i * w / W + b_l - b_r``), kept on the mask,
+and back-projected (``Z = f_u B / D_f``, X and Y from camera 2's intrinsics, in the rect frame).
+
+Output: ``predictions/<image_id>.npz`` with ``disparity`` (H, W float32, 0 = none), ``instance``
+(uint16 label lines), ``points`` (M, 3 float32, rect frame) and ``point_line`` (M int32);
+``frames.parquet`` and ``instances.parquet`` (per instance: status, points, mean disparity and depth).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.arrays import save_npz, write_table
+from pipeline.stage import Stage, StageContext
+
+CODE_VERSION = 1
+PREDICTIONS = "predictions"
+
+
+@dataclass(frozen=True)
+class PredictIDispParams:
+    splits: tuple[str, ...]
+    batch_size: int  # RoIs per forward pass
+    resample: str  # crop grid -> image: "nearest" or "bilinear" (among valid crop pixels)
+    chunk_size: int
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "splits", tuple(self.splits))
+        if not self.splits or self.batch_size < 1 or self.chunk_size < 1:
+            raise ValueError("splits must be named, batch_size and chunk_size >= 1")
+        if self.resample not in ("nearest", "bilinear"):
+            raise ValueError(f"resample must be nearest or bilinear, got {self.resample!r}")
+
+
+_MODEL: dict[str, tuple] = {}
+
+
+def _model(version_dir: Path):
+    """The network, loaded once per worker process."""
+    from stages.train_idisp import load_network
+
+    key = str(version_dir)
+    if key not in _MODEL:
+        _MODEL.clear()
+        _MODEL[key] = load_network(version_dir)
+    return _MODEL[key]
+
+
+def _items(ctx: StageContext) -> list[str]:
+    from stages.train_idisp import frames_of_split
+
+    ids: list[str] = []
+    for split in ctx.params.splits:
+        ids += [f["image_id"] for f in frames_of_split(ctx.inputs["dataset"], split) if f["image_id"] not in ids]
+    return sorted(ids)
+
+
+def predict_frame(model, config, left: np.ndarray, right: np.ndarray, instance_map: np.ndarray,
+                  instances: list[dict], calib, batch_size: int, resample: str = "nearest"):
+    """One frame: ``(disparity (H, W), rows, points, point_line)`` from its instance rows."""
+    import torch
+
+    from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise
+    from networks.roi_align import crop_pair, to_full_frame, to_points
+
+    height, width = instance_map.shape
+    usable, rows = instance_rois(instances, height, width)
+    disparity = np.zeros((height, width), np.float32)
+    points, point_line = [np.zeros((0, 3), np.float32)], [np.zeros(0, np.int32)]
+    if not usable:
+        return disparity, rows, points[0], point_line[0]
+    rois = frame_rois(usable, height, width)
+    size = (config.roi_size, config.roi_size)
+    lt, rt = crop_pair(image_tensor(left), image_tensor(right), rois, size)
+    preds = []
+    with torch.no_grad():
+        for start in range(0, len(usable), batch_size):
+            sl = slice(start, start + batch_size)
+            preds.append(model(normalise(lt[sl].round()), normalise(rt[sl].round())).disparity)
+    pred = torch.cat(preds)
+    full, valid = to_full_frame(pred.to(torch.float64), rois, mode=resample)
+    lines = torch.tensor([int(r["line"]) for r in usable])
+    on_mask = valid & (torch.from_numpy(instance_map.astype(np.int64))[None] == lines[:, None, None])
+    pts = to_points(full, on_mask, calib)
+    full_np = full.numpy()
+    for k, r in enumerate(usable):
+        m = on_mask[k].numpy()
+        disparity[m] = full_np[k][m]
+        n = int(m.sum())
+        z = pts[k][:, 2] if n else np.zeros(0)
+        rows.append({"image_id": r["image_id"], "line": int(r["line"]),
+                     "status": "ok" if n else "empty_mask",
+                     "reason": "" if n else "no mask pixel received a positive disparity",
+                     "points": n, "mean_disparity": float(full_np[k][m].mean()) if n else 0.0,
+                     "median_depth": float(np.median(z)) if n else 0.0})
+        points.append(pts[k].astype(np.float32))
+        point_line.append(np.full(n, int(r["line"]), np.int32))
+    return disparity, rows, np.concatenate(points), np.concatenate(point_line)
+
+
+def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    from networks.instance_data import load_pseudo_gt
+    from pipeline.kitti import KittiLayout, read_calib, read_image
+    from stages.dataset import dataset_root
+    from stages.train_idisp import pseudo_gt_instances
+
+    p: PredictIDispParams = ctx.params
+    config, model = _model(ctx.inputs["train-idisp"])
+    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    by_frame = pseudo_gt_instances(ctx.inputs["render-pseudo-gt"])
+    (ctx.workdir / PREDICTIONS).mkdir(parents=True, exist_ok=True)
+    rows = []
+    for image_id in ids:
+        t0 = time.perf_counter()
+        _, instance_map = load_pseudo_gt(ctx.inputs["render-pseudo-gt"], image_id)
+        disparity, inst_rows, points, point_line = predict_frame(
+            model, config, read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id)), instance_map,
+            by_frame.get(image_id, []), read_calib(layout.calib(image_id)), p.batch_size, p.resample)
+        instance = np.where(disparity > 0, instance_map, 0).astype(np.uint16)
+        save_npz(ctx.workdir / PREDICTIONS / f"{image_id}.npz", compress=1, disparity=disparity, instance=instance,
+                 points=points, point_line=point_line)
+        rows.append({"image_id": image_id, "status": "ok", "instances": len(inst_rows),
+                     "rois": sum(1 for r in inst_rows if r["status"] == "ok"), "points": len(points),
+                     "seconds": round(time.perf_counter() - t0, 4), "instance_rows": inst_rows})
+    return rows
+
+
+def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
+    from collections import Counter
+
+    rows = sorted(rows, key=lambda r: r["image_id"])
+    instances = [dict(i, reason=i.get("reason", "")) for r in rows for i in r["instance_rows"]]
+    cols = ("image_id", "line", "status", "reason", "points", "mean_disparity", "median_depth")
+    write_table(ctx.workdir / "instances.parquet", [{k: i.get(k) for k in cols} for i in instances])
+    write_table(ctx.workdir / "frames.parquet", [{k: v for k, v in r.items() if k != "instance_rows"} for r in rows])
+    seconds = sum(r["seconds"] for r in rows)
+    rois = sum(r["rois"] for r in rows)
+    return {"frames": len(rows), "instances": dict(sorted(Counter(i["status"] for i in instances).items())),
+            "points": int(sum(r["points"] for r in rows)),
+            "seconds_per_frame": round(seconds / len(rows), 4) if rows else 0.0,
+            "rois_per_second": round(rois / seconds, 2) if seconds else 0.0}
+
+
+def load_prediction(version_dir: Path, image_id: str) -> dict[str, np.ndarray]:
+    """A frame's arrays of a published predict-idisp version (for evaluate and later stages)."""
+    with np.load(version_dir / PREDICTIONS / f"{image_id}.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    import json
+
+    import pyarrow.parquet as pq
+
+    from pipeline.kitti import KittiLayout, read_image, write_image
+    from pipeline.previews import colorize
+    from stages.dataset import dataset_root
+
+    frames = pq.read_table(version_dir / "frames.parquet").to_pylist()
+    if item is None:
+        item = max(frames, key=lambda r: r["rois"])["image_id"]
+    elif item not in {r["image_id"] for r in frames}:
+        raise ValueError(f"{version_dir}: no frame {item!r}")
+    manifest = json.loads((version_dir / "manifest.json").read_text())
+    dataset_dir = version_dir.parent.parent / "dataset" / manifest["inputs"]["dataset"]
+    image = read_image(KittiLayout(dataset_root(dataset_dir)).image_2(item))
+    disp = load_prediction(version_dir, item)["disparity"]
+    over = np.where((disp > 0)[..., None], colorize(disp, invalid=disp <= 0), image // 2)
+    write_image(png, np.concatenate([image, over], axis=0))
+
+
+STAGE = Stage(
+    name="predict-idisp",
+    section="predict_idisp",
+    params_cls=PredictIDispParams,
+    code_version=CODE_VERSION,
+    upstream=("dataset", "render-pseudo-gt", "train-idisp"),
+    items=_items,
+    process=_process,
+    finalize=_finalize,
+    preview=_preview,
+    chunk_size=lambda p: p.chunk_size,
+    unversioned=("chunk_size", "batch_size"),
+    description="iDispNet instance disparity -> full-frame disparity on masks -> instance point clouds.",
+)

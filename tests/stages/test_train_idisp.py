@@ -1,0 +1,271 @@
+"""train-idisp, predict-idisp, train-fullframe and predict-fullframe on the tiny synthetic world:
+the sample tables, training outputs, the prediction chain against an oracle network, bad instances,
+a corrupt checkpoint, ``kill -9`` during training, and ``torchrun`` with two processes."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from conftest import tiny_pipeline
+from networks.instance_data import STATUSES, build_roi_set, load_pseudo_gt
+from pipeline.kitti import KittiLayout, read_calib, read_image
+from pipeline.runner import Pipeline, RunOptions
+from stages.dataset import dataset_root
+from stages.train_idisp import frames_of_split, load_network, pseudo_gt_instances
+
+
+@pytest.fixture(scope="module")
+def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("train_idisp") / "artifacts"
+    shutil.copytree(tiny_run.store.root, root, symlinks=True)
+    return root
+
+
+class Run:
+    def __init__(self, store: Path) -> None:
+        self.pipe = tiny_pipeline(store)
+        for target in ("predict-idisp", "predict-fullframe"):
+            result = self.pipe.run(target, RunOptions(quiet=True))[-1]
+            assert result.status in ("published", "up to date"), result.message
+        self.dir = {name: self.pipe.store.version_dir(name, self.pipe.resolve(name).version)
+                    for name in ("dataset", "render-pseudo-gt", "train-idisp", "predict-idisp", "train-fullframe",
+                                 "predict-fullframe")}
+        self.root = dataset_root(self.dir["dataset"])
+        self.layout = KittiLayout(self.root)
+
+    def manifest(self, name: str) -> dict:
+        return json.loads((self.dir[name] / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def run(store_copy: Path) -> Run:
+    return Run(store_copy)
+
+
+def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
+    p = run.pipe.config["train_idisp"]
+    rows = pq.read_table(run.dir["train-idisp"] / "rois.parquet").to_pylist()
+    by_frame = pseudo_gt_instances(run.dir["render-pseudo-gt"])
+    train_ids = {f["image_id"] for f in frames_of_split(run.dir["dataset"], "train")}
+    # One row per pseudo-GT instance of every train frame, each with a known status.
+    assert sorted((r["image_id"], r["line"]) for r in rows if r["image_id"] in train_ids) == sorted(
+        (i, r["line"]) for i in train_ids for r in by_frame.get(i, []))
+    assert {r["status"] for r in rows} <= set(STATUSES)
+    summary = run.manifest("train-idisp")["summary"]
+    assert summary["train_rois"] == sum(1 for r in rows if r["image_id"] in train_ids and r["status"] == "ok") > 0
+    assert summary["steps"] == p.steps and summary["resumed_from"] == 0
+    ckpts = sorted((run.dir["train-idisp"] / "checkpoints").glob("step_*.pt"))
+    assert [c.name for c in ckpts] == [f"step_{p.steps:07d}.pt"]
+    log = pq.read_table(run.dir["train-idisp"] / "log.parquet").to_pylist()
+    assert [r["step"] for r in log] == list(range(p.log_every, p.steps + 1, p.log_every))
+    assert all(np.isfinite(r["loss"]) for r in log)
+    validated = [r["step"] for r in log if np.isfinite(r["val_pixel_epe"])]
+    assert validated == list(range(p.val_every, p.steps + 1, p.val_every))
+    config, model = load_network(run.dir["train-idisp"])
+    assert config.roi_size == 32 and not model.training
+
+
+def test_roi_samples_match_the_pseudo_gt(run: Run) -> None:
+    """A sample's target, mapped back with its offset and width, is the pseudo-GT disparity at the
+    image pixel each crop pixel's centre falls in."""
+    image_id = max(pseudo_gt_instances(run.dir["render-pseudo-gt"]).items(), key=lambda kv: len(kv[1]))[0]
+    disparity, instance = load_pseudo_gt(run.dir["render-pseudo-gt"], image_id)
+    rows = pseudo_gt_instances(run.dir["render-pseudo-gt"])[image_id]
+    samples, status = build_roi_set(read_image(run.layout.image_2(image_id)), read_image(run.layout.image_3(image_id)),
+                                    disparity, instance, rows, 32, (-1000, 1000))
+    assert len(samples) == sum(1 for s in status if s["status"] == "ok") > 0
+    for k, row in enumerate(samples.rows):
+        src = next(r for r in rows if r["line"] == row["line"])
+        x0, y0 = src["amodal_x1"] + 0.5, min(src["amodal_y1"], src["right_y1"]) + 0.5
+        h = max(src["amodal_y2"], src["right_y2"]) + 0.5 - y0
+        w = row["roi_width"]
+        i, j = np.nonzero(samples.valid[k].numpy())
+        u = np.floor(x0 + (j + 0.5) * w / 32).astype(int)
+        v = np.floor(y0 + (i + 0.5) * h / 32).astype(int)
+        assert np.all(instance[v, u] == row["line"])
+        np.testing.assert_allclose(samples.target[k].numpy()[i, j] * w / 32 + row["offset"], disparity[v, u], rtol=1e-5)
+
+
+class _Oracle(torch.nn.Module):
+    """Returns, batch by batch, the targets crop_targets makes from the pseudo-GT for these RoIs."""
+
+    def __init__(self, targets: torch.Tensor) -> None:
+        super().__init__()
+        self.targets, self.done = targets, 0
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor):
+        from types import SimpleNamespace
+
+        out = self.targets[self.done:self.done + len(left)]
+        self.done += len(left)
+        return SimpleNamespace(disparity=out.to(torch.float32))
+
+
+def test_prediction_chain_with_an_oracle_network_gives_back_the_pseudo_gt(run: Run) -> None:
+    from networks.instance_data import frame_rois, instance_rois
+    from networks.roi_align import crop_targets
+    from stages.predict_idisp import predict_frame
+
+    config, _ = load_network(run.dir["train-idisp"])
+    by_frame = pseudo_gt_instances(run.dir["render-pseudo-gt"])
+    errors, n_frames = [], 0
+    for image_id, rows in by_frame.items():
+        disparity, instance = load_pseudo_gt(run.dir["render-pseudo-gt"], image_id)
+        usable, _ = instance_rois(rows, *instance.shape)
+        if not usable:
+            continue
+        rois = frame_rois(usable, *instance.shape)
+        masks = torch.from_numpy(instance.astype(np.int64))[None] == torch.tensor([r["line"] for r in usable])[:, None, None]
+        target, _ = crop_targets(torch.from_numpy(disparity)[None], masks, rois, (config.roi_size,) * 2)
+        calib = read_calib(run.layout.calib(image_id))
+        pred, out_rows, points, point_line = predict_frame(
+            _Oracle(target), config, read_image(run.layout.image_2(image_id)), read_image(run.layout.image_3(image_id)),
+            instance, rows, calib, batch_size=2)
+        covered = pred > 0
+        assert np.all(instance[covered] > 0)  # predictions only on mask pixels
+        errors.append(np.abs(pred[covered] - disparity[covered]))
+        # Points: one per predicted pixel, Z = f B / D, projecting back onto their pixels.
+        assert len(points) == int(covered.sum()) == sum(r["points"] for r in out_rows if r["status"] == "ok")
+        uv, z = calib.rect_to_img(points.astype(np.float64), 2)
+        u, v = np.round(uv[:, 0] - 0.0).astype(int), np.round(uv[:, 1]).astype(int)
+        np.testing.assert_allclose(z, calib.fu * calib.baseline / pred[v, u], rtol=1e-4)
+        assert np.all(instance[v, u] == point_line)
+        n_frames += 1
+    err = np.concatenate(errors)
+    assert n_frames >= 2 and len(err) > 500
+    # Nearest resampling there and back lands on a neighbouring pixel of the same car at worst.
+    assert np.median(err) < 1e-4 and np.percentile(err, 95) < 0.5
+
+
+def test_predict_idisp_outputs(run: Run) -> None:
+    frames = pq.read_table(run.dir["predict-idisp"] / "frames.parquet").to_pylist()
+    split_ids = {f["image_id"] for s in ("train", "val") for f in frames_of_split(run.dir["dataset"], s)}
+    assert {f["image_id"] for f in frames} == split_ids
+    instances = pq.read_table(run.dir["predict-idisp"] / "instances.parquet").to_pylist()
+    for f in frames:
+        with np.load(run.dir["predict-idisp"] / "predictions" / f"{f['image_id']}.npz") as z:
+            disp, inst, pts, line = z["disparity"], z["instance"], z["points"], z["point_line"]
+        assert len(pts) == f["points"] == int((disp > 0).sum()) and np.all((inst > 0) == (disp > 0))
+        for r in (r for r in instances if r["image_id"] == f["image_id"] and r["status"] == "ok"):
+            assert r["points"] == int((line == r["line"]).sum()) == int((inst == r["line"]).sum())
+
+
+def test_bad_instances_get_a_status_not_a_crash(run: Run) -> None:
+    from stages.predict_idisp import predict_frame
+
+    image_id, rows = next(iter(pseudo_gt_instances(run.dir["render-pseudo-gt"]).items()))
+    disparity, instance = load_pseudo_gt(run.dir["render-pseudo-gt"], image_id)
+    h, w = instance.shape
+    good = rows[0]
+    bad = [
+        {**good, "line": 90, "amodal_x1": float("nan")},
+        {**good, "line": 91, "amodal_x2": good["amodal_x1"]},  # zero width
+        {**good, "line": 92, "right_x1": w + 10.0, "right_x2": w + 50.0},  # outside the image
+        {**good, "line": 93, "pixels": 0},  # nothing rendered
+        {**good, "line": 94},  # boxes fine, but no pixel of the instance map carries line 94
+    ]
+    left, right = read_image(run.layout.image_2(image_id)), read_image(run.layout.image_3(image_id))
+    samples, status = build_roi_set(left, right, disparity, instance, bad, 32, (-8, 8))
+    got = {r["line"]: (r["status"], r["reason"]) for r in status}
+    assert len(samples) == 0
+    assert got[90][0] == "bad_box" and "non-finite" in got[90][1] and "left" in got[90][1]
+    assert got[91][0] == "bad_box" and "zero or negative width" in got[91][1]
+    assert got[92][0] == "bad_box" and "outside" in got[92][1] and "right" in got[92][1]
+    assert got[93][0] == "empty_mask" and got[94][0] == "empty_mask"
+    config, model = load_network(run.dir["train-idisp"])
+    pred, out_rows, points, _ = predict_frame(model, config, left, right, instance, bad,
+                                              read_calib(run.layout.calib(image_id)), batch_size=4)
+    assert {r["line"]: r["status"] for r in out_rows} == {90: "bad_box", 91: "bad_box", 92: "bad_box",
+                                                         93: "empty_mask", 94: "empty_mask"}
+    assert not (pred > 0).any() and len(points) == 0
+
+
+def test_corrupt_checkpoint_is_a_clear_error(run: Run, tmp_path: Path) -> None:
+    from networks.training import CheckpointError
+
+    copy = tmp_path / "train-idisp"
+    shutil.copytree(run.dir["train-idisp"], copy)
+    ckpt = next((copy / "checkpoints").glob("step_*.pt"))
+    ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match=str(ckpt)):
+        load_network(copy)
+
+
+def test_full_frame_baseline_targets_and_predictions(run: Run) -> None:
+    from pipeline.kitti import read_velodyne
+    from stages.evaluate import lidar_disparity
+    from stages.init_disparity import load_disparity
+    from stages.train_fullframe import lidar_frames
+
+    p = run.pipe.config["train_fullframe"]
+    frames = frames_of_split(run.dir["dataset"], "train")
+    data, rows = lidar_frames(run.dir["dataset"], frames, p.lidar_min_depth)
+    assert len(data) == len(frames) == sum(r["status"] == "ok" for r in rows)
+    for k, f in enumerate(frames):
+        calib = read_calib(run.layout.calib(f["image_id"]))
+        pts = calib.velo_to_rect(read_velodyne(run.layout.velodyne(f["image_id"]))[:, :3])
+        expect = lidar_disparity(pts, calib, f["height"], f["width"], p.lidar_min_depth)
+        np.testing.assert_allclose(data.dense(k).numpy(), expect, rtol=1e-6)
+        assert np.array_equal(data.left[k].numpy().transpose(1, 2, 0), read_image(run.layout.image_2(f["image_id"])))
+    summary = run.manifest("train-fullframe")["summary"]
+    assert summary["steps"] == p.steps and summary["train_frames"] == len(frames)
+    predicted = pq.read_table(run.dir["predict-fullframe"] / "frames.parquet").to_pylist()
+    assert len(predicted) == len(frames_of_split(run.dir["dataset"], "all"))
+    for r in predicted:
+        disp = load_disparity(run.dir["predict-fullframe"], r["image_id"])
+        assert disp.shape == (r["height"], r["width"]) and np.all(disp >= 0)
+
+
+def _checkpoints(store: Path) -> list[Path]:
+    return sorted(store.glob("train-idisp/.partial-*/checkpoints/step_*.pt"))
+
+
+def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, run: Run, tmp_path: Path) -> None:
+    store = tmp_path / "artifacts"
+    shutil.copytree(store_copy, store, symlinks=True)
+    args = ["--set", "train_idisp.steps=400", "--set", "train_idisp.checkpoint_every=20",
+            "--set", "train_idisp.log_every=20", "--set", "train_idisp.val_every=0"]
+    cmd = [sys.executable, "-m", "pipeline.cli", "train-idisp", "--profile", "tiny", "--artifacts", str(store), *args]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not _checkpoints(store) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    left = _checkpoints(store)
+    assert left, "no checkpoint was written before the kill"
+    assert proc.returncode == -signal.SIGKILL
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    pipe = tiny_pipeline(store, tuple(a for a in args if a != "--set"))
+    out = pipe.store.version_dir("train-idisp", pipe.resolve("train-idisp").version)
+    summary = json.loads((out / "manifest.json").read_text())["summary"]
+    assert summary["steps"] == 400 and summary["resumed_from"] >= 20
+    log = pq.read_table(out / "log.parquet").to_pylist()
+    assert [r["step"] for r in log] == list(range(20, 401, 20))
+
+
+def test_torchrun_two_processes_trains_the_tiny_profile(store_copy: Path, run: Run, tmp_path: Path) -> None:
+    store = tmp_path / "artifacts"
+    shutil.copytree(store_copy, store, symlinks=True)
+    pipe = tiny_pipeline(store, ("train_idisp.nproc=2",))
+    result = pipe.run("train-idisp", RunOptions(quiet=True))[-1]
+    assert result.status == "published", result.message
+    steps = pipe.config["train_idisp"].steps
+    assert [c.name for c in (result.path / "checkpoints").glob("step_*.pt")] == [f"step_{steps:07d}.pt"]
+    assert result.summary["steps"] == steps
+    assert not (result.path / "payload.pt").exists()
+    log = pq.read_table(result.path / "log.parquet").to_pylist()
+    assert log[-1]["step"] == steps and np.isfinite(log[-1]["loss"])
