@@ -17,7 +17,10 @@ DISPRCNN := $(VENV)/bin/disprcnn
 STAMP := $(VENV)/.installed
 # VARIANT=vob|pob is a shorthand for SET='pseudo_gt.variant=...' (make pseudo-gt VARIANT=vob).
 VARIANT ?=
-PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIANT), --set 'pseudo_gt.variant=$(VARIANT)')
+# NPROC=N trains both networks with N processes under torchrun (make train-idisp NPROC=2).
+NPROC ?=
+PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIANT), --set 'pseudo_gt.variant=$(VARIANT)')$(if \
+	$(NPROC), --set 'train_idisp.nproc=$(NPROC)' --set 'train_fullframe.nproc=$(NPROC)')
 STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
@@ -69,17 +72,15 @@ pseudo-gt: render-pseudo-gt
 
 # iDispNet on the pseudo-GT (NPROC=2 trains under torchrun with DistributedDataParallel); a killed
 # run resumes from its newest checkpoint.
-NPROC ?=
-TRAIN_ARGS = $(STAGE_ARGS)$(if $(NPROC), --set 'train_idisp.nproc=$(NPROC)')
 train-idisp: $(STAMP)
-	$(DISPRCNN) train-idisp $(TRAIN_ARGS)
+	$(DISPRCNN) train-idisp $(STAGE_ARGS)
 
 predict-idisp: $(STAMP)
-	$(DISPRCNN) predict-idisp $(TRAIN_ARGS)
+	$(DISPRCNN) predict-idisp $(STAGE_ARGS)
 
 # The full-frame baseline of Table 2 (same architecture, LiDAR targets).
 train-fullframe: $(STAMP)
-	$(DISPRCNN) train-fullframe $(STAGE_ARGS)$(if $(NPROC), --set 'train_fullframe.nproc=$(NPROC)')
+	$(DISPRCNN) train-fullframe $(STAGE_ARGS)
 
 predict-fullframe: $(STAMP)
 	$(DISPRCNN) predict-fullframe $(STAGE_ARGS)

@@ -113,14 +113,14 @@ class IDispNetConfig:
     def demo(cls) -> IDispNetConfig:
         """A much smaller network for a CPU demo: 8 channels, one block per stage, 112 px RoIs.
 
-        The range -16..32 (48 bins, as the paper's 96 at half the RoI size) is shifted up: on the
-        demo pseudo-GT the 1st and 99th percentiles of the instance disparity are about -9 and +52
-        px at 112 px (truncated cars at the left image border reach the top)."""
+        The range -16..16 (32 bins): with render-pseudo-gt's unclipped RoI pairs, 99.9 % of the demo
+        pseudo-GT's instance disparities at 112 px lie within -9..+12 (the paper's -48..48 at
+        224 px is a wider margin, three times the cost volume)."""
         return cls(
             base_channels=8,
             feature_blocks=(1, 1, 1, 1),
             min_disp=-16,
-            max_disp=32,
+            max_disp=16,
             roi_size=112,
         )
 

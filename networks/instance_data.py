@@ -1,9 +1,14 @@
 """The samples iDispNet and the full-frame baseline train on, built from the pipeline's artifacts.
 
 * :func:`build_roi_set`: per instance, the stereo RoI crops (``networks.roi_align``, paper eqs. 2-4)
-  of a pseudo-GT instance and its instance-disparity target on its rendered mask. The RoI is the
-  pair (amodal left box, right box): both are the fitted mesh projected into each camera
-  (render-pseudo-gt), so they describe one geometry even where a neighbour hides part of the car.
+  of a pseudo-GT instance and its instance-disparity target on its rendered mask. The RoI is
+  render-pseudo-gt's pair: the fitted mesh projected into each camera, *unclipped*, so both boxes
+  describe one geometry even where a neighbour hides part of the car or the image border cuts it,
+  and ``b_l - b_r`` stays the car's disparity at its left edge (clipping both boxes at a border
+  would make the offset 0 and push a truncated car's instance disparity out of the network's
+  range). render-pseudo-gt projects only the vertices camera 2 sees inside its image, so the left
+  box stays in the image; the right crop may reach past the border, where ``roi_align`` reads
+  zeros.
   Every instance gets a status row; only ``ok`` ones become samples.
 * :func:`full_frame_sample`: a full-frame pair and its sparse LiDAR disparity, for the baseline.
 
@@ -28,8 +33,8 @@ IMAGE_STD = (0.28, 0.28, 0.29)
 #: Instance statuses, in the order they are checked.
 STATUSES = ("ok", "empty_mask", "bad_box", "out_of_range")
 
-LEFT_BOX = ("amodal_x1", "amodal_y1", "amodal_x2", "amodal_y2")
-RIGHT_BOX = ("right_x1", "right_y1", "right_x2", "right_y2")
+LEFT_BOX = ("roi_left_x1", "roi_left_y1", "roi_left_x2", "roi_left_y2")
+RIGHT_BOX = ("roi_right_x1", "roi_right_y1", "roi_right_x2", "roi_right_y2")
 
 
 def normalise(images: torch.Tensor) -> torch.Tensor:
@@ -111,10 +116,10 @@ def _ids(r: dict) -> dict:
 
 
 def frame_rois(usable: list[dict], height: int, width: int):
-    """The ``StereoRoIs`` of a frame's usable instances (pixel-centre boxes -> edge boxes)."""
+    """The ``StereoRoIs`` of a frame's usable instances (pixel-centre boxes -> edge boxes, unclipped)."""
     left = edge_boxes([r["left_box"] for r in usable], inclusive=False)
     right = edge_boxes([r["right_box"] for r in usable], inclusive=False)
-    return make_rois(left, right, None, (height, width))
+    return make_rois(left, right, None, (height, width), clip=False)
 
 
 def build_roi_set(

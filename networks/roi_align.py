@@ -20,7 +20,9 @@ Conventions (the only ones used here):
   ``D_f = u_left - u_right``, ``0`` (or less, or NaN) means "no measurement".
 * **Clipping**: :func:`make_rois` clips both boxes to the image ``[0, W_img] x [0, H_img]`` *before*
   anything else, so ``b_l``, ``b_r``, the widths and the offset are those of the clipped boxes (a
-  truncated object's box starts at the image border). A box that does not overlap the image at all
+  truncated object's box starts at the image border). With ``clip=False`` the boxes are taken as
+  they are (whole projections of an object reaching past the border, as render-pseudo-gt's RoI
+  pair): the crops then cover image and beyond, and the offset keeps the object's geometry. A box that does not overlap the image at all
   is an error.
 * **Rows**: both crops use the union of the two (clipped) boxes' vertical extents,
   ``[min(y1_l, y1_r), max(y2_l, y2_r)]``, as the paper does. The crops must share their rows so that
@@ -155,8 +157,10 @@ def make_rois(
     right_boxes: BoxesLike,
     batch_index: torch.Tensor | np.ndarray | Sequence[int] | None,
     image_size: tuple[int, int],
+    clip: bool = True,
 ) -> StereoRoIs:
-    """Validate, clip and align N left/right box pairs (edge coordinates, see the module docstring).
+    """Validate, clip (unless ``clip=False``) and align N left/right box pairs (edge coordinates, see
+    the module docstring).
 
     ``batch_index`` (N,) names each instance's image in the batch (``None``: all image 0).
     ``image_size`` is ``(H_img, W_img)``. Raises ValueError, naming the instance, for non-finite
@@ -196,13 +200,14 @@ def make_rois(
     _check_side(left, "left", height, width)
     _check_side(right, "right", height, width)
 
-    def clip(b: torch.Tensor) -> torch.Tensor:
+    def clip_to_image(b: torch.Tensor) -> torch.Tensor:
         out = b.clone()
         out[:, 0::2] = out[:, 0::2].clamp(0.0, float(width))
         out[:, 1::2] = out[:, 1::2].clamp(0.0, float(height))
         return out
 
-    left, right = clip(left), clip(right)
+    if clip:
+        left, right = clip_to_image(left), clip_to_image(right)
     crop_width = torch.maximum(left[:, 2] - left[:, 0], right[:, 2] - right[:, 0])
     top = torch.minimum(left[:, 1], right[:, 1])
     bottom = torch.maximum(left[:, 3], right[:, 3])

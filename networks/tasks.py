@@ -246,7 +246,7 @@ def _main(spec_path: str) -> None:
 
     spec = json.loads(Path(spec_path).read_text())
     out_dir = Path(spec["out_dir"])
-    payload = torch.load(out_dir / PAYLOAD, weights_only=False)
+    payload = torch.load(out_dir / PAYLOAD, weights_only=True)
     task = _task_from_payload(payload)
     result = train(task, TrainSchedule(**spec["schedule"]), out_dir, progress=spec["progress"],
                    description=spec["description"])

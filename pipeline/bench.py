@@ -432,7 +432,7 @@ def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
     to the image) against the full-frame network on the whole padded frame, both with the
     profile's width and depth (train_idisp.network; train_fullframe.network and max_disp), on the
     synthetic val frames with the most cars. The RoIs are the labelled cars' 3D boxes projected
-    into both cameras. Runtime does not depend on the weights, so both networks are freshly built."""
+    into both cameras (the crops have one size whatever the boxes, so the cost is the same). Runtime does not depend on the weights, so both networks are freshly built."""
     import torch
 
     from networks.idispnet import IDispNet

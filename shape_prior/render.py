@@ -19,20 +19,33 @@ class InstanceRender:
 
 
 def project_box(vertices_rect: np.ndarray, P: np.ndarray, width: int, height: int,
-                min_depth: float) -> tuple[float, float, float, float] | None:
-    """The image box (x1, y1, x2, y2), clipped to the image, of the vertices in front of the camera
-    (Z > min_depth) projected with P; None when nothing projects into the image."""
+                min_depth: float, clip: bool = True) -> tuple[float, float, float, float] | None:
+    """The image box (x1, y1, x2, y2) of the vertices in front of the camera (Z > min_depth)
+    projected with P, clipped to the image (``clip=False``: the whole projection, which may reach
+    past the borders); None when nothing projects into the image."""
     v = np.asarray(vertices_rect, float)
     v = v[v[:, 2] > min_depth]
     if not len(v):
         return None
     uvw = v @ P[:, :3].T + P[:, 3]
     uv = uvw[:, :2] / uvw[:, 2:3]
-    x1, y1 = max(0.0, float(uv[:, 0].min())), max(0.0, float(uv[:, 1].min()))
-    x2, y2 = min(width - 1.0, float(uv[:, 0].max())), min(height - 1.0, float(uv[:, 1].max()))
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    x1, y1 = max(0.0, float(lo[0])), max(0.0, float(lo[1]))
+    x2, y2 = min(width - 1.0, float(hi[0])), min(height - 1.0, float(hi[1]))
     if x2 < x1 or y2 < y1:
         return None
-    return x1, y1, x2, y2
+    return (x1, y1, x2, y2) if clip else (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+
+def in_view(vertices_rect: np.ndarray, P: np.ndarray, width: int, height: int, min_depth: float) -> np.ndarray:
+    """Bool per vertex: in front of the camera (Z > min_depth) and projecting inside the image
+    (pixel centres ``[-0.5, width - 0.5] x [-0.5, height - 0.5]``)."""
+    v = np.asarray(vertices_rect, float)
+    uvw = v @ P[:, :3].T + P[:, 3]
+    front = v[:, 2] > min_depth
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, w = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    return front & (u >= -0.5) & (u <= width - 0.5) & (w >= -0.5) & (w <= height - 0.5)
 
 
 def render_instances(meshes: list[tuple[np.ndarray, np.ndarray, int]], P: np.ndarray, width: int, height: int,

@@ -4,14 +4,17 @@ Per image: each fitted instance's field (marching cubes) is placed by its GT box
 and all of the image's instances are ray cast together from camera 2 (``shape_prior.render``), so
 occlusions between them are resolved by depth. That gives the disparity f·B/Z on object pixels, the
 instance map (ids = label line numbers, as KITTI's label order), each instance's left 2D box from its
-rendered mask, its right-view box (the mesh projected with P3): KITTI ships no right-view
-labels, and the stereo detector needs them; and its amodal left box (the mesh projected with P2),
-which pairs with the right box as one geometry, occluded parts included, for the stereo RoIs of
-iDispNet. Instances fit-shapes left at the mean shape (too few
+rendered mask, its right-view box (the mesh projected with P3, clipped to the image): KITTI ships no
+right-view labels, and the stereo detector needs them; and the stereo RoI pair iDispNet crops: the
+mesh vertices camera 2 sees inside its image (occluded ones included) projected with P2 and with
+P3, the latter unclipped. Both boxes then frame the same part of the car, so ``b_l - b_r`` is the
+disparity of that part's left edge even for a car cut by the image border (clipping both boxes
+at the border would set it to 0; the whole projection of a car beside the camera reaches
+thousands of pixels out, with the offset of a point half a metre away). Instances fit-shapes left at the mean shape (too few
 points) are rendered with it, as in the paper; diverged ones and unsupported classes are not.
 
 Output: ``pseudo_gt/<image_id>.npz`` (``disparity`` float32, 0 = no object; ``instance`` uint16),
-``instances.parquet`` (per instance: pixel count, left, amodal left and right boxes, mean disparity, the
+``instances.parquet`` (per instance: pixel count, left, right and RoI boxes, mean disparity, the
 fraction of mesh vertices inside the GT box) and ``frames.parquet``.
 
 On the synthetic world the finalize step also measures the pseudo-GT against the exact GT on the GT
@@ -30,7 +33,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 3
+CODE_VERSION = 5
 RENDERED = ("ok", "mean_shape", "no_points")
 
 
@@ -76,7 +79,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     from pipeline.geometry import Boxes3D
     from pipeline.kitti import KittiLayout, read_calib
     from shape_prior.pca import ShapeBasis
-    from shape_prior.render import mask_boxes, project_box, render_instances
+    from shape_prior.render import in_view, mask_boxes, project_box, render_instances
     from shape_prior.surface import field_mesh
     from stages.dataset import dataset_root, load_frames
 
@@ -117,14 +120,17 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             n_px = int(counts[line]) if line < len(counts) else 0
             left = boxes.get(line)
             right = project_box(rect, calib.P3, width, height, p.min_depth)
-            amodal = project_box(rect, calib.P2, width, height, p.min_depth)
+            seen = rect[in_view(rect, calib.P2, width, height, p.min_depth)] if len(rect) else rect
+            roi_left = project_box(seen, calib.P2, width, height, p.min_depth, clip=False) if len(seen) else None
+            roi_right = project_box(seen, calib.P3, width, height, p.min_depth, clip=False) if len(seen) else None
             nan4 = (float("nan"),) * 4
             instances.append({
                 "image_id": image_id, "line": r["line"], "fit_status": r["status"],
                 "pixels": n_px,
                 **dict(zip(("left_x1", "left_y1", "left_x2", "left_y2"), left or nan4)),
-                **dict(zip(("amodal_x1", "amodal_y1", "amodal_x2", "amodal_y2"), amodal or nan4)),
                 **dict(zip(("right_x1", "right_y1", "right_x2", "right_y2"), right or nan4)),
+                **dict(zip(("roi_left_x1", "roi_left_y1", "roi_left_x2", "roi_left_y2"), roi_left or nan4)),
+                **dict(zip(("roi_right_x1", "roi_right_y1", "roi_right_x2", "roi_right_y2"), roi_right or nan4)),
                 "mean_disparity": float(sums[line] / n_px) if n_px else 0.0,
                 "vertices_inside_box": inside,
             })

@@ -27,7 +27,7 @@ from pathlib import Path
 from pipeline.arrays import write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 1
+CODE_VERSION = 2
 NETWORK_JSON = "network.json"
 
 

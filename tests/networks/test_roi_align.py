@@ -276,6 +276,36 @@ def test_crop_widened_past_the_image_border() -> None:
     assert torch.isfinite(lc).all() and torch.isfinite(rc).all()
 
 
+def test_unclipped_rois_keep_a_truncated_objects_offset() -> None:
+    """An object cut by the left border at constant disparity 12: clipped boxes make the offset 0
+    and the instance disparity 12 * W / w; unclipped ones keep b_l - b_r = 12 and a zero instance
+    disparity, and the crop's in-image part maps back exactly."""
+    h_img, w_img = 20, 40
+    disp = torch.zeros((1, h_img, w_img), dtype=torch.float64)
+    disp[0, 4:16, 0:10] = 12.0  # visible in the left view: columns 0..9 of an object spanning -6..10
+    left, right = [[-6.0, 4.0, 10.0, 16.0]], [[-18.0, 4.0, -2.0, 16.0]]
+    with pytest.raises(ValueError, match="wholly outside"):
+        make_rois(left, right, [0], (h_img, w_img), clip=False)  # the right box: all beyond the border
+    right = [[-14.0, 4.0, 2.0, 16.0]]  # a wider object: its right view ends 2 px into the image
+    left = [[-2.0, 4.0, 14.0, 16.0]]
+    disp[0, 4:16, 0:14] = 12.0
+    clipped = make_rois(left, right, [0], (h_img, w_img))
+    assert clipped.offset.tolist() == [0.0]
+    rois = make_rois(left, right, [0], (h_img, w_img), clip=False)
+    assert rois.offset.tolist() == [12.0] and rois.width.tolist() == [16.0]
+    target, valid = crop_targets(disp, None, rois, (12, 16))
+    # Crop columns 0..1 lie left of the image (invalid); the rest carry D' = (12 - 12) * 16 / 16 = 0.
+    assert not bool(valid[0, :, :2].any()) and bool(valid[0, :, 2:].all())
+    assert torch.all(target[0][valid[0]] == 0.0)
+    full, ok = to_full_frame(target, rois, valid)
+    assert torch.equal(ok[0], disp[0] > 0) and torch.all(full[0][ok[0]] == 12.0)
+    # An image linear along the rows: roi_align's symmetric samples average back to pixel values.
+    images = torch.arange(w_img, dtype=torch.float64).expand(1, 3, h_img, w_img).contiguous()
+    lc, _ = crop_pair(images, images, rois, (12, 16))
+    assert torch.all(lc[0, :, :, 0] == 0)  # wholly left of the image: zeros
+    assert torch.allclose(lc[0, :, :, 3:], images[0, :, 4:16, 1:14])
+
+
 # ---- bad inputs and empty sets -------------------------------------------------------------------
 
 GOOD = [0.0, 0.0, 10.0, 10.0]

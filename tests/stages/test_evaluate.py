@@ -106,7 +106,13 @@ def test_runtime_and_report(evaluated) -> None:
     _, out = evaluated
     runtime = {r["stage"]: r for r in pq.read_table(out / "runtime.parquet").to_pylist()}
     assert {"dataset", "shape-basis", "fit-shapes", "render-pseudo-gt", "init-disparity", "synth-data"} <= set(runtime)
-    assert all(r["wall_seconds"] >= 0 and r["items"] > 0 for r in runtime.values())
+    from stages import STAGES
+
+    per_item = {st.name for st in STAGES if st.per_item}
+    assert {"train-idisp", "train-fullframe", "predict-idisp", "predict-fullframe"} <= set(runtime)
+    assert all(r["wall_seconds"] >= 0 for r in runtime.values())
+    # Per-item stages report seconds per item; training stages are one job.
+    assert all((r["items"] > 0) == (name in per_item) for name, r in runtime.items())
     md = (out / "report.md").read_text()
     assert "| pseudo_gt | exact | instance |" in md and "## Runtime" in md
     page = (out / "report.html").read_text()

@@ -112,18 +112,28 @@ def test_maps_masks_and_boxes_of_every_frame(runs: dict[str, Run]) -> None:
             v, _ = meshes[line]
             v = v[v[:, 2] > min_depth]
 
-            def projected(P: np.ndarray) -> list[float]:
+            def projected(P: np.ndarray, only_seen: bool = False) -> list[float]:
                 uvw = np.c_[v, np.ones(len(v))] @ P.T
+                if only_seen:  # the vertices camera 2 sees inside its image
+                    u2, v2 = (uvw2 := np.c_[v, np.ones(len(v))] @ calib.P2.T)[:, 0] / uvw2[:, 2], uvw2[:, 1] / uvw2[:, 2]
+                    uvw = uvw[(u2 >= -0.5) & (u2 <= width - 0.5) & (v2 >= -0.5) & (v2 <= height - 0.5)]
                 u, w = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-                return [max(0.0, u.min()), max(0.0, w.min()), min(width - 1.0, u.max()), min(height - 1.0, w.max())]
+                return [u.min(), w.min(), u.max(), w.max()]
 
-            expect = projected(calib.P3)
+            def clipped(box: list[float]) -> list[float]:
+                return [max(0.0, box[0]), max(0.0, box[1]), min(width - 1.0, box[2]), min(height - 1.0, box[3])]
+
+            expect = clipped(projected(calib.P3))
             right = [row[k] for k in ("right_x1", "right_y1", "right_x2", "right_y2")]
             np.testing.assert_allclose(right, expect, rtol=1e-9, atol=1e-6)
-            amodal = [row[k] for k in ("amodal_x1", "amodal_y1", "amodal_x2", "amodal_y2")]
-            np.testing.assert_allclose(amodal, projected(calib.P2), rtol=1e-9, atol=1e-6)
+            # The RoI pair: the in-view vertices through P2 and P3, unclipped.
+            roi_left = [row[k] for k in ("roi_left_x1", "roi_left_y1", "roi_left_x2", "roi_left_y2")]
+            roi_right = [row[k] for k in ("roi_right_x1", "roi_right_y1", "roi_right_x2", "roi_right_y2")]
+            np.testing.assert_allclose(roi_left, projected(calib.P2, True), rtol=1e-9, atol=1e-6)
+            np.testing.assert_allclose(roi_right, projected(calib.P3, True), rtol=1e-9, atol=1e-6)
+            assert -0.5 <= roi_left[0] and roi_left[2] <= width - 0.5
             if len(us):  # the visible mask lies within the whole shape's projection (pixel centres)
-                assert amodal[0] - 1 <= left[0] and left[2] <= amodal[2] + 1
+                assert roi_left[0] - 1 <= left[0] and left[2] <= roi_left[2] + 1
             # The right box is the left one shifted by about the disparity (same rows, cars in view).
             if len(us) and 0 < left[0] and left[2] < width - 1 and 0 < expect[0]:
                 assert abs((left[0] - right[0]) - row["mean_disparity"]) < 0.5 * (left[2] - left[0])

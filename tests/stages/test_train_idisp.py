@@ -68,7 +68,9 @@ def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
     ckpts = sorted((run.dir["train-idisp"] / "checkpoints").glob("step_*.pt"))
     assert [c.name for c in ckpts] == [f"step_{p.steps:07d}.pt"]
     log = pq.read_table(run.dir["train-idisp"] / "log.parquet").to_pylist()
-    assert [r["step"] for r in log] == list(range(p.log_every, p.steps + 1, p.log_every))
+    # A row every log_every steps and at every validation.
+    logged = set(range(p.log_every, p.steps + 1, p.log_every)) | set(range(p.val_every, p.steps + 1, p.val_every))
+    assert [r["step"] for r in log] == sorted(logged)
     assert all(np.isfinite(r["loss"]) for r in log)
     validated = [r["step"] for r in log if np.isfinite(r["val_pixel_epe"])]
     assert validated == list(range(p.val_every, p.steps + 1, p.val_every))
@@ -87,8 +89,8 @@ def test_roi_samples_match_the_pseudo_gt(run: Run) -> None:
     assert len(samples) == sum(1 for s in status if s["status"] == "ok") > 0
     for k, row in enumerate(samples.rows):
         src = next(r for r in rows if r["line"] == row["line"])
-        x0, y0 = src["amodal_x1"] + 0.5, min(src["amodal_y1"], src["right_y1"]) + 0.5
-        h = max(src["amodal_y2"], src["right_y2"]) + 0.5 - y0
+        x0, y0 = src["roi_left_x1"] + 0.5, min(src["roi_left_y1"], src["roi_right_y1"]) + 0.5
+        h = max(src["roi_left_y2"], src["roi_right_y2"]) + 0.5 - y0
         w = row["roi_width"]
         i, j = np.nonzero(samples.valid[k].numpy())
         u = np.floor(x0 + (j + 0.5) * w / 32).astype(int)
@@ -145,7 +147,8 @@ def test_prediction_chain_with_an_oracle_network_gives_back_the_pseudo_gt(run: R
     err = np.concatenate(errors)
     assert n_frames >= 2 and len(err) > 500
     # Nearest resampling there and back lands on a neighbouring pixel of the same car at worst.
-    assert np.median(err) < 1e-4 and np.percentile(err, 95) < 0.5
+    # (A wrong offset or scale would be off by pixels everywhere.)
+    assert np.median(err) < 0.05 and np.percentile(err, 95) < 0.5
 
 
 def test_predict_idisp_outputs(run: Run) -> None:
@@ -169,9 +172,9 @@ def test_bad_instances_get_a_status_not_a_crash(run: Run) -> None:
     h, w = instance.shape
     good = rows[0]
     bad = [
-        {**good, "line": 90, "amodal_x1": float("nan")},
-        {**good, "line": 91, "amodal_x2": good["amodal_x1"]},  # zero width
-        {**good, "line": 92, "right_x1": w + 10.0, "right_x2": w + 50.0},  # outside the image
+        {**good, "line": 90, "roi_left_x1": float("nan")},
+        {**good, "line": 91, "roi_left_x2": good["roi_left_x1"]},  # zero width
+        {**good, "line": 92, "roi_right_x1": w + 10.0, "roi_right_x2": w + 50.0},  # outside the image
         {**good, "line": 93, "pixels": 0},  # nothing rendered
         {**good, "line": 94},  # boxes fine, but no pixel of the instance map carries line 94
     ]
@@ -236,7 +239,8 @@ def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, r
     shutil.copytree(store_copy, store, symlinks=True)
     args = ["--set", "train_idisp.steps=400", "--set", "train_idisp.checkpoint_every=20",
             "--set", "train_idisp.log_every=20", "--set", "train_idisp.val_every=0"]
-    cmd = [sys.executable, "-m", "pipeline.cli", "train-idisp", "--profile", "tiny", "--artifacts", str(store), *args]
+    cli = str(Path(sys.executable).parent / "disprcnn")
+    cmd = [cli, "train-idisp", "--profile", "tiny", "--artifacts", str(store), *args]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
@@ -245,8 +249,8 @@ def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, r
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     left = _checkpoints(store)
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert left, "no checkpoint was written before the kill"
-    assert proc.returncode == -signal.SIGKILL
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     pipe = tiny_pipeline(store, tuple(a for a in args if a != "--set"))

@@ -1,0 +1,98 @@
+"""RoI samples from pseudo-GT arrays, against closed forms on hand-made frames."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from networks.instance_data import (box_problem, build_roi_set, frame_rois, instance_rois, normalise, pad_to_multiple,
+                                    random_crop_origin)
+
+H, W = 60, 120
+
+
+def _row(line: int, left: list[float], right: list[float], pixels: int = 100) -> dict:
+    keys_l = ("roi_left_x1", "roi_left_y1", "roi_left_x2", "roi_left_y2")
+    keys_r = ("roi_right_x1", "roi_right_y1", "roi_right_x2", "roi_right_y2")
+    return {"image_id": "000000", "line": line, "pixels": pixels, **dict(zip(keys_l, left)), **dict(zip(keys_r, right))}
+
+
+def _frame(disparity: float, box: tuple[int, int, int, int], line: int = 1):
+    """An object of constant disparity on the pixels [y1..y2] x [x1..x2] (inclusive)."""
+    x1, y1, x2, y2 = box
+    disp = np.zeros((H, W), np.float32)
+    inst = np.zeros((H, W), np.uint16)
+    disp[y1:y2 + 1, x1:x2 + 1] = disparity
+    inst[y1:y2 + 1, x1:x2 + 1] = line
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    return disp, inst, left, left.copy()
+
+
+def test_constant_disparity_object_gives_the_closed_form_target() -> None:
+    d = 20.0
+    disp, inst, left, right = _frame(d, (40, 10, 79, 49))
+    # Boxes in pixel-centre coordinates: the left one on the object, the right one 20 px to the left.
+    row = _row(1, [40.0, 10.0, 79.0, 49.0], [24.0, 10.0, 59.0, 49.0], pixels=int((inst > 0).sum()))
+    samples, rows = build_roi_set(left, right, disp, inst, [row], 32, (-16, 16))
+    assert [r["status"] for r in rows] == ["ok"] and len(samples) == 1
+    offset, width = 40.0 - 24.0, max(39.0, 35.0)
+    assert rows[0]["offset"] == offset and rows[0]["roi_width"] == width
+    expected = (d - offset) * 32 / width
+    v = samples.valid[0]
+    assert v.sum() > 0.9 * 32 * 32 and torch.allclose(samples.target[0][v], torch.tensor(expected), atol=1e-5)
+    assert samples.scale[0] == pytest.approx(width / 32)
+    assert samples.left.dtype == torch.uint8 and samples.left.shape == (1, 3, 32, 32)
+
+
+def test_out_of_range_pixels_are_dropped_and_mostly_out_of_range_instances_rejected() -> None:
+    disp, inst, left, right = _frame(40.0, (40, 10, 79, 49))
+    row = _row(1, [40.0, 10.0, 79.0, 49.0], [40.0, 10.0, 79.0, 49.0], pixels=int((inst > 0).sum()))
+    # Offset 0 and D' = 40 * 32 / 40 = 32: outside [-16, 16).
+    samples, rows = build_roi_set(left, right, disp, inst, [row], 32, (-16, 16))
+    assert len(samples) == 0 and rows[0]["status"] == "out_of_range" and rows[0]["out_of_range"] == 1.0
+    assert "outside the disparity range [-16, 16)" in rows[0]["reason"]
+
+
+def test_bad_rows_are_rejected_with_reasons() -> None:
+    good = [40.0, 10.0, 79.0, 49.0]
+    rows = [
+        _row(1, good, good, pixels=0),
+        _row(2, [float("nan"), 10.0, 79.0, 49.0], good),
+        _row(3, [40.0, 10.0, 40.0, 49.0], good),
+        _row(4, [200.0, 10.0, 260.0, 49.0], good),
+        _row(6, good, good),
+    ]
+    usable, rejected = instance_rois(rows, H, W)
+    assert [r["line"] for r in usable] == [6]
+    assert len(rejected) == 4
+    got = {r["line"]: r for r in rejected}
+    assert got[1]["status"] == "empty_mask"
+    assert got[2]["status"] == "bad_box" and "non-finite" in got[2]["reason"]
+    assert got[3]["status"] == "bad_box" and "zero or negative width" in got[3]["reason"]
+    assert got[4]["status"] == "bad_box" and "outside" in got[4]["reason"]
+    assert box_problem([1.0, 1.0, 5.0, 5.0], [1.0, 1.0, 5.0, 5.0], H, W) == ""
+
+
+def test_a_truncated_cars_right_box_is_not_clipped() -> None:
+    # The in-view part of a car at the left border: its right view starts 20 px left of the image.
+    rows = [_row(1, [0.0, 10.0, 59.0, 49.0], [-20.0, 10.0, 39.0, 49.0])]
+    usable, _ = instance_rois(rows, H, W)
+    rois = frame_rois(usable, H, W)
+    assert rois.left_boxes[0].tolist() == [0.5, 10.5, 59.5, 49.5]  # edge coordinates
+    assert rois.right_boxes[0].tolist() == [-19.5, 10.5, 39.5, 49.5]
+    assert rois.offset.tolist() == [20.0] and rois.width.tolist() == [59.0]
+
+
+def test_normalise_pad_and_crop_helpers() -> None:
+    x = torch.full((2, 3, 5, 7), 255, dtype=torch.uint8)
+    n = normalise(x)
+    assert n.dtype == torch.float32 and torch.allclose(n[:, 0], torch.tensor((1 - 0.36) / 0.28))
+    padded, size = pad_to_multiple(torch.ones(1, 3, 375, 1242), 16)
+    assert size == (375, 1242) and padded.shape[-2:] == (384, 1248)
+    assert padded[..., 375:, :].abs().sum() == 0 and padded[..., :375, :1242].min() == 1
+    g = torch.Generator().manual_seed(0)
+    corners = {random_crop_origin(10, 12, (4, 5), g) for _ in range(400)}
+    assert corners == {(t, l) for t in range(7) for l in range(8)}  # every window, none outside
+    with pytest.raises(ValueError, match="larger than"):
+        random_crop_origin(10, 12, (11, 5), g)
