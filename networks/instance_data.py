@@ -70,6 +70,9 @@ class RoISet:
                       torch.zeros((0, size, size)), torch.zeros((0, size, size), dtype=torch.bool),
                       torch.zeros(0, dtype=torch.float64), [])
 
+    def first(self, n: int) -> RoISet:
+        return RoISet(self.left[:n], self.right[:n], self.target[:n], self.valid[:n], self.scale[:n], self.rows[:n])
+
     @staticmethod
     def concat(parts: Iterable[RoISet], size: int) -> RoISet:
         parts = [p for p in parts if len(p)]

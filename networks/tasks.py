@@ -40,10 +40,6 @@ def network_config(preset: str, **overrides) -> IDispNetConfig:
     return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
 
 
-def _unwrap(model: nn.Module) -> nn.Module:
-    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
-
-
 class RoITask:
     """iDispNet on RoI samples; validation reports EPE in image pixels (crop EPE times w / S)."""
 

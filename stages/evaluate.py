@@ -181,9 +181,7 @@ DISPARITY_COLUMNS = [("method", "method", ""), ("reference", "reference", ""), (
                      ("object_epe", "object EPE (px)", ".3f"), ("pixel_epe", "pixel EPE (px)", ".3f"),
                      ("depth_rmse", "depth RMSE (m)", ".3f"), ("d1", "D1", ".2%"), ("density", "density", ".3f"),
                      ("instances", "instances", "d")]
-TABLE2_COLUMNS = [("reference", "reference", ""), ("method", "method", ""), ("object_epe", "object EPE (px)", ".3f"),
-                  ("pixel_epe", "pixel EPE (px)", ".3f"), ("depth_rmse", "depth RMSE (m)", ".3f"),
-                  ("d1", "D1", ".2%"), ("density", "density", ".3f"), ("instances", "instances", "d")]
+TABLE2_COLUMNS = [DISPARITY_COLUMNS[1], DISPARITY_COLUMNS[0], *DISPARITY_COLUMNS[3:]]
 RUNTIME_COLUMNS = [("stage", "stage", ""), ("version", "version", ""), ("items", "items", "d"),
                    ("wall_seconds", "wall (s)", ".1f"), ("seconds_per_item", "s per item", ".3f")]
 

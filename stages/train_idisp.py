@@ -129,11 +129,7 @@ def roi_samples(dataset_dir: Path, render_dir: Path, frames: list[dict], size: i
         if limit is not None and n >= limit:
             break
     merged = RoISet.concat(parts, size)
-    if limit is not None and len(merged) > limit:
-        keep = slice(0, limit)
-        merged = RoISet(merged.left[keep], merged.right[keep], merged.target[keep], merged.valid[keep],
-                        merged.scale[keep], merged.rows[:limit])
-    return merged, rows
+    return (merged.first(limit) if limit is not None else merged), rows
 
 
 ROI_COLUMNS = ("image_id", "line", "split", "status", "reason", "offset", "roi_width", "roi_height", "mask_pixels",
