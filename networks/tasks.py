@@ -192,9 +192,14 @@ def _task_from_payload(payload: dict):
                          tuple(payload["crop"]), payload["jitter"])
 
 
+def _fields(data) -> dict:
+    # Not dataclasses.asdict: that deep-copies every tensor of the sample set before saving it.
+    return {f.name: getattr(data, f.name) for f in dataclasses.fields(data)}
+
+
 def _payload(task) -> dict:
     out = {"kind": task.kind, "config": dataclasses.asdict(task.config), "jitter": task.jitter,
-           "train": dataclasses.asdict(task.train_set), "val": dataclasses.asdict(task.val_set)}
+           "train": _fields(task.train_set), "val": _fields(task.val_set)}
     if task.kind == "full_frame":
         out["crop"] = list(task.crop)
     return out

@@ -68,12 +68,12 @@ def _frames(ctx: StageContext) -> list[dict]:
     frames = load_frames(ctx.inputs["dataset"], ok_only=True)
     if ctx.params.split != "all":
         frames = [f for f in frames if ctx.params.split in f["split"].split(",")]
-    if "predict-fullframe" in ctx.inputs:  # every method on the same frames
-        import pyarrow.parquet as pq
+    # Every method on the same frames: those the (slow) full-frame network predicted.
+    import pyarrow.parquet as pq
 
-        covered = set(pq.read_table(ctx.inputs["predict-fullframe"] / "frames.parquet", columns=["image_id"])
-                      .column("image_id").to_pylist())
-        frames = [f for f in frames if f["image_id"] in covered]
+    covered = set(pq.read_table(ctx.inputs["predict-fullframe"] / "frames.parquet", columns=["image_id"])
+                  .column("image_id").to_pylist())
+    frames = [f for f in frames if f["image_id"] in covered]
     if not frames:
         raise ValueError(f"evaluate: no usable frame in split {ctx.params.split!r}")
     return frames
@@ -83,6 +83,8 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
     from pipeline.disparity_metrics import DisparityAccumulator
     from pipeline.kitti import KittiLayout, read_calib, read_velodyne
     from stages.dataset import dataset_root
+    from stages.init_disparity import load_disparity
+    from stages.predict_idisp import load_prediction
     from stages.synth_data import exact_car_truth, has_exact_gt
 
     root = dataset_root(ctx.inputs["dataset"])
@@ -107,21 +109,11 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
         if layout.velodyne(image_id).exists():
             pts = calib.velo_to_rect(read_velodyne(layout.velodyne(image_id))[:, :3])
             refs["lidar"] = lidar_disparity(pts, calib, f["height"], f["width"], ctx.params.lidar_min_depth)
-        methods = {"pseudo_gt": pgt}
-        if "init-disparity" in ctx.inputs:
-            from stages.init_disparity import load_disparity
-
-            methods["sgbm"] = load_disparity(ctx.inputs["init-disparity"], image_id)
-        idisp_inst = None
-        if "predict-idisp" in ctx.inputs:
-            from stages.predict_idisp import load_prediction
-
-            pred = load_prediction(ctx.inputs["predict-idisp"], image_id)
-            methods["idispnet"], idisp_inst = pred["disparity"].astype(np.float64), pred["instance"].astype(np.int64)
-        if "predict-fullframe" in ctx.inputs:
-            from stages.init_disparity import load_disparity
-
-            methods["fullframe_net"] = load_disparity(ctx.inputs["predict-fullframe"], image_id)
+        idisp = load_prediction(ctx.inputs["predict-idisp"], image_id)
+        idisp_inst = idisp["instance"].astype(np.int64)
+        methods = {"pseudo_gt": pgt, "sgbm": load_disparity(ctx.inputs["init-disparity"], image_id),
+                   "idispnet": idisp["disparity"].astype(np.float64),
+                   "fullframe_net": load_disparity(ctx.inputs["predict-fullframe"], image_id)}
         refs["pseudo_gt"] = pgt
         for ref_name, ref in refs.items():
             ref_masks = pinst if ref_name == "pseudo_gt" else masks
@@ -132,10 +124,9 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
                 if name in ("pseudo_gt", "idispnet"):
                     inst = pinst if name == "pseudo_gt" else idisp_inst
                     add(name, ref_name, "instance", pred, ref, ref_masks, fb, valid=(inst == ref_masks))
-                if idisp_inst is not None:
-                    # Table 2: every method on the same pixels, those of each reference car where
-                    # iDispNet predicted that car.
-                    add(name, ref_name, "idisp_pixels", pred, ref, ref_masks, fb, valid=(idisp_inst == ref_masks))
+                # Table 2: every method on the same pixels, those of each reference car where
+                # iDispNet predicted that car.
+                add(name, ref_name, "idisp_pixels", pred, ref, ref_masks, fb, valid=(idisp_inst == ref_masks))
     rows = []
     for (method, reference, region), a in sorted(acc.items()):
         rows.append({"method": method, "reference": reference, "region": region, **a.summary()})

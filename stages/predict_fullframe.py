@@ -31,9 +31,6 @@ class PredictFullFrameParams:
             raise ValueError("split must be named, max_frames >= 0 and chunk_size >= 1")
 
 
-_MODEL: dict[str, tuple] = {}
-
-
 def _items(ctx: StageContext) -> list[str]:
     from stages.train_idisp import frames_of_split
 
@@ -49,13 +46,9 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     from pipeline.kitti import KittiLayout, read_image, write_png_uint16
     from stages.dataset import dataset_root
     from stages.init_disparity import disparity_path
-    from stages.train_idisp import load_network
+    from stages.train_idisp import cached_network
 
-    key = str(ctx.inputs["train-fullframe"])
-    if key not in _MODEL:
-        _MODEL.clear()
-        _MODEL[key] = load_network(ctx.inputs["train-fullframe"])
-    _, model = _MODEL[key]
+    _, model = cached_network(ctx.inputs["train-fullframe"])
     layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
     rows = []
     for image_id in ids:

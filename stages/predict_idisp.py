@@ -42,20 +42,6 @@ class PredictIDispParams:
             raise ValueError(f"resample must be nearest or bilinear, got {self.resample!r}")
 
 
-_MODEL: dict[str, tuple] = {}
-
-
-def _model(version_dir: Path):
-    """The network, loaded once per worker process."""
-    from stages.train_idisp import load_network
-
-    key = str(version_dir)
-    if key not in _MODEL:
-        _MODEL.clear()
-        _MODEL[key] = load_network(version_dir)
-    return _MODEL[key]
-
-
 def _items(ctx: StageContext) -> list[str]:
     from stages.train_idisp import frames_of_split
 
@@ -112,10 +98,10 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     from networks.instance_data import load_pseudo_gt
     from pipeline.kitti import KittiLayout, read_calib, read_image
     from stages.dataset import dataset_root
-    from stages.train_idisp import pseudo_gt_instances
+    from stages.train_idisp import cached_network, pseudo_gt_instances
 
     p: PredictIDispParams = ctx.params
-    config, model = _model(ctx.inputs["train-idisp"])
+    config, model = cached_network(ctx.inputs["train-idisp"])
     layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
     by_frame = pseudo_gt_instances(ctx.inputs["render-pseudo-gt"])
     (ctx.workdir / PREDICTIONS).mkdir(parents=True, exist_ok=True)

@@ -120,9 +120,9 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             n_px = int(counts[line]) if line < len(counts) else 0
             left = boxes.get(line)
             right = project_box(rect, calib.P3, width, height, p.min_depth)
-            seen = rect[in_view(rect, calib.P2, width, height, p.min_depth)] if len(rect) else rect
-            roi_left = project_box(seen, calib.P2, width, height, p.min_depth, clip=False) if len(seen) else None
-            roi_right = project_box(seen, calib.P3, width, height, p.min_depth, clip=False) if len(seen) else None
+            seen = rect[in_view(rect, calib.P2, width, height, p.min_depth)]
+            roi_left = project_box(seen, calib.P2, width, height, p.min_depth, clip=False)
+            roi_right = project_box(seen, calib.P3, width, height, p.min_depth, clip=False)
             nan4 = (float("nan"),) * 4
             instances.append({
                 "image_id": image_id, "line": r["line"], "fit_status": r["status"],

@@ -22,7 +22,7 @@ import numpy as np
 
 from pipeline.arrays import write_table
 from pipeline.stage import Stage, StageContext
-from stages.train_idisp import NETWORK_JSON, TRAINING_UNVERSIONED, TrainingParams, frames_of_split
+from stages.train_idisp import NETWORK_JSON, TRAINING_UNVERSIONED, TrainingParams, frames_of_split, training_preview
 
 CODE_VERSION = 1
 
@@ -114,12 +114,6 @@ def _run(ctx: StageContext) -> dict:
             "val_frames": len(val_set), "prepare_seconds": round(prep, 2), **result}
 
 
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    from pipeline.previews import loss_curves
-
-    loss_curves(version_dir / "log.parquet", png)
-
-
 STAGE = Stage(
     name="train-fullframe",
     section="train_fullframe",
@@ -127,7 +121,7 @@ STAGE = Stage(
     code_version=CODE_VERSION,
     upstream=("dataset",),
     run=_run,
-    preview=_preview,
+    preview=training_preview,
     unversioned=TRAINING_UNVERSIONED,
     description="The full-frame baseline: iDispNet's architecture on whole frames, trained on sparse LiDAR.",
 )

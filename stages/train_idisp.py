@@ -175,7 +175,20 @@ def load_network(version_dir: Path, device: str = "cpu"):
     return config, model.to(device).eval()
 
 
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+_LOADED: dict[str, tuple] = {}
+
+
+def cached_network(version_dir: Path):
+    """:func:`load_network`, once per process (per-item stages call it for every chunk)."""
+    key = str(version_dir)
+    if key not in _LOADED:
+        _LOADED.clear()
+        _LOADED[key] = load_network(version_dir)
+    return _LOADED[key]
+
+
+def training_preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    """The training log's curves (both training stages)."""
     from pipeline.previews import loss_curves
 
     loss_curves(version_dir / "log.parquet", png)
@@ -189,7 +202,7 @@ STAGE = Stage(
     upstream=("dataset", "render-pseudo-gt"),
     reads=("pseudo_gt",),
     run=_run,
-    preview=_preview,
+    preview=training_preview,
     unversioned=TRAINING_UNVERSIONED,
     description="iDispNet trained on pseudo-GT instance disparity (checkpoints, resume, torchrun DDP).",
 )

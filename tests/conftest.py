@@ -39,3 +39,14 @@ def kitti_fixtures() -> Path:
     if not FIXTURES.is_dir():
         pytest.skip(f"real KITTI fixtures not found at {FIXTURES}")
     return FIXTURES
+
+
+@pytest.fixture(scope="module")
+def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest) -> Path:
+    """A private copy of the session's store (synth-data + dataset), so a test module's versions stay
+    in it."""
+    import shutil
+
+    root = tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1]) / "artifacts"
+    shutil.copytree(tiny_run.store.root, root, symlinks=True)
+    return root

@@ -26,14 +26,6 @@ STATUSES = {"ok", "mean_shape", "no_points", "diverged", "bad_box", "unsupported
 WITH_POINTS = {"ok", "mean_shape", "no_points", "diverged"}  # rows whose points are stored
 
 
-@pytest.fixture(scope="module")
-def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A private copy of the session's store (synth-data + dataset), so this module's versions stay here."""
-    root = tmp_path_factory.mktemp("fit_shapes") / "artifacts"
-    shutil.copytree(tiny_run.store.root, root, symlinks=True)
-    return root
-
-
 def run_fit(store: Path, *overrides: str) -> tuple[Pipeline, Path]:
     pipe = tiny_pipeline(store, overrides)
     result = pipe.run("fit-shapes", RunOptions(quiet=True))[-1]

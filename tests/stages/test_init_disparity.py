@@ -17,14 +17,6 @@ from stages.dataset import dataset_root
 from stages.init_disparity import load_disparity
 
 
-@pytest.fixture(scope="module")
-def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A private copy of the session's store (synth-data + dataset), so this module's versions stay here."""
-    root = tmp_path_factory.mktemp("init_disparity") / "artifacts"
-    shutil.copytree(tiny_run.store.root, root, symlinks=True)
-    return root
-
-
 def run_stage(store: Path, *overrides: str) -> tuple[Pipeline, Path]:
     pipe = tiny_pipeline(store, overrides)
     result = pipe.run("init-disparity", RunOptions(quiet=True))[-1]

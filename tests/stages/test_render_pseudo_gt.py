@@ -4,7 +4,6 @@ the exact GT, and the preview."""
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,7 @@ import pytest
 from conftest import tiny_pipeline
 from pipeline.geometry import Boxes3D
 from pipeline.kitti import read_calib
-from pipeline.runner import Pipeline, RunOptions
+from pipeline.runner import RunOptions
 from shape_prior.pca import ShapeBasis
 from shape_prior.surface import field_mesh
 from stages.dataset import dataset_root
@@ -22,14 +21,6 @@ from stages.fit_shapes import load_instances
 from stages.render_pseudo_gt import STAGE
 
 RENDERED = ("ok", "mean_shape", "no_points")  # with render_mean_shapes = true (the tiny profile)
-
-
-@pytest.fixture(scope="module")
-def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A private copy of the session's store (synth-data + dataset), so this module's versions stay here."""
-    root = tmp_path_factory.mktemp("render_pseudo_gt") / "artifacts"
-    shutil.copytree(tiny_run.store.root, root, symlinks=True)
-    return root
 
 
 class Run:

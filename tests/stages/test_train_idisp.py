@@ -20,16 +20,9 @@ import torch
 from conftest import tiny_pipeline
 from networks.instance_data import STATUSES, build_roi_set, load_pseudo_gt
 from pipeline.kitti import KittiLayout, read_calib, read_image
-from pipeline.runner import Pipeline, RunOptions
+from pipeline.runner import RunOptions
 from stages.dataset import dataset_root
 from stages.train_idisp import frames_of_split, load_network, pseudo_gt_instances
-
-
-@pytest.fixture(scope="module")
-def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("train_idisp") / "artifacts"
-    shutil.copytree(tiny_run.store.root, root, symlinks=True)
-    return root
 
 
 class Run:
@@ -140,7 +133,7 @@ def test_prediction_chain_with_an_oracle_network_gives_back_the_pseudo_gt(run: R
         # Points: one per predicted pixel, Z = f B / D, projecting back onto their pixels.
         assert len(points) == int(covered.sum()) == sum(r["points"] for r in out_rows if r["status"] == "ok")
         uv, z = calib.rect_to_img(points.astype(np.float64), 2)
-        u, v = np.round(uv[:, 0] - 0.0).astype(int), np.round(uv[:, 1]).astype(int)
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
         np.testing.assert_allclose(z, calib.fu * calib.baseline / pred[v, u], rtol=1e-4)
         assert np.all(instance[v, u] == point_line)
         n_frames += 1
@@ -228,6 +221,17 @@ def test_full_frame_baseline_targets_and_predictions(run: Run) -> None:
     for r in predicted:
         disp = load_disparity(run.dir["predict-fullframe"], r["image_id"])
         assert disp.shape == (r["height"], r["width"]) and np.all(disp >= 0)
+    # The map is the trained network's output on the whole frame, to the PNG's 1/256 px.
+    from networks.instance_data import image_tensor
+    from networks.tasks import predict_full_frame
+
+    _, model = load_network(run.dir["train-fullframe"])
+    image_id = predicted[0]["image_id"]
+    with torch.no_grad():
+        expect = predict_full_frame(model, image_tensor(read_image(run.layout.image_2(image_id))).to(torch.uint8),
+                                    image_tensor(read_image(run.layout.image_3(image_id))).to(torch.uint8), "cpu")[0]
+    np.testing.assert_allclose(load_disparity(run.dir["predict-fullframe"], image_id), expect.clamp(min=0).numpy(),
+                               atol=0.5 / 256 + 1e-4)
 
 
 def _checkpoints(store: Path) -> list[Path]:
