@@ -176,22 +176,23 @@ def _fit_problem(pipe):
     ShapeFitProblem: the residuals every solver below is given."""
     from shape_prior.objective import FitWeights, ShapeFitProblem
     from shape_prior.pca import ShapeBasis
-    from stages.fit_shapes import load_instances, load_points
+    from stages.fit_shapes import in_basis_frame, load_instances, load_points
 
     result = pipe.run("fit-shapes")[-1]
     p = pipe.config["fit_shapes"]
     manifest = pipe.store.manifest("fit-shapes", result.version)
     basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", manifest["inputs"]["shape-basis"]) / "shape_basis.npz")
     rows = [r for r in load_instances(result.path) if r["status"] == "ok"]
-    points, cache = [], {}
+    points, dims, cache = [], [], {}
     for r in rows:
         if r["image_id"] not in cache:
             cache.clear()
             cache[r["image_id"]] = load_points(result.path, r["image_id"])
-        points.append(cache[r["image_id"]][r["line"]])
+        pts, box = in_basis_frame(r, cache[r["image_id"]][r["line"]])
+        points.append(pts)
+        dims.append(box)
     t0 = time.perf_counter()
-    problem = ShapeFitProblem(basis, p.k, points, np.array([[r["h"], r["w"], r["l"]] for r in rows]),
-                              FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas)
+    problem = ShapeFitProblem(basis, p.k, points, np.array(dims), FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas)
     return result.version, problem, points, p, time.perf_counter() - t0
 
 

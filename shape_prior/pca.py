@@ -4,6 +4,11 @@ A shape is ``mean + sum_k z_k * components[k]`` with orthonormal components; ``s
 standard deviation of the training shapes along component k, which the fitting objective's prior
 term ``L_z = sum_k (z_k / sigma_k)^2`` uses. All components are kept; how many a fit uses (K) is the
 caller's choice.
+
+``reference_dims`` (h, w, l) is the box the basis's shapes are sized for: the library's mean car,
+to which every model was scaled before its field when the basis is canonical (size then comes from
+each instance's box at fit time, not from the components), or the mean of the models' native boxes
+otherwise. None for a basis built without a library (tests).
 """
 from __future__ import annotations
 
@@ -27,6 +32,8 @@ class ShapeBasis:
     explained_variance_ratio: np.ndarray  # (C,)
     model_ids: tuple[str, ...]  # the shapes it was built from
     truncation: float | None  # the SDF clamp the fields were built with (None: plain SDF)
+    reference_dims: tuple[float, float, float] | None = None  # (h, w, l) metres, see the module doc
+    canonical: bool = False  # every model was scaled to reference_dims before its field
 
     @property
     def n_components(self) -> int:
@@ -69,6 +76,9 @@ class ShapeBasis:
             explained_variance_ratio=self.explained_variance_ratio.astype(np.float64),
             model_ids=np.asarray(self.model_ids, dtype=str),
             truncation=np.float64(np.nan if self.truncation is None else self.truncation),
+            reference_dims=np.asarray(self.reference_dims if self.reference_dims is not None else [np.nan] * 3,
+                                      np.float64),
+            canonical=np.bool_(self.canonical),
         )
 
     @classmethod
@@ -85,9 +95,12 @@ class ShapeBasis:
                 raise ValueError(f"{path}: not a shape basis written by this project (format {FORMAT})")
             grid = VoxelGrid(tuple(z["grid_shape"].tolist()), float(z["grid_voxel_size"]), tuple(z["grid_lower"].tolist()))
             trunc = float(z["truncation"])
+            ref = z["reference_dims"] if "reference_dims" in z else np.full(3, np.nan)
             return cls(grid=grid, mean=z["mean"], components=z["components"], sigma=z["sigma"],
                        explained_variance_ratio=z["explained_variance_ratio"],
-                       model_ids=tuple(z["model_ids"].tolist()), truncation=None if np.isnan(trunc) else trunc)
+                       model_ids=tuple(z["model_ids"].tolist()), truncation=None if np.isnan(trunc) else trunc,
+                       reference_dims=None if np.any(np.isnan(ref)) else tuple(float(v) for v in ref),
+                       canonical=bool(z["canonical"]) if "canonical" in z else False)
 
 
 @functools.lru_cache(maxsize=4)
@@ -96,7 +109,8 @@ def _load_cached(path: str, mtime_ns: int) -> ShapeBasis:
 
 
 def fit_pca(fields: np.ndarray, grid: VoxelGrid, model_ids: list[str] | tuple[str, ...],
-            truncation: float | None = None) -> ShapeBasis:
+            truncation: float | None = None, reference_dims: tuple[float, float, float] | None = None,
+            canonical: bool = False) -> ShapeBasis:
     """PCA of M volumes (M, N) or (M, *grid.shape): all M - 1 non-trivial components.
 
     Component signs are fixed (the entry of largest magnitude is positive) so the same data always
@@ -128,4 +142,6 @@ def fit_pca(fields: np.ndarray, grid: VoxelGrid, model_ids: list[str] | tuple[st
         explained_variance_ratio=var / total if total > 0 else np.zeros_like(var),
         model_ids=tuple(model_ids),
         truncation=truncation,
+        reference_dims=None if reference_dims is None else tuple(float(v) for v in reference_dims),
+        canonical=canonical,
     )

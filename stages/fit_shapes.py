@@ -7,13 +7,19 @@ minimises w_pc L_pc + w_dim L_dim + w_z L_z (``shape_prior.objective``) with the
 Levenberg-Marquardt solver (``shape_prior.solver``): every instance of a chunk of frames in one
 vectorised solve. Fewer than ``min_points`` points: the mean shape (z = 0), as in the paper.
 
+``box_normalise``: each car is fitted in its box scaled per axis to the basis's reference box
+(``shape_prior.pca``: the library's mean car), points and box alike, so the box gives the size and
+z the shape; ``shape_scale`` records the (x, y, z) factors, and render-pseudo-gt divides the mesh by
+them. Without it a car whose size the library lacks (a 2.5 m city car) cannot be fitted at all.
+
 Every label line except DontCare gets a row: status ``ok``, ``mean_shape`` (too few points),
 ``no_points``, ``diverged`` (the solver failed or went outside the basis's reach), ``bad_box`` (a
 zero or non-finite size) or ``unsupported_class`` (a class the basis does not model).
 
 Output: ``instances.parquet`` (one row per instance: image id, label line, class, status, the K
 coefficients, every loss term before and after, iterations, termination, points used, fit time),
-``points/<image_id>.npz`` (the object-frame points each instance was fitted to).
+``points/<image_id>.npz`` (the object-frame points each instance was fitted to, before the
+``shape_scale``).
 """
 from __future__ import annotations
 
@@ -29,7 +35,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 2
+CODE_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -52,6 +58,8 @@ class FitShapesParams:
     classes: tuple[str, ...]
     max_iterations: int
     reach_sigmas: float
+    # Fit each car in its box scaled to the basis's reference box (see the module doc).
+    box_normalise: bool
     seed: int
     chunk_size: int
 
@@ -94,10 +102,26 @@ def _row(image_id: str, line: int, rec, k: int) -> dict:
             "h": float(rec.dimensions[0]), "w": float(rec.dimensions[1]), "l": float(rec.dimensions[2]),
             "loc_x": float(rec.location[0]), "loc_y": float(rec.location[1]), "loc_z": float(rec.location[2]),
             "ry": float(rec.rotation_y),
-            "n_points": 0, "n_points_in_box": 0, "z": [0.0] * k,
+            "n_points": 0, "n_points_in_box": 0, "z": [0.0] * k, "shape_scale": [1.0, 1.0, 1.0],
             "l_pc_initial": 0.0, "l_dim_initial": 0.0, "l_z_initial": 0.0, "loss_initial": 0.0,
             "l_pc": 0.0, "l_dim": 0.0, "l_z": 0.0, "loss": 0.0,
             "iterations": 0, "termination": "", "fit_seconds": 0.0}
+
+
+def shape_scale(dims_hwl: np.ndarray, reference_hwl: tuple[float, float, float] | None) -> np.ndarray:
+    """(x, y, z) factors that take a box of ``dims_hwl`` (h, w, l) onto the reference box: the
+    object frame (x along l, y along h, z along w) into the basis frame. Ones without a reference."""
+    if reference_hwl is None:
+        return np.ones(3)
+    h, w, l = np.asarray(dims_hwl, float)
+    rh, rw, rl = reference_hwl
+    return np.array([rl / l, rh / h, rw / w])
+
+
+def in_basis_frame(row: dict, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An instance row's points (object frame) and box (h, w, l) as its fit saw them."""
+    s = np.asarray(row["shape_scale"], float)
+    return np.asarray(points, float) * s, np.array([row["h"] * s[1], row["w"] * s[2], row["l"] * s[0]])
 
 
 def _read_lidar(path: Path) -> tuple[np.ndarray, int]:
@@ -174,6 +198,11 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
                 row.update(status="bad_box", reason=f"box size (h, w, l) = {dims.tolist()} must be positive")
             else:
                 fittable.append((line, rec, row))
+                if p.box_normalise:
+                    if basis.reference_dims is None:
+                        raise ValueError("fit_shapes.box_normalise needs a shape basis with reference_dims "
+                                         "(built by this version of shape-basis)")
+                    row["shape_scale"] = shape_scale(dims, basis.reference_dims).tolist()
         try:
             pts, in_box, frame["lidar_nonfinite_dropped"] = _instance_points(
                 ctx, layout, image_id, calib, [(ln, rec) for ln, rec, _ in fittable])
@@ -212,8 +241,9 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     p = ctx.params
     if not boxed:
         return
-    pts = [points_of.get(id(r), np.zeros((0, 3))) for r in boxed]
-    dims = np.array([[r["h"], r["w"], r["l"]] for r in boxed])
+    frames = [in_basis_frame(r, points_of.get(id(r), np.zeros((0, 3)))) for r in boxed]
+    pts = [f[0] for f in frames]
+    dims = np.array([f[1] for f in frames])
     problem = ShapeFitProblem(basis, p.k, pts, dims, FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas)
     start = problem.terms(np.zeros((len(boxed), p.k)))
     for i, r in enumerate(boxed):
@@ -301,7 +331,7 @@ def _preview(version_dir: Path, png: Path, item: str | None = None, instance: st
     basis_dir = version_dir.parent.parent / "shape-basis" / manifest["inputs"]["shape-basis"]
     basis = ShapeBasis.load(basis_dir / "shape_basis.npz")
     pts = load_points(version_dir, row["image_id"]).get(row["line"], np.zeros((0, 3)))
-    fit_views(basis, np.asarray(row["z"]), pts, (row["h"], row["w"], row["l"]),
+    fit_views(basis, np.asarray(row["z"]), pts, (row["h"], row["w"], row["l"]), np.asarray(row["shape_scale"]),
               f"{row['image_id']}:{row['line']}  {row['status']}  {row['n_points']} points  loss {row['loss_initial']:.3f} -> {row['loss']:.3f}",
               png)
 

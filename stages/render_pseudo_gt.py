@@ -1,6 +1,7 @@
 """``render-pseudo-gt``: dense instance disparity and masks from the fitted shapes (Disp R-CNN §3.3).
 
-Per image: each fitted instance's field (marching cubes) is placed by its GT box in the rect frame,
+Per image: each fitted instance's field (marching cubes), divided by its fit's ``shape_scale``
+(the basis frame back to its own box), is placed by its GT box in the rect frame,
 and all of the image's instances are ray cast together from camera 2 (``shape_prior.render``), so
 occlusions between them are resolved by depth. That gives the disparity f·B/Z on object pixels, the
 instance map (ids = label line numbers, as KITTI's label order), each instance's left 2D box from its
@@ -33,7 +34,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 5
+CODE_VERSION = 6
 RENDERED = ("ok", "mean_shape", "no_points")
 
 
@@ -100,6 +101,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         for r in insts:
             z = np.asarray(r["z"], float)
             v, f = mean_mesh if r["status"] != "ok" else field_mesh(basis.field(z), basis.grid)
+            v = v / np.asarray(r["shape_scale"], float)  # basis frame -> this car's box (fit-shapes)
             box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
             h, w, l = r["h"], r["w"], r["l"]
             inside = ((np.abs(v[:, 0]) <= l / 2) & (np.abs(v[:, 2]) <= w / 2) & (v[:, 1] >= -h) & (v[:, 1] <= 0))

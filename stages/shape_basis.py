@@ -6,6 +6,13 @@ ray-parity vote robust to holes, double-sided faces and flipped normals), writte
 ``fields/<model_id>.npz``. A model that cad-library marked unusable, that does not fit in the grid or
 whose field has no inside keeps a status row and stays out of the PCA.
 
+``canonical_size`` (the demo) first scales every model per axis to the library's mean box
+(``reference_dims``, recorded in the basis): the components then model shape alone, and fit-shapes
+takes each car's size from its labelled box (``fit_shapes.box_normalise``). On the synthetic world,
+whose labels are the cars' tight boxes, that halves the full-frame pseudo-GT error; real KITTI
+boxes carry a labelling margin that a shape filling its box exactly cannot follow, so the paper
+profile keeps native sizes (and the size modes they give the basis).
+
 Then (finalize) the PCA over every usable field -> ``shape_basis.npz`` (see ``shape_prior.pca``),
 and the held-out quality table: the basis rebuilt on the library minus ``holdout`` of it, each
 held-out shape projected onto K = 1..``eval_k_max`` components and compared with its own field and
@@ -25,7 +32,7 @@ from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 from shape_prior.grid import VoxelGrid
 
-CODE_VERSION = 1
+CODE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -35,6 +42,8 @@ class ShapeBasisParams:
     grid_lower: tuple[float, float, float]
     # metres; 0 = the plain signed distance (as Engelmann et al.'s reference mean shape)
     truncation: float
+    # Scale every model to the library's mean (h, w, l) before its field (see the module doc).
+    canonical_size: bool
     holdout: float
     eval_k_max: int
     near_band: float
@@ -65,9 +74,28 @@ def _items(ctx: StageContext) -> list[str]:
     return sorted(_models(ctx))
 
 
+def reference_dims(models: dict[str, dict] | list[dict]) -> tuple[float, float, float]:
+    """(h, w, l): the mean box of the library's usable models (cad-library's measured sizes)."""
+    rows = [r for r in (models.values() if isinstance(models, dict) else models) if r["status"] == "ok"]
+    if not rows:
+        raise ValueError("no usable model in the CAD library: no reference size")
+    return tuple(float(np.mean([r[key] for r in rows])) for key in ("height", "width", "length"))
+
+
+def model_mesh(ctx: StageContext, model: dict, models: dict[str, dict]) -> tuple[np.ndarray, np.ndarray]:
+    """A usable model's mesh as the basis sees it: scaled to the reference box when canonical."""
+    from shape_prior.meshes import rescale
+    from stages.cad_library import load_mesh
+
+    v, f = load_mesh(ctx.inputs["cad-library"], model)
+    if ctx.params.canonical_size:
+        h, w, l = reference_dims(models)
+        v, _ = rescale(v, f, dims=(l, w, h))
+    return v, f
+
+
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     from shape_prior.tsdf import mesh_sdf
-    from stages.cad_library import load_mesh
 
     p = ctx.params
     grid = p.grid()
@@ -84,7 +112,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         if model["status"] != "ok":
             row.update(status="skipped", reason=f"cad-library: {model['status']}: {model['reason']}")
             continue
-        v, f = load_mesh(ctx.inputs["cad-library"], model)
+        v, f = model_mesh(ctx, model, models)
         lo, hi = v[np.unique(f)].min(axis=0), v[np.unique(f)].max(axis=0)
         if np.any(lo < span_lo) or np.any(hi > span_hi):
             row.update(status="out_of_grid",
@@ -153,7 +181,6 @@ def _summarise_heldout(rows: list[dict]) -> list[dict]:
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     from shape_prior.pca import fit_pca
-    from stages.cad_library import load_mesh
 
     p = ctx.params
     grid = p.grid()
@@ -167,11 +194,14 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     ids = [r["model_id"] for r in ok]
     fields = np.stack([np.load(ctx.workdir / r["file"])["field"].reshape(-1) for r in ok])
     truncation = p.truncation or None
-    basis = fit_pca(fields, grid, ids, truncation)
+    models = _models(ctx)
+    # Canonical: the box every model was scaled to (all of cad-library's usable models, known per
+    # item); native: the mean box of the models the PCA used.
+    ref = reference_dims(models if p.canonical_size else [models[i] for i in ids])
+    basis = fit_pca(fields, grid, ids, truncation, reference_dims=ref, canonical=p.canonical_size)
     basis.save(ctx.workdir / "shape_basis.npz")
 
-    models = _models(ctx)
-    meshes = [load_mesh(ctx.inputs["cad-library"], models[i]) for i in ids]
+    meshes = [model_mesh(ctx, models[i], models) for i in ids]
     t0 = time.perf_counter()
     held = heldout_table(fields, meshes, ids, grid, p.holdout, p.eval_k_max, p.near_band,
                          p.chamfer_points, p.seed, truncation)
@@ -182,6 +212,7 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     summary = {
         "models": len(rows), "models_used": len(ok), "statuses": statuses,
         "components": basis.n_components,
+        "canonical_size": p.canonical_size, "reference_dims_hwl_m": [round(v, 4) for v in ref],
         "explained_variance_cumulative": [round(float(c), 4) for c in cum[:10]],
         "sigma": [round(float(s), 4) for s in basis.sigma[:10]],
         "mean_sdf_range_m": [round(float(basis.mean.min()), 3), round(float(basis.mean.max()), 3)],

@@ -60,6 +60,11 @@ def test_deterministic_signs_and_round_trip(tmp_path: Path) -> None:
     assert np.array_equal(c.components, a.components) and np.array_equal(c.sigma, a.sigma)
     a.save(tmp_path / "again.npz")
     assert (tmp_path / "basis.npz").read_bytes() == (tmp_path / "again.npz").read_bytes()  # byte-stable
+    assert c.reference_dims is None and not c.canonical
+    d = fit_pca(x, GRID, list("abcdefgh"), reference_dims=(1.5, 1.6, 3.9), canonical=True)
+    d.save(tmp_path / "canonical.npz")
+    e = ShapeBasis.load(tmp_path / "canonical.npz")
+    assert e.reference_dims == (1.5, 1.6, 3.9) and e.canonical
 
 
 def test_bad_inputs() -> None:

@@ -89,8 +89,12 @@ def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) ->
             assert r["z"] == [0.0] * params.k and r["iterations"] == 0
     ok = [r for r in rows if r["status"] == "ok"]
     assert len(ok) >= len(rows) - 2, "nearly every synthetic car has enough points for a fit"
-    # The fit did something: on average well below the mean shape's loss.
-    assert np.mean([r["loss"] for r in ok]) < 0.8 * np.mean([r["loss_initial"] for r in ok])
+    # The fit did something: on average well below the mean shape's loss. The mean shape already
+    # starts in the car's box (box_normalise), and stereo points carry a noise floor that no shape
+    # removes, so pob's margin is smaller than LiDAR's.
+    ratio = np.mean([r["loss"] for r in ok]) / np.mean([r["loss_initial"] for r in ok])
+    assert ratio < (0.8 if variant == "vob" else 0.95), ratio
+    assert np.mean([r["loss"] < 0.99 * r["loss_initial"] for r in ok]) > 0.9
     check_points(out, rows, params)
     summary = pipe.store.manifest("fit-shapes", pipe.resolve("fit-shapes").version)["summary"]
     assert summary["variant"] == variant and summary["instances"] == len(rows)
@@ -293,3 +297,62 @@ def test_preview_draws_an_instance_and_refuses_an_unknown_one(runs, tmp_path: Pa
     with pytest.raises(KeyError):
         STAGE.preview(out, tmp_path / "nope.png", instance=f"{ok['image_id']}:99")
     assert not (tmp_path / "nope.png").exists()
+
+
+def test_box_normalise_scales_each_car_onto_the_reference_box(runs) -> None:
+    from shape_prior.pca import ShapeBasis
+    from stages.fit_shapes import in_basis_frame
+
+    pipe, out = runs["vob"]
+    basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
+                            / "shape_basis.npz")
+    rh, rw, rl = basis.reference_dims
+    rows = [r for r in load_instances(out) if r["status"] == "ok"]
+    assert rows and pipe.config["fit_shapes"].box_normalise
+    for r in rows[:20]:
+        np.testing.assert_allclose(r["shape_scale"], [rl / r["l"], rh / r["h"], rw / r["w"]], rtol=1e-12)
+        pts, box = in_basis_frame(r, load_points(out, r["image_id"])[r["line"]])
+        np.testing.assert_allclose(box, basis.reference_dims, rtol=1e-12)
+        e = 0.1 * max(r["shape_scale"]) + 1e-4  # box_enlarge, scaled
+        assert np.all(np.abs(pts[:, 0]) <= rl / 2 + e) and np.all(np.abs(pts[:, 2]) <= rw / 2 + e)
+
+
+def test_a_car_smaller_than_the_library_fits_only_box_normalised(runs) -> None:
+    """A library car shrunk to a 2.5 m city car (the size of KITTI's smallest): with its points and
+    box scaled onto the reference box, the fitted surface passes through the points; fitted in its
+    own metres, the basis (whose models are all reference-sized) cannot shrink to it."""
+    from shape_prior.meshes import rescale
+    from shape_prior.objective import FitWeights, ShapeFitProblem
+    from shape_prior.pca import ShapeBasis
+    from shape_prior.solver import least_squares_batched
+    from shape_prior.surface import field_mesh
+    from shape_prior.tsdf import unsigned_distance
+    from stages.cad_library import load_mesh, load_models
+    from stages.fit_shapes import shape_scale
+
+    pipe, _ = runs["vob"]
+    basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
+                            / "shape_basis.npz")
+    cad = pipe.store.version_dir("cad-library", pipe.resolve("cad-library").version)
+    v, f = load_mesh(cad, next(r for r in load_models(cad) if r["status"] == "ok"))
+    dims = np.array([1.45, 1.55, 2.5])  # h, w, l
+    v, _ = rescale(v, f, dims=(dims[2], dims[1], dims[0]))
+    tri = v[f]
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(f), 600, p=np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+                      / np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
+    a, b = rng.random((2, 600, 1))
+    flip = (a + b) > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    points = tri[pick, 0] + a * (tri[pick, 1] - tri[pick, 0]) + b * (tri[pick, 2] - tri[pick, 0])
+
+    def fitted_distance(scale: np.ndarray) -> float:
+        box = np.array([dims[0] * scale[1], dims[1] * scale[2], dims[2] * scale[0]])
+        problem = ShapeFitProblem(basis, 5, [points * scale], box[None], FitWeights(10 / 3, 1.0, 0.1))
+        res = least_squares_batched(lambda z, idx: problem.compressed(z, idx), np.zeros((1, 5)), max_iterations=50)
+        mv, mf = field_mesh(basis.field(res.x[0]), basis.grid)
+        return float(np.median(unsigned_distance(points, mv / scale, mf)))
+
+    normalised = fitted_distance(shape_scale(dims, basis.reference_dims))
+    native = fitted_distance(np.ones(3))
+    assert normalised < 0.03 and normalised < 0.5 * native, (normalised, native)

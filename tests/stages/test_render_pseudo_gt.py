@@ -54,6 +54,7 @@ class Run:
                 continue
             z = np.asarray(r["z"], float) if r["status"] == "ok" else np.zeros(1)
             v, f = field_mesh(self.basis.field(z), self.basis.grid)
+            v = v / np.asarray(r["shape_scale"])  # the fit's basis frame back to the car's own box
             box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
             out[r["line"]] = (box.object_to_rect(v, 0), f)
         return out

@@ -52,10 +52,25 @@ def test_fields_match_the_library_and_the_stage_is_deterministic(tiny_basis, tmp
     rows = pq.read_table(out / "models.parquet").to_pylist()
     assert all(r["status"] == "ok" and r["inside_voxels"] > 1000 for r in rows)
     cad = pipe.store.version_dir("cad-library", pipe.resolve("cad-library").version)
+    library = pq.read_table(cad / "models.parquet").to_pylist()
+    basis = ShapeBasis.load(out / "shape_basis.npz")
+    # The demo basis is canonical: every model scaled per axis to the library's mean box first.
+    assert pipe.config["shape_basis"].canonical_size and basis.canonical
+    ref = np.array([np.mean([r[key] for r in library]) for key in ("height", "width", "length")])
+    np.testing.assert_allclose(basis.reference_dims, ref, rtol=1e-12)
     m = trimesh.load(str(cad / "meshes" / f"{rows[0]['model_id']}.ply"), force="mesh", process=False)
+    v = np.asarray(m.vertices, float)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    # Independently: the affine map of the mesh's bounds onto [-l/2, l/2] x [-h, 0] x [-w/2, w/2].
+    target_lo, target_hi = np.array([-ref[2] / 2, -ref[0], -ref[1] / 2]), np.array([ref[2] / 2, 0.0, ref[1] / 2])
+    v = target_lo + (v - lo) * (target_hi - target_lo) / (hi - lo)
     field = np.load(out / rows[0]["file"])["field"]
-    assert np.array_equal(field, mesh_sdf(np.asarray(m.vertices), np.asarray(m.faces),
-                                          ShapeBasis.load(out / "shape_basis.npz").grid))
+    np.testing.assert_allclose(field, mesh_sdf(v, np.asarray(m.faces), basis.grid), atol=1e-5)
+    # Each model's inside then spans the reference box to within a voxel on every axis.
+    for r in rows:
+        inside = basis.grid.points()[np.load(out / r["file"])["field"].reshape(-1) < 0]
+        extent = np.array([-inside[:, 1].min(), np.ptp(inside[:, 2]), np.ptp(inside[:, 0])])
+        assert np.all(np.abs(extent - ref) <= basis.grid.voxel_size + 1e-9), (r["model_id"], extent, ref)
     again = tiny_pipeline(tmp_path)
     again.run("shape-basis", RunOptions(workers=1, quiet=True))
     out2 = again.store.version_dir("shape-basis", again.resolve("shape-basis").version)
@@ -86,14 +101,18 @@ def test_unusable_models_are_recorded_and_left_out(tmp_path: Path) -> None:
     text[first_v] = "v nan 0 0"
     (folder / "nan.obj").write_text("\n".join(text) + "\n")
     pipe = tiny_pipeline(tmp_path / "art", (f"cad.dir={folder}", "cad.n_models=0", "cad.axes=identity",
-                                            "cad.size_rule=native", "shape_basis.holdout=0.34"))
+                                            "cad.size_rule=native", "shape_basis.holdout=0.34",
+                                            "shape_basis.canonical_size=false"))  # native: the bus stays 8 m
     pipe.run("shape-basis", RunOptions(quiet=True))
     out = pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
     status = {r["model_id"]: (r["status"], r["reason"]) for r in pq.read_table(out / "models.parquet").to_pylist()}
     assert status["bus"][0] == "out_of_grid" and "leave the grid" in status["bus"][1]
     assert status["nan"][0] == "skipped" and "nan_vertices" in status["nan"][1]
     assert [s for s, _ in status.values()].count("ok") == 3
-    assert ShapeBasis.load(out / "shape_basis.npz").model_ids == ("box0", "box1", "box2")
+    basis = ShapeBasis.load(out / "shape_basis.npz")
+    assert basis.model_ids == ("box0", "box1", "box2") and not basis.canonical
+    # Native sizes still record the mean box of the usable models, which box_normalise fits against.
+    np.testing.assert_allclose(basis.reference_dims, [1.5, 1.8, (3.9 + 4.3 + 4.6) / 3], rtol=1e-6)
 
 
 def test_too_few_usable_models_is_a_clear_error(tmp_path: Path) -> None:
