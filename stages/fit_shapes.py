@@ -7,10 +7,11 @@ minimises w_pc L_pc + w_dim L_dim + w_z L_z (``shape_prior.objective``) with the
 Levenberg-Marquardt solver (``shape_prior.solver``): every instance of a chunk of frames in one
 vectorised solve. Fewer than ``min_points`` points: the mean shape (z = 0), as in the paper.
 
-``box_normalise``: each car is fitted in its box scaled per axis to the basis's reference box
-(``shape_prior.pca``: the library's mean car), points and box alike, so the box gives the size and
-z the shape; ``shape_scale`` records the (x, y, z) factors, and render-pseudo-gt divides the mesh by
-them. Without it a car whose size the library lacks (a 2.5 m city car) cannot be fitted at all.
+``box_normalise`` (off by default: DESIGN.md §4 keeps shapes metric, not rescaled to the box): each
+car is fitted in its box scaled per axis to the basis's reference box (``shape_prior.pca``: the
+library's mean car), points and box alike, so the box gives the size and z the shape;
+``shape_scale`` records the (x, y, z) factors (ones when off), and render-pseudo-gt divides the mesh
+by them. Without it a car of a size the library lacks (a 2.5 m city car) cannot be fitted.
 
 Every label line except DontCare gets a row: status ``ok``, ``mean_shape`` (too few points),
 ``no_points``, ``diverged`` (the solver failed or went outside the basis's reach), ``bad_box`` (a

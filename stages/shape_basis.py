@@ -6,12 +6,12 @@ ray-parity vote robust to holes, double-sided faces and flipped normals), writte
 ``fields/<model_id>.npz``. A model that cad-library marked unusable, that does not fit in the grid or
 whose field has no inside keeps a status row and stays out of the PCA.
 
-``canonical_size`` (the demo) first scales every model per axis to the library's mean box
-(``reference_dims``, recorded in the basis): the components then model shape alone, and fit-shapes
-takes each car's size from its labelled box (``fit_shapes.box_normalise``). On the synthetic world,
-whose labels are the cars' tight boxes, that halves the full-frame pseudo-GT error; real KITTI
-boxes carry a labelling margin that a shape filling its box exactly cannot follow, so the paper
-profile keeps native sizes (and the size modes they give the basis).
+``canonical_size`` (off by default) first scales every model per axis to the library's mean box
+(``reference_dims``, recorded in the basis either way): the components then model shape alone, and
+fit-shapes takes each car's size from its labelled box (``fit_shapes.box_normalise``). That departs
+from DESIGN.md §4 (metric shapes, not rescaled to the box); on the synthetic world, whose labels are
+the cars' tight boxes, it cuts the full-frame pseudo-GT error by two thirds, while real KITTI boxes
+carry a labelling margin that a shape filling its box exactly cannot follow.
 
 Then (finalize) the PCA over every usable field -> ``shape_basis.npz`` (see ``shape_prior.pca``),
 and the held-out quality table: the basis rebuilt on the library minus ``holdout`` of it, each

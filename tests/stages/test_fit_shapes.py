@@ -299,11 +299,12 @@ def test_preview_draws_an_instance_and_refuses_an_unknown_one(runs, tmp_path: Pa
     assert not (tmp_path / "nope.png").exists()
 
 
-def test_box_normalise_scales_each_car_onto_the_reference_box(runs) -> None:
+def test_box_normalise_scales_each_car_onto_the_reference_box(runs, store_copy: Path) -> None:
     from shape_prior.pca import ShapeBasis
     from stages.fit_shapes import in_basis_frame
 
-    pipe, out = runs["vob"]
+    assert all(r["shape_scale"] == [1.0, 1.0, 1.0] for r in load_instances(runs["vob"][1]))  # the default
+    pipe, out = run_fit(store_copy, "pseudo_gt.variant=vob", "fit_shapes.box_normalise=true")
     basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
                             / "shape_basis.npz")
     rh, rw, rl = basis.reference_dims

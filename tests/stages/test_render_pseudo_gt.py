@@ -23,9 +23,12 @@ from stages.render_pseudo_gt import STAGE
 RENDERED = ("ok", "mean_shape", "no_points")  # with render_mean_shapes = true (the tiny profile)
 
 
+SCALED = ("shape_basis.canonical_size=true", "fit_shapes.box_normalise=true")
+
+
 class Run:
-    def __init__(self, store: Path, variant: str) -> None:
-        self.pipe = tiny_pipeline(store, (f"pseudo_gt.variant={variant}",))
+    def __init__(self, store: Path, variant: str, *overrides: str) -> None:
+        self.pipe = tiny_pipeline(store, (f"pseudo_gt.variant={variant}", *overrides))
         result = self.pipe.run("render-pseudo-gt", RunOptions(quiet=True))[-1]
         assert result.status in ("published", "up to date"), result.message
         self.out = result.path
@@ -60,13 +63,32 @@ class Run:
         return out
 
 
+def test_box_normalised_shapes_fill_their_own_boxes(runs: dict[str, Run]) -> None:
+    """A canonical basis's shapes fill its reference box, so a box-normalised fit, scaled back,
+    spans the car's own labelled box (to about a voxel of the reference grid per axis), whatever
+    the car's size; the metric default leaves the size to the basis (shape_scale all ones)."""
+    run = runs["scaled"]
+    assert run.basis.canonical
+    ok = [r for r in run.fits if r["status"] == "ok"]
+    assert len(ok) >= 10
+    for r in ok:
+        v, _ = field_mesh(run.basis.field(np.asarray(r["z"])), run.basis.grid)
+        v = v / np.asarray(r["shape_scale"])
+        extent = np.array([-v[:, 1].min(), np.ptp(v[:, 2]), np.ptp(v[:, 0])])
+        np.testing.assert_allclose(extent, [r["h"], r["w"], r["l"]], atol=0.12)
+    assert all(r["shape_scale"] == [1.0, 1.0, 1.0] for r in runs["vob"].fits)
+
+
 @pytest.fixture(scope="module")
 def runs(store_copy: Path) -> dict[str, Run]:
-    return {v: Run(store_copy, v) for v in ("vob", "pob")}
+    runs = {v: Run(store_copy, v) for v in ("vob", "pob")}
+    runs["scaled"] = Run(store_copy, "vob", *SCALED)  # canonical basis, box-normalised fits
+    return runs
 
 
-def test_maps_masks_and_boxes_of_every_frame(runs: dict[str, Run]) -> None:
-    run = runs["vob"]
+@pytest.mark.parametrize("name", ["vob", "scaled"])
+def test_maps_masks_and_boxes_of_every_frame(runs: dict[str, Run], name: str) -> None:
+    run = runs[name]
     assert len(run.frames) == 5 and all(f["status"] == "ok" for f in run.frames)
     by_frame: dict[str, list[dict]] = {}
     for i in run.instances:
@@ -133,11 +155,12 @@ def test_maps_masks_and_boxes_of_every_frame(runs: dict[str, Run]) -> None:
     assert n_checked >= 10
 
 
-def test_depth_matches_a_brute_force_ray_cast(runs: dict[str, Run]) -> None:
+@pytest.mark.parametrize("name", ["vob", "scaled"])
+def test_depth_matches_a_brute_force_ray_cast(runs: dict[str, Run], name: str) -> None:
     from pipeline.synthetic.render import ReferenceRayCaster
     from pipeline.synthetic.scene import Scene
 
-    run = runs["vob"]
+    run = runs[name]
     frame = max(run.frames, key=lambda f: (f["instances_rendered"], f["object_pixels"]))
     image_id = frame["image_id"]
     assert frame["instances_rendered"] >= 2  # occlusion between instances can show up
@@ -182,7 +205,8 @@ def test_depth_matches_a_brute_force_ray_cast(runs: dict[str, Run]) -> None:
 
 
 def test_quality_table_against_the_exact_gt(runs: dict[str, Run]) -> None:
-    for variant, run in runs.items():
+    for name, run in runs.items():
+        variant = "vob" if name == "scaled" else name
         summary = run.manifest["summary"]
         assert summary["variant"] == variant
         assert summary["frames"] == 5 and summary["instances"] == len(run.instances)

@@ -54,8 +54,32 @@ def test_fields_match_the_library_and_the_stage_is_deterministic(tiny_basis, tmp
     cad = pipe.store.version_dir("cad-library", pipe.resolve("cad-library").version)
     library = pq.read_table(cad / "models.parquet").to_pylist()
     basis = ShapeBasis.load(out / "shape_basis.npz")
-    # The demo basis is canonical: every model scaled per axis to the library's mean box first.
-    assert pipe.config["shape_basis"].canonical_size and basis.canonical
+    # The default basis is metric (DESIGN.md §4): the library's meshes as they are; it still records
+    # the library's mean box, which fit_shapes.box_normalise would fit against.
+    assert not basis.canonical
+    ref = np.array([np.mean([r[key] for r in library]) for key in ("height", "width", "length")])
+    np.testing.assert_allclose(basis.reference_dims, ref, rtol=1e-12)
+    m = trimesh.load(str(cad / "meshes" / f"{rows[0]['model_id']}.ply"), force="mesh", process=False)
+    field = np.load(out / rows[0]["file"])["field"]
+    assert np.array_equal(field, mesh_sdf(np.asarray(m.vertices), np.asarray(m.faces), basis.grid))
+    again = tiny_pipeline(tmp_path)
+    again.run("shape-basis", RunOptions(workers=1, quiet=True))
+    out2 = again.store.version_dir("shape-basis", again.resolve("shape-basis").version)
+    assert out2.name == out.name
+    assert (out2 / "shape_basis.npz").read_bytes() == (out / "shape_basis.npz").read_bytes()
+
+
+def test_a_canonical_basis_scales_every_model_to_the_mean_box(tmp_path: Path) -> None:
+    from shape_prior.tsdf import mesh_sdf
+
+    pipe = tiny_pipeline(tmp_path, ("shape_basis.canonical_size=true",))
+    pipe.run("shape-basis", RunOptions(workers=1, quiet=True))
+    out = pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
+    rows = pq.read_table(out / "models.parquet").to_pylist()
+    cad = pipe.store.version_dir("cad-library", pipe.resolve("cad-library").version)
+    library = pq.read_table(cad / "models.parquet").to_pylist()
+    basis = ShapeBasis.load(out / "shape_basis.npz")
+    assert basis.canonical
     ref = np.array([np.mean([r[key] for r in library]) for key in ("height", "width", "length")])
     np.testing.assert_allclose(basis.reference_dims, ref, rtol=1e-12)
     m = trimesh.load(str(cad / "meshes" / f"{rows[0]['model_id']}.ply"), force="mesh", process=False)
@@ -71,11 +95,6 @@ def test_fields_match_the_library_and_the_stage_is_deterministic(tiny_basis, tmp
         inside = basis.grid.points()[np.load(out / r["file"])["field"].reshape(-1) < 0]
         extent = np.array([-inside[:, 1].min(), np.ptp(inside[:, 2]), np.ptp(inside[:, 0])])
         assert np.all(np.abs(extent - ref) <= basis.grid.voxel_size + 1e-9), (r["model_id"], extent, ref)
-    again = tiny_pipeline(tmp_path)
-    again.run("shape-basis", RunOptions(workers=1, quiet=True))
-    out2 = again.store.version_dir("shape-basis", again.resolve("shape-basis").version)
-    assert out2.name == out.name
-    assert (out2 / "shape_basis.npz").read_bytes() == (out / "shape_basis.npz").read_bytes()
 
 
 def test_preview_draws_the_modes(tiny_basis, tmp_path: Path) -> None:
@@ -101,8 +120,7 @@ def test_unusable_models_are_recorded_and_left_out(tmp_path: Path) -> None:
     text[first_v] = "v nan 0 0"
     (folder / "nan.obj").write_text("\n".join(text) + "\n")
     pipe = tiny_pipeline(tmp_path / "art", (f"cad.dir={folder}", "cad.n_models=0", "cad.axes=identity",
-                                            "cad.size_rule=native", "shape_basis.holdout=0.34",
-                                            "shape_basis.canonical_size=false"))  # native: the bus stays 8 m
+                                            "cad.size_rule=native", "shape_basis.holdout=0.34"))
     pipe.run("shape-basis", RunOptions(quiet=True))
     out = pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
     status = {r["model_id"]: (r["status"], r["reason"]) for r in pq.read_table(out / "models.parquet").to_pylist()}
