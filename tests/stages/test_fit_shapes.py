@@ -89,11 +89,8 @@ def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) ->
             assert r["z"] == [0.0] * params.k and r["iterations"] == 0
     ok = [r for r in rows if r["status"] == "ok"]
     assert len(ok) >= len(rows) - 2, "nearly every synthetic car has enough points for a fit"
-    # The fit did something: on average well below the mean shape's loss. The mean shape already
-    # starts in the car's box (box_normalise), and stereo points carry a noise floor that no shape
-    # removes, so pob's margin is smaller than LiDAR's.
-    ratio = np.mean([r["loss"] for r in ok]) / np.mean([r["loss_initial"] for r in ok])
-    assert ratio < (0.8 if variant == "vob" else 0.95), ratio
+    # The fit did something: on average well below the mean shape's loss, and for nearly every car.
+    assert np.mean([r["loss"] for r in ok]) < 0.8 * np.mean([r["loss_initial"] for r in ok])
     assert np.mean([r["loss"] < 0.99 * r["loss_initial"] for r in ok]) > 0.9
     check_points(out, rows, params)
     summary = pipe.store.manifest("fit-shapes", pipe.resolve("fit-shapes").version)["summary"]
@@ -321,7 +318,7 @@ def test_box_normalise_scales_each_car_onto_the_reference_box(runs, store_copy: 
 def test_a_car_smaller_than_the_library_fits_only_box_normalised(runs) -> None:
     """A library car shrunk to a 2.5 m city car (the size of KITTI's smallest): with its points and
     box scaled onto the reference box, the fitted surface passes through the points; fitted in its
-    own metres, the basis (whose models are all reference-sized) cannot shrink to it."""
+    own metres (the default), the basis, built on full-size cars, cannot shrink to it."""
     from shape_prior.meshes import rescale
     from shape_prior.objective import FitWeights, ShapeFitProblem
     from shape_prior.pca import ShapeBasis
@@ -340,8 +337,8 @@ def test_a_car_smaller_than_the_library_fits_only_box_normalised(runs) -> None:
     v, _ = rescale(v, f, dims=(dims[2], dims[1], dims[0]))
     tri = v[f]
     rng = np.random.default_rng(0)
-    pick = rng.choice(len(f), 600, p=np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-                      / np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    pick = rng.choice(len(f), 600, p=area / area.sum())  # uniform over the surface
     a, b = rng.random((2, 600, 1))
     flip = (a + b) > 1
     a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
