@@ -176,6 +176,15 @@ def diff_cmd(ref_a: str, ref_b: str, artifacts: Path | None) -> None:
         _fail(err)
 
 
+def bench_file_name(name: str, profile: str, overrides: tuple[str, ...] = ()) -> str:
+    """``NAME-PROFILE.json``, with the ``--set`` overrides appended when there are any, so that a
+    run with other settings does not overwrite the profile's own result."""
+    import re
+
+    tail = "".join("-" + re.sub(r"[^A-Za-z0-9._=-]+", "_", o) for o in overrides)
+    return f"{name}-{profile}{tail}.json"
+
+
 @main.command("bench")
 @click.argument("name")
 @profile_options
@@ -193,7 +202,9 @@ def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Pa
     except (*USER_ERRORS, ValueError, RuntimeError) as err:
         _fail(err)
         return
-    out = out or root / "bench" / f"{name}-{profile}.json"
+    out = out or root / "bench" / bench_file_name(name, profile, overrides)
+    if overrides:
+        result = {**result, "overrides": list(overrides)}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     click.echo(json.dumps(result, indent=2))

@@ -138,3 +138,20 @@ def test_out_dir_is_never_mixed(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "interrupted run with other parameters (synth-data@0123456789ab)" in res.output
     res = invoke("synth-data", "--profile", "tiny", "--out", str(out), "--shard", "0/2")
     assert res.exit_code == 2 and "not to --out" in res.output
+
+
+def test_bench_results_with_overrides_get_their_own_file(tmp_path: Path) -> None:
+    import json
+
+    from pipeline.cli import bench_file_name
+
+    assert bench_file_name("shape-solver", "demo") == "shape-solver-demo.json"
+    assert (bench_file_name("real-pseudo-gt", "paper", ("fit_shapes.box_normalise=true", "cad.dir=/a b"))
+            == "real-pseudo-gt-paper-fit_shapes.box_normalise=true-cad.dir=_a_b.json")
+    runner = CliRunner()
+    for args in ((), ("--set", "shape_basis.voxel_size=0.1")):
+        result = runner.invoke(main, ["bench", "field-sampling", "--profile", "tiny", "--artifacts", str(tmp_path), *args])
+        assert result.exit_code == 0, result.output
+    plain = json.loads((tmp_path / "bench" / "field-sampling-tiny.json").read_text())
+    other = json.loads((tmp_path / "bench" / "field-sampling-tiny-shape_basis.voxel_size=0.1.json").read_text())
+    assert "overrides" not in plain and other["overrides"] == ["shape_basis.voxel_size=0.1"]
