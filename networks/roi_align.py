@@ -22,8 +22,8 @@ Conventions (the only ones used here):
   anything else, so ``b_l``, ``b_r``, the widths and the offset are those of the clipped boxes (a
   truncated object's box starts at the image border). With ``clip=False`` the boxes are taken as
   they are (whole projections of an object reaching past the border, as render-pseudo-gt's RoI
-  pair): the crops then cover image and beyond, and the offset keeps the object's geometry. A box that does not overlap the image at all
-  is an error.
+  pair): the crops then cover image and beyond, and the offset keeps the object's geometry. A box
+  that does not overlap the image at all is an error.
 * **Rows**: both crops use the union of the two (clipped) boxes' vertical extents,
   ``[min(y1_l, y1_r), max(y2_l, y2_r)]``, as the paper does. The crops must share their rows so that
   epipolar lines stay crop rows; for a rectified pair an object occupies the same rows in both views,

@@ -95,6 +95,9 @@ def _basis(ctx: StageContext):
     basis = ShapeBasis.load_cached(ctx.inputs["shape-basis"] / "shape_basis.npz")
     if ctx.params.k > basis.n_components:
         raise ValueError(f"fit_shapes.k = {ctx.params.k} but the shape basis has {basis.n_components} components")
+    if ctx.params.box_normalise and basis.reference_dims is None:
+        raise ValueError("fit_shapes.box_normalise needs a shape basis with reference_dims "
+                         "(built by this version of shape-basis)")
     return basis
 
 
@@ -109,11 +112,9 @@ def _row(image_id: str, line: int, rec, k: int) -> dict:
             "iterations": 0, "termination": "", "fit_seconds": 0.0}
 
 
-def shape_scale(dims_hwl: np.ndarray, reference_hwl: tuple[float, float, float] | None) -> np.ndarray:
+def shape_scale(dims_hwl: np.ndarray, reference_hwl: tuple[float, float, float]) -> np.ndarray:
     """(x, y, z) factors that take a box of ``dims_hwl`` (h, w, l) onto the reference box: the
-    object frame (x along l, y along h, z along w) into the basis frame. Ones without a reference."""
-    if reference_hwl is None:
-        return np.ones(3)
+    object frame (x along l, y along h, z along w) into the basis frame."""
     h, w, l = np.asarray(dims_hwl, float)
     rh, rw, rl = reference_hwl
     return np.array([rl / l, rh / h, rw / w])
@@ -200,9 +201,6 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             else:
                 fittable.append((line, rec, row))
                 if p.box_normalise:
-                    if basis.reference_dims is None:
-                        raise ValueError("fit_shapes.box_normalise needs a shape basis with reference_dims "
-                                         "(built by this version of shape-basis)")
                     row["shape_scale"] = shape_scale(dims, basis.reference_dims).tolist()
         try:
             pts, in_box, frame["lidar_nonfinite_dropped"] = _instance_points(

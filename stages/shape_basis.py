@@ -82,14 +82,20 @@ def reference_dims(models: dict[str, dict] | list[dict]) -> tuple[float, float, 
     return tuple(float(np.mean([r[key] for r in rows])) for key in ("height", "width", "length"))
 
 
-def model_mesh(ctx: StageContext, model: dict, models: dict[str, dict]) -> tuple[np.ndarray, np.ndarray]:
-    """A usable model's mesh as the basis sees it: scaled to the reference box when canonical."""
+def _canonical_box(ctx: StageContext, models: dict[str, dict]) -> tuple[float, float, float] | None:
+    """The (h, w, l) every model is scaled to (all of cad-library's usable models, known per item),
+    or None for native sizes."""
+    return reference_dims(models) if ctx.params.canonical_size else None
+
+
+def model_mesh(ctx: StageContext, model: dict, box: tuple[float, float, float] | None) -> tuple[np.ndarray, np.ndarray]:
+    """A usable model's mesh as the basis sees it: scaled per axis to ``box`` (h, w, l) if given."""
     from shape_prior.meshes import rescale
     from stages.cad_library import load_mesh
 
     v, f = load_mesh(ctx.inputs["cad-library"], model)
-    if ctx.params.canonical_size:
-        h, w, l = reference_dims(models)
+    if box is not None:
+        h, w, l = box
         v, _ = rescale(v, f, dims=(l, w, h))
     return v, f
 
@@ -100,6 +106,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     p = ctx.params
     grid = p.grid()
     models = _models(ctx)
+    box = _canonical_box(ctx, models)
     (ctx.workdir / "fields").mkdir(parents=True, exist_ok=True)
     span_lo = np.asarray(grid.lower) + grid.voxel_size
     span_hi = np.asarray(grid.upper) - grid.voxel_size
@@ -112,7 +119,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         if model["status"] != "ok":
             row.update(status="skipped", reason=f"cad-library: {model['status']}: {model['reason']}")
             continue
-        v, f = model_mesh(ctx, model, models)
+        v, f = model_mesh(ctx, model, box)
         lo, hi = v[np.unique(f)].min(axis=0), v[np.unique(f)].max(axis=0)
         if np.any(lo < span_lo) or np.any(hi > span_hi):
             row.update(status="out_of_grid",
@@ -195,13 +202,13 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     fields = np.stack([np.load(ctx.workdir / r["file"])["field"].reshape(-1) for r in ok])
     truncation = p.truncation or None
     models = _models(ctx)
-    # Canonical: the box every model was scaled to (all of cad-library's usable models, known per
-    # item); native: the mean box of the models the PCA used.
-    ref = reference_dims(models if p.canonical_size else [models[i] for i in ids])
+    box = _canonical_box(ctx, models)
+    # Native sizes: the mean box of the models the PCA used.
+    ref = box if box is not None else reference_dims([models[i] for i in ids])
     basis = fit_pca(fields, grid, ids, truncation, reference_dims=ref, canonical=p.canonical_size)
     basis.save(ctx.workdir / "shape_basis.npz")
 
-    meshes = [model_mesh(ctx, models[i], models) for i in ids]
+    meshes = [model_mesh(ctx, models[i], box) for i in ids]
     t0 = time.perf_counter()
     held = heldout_table(fields, meshes, ids, grid, p.holdout, p.eval_k_max, p.near_band,
                          p.chamfer_points, p.seed, truncation)
