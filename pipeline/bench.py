@@ -192,14 +192,16 @@ def _fit_problem(pipe):
         points.append(pts)
         dims.append(box)
     t0 = time.perf_counter()
-    problem = ShapeFitProblem(basis, p.k, points, np.array(dims), FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas)
+    prior = basis.size_prior(p.k) if p.size_prior else None
+    problem = ShapeFitProblem(basis, p.k, points, np.array(dims), FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas,
+                              prior)
     return result.version, problem, points, p, time.perf_counter() - t0
 
 
 def shape_solver(pipe, n_reference: int = 0) -> dict:
     """The batched LM solver against Ceres (pyceres, DENSE_QR, one problem per instance) and
     scipy's 'lm' on the profile's fitted instances: the same residuals and Jacobians, the same
-    start (the mean shape), measured side by side. Ceres and scipy get every residual row
+    start (the prior's mean, as fit-shapes), measured side by side. Ceres and scipy get every residual row
     (points, hinge voxels, prior); ours the exactly equivalent compressed rows. ``n_reference``
     limits the reference solvers to the first N instances (0 = all)."""
     from shape_prior.solver import least_squares_batched, solve_ceres, solve_scipy
@@ -207,8 +209,9 @@ def shape_solver(pipe, n_reference: int = 0) -> dict:
     version, problem, points, p, setup = _fit_problem(pipe)
     n = problem.n
     idx = np.arange(n)
+    z0 = problem.start()
     t0 = time.perf_counter()
-    res = least_squares_batched(lambda z, i: problem.compressed(z, idx[i]), np.zeros((n, p.k)),
+    res = least_squares_batched(lambda z, i: problem.compressed(z, idx[i]), z0,
                                 max_iterations=p.max_iterations, chunk_size=512)
     ours_seconds = time.perf_counter() - t0
     ours_cost = 0.5 * problem.terms(res.x)["total"]
@@ -216,18 +219,18 @@ def shape_solver(pipe, n_reference: int = 0) -> dict:
     # Built one at a time (each holds a dense hinge Jacobian block), outside the timed solves.
     sample = [problem.full_residuals(b, points[b]) for b in range(min(m, 200))]
     out: dict = {"fit_shapes_version": version, "instances": n, "k": p.k,
-                 "residual_rows_full_median": int(np.median([len(f(np.zeros(p.k))[0]) for f in sample])),
-                 "problem_setup_seconds": round(setup, 3)}
-    solve_scipy(sample[0], np.zeros(p.k))
-    solve_ceres(sample[0], np.zeros(p.k), max_iterations=p.max_iterations)  # warm up imports
+                 "residual_rows_full_median": int(np.median([len(f(z0[b])[0]) for b, f in enumerate(sample)])),
+                 "problem_setup_seconds": round(setup, 3), "size_prior": problem.prior is not None}
+    solve_scipy(sample[0], z0[0])
+    solve_ceres(sample[0], z0[0], max_iterations=p.max_iterations)  # warm up imports
     del sample
-    for name, solve in (("ceres", lambda f: solve_ceres(f, np.zeros(p.k), max_iterations=p.max_iterations)),
-                        ("scipy", lambda f: solve_scipy(f, np.zeros(p.k)))):
+    for name, solve in (("ceres", lambda f, x0: solve_ceres(f, x0, max_iterations=p.max_iterations)),
+                        ("scipy", lambda f, x0: solve_scipy(f, x0))):
         costs, seconds = np.zeros(m), 0.0
         for b in range(m):
             f = problem.full_residuals(b, points[b])
             t0 = time.perf_counter()
-            costs[b] = solve(f)[1]
+            costs[b] = solve(f, z0[b])[1]
             seconds += time.perf_counter() - t0
         rel = (ours_cost[:m] - costs) / np.maximum(costs, 1e-300)
         out[name] = {"instances": m, "seconds": round(seconds, 3),

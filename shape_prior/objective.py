@@ -7,6 +7,7 @@ the shape code z (K coefficients of a ``ShapeBasis``) minimises
     L_pc  = mean_i phi(p_i; z)^2                      the points lie on the surface
     L_dim = sum_{v outside the box} min(phi(v; z), 0)^2   nothing of the shape outside its box
     L_z   = sum_k (z_k / sigma_k)^2                    the PCA prior
+          | |R (z - m_b)|^2                             or a prior per box (``SizePrior``)
 
 where phi is the shape's signed distance **in voxel units** (metres / voxel size), the usual unit of
 a TSDF. The unit matters: with phi in metres, a 2 cm misfit is 4e-4 against a prior term of order 1,
@@ -31,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from shape_prior.field import basis_at_points
-from shape_prior.pca import ShapeBasis
+from shape_prior.pca import ShapeBasis, SizePrior
 
 SCREEN_RADIUS = 0.3
 """The hinge's narrow screening ball, as a fraction of |sigma|: small enough that few voxels are
@@ -65,10 +66,11 @@ class ShapeFitProblem:
     ``points[b]`` is instance b's (n_b, 3) points in its object frame (any n_b >= 0); ``dims`` is
     (B, 3) as KITTI's (h, w, l). ``reach_sigmas`` bounds the hinge's voxel set (see the module
     docstring); ``outside_reach_violation`` checks afterwards that no voxel beyond it went inside.
+    ``prior`` replaces the PCA prior by the size-conditioned one: L_z = |root (z - mean(dims_b))|^2.
     """
 
     def __init__(self, basis: ShapeBasis, k: int, points: Sequence[np.ndarray], dims: np.ndarray,
-                 weights: FitWeights, reach_sigmas: float = 6.0) -> None:
+                 weights: FitWeights, reach_sigmas: float = 6.0, prior: SizePrior | None = None) -> None:
         if not 1 <= k <= basis.n_components:
             raise ValueError(f"k must be in [1, {basis.n_components}], got {k}")
         dims = np.asarray(dims, dtype=np.float64).reshape(-1, 3)
@@ -77,6 +79,11 @@ class ShapeFitProblem:
         self.basis, self.k, self.weights, self.n = basis, k, weights, len(dims)
         self.reach_sigmas = float(reach_sigmas)
         self.dims = dims
+        if prior is not None and prior.k != k:
+            raise ValueError(f"the size prior has {prior.k} coefficients, the fit {k}")
+        self.prior = prior
+        # None: the PCA prior, sum (z_k / sigma_k)^2 (kept on its own arithmetic path)
+        self.prior_mean = prior.mean(dims) if prior is not None else None
         scale = 1.0 / basis.grid.voxel_size  # metres -> voxel units
         self.sigma = np.asarray(basis.sigma[:k], np.float64)
         comps = basis.components[:k].astype(np.float64) * scale
@@ -165,7 +172,7 @@ class ShapeFitProblem:
         l_pc = np.einsum("bi,bij,bj->b", zz, self._point_gram[idx], zz)
         owner, _, phi = self._active_hinge(z, idx)
         l_dim = np.bincount(owner, weights=phi**2, minlength=len(idx))
-        l_z = np.sum((z / self.sigma) ** 2, axis=1)
+        l_z = np.sum(self._prior_residual(z, idx, 1.0) ** 2, axis=1)
         w = self.weights
         return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z,
                 "total": w.w_pc * l_pc + w.w_dim * l_dim + w.w_z * l_z}
@@ -191,9 +198,22 @@ class ShapeFitProblem:
             gram[owner[firsts]] = np.add.reduceat(outer, firsts, axis=0)
         rd = _chol_rows(gram)
         sw = np.sqrt(w.w_z)
-        r = np.concatenate([r_pc, rd[:, :, k], sw * z / self.sigma], axis=1)
-        jac = np.concatenate([j_pc, rd[:, :, :k], np.broadcast_to(np.diag(sw / self.sigma), (b, k, k))], axis=1)
+        r = np.concatenate([r_pc, rd[:, :, k], self._prior_residual(z, idx, sw)], axis=1)
+        jac = np.concatenate([j_pc, rd[:, :, :k], np.broadcast_to(self._prior_jacobian(sw), (b, k, k))], axis=1)
         return r, jac
+
+    def start(self) -> np.ndarray:
+        """(B, K) where every fit starts: the prior's mean (the mean shape, or the box's)."""
+        return np.zeros((self.n, self.k)) if self.prior_mean is None else self.prior_mean.copy()
+
+    def _prior_residual(self, z: np.ndarray, idx: np.ndarray, weight: float) -> np.ndarray:
+        """(b, K) the prior's rows times ``weight``."""
+        if self.prior is None:
+            return weight * z / self.sigma
+        return weight * (z - self.prior_mean[idx]) @ self.prior.root.T
+
+    def _prior_jacobian(self, weight: float) -> np.ndarray:
+        return np.diag(weight / self.sigma) if self.prior is None else weight * self.prior.root
 
     @property
     def _point_rows(self) -> np.ndarray:
@@ -217,9 +237,10 @@ class ShapeFitProblem:
             phi_p = cols[:, 0] + cols[:, 1:] @ z
             phi_v = mean_o + z @ comps_o
             act = phi_v < 0
-            r = np.concatenate([wp * phi_p, sw * np.where(act, phi_v, 0.0), sz * z / self.sigma])
+            r = np.concatenate([wp * phi_p, sw * np.where(act, phi_v, 0.0),
+                                self._prior_residual(z[None], np.array([b]), sz)[0]])
             jac = np.concatenate([wp * cols[:, 1:], sw * np.where(act[:, None], comps_o.T, 0.0),
-                                  np.diag(sz / self.sigma)])
+                                  self._prior_jacobian(sz)])
             return r, jac
 
         return fun

@@ -9,6 +9,10 @@ caller's choice.
 to which every model was scaled before its field when the basis is canonical (size then comes from
 each instance's box at fit time, not from the components), or the mean of the models' native boxes
 otherwise. None for a basis built without a library (tests).
+
+``model_dims`` (M, 3) and ``model_coeffs`` (M, C) are the training shapes' boxes (h, w, l, as the
+basis saw them) and coefficients; ``size_prior(k)`` turns them into the prior of z given a box
+(``SizePrior``), which a metric basis needs: its first components are mostly size.
 """
 from __future__ import annotations
 
@@ -34,6 +38,8 @@ class ShapeBasis:
     truncation: float | None  # the SDF clamp the fields were built with (None: plain SDF)
     reference_dims: tuple[float, float, float] | None = None  # (h, w, l) metres, see the module doc
     canonical: bool = False  # every model was scaled to reference_dims before its field
+    model_dims: np.ndarray | None = None  # (M, 3) float64: each training shape's (h, w, l), metres
+    model_coeffs: np.ndarray | None = None  # (M, C) float64: each training shape's coefficients
 
     @property
     def n_components(self) -> int:
@@ -61,9 +67,22 @@ class ShapeBasis:
         f = np.asarray(fields, dtype=np.float64).reshape(len(fields), -1)
         return (f - self._mean64) @ self._components64[:k].T
 
+    def size_prior(self, k: int) -> "SizePrior":
+        """The Gaussian prior of the first k coefficients given a box (see ``SizePrior``)."""
+        if self.model_dims is None or self.model_coeffs is None:
+            raise ValueError("this shape basis does not record its models' boxes and coefficients "
+                             "(built by an older shape-basis, or without a library): no size prior")
+        if not 1 <= k <= self.n_components:
+            raise ValueError(f"k must be in [1, {self.n_components}], got {k}")
+        return SizePrior.fit(self.model_coeffs[:, :k], self.model_dims)
+
     def save(self, path: Path) -> None:
         from pipeline.arrays import save_npz
 
+        extra = {}
+        if self.model_dims is not None and self.model_coeffs is not None:
+            extra = {"model_dims": np.asarray(self.model_dims, np.float64),
+                     "model_coeffs": np.asarray(self.model_coeffs, np.float64)}
         save_npz(
             path,
             format=np.array(FORMAT),
@@ -79,6 +98,7 @@ class ShapeBasis:
             reference_dims=np.asarray(self.reference_dims if self.reference_dims is not None else [np.nan] * 3,
                                       np.float64),
             canonical=np.bool_(self.canonical),
+            **extra,
         )
 
     @classmethod
@@ -100,7 +120,9 @@ class ShapeBasis:
                        explained_variance_ratio=z["explained_variance_ratio"],
                        model_ids=tuple(z["model_ids"].tolist()), truncation=None if np.isnan(trunc) else trunc,
                        reference_dims=None if np.any(np.isnan(ref)) else tuple(float(v) for v in ref),
-                       canonical=bool(z["canonical"]) if "canonical" in z else False)
+                       canonical=bool(z["canonical"]) if "canonical" in z else False,
+                       model_dims=z["model_dims"] if "model_dims" in z else None,
+                       model_coeffs=z["model_coeffs"] if "model_coeffs" in z else None)
 
 
 @functools.lru_cache(maxsize=4)
@@ -110,8 +132,9 @@ def _load_cached(path: str, mtime_ns: int) -> ShapeBasis:
 
 def fit_pca(fields: np.ndarray, grid: VoxelGrid, model_ids: list[str] | tuple[str, ...],
             truncation: float | None = None, reference_dims: tuple[float, float, float] | None = None,
-            canonical: bool = False) -> ShapeBasis:
+            canonical: bool = False, model_dims: np.ndarray | None = None) -> ShapeBasis:
     """PCA of M volumes (M, N) or (M, *grid.shape): all M - 1 non-trivial components.
+    ``model_dims`` (M, 3), the shapes' (h, w, l), are kept with their coefficients for ``size_prior``.
 
     Component signs are fixed (the entry of largest magnitude is positive) so the same data always
     give the same basis, whatever the SVD routine returns.
@@ -124,6 +147,10 @@ def fit_pca(fields: np.ndarray, grid: VoxelGrid, model_ids: list[str] | tuple[st
         raise ValueError(f"a PCA needs at least 2 shapes, got {m}")
     if len(model_ids) != m:
         raise ValueError(f"{len(model_ids)} model ids for {m} fields")
+    if model_dims is not None:
+        model_dims = np.asarray(model_dims, np.float64)
+        if model_dims.shape != (m, 3) or not np.all(np.isfinite(model_dims)):
+            raise ValueError(f"model_dims must be {m} finite (h, w, l) rows, got shape {model_dims.shape}")
     mean = x.mean(axis=0)
     centred = x - mean
     # M is small (hundreds) and N large: the SVD of the M x N matrix is cheap.
@@ -144,4 +171,54 @@ def fit_pca(fields: np.ndarray, grid: VoxelGrid, model_ids: list[str] | tuple[st
         truncation=truncation,
         reference_dims=None if reference_dims is None else tuple(float(v) for v in reference_dims),
         canonical=canonical,
+        model_dims=model_dims,
+        model_coeffs=None if model_dims is None else (centred @ vt.T),
     )
+
+
+@dataclass(frozen=True)
+class SizePrior:
+    """The Gaussian prior of a shape's coefficients z (K) given its box d = (h, w, l).
+
+    Over the training shapes, (z, d) jointly Gaussian gives z | d ~ N(regression^T (d - dims_mean),
+    C) with C = S_zz - S_zd S_dd^-1 S_dz (sample covariances): the PCA prior L_z = sum (z_k /
+    sigma_k)^2 with its mean moved to the shape the box predicts and its spread cut to what the box
+    does not explain. ``root`` is upper-triangular with root^T root = C^-1, so the prior's residuals
+    are root (z - mean(d)). A small floor (``FLOOR`` times each marginal variance) keeps C
+    invertible when K approaches the number of shapes. Boxes that do not vary (a canonical basis)
+    give a zero regression and C = diag(sigma^2): the plain PCA prior.
+    """
+
+    dims_mean: np.ndarray  # (3,)
+    coeffs_mean: np.ndarray  # (K,): zero for a PCA's own training shapes
+    regression: np.ndarray  # (3, K)
+    root: np.ndarray  # (K, K)
+
+    FLOOR = 1e-3
+
+    @classmethod
+    def fit(cls, coeffs: np.ndarray, dims: np.ndarray) -> "SizePrior":
+        z = np.asarray(coeffs, np.float64)
+        d = np.asarray(dims, np.float64)
+        if z.ndim != 2 or d.shape != (len(z), 3) or len(z) < 2:
+            raise ValueError(f"need (M, K) coefficients and (M, 3) boxes, M >= 2; got {z.shape} and {d.shape}")
+        dims_mean, coeffs_mean = d.mean(axis=0), z.mean(axis=0)
+        dc, zc = d - dims_mean, z - coeffs_mean
+        # A box axis that does not vary (to a nanometre) explains nothing: left out, not divided by.
+        varies = dc.std(axis=0) > 1e-9
+        regression = np.zeros((3, z.shape[1]))
+        if varies.any():
+            regression[varies] = np.linalg.lstsq(dc[:, varies], zc, rcond=None)[0]
+        resid = zc - dc @ regression
+        cov = resid.T @ resid / (len(z) - 1)
+        cov = cov + cls.FLOOR * np.diag(np.diag(zc.T @ zc) / (len(z) - 1) + 1e-12)
+        lower = np.linalg.cholesky(np.linalg.inv(cov))
+        return cls(dims_mean=dims_mean, coeffs_mean=coeffs_mean, regression=regression, root=lower.T)
+
+    @property
+    def k(self) -> int:
+        return self.regression.shape[1]
+
+    def mean(self, dims: np.ndarray) -> np.ndarray:
+        """(B, K) the prior means of boxes (B, 3) as (h, w, l)."""
+        return self.coeffs_mean + (np.asarray(dims, np.float64).reshape(-1, 3) - self.dims_mean) @ self.regression

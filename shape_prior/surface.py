@@ -79,3 +79,14 @@ def near_surface_mae(field: np.ndarray, reference: np.ndarray, band: float) -> f
     if not near.any():
         return float("nan")
     return float(np.mean(np.abs(np.asarray(field, dtype=np.float64)[near] - ref[near])))
+
+
+def box_field(grid: VoxelGrid, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The signed distance (metres, negative inside) of the axis-aligned box [lower, upper] at the
+    grid's voxel centres, shaped ``grid.shape``. ``max(field, box_field)`` is a shape cut to the
+    box (the intersection of the two insides), still a valid level set for ``field_mesh``."""
+    lo, hi = np.asarray(lower, float), np.asarray(upper, float)
+    if lo.shape != (3,) or hi.shape != (3,) or np.any(hi <= lo) or not np.all(np.isfinite(lo + hi)):
+        raise ValueError(f"a box needs finite corners with lower < upper, got {lo.tolist()} and {hi.tolist()}")
+    q = np.abs(grid.centres() - (lo + hi) / 2) - (hi - lo) / 2  # per axis: > 0 outside that slab
+    return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(axis=-1), 0)

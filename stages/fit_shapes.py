@@ -7,6 +7,14 @@ minimises w_pc L_pc + w_dim L_dim + w_z L_z (``shape_prior.objective``) with the
 Levenberg-Marquardt solver (``shape_prior.solver``): every instance of a chunk of frames in one
 vectorised solve. Fewer than ``min_points`` points: the mean shape (z = 0), as in the paper.
 
+``size_prior`` (on in the profiles): L_z is the prior of z *given the car's box*
+(``shape_prior.pca.SizePrior``, regressed over the library's models and their boxes) instead of
+the PCA's zero-mean prior. A metric basis spends its first components on size (on the demo library
+the box explains 80-96 % of the first two components' variance), which the labelled box already
+tells; with the prior the points pay for shape alone, every fit starts from the box's mean shape,
+and a car with too few points gets that shape (z = its prior mean) instead of the library's mean.
+The shapes stay metric (DESIGN.md §4): the box informs the prior, it does not rescale the shape.
+
 ``box_normalise`` (off by default: DESIGN.md §4 keeps shapes metric, not rescaled to the box): each
 car is fitted in its box scaled per axis to the basis's reference box (``shape_prior.pca``: the
 library's mean car), points and box alike, so the box gives the size and z the shape;
@@ -36,7 +44,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 3
+CODE_VERSION = 4
 
 
 @dataclass(frozen=True)
@@ -61,6 +69,8 @@ class FitShapesParams:
     reach_sigmas: float
     # Fit each car in its box scaled to the basis's reference box (see the module doc).
     box_normalise: bool
+    # L_z as the prior of z given the box (see the module doc).
+    size_prior: bool
     seed: int
     chunk_size: int
 
@@ -97,6 +107,9 @@ def _basis(ctx: StageContext):
         raise ValueError(f"fit_shapes.k = {ctx.params.k} but the shape basis has {basis.n_components} components")
     if ctx.params.box_normalise and basis.reference_dims is None:
         raise ValueError("fit_shapes.box_normalise needs a shape basis with reference_dims "
+                         "(built by this version of shape-basis)")
+    if ctx.params.size_prior and basis.model_dims is None:
+        raise ValueError("fit_shapes.size_prior needs a shape basis that records its models' boxes "
                          "(built by this version of shape-basis)")
     return basis
 
@@ -232,8 +245,9 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 
 def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.ndarray]) -> None:
-    """Fill in the rows of ``boxed`` instances: the terms at the mean shape (where every fit
-    starts), then one batched solve of those with enough points (``points_of``, keyed by row id)."""
+    """Fill in the rows of ``boxed`` instances: the terms at the prior's mean (where every fit
+    starts, and the shape of those left without a fit), then one batched solve of those with
+    enough points (``points_of``, keyed by row id)."""
     from shape_prior.objective import FitWeights, ShapeFitProblem
     from shape_prior.solver import TERMINATION, least_squares_batched
 
@@ -243,21 +257,23 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     frames = [in_basis_frame(r, points_of.get(id(r), np.zeros((0, 3)))) for r in boxed]
     pts = [f[0] for f in frames]
     dims = np.array([f[1] for f in frames])
-    problem = ShapeFitProblem(basis, p.k, pts, dims, FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas)
-    start = problem.terms(np.zeros((len(boxed), p.k)))
+    prior = basis.size_prior(p.k) if p.size_prior else None
+    problem = ShapeFitProblem(basis, p.k, pts, dims, FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas, prior)
+    z0 = problem.start()
+    start = problem.terms(z0)
     for i, r in enumerate(boxed):
-        initial = {"l_pc": float(start["l_pc"][i]), "l_dim": float(start["l_dim"][i]), "l_z": 0.0,
-                   "loss": float(start["total"][i])}
-        r.update(initial, **{f"{key}_initial": v for key, v in initial.items()})
+        initial = {"l_pc": float(start["l_pc"][i]), "l_dim": float(start["l_dim"][i]),
+                   "l_z": float(start["l_z"][i]), "loss": float(start["total"][i])}
+        r.update(initial, z=[float(v) for v in z0[i]], **{f"{key}_initial": v for key, v in initial.items()})
     sel = np.flatnonzero([id(r) in points_of for r in boxed])
     if not len(sel):
         return
     t0 = time.perf_counter()
-    res = least_squares_batched(lambda z, idx: problem.compressed(z, sel[idx]), np.zeros((len(sel), p.k)),
+    res = least_squares_batched(lambda z, idx: problem.compressed(z, sel[idx]), z0[sel],
                                 max_iterations=p.max_iterations, chunk_size=512)
     seconds = (time.perf_counter() - t0) / len(sel)
     end = problem.terms(res.x, sel)
-    z_all = np.zeros((len(boxed), p.k))
+    z_all = z0.copy()
     z_all[sel] = res.x
     beyond = problem.outside_reach_violation(z_all)
     for j, i in enumerate(sel):

@@ -11,8 +11,12 @@ mesh vertices camera 2 sees inside its image (occluded ones included) projected 
 P3, the latter unclipped. Both boxes then frame the same part of the car, so ``b_l - b_r`` is the
 disparity of that part's left edge even for a car cut by the image border (clipping both boxes
 at the border would set it to 0; the whole projection of a car beside the camera reaches
-thousands of pixels out, with the offset of a point half a metre away). Instances fit-shapes left at the mean shape (too few
-points) are rendered with it, as in the paper; diverged ones and unsupported classes are not.
+thousands of pixels out, with the offset of a point half a metre away). Instances fit-shapes left
+without a fit (too few points) are rendered with its z for them, the mean shape as in the paper
+(or their box's mean shape under ``fit_shapes.size_prior``); diverged ones and unsupported
+classes are not. ``clip_to_box`` cuts every shape to its GT box (plus ``clip_margin``) before
+marching cubes, the field's intersection with the box's, so no surface reaches out of its box
+over a neighbour; ``vertices_inside_box`` is measured on the uncut shape, as fitted.
 
 Output: ``pseudo_gt/<image_id>.npz`` (``disparity`` float32, 0 = no object; ``instance`` uint16),
 ``instances.parquet`` (per instance: pixel count, left, right and RoI boxes, mean disparity, the
@@ -34,7 +38,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 6
+CODE_VERSION = 7
 RENDERED = ("ok", "mean_shape", "no_points")
 
 
@@ -43,11 +47,16 @@ class RenderPseudoGtParams:
     # Render instances with fewer than fit_shapes.min_points points as the mean shape (the paper).
     render_mean_shapes: bool
     min_depth: float
+    # Cut each shape to its GT box enlarged by clip_margin metres before meshing.
+    clip_to_box: bool
+    clip_margin: float
     chunk_size: int
 
     def __post_init__(self) -> None:
         if self.min_depth <= 0 or self.chunk_size < 1:
             raise ValueError("min_depth > 0 and chunk_size >= 1 required")
+        if not (np.isfinite(self.clip_margin) and self.clip_margin >= 0):
+            raise ValueError(f"clip_margin must be a finite number of metres >= 0, got {self.clip_margin}")
 
 
 def _upstream(config) -> tuple[str, ...]:
@@ -76,12 +85,32 @@ def _renders(row: dict, params: RenderPseudoGtParams) -> bool:
     return row["status"] == "ok" or (params.render_mean_shapes and row["status"] in ("mean_shape", "no_points"))
 
 
+def instance_mesh(basis, row: dict, params: RenderPseudoGtParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An instance's rendered mesh in its object frame (vertices, faces) and the vertices of its
+    fitted shape before the box cut (the L_dim ablation measures those): the field of its z (the
+    fitted code, or the prior's mean for an instance left without a fit), cut to its box when
+    ``clip_to_box``, divided by its fit's ``shape_scale``."""
+    from shape_prior.surface import box_field, field_mesh
+
+    s = np.asarray(row["shape_scale"], float)  # basis frame -> this car's box (fit-shapes)
+    field = basis.field(np.asarray(row["z"], float))
+    v, f = field_mesh(field, basis.grid)
+    uncut = v
+    if params.clip_to_box:
+        # The box in the basis frame, x along l, y down from the bottom, z along w.
+        m = params.clip_margin * s
+        half = np.array([row["l"] * s[0], 0.0, row["w"] * s[2]]) / 2
+        lower = np.array([-half[0] - m[0], -row["h"] * s[1] - m[1], -half[2] - m[2]])
+        upper = np.array([half[0] + m[0], m[1], half[2] + m[2]])
+        v, f = field_mesh(np.maximum(field, box_field(basis.grid, lower, upper)), basis.grid)
+    return v / s, f, uncut / s
+
+
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     from pipeline.geometry import Boxes3D
     from pipeline.kitti import KittiLayout, read_calib
     from shape_prior.pca import ShapeBasis
     from shape_prior.render import in_view, mask_boxes, project_box, render_instances
-    from shape_prior.surface import field_mesh
     from stages.dataset import dataset_root, load_frames
 
     p = ctx.params
@@ -89,7 +118,6 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
     by_frame = _instances_by_frame(ctx, ids)
     (ctx.workdir / "pseudo_gt").mkdir(parents=True, exist_ok=True)
-    mean_mesh = field_mesh(basis.field(np.zeros(1)), basis.grid)
     sizes = {f["image_id"]: (f["height"], f["width"]) for f in load_frames(ctx.inputs["dataset"])}
     rows = []
     for image_id in ids:
@@ -99,15 +127,14 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         insts = [r for r in by_frame.get(image_id, []) if _renders(r, p)]
         meshes, records = [], []
         for r in insts:
-            z = np.asarray(r["z"], float)
-            v, f = mean_mesh if r["status"] != "ok" else field_mesh(basis.field(z), basis.grid)
-            v = v / np.asarray(r["shape_scale"], float)  # basis frame -> this car's box (fit-shapes)
+            v, f, uncut = instance_mesh(basis, r, p)
             box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
             h, w, l = r["h"], r["w"], r["l"]
-            inside = ((np.abs(v[:, 0]) <= l / 2) & (np.abs(v[:, 2]) <= w / 2) & (v[:, 1] >= -h) & (v[:, 1] <= 0))
+            inside = ((np.abs(uncut[:, 0]) <= l / 2) & (np.abs(uncut[:, 2]) <= w / 2) & (uncut[:, 1] >= -h)
+                      & (uncut[:, 1] <= 0))
             rect = box.object_to_rect(v, 0) if len(v) else v
             meshes.append((rect, f, r["line"]))
-            records.append((r, rect, float(inside.mean()) if len(v) else 0.0))
+            records.append((r, rect, float(inside.mean()) if len(uncut) else 0.0))
         rendered = render_instances(meshes, calib.P2, width, height, p.min_depth)
         disparity = np.where(rendered.depth > 0, calib.fu * calib.baseline / np.maximum(rendered.depth, 1e-9), 0.0)
         save_npz(ctx.workdir / "pseudo_gt" / f"{image_id}.npz", compress=1, disparity=disparity.astype(np.float32),

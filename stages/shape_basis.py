@@ -13,7 +13,8 @@ from DESIGN.md §4 (metric shapes, not rescaled to the box); on the synthetic wo
 the cars' tight boxes, it cuts the full-frame pseudo-GT error by two thirds, while real KITTI boxes
 carry a labelling margin that a shape filling its box exactly cannot follow.
 
-Then (finalize) the PCA over every usable field -> ``shape_basis.npz`` (see ``shape_prior.pca``),
+Then (finalize) the PCA over every usable field -> ``shape_basis.npz`` (see ``shape_prior.pca``;
+it keeps each model's box and coefficients, from which fit-shapes draws its size prior),
 and the held-out quality table: the basis rebuilt on the library minus ``holdout`` of it, each
 held-out shape projected onto K = 1..``eval_k_max`` components and compared with its own field and
 mesh (mean |SDF error| within ``near_band`` of the surface, volumetric IoU, chamfer distance of the
@@ -32,7 +33,7 @@ from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 from shape_prior.grid import VoxelGrid
 
-CODE_VERSION = 2
+CODE_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -205,7 +206,10 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     box = _canonical_box(ctx, models)
     # Native sizes: the mean box of the models the PCA used.
     ref = box if box is not None else reference_dims([models[i] for i in ids])
-    basis = fit_pca(fields, grid, ids, truncation, reference_dims=ref, canonical=p.canonical_size)
+    # Each model's box as the basis saw it: its size prior (fit_shapes.size_prior) regresses on them.
+    dims = np.array([box if box is not None else [models[i][key] for key in ("height", "width", "length")]
+                     for i in ids], np.float64)
+    basis = fit_pca(fields, grid, ids, truncation, reference_dims=ref, canonical=p.canonical_size, model_dims=dims)
     basis.save(ctx.workdir / "shape_basis.npz")
 
     meshes = [model_mesh(ctx, models[i], box) for i in ids]
@@ -228,6 +232,11 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
         "heldout_seconds": round(time.perf_counter() - t0, 2),
         "heldout": table,
     }
+    # The share of each of the first components' variance that the box (h, w, l) explains.
+    k = min(5, basis.n_components)
+    prior = basis.size_prior(k)
+    cond_var = np.diag(np.linalg.inv(prior.root.T @ prior.root))
+    summary["box_explained_variance_k5"] = [round(float(v), 4) for v in 1 - cond_var / basis.sigma[:k] ** 2]
     if 5 in at:
         summary.update(iou_k5=at[5]["iou"], chamfer_k5_cm=at[5]["chamfer_cm"], mae_near_k5_m=at[5]["mae_near_m"])
     return summary

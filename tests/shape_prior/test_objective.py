@@ -15,7 +15,7 @@ from scipy.interpolate import RegularGridInterpolator
 
 from shape_prior.grid import VoxelGrid
 from shape_prior.objective import FitWeights, ShapeFitProblem
-from shape_prior.pca import ShapeBasis, fit_pca
+from shape_prior.pca import ShapeBasis, SizePrior, fit_pca
 from shape_prior.solver import least_squares_batched, solve_scipy
 from shape_prior.surface import field_mesh, sample_surface
 
@@ -211,3 +211,54 @@ def test_bad_arguments_raise(basis: ShapeBasis) -> None:
         ShapeFitProblem(basis, K, [np.zeros((0, 3))] * 2, np.ones((1, 3)), PAPER)
     with pytest.raises(ValueError, match="weights must be >= 0"):
         FitWeights(-1.0, 1.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def size_prior_set(basis: ShapeBasis, problem_set):
+    """The problem set's instances under a size-conditioned prior (a random full-covariance one:
+    the objective must not rely on its being diagonal)."""
+    _, points, dims, zs = problem_set
+    rng = np.random.default_rng(21)
+    a = rng.normal(size=(K, K))
+    root = np.linalg.qr(a)[1] / basis.sigma[:K].mean()
+    prior = SizePrior(dims_mean=dims.mean(axis=0), coeffs_mean=0.1 * basis.sigma[:K],
+                      regression=rng.normal(size=(3, K)) * basis.sigma[:K], root=root)
+    problem = ShapeFitProblem(basis, K, points, dims, PAPER, reach_sigmas=6.0, prior=prior)
+    return problem, points, dims, zs, prior
+
+
+def test_size_prior_objective_compressed_terms_and_start(size_prior_set) -> None:
+    problem, points, dims, zs, prior = size_prior_set
+    np.testing.assert_allclose(problem.start(), prior.mean(dims), rtol=0, atol=0)
+    for z in zs:
+        terms = problem.terms(np.tile(z, (problem.n, 1)))
+        for b in range(problem.n):
+            # L_z by hand: the squared Mahalanobis distance to the box's mean under C = (R^T R)^-1.
+            dz = z - (prior.coeffs_mean + (dims[b] - prior.dims_mean) @ prior.regression)
+            _close(terms["l_z"][b], dz @ (prior.root.T @ prior.root) @ dz, rtol=1e-9)
+            ref = brute_terms(problem.basis, z, points[b], dims[b])
+            _close(terms["l_pc"][b], ref["l_pc"], rtol=1e-8)
+            r_c, j_c = (a[0] for a in problem.compressed(z[None], np.array([b])))
+            r_f, j_f = problem.full_residuals(b, points[b])(z)
+            _close(0.5 * r_c @ r_c, 0.5 * r_f @ r_f)
+            _close(j_c.T @ j_c, j_f.T @ j_f)
+            _close(j_c.T @ r_c, j_f.T @ r_f)
+            _close(terms["total"][b], r_f @ r_f)
+
+
+def test_size_prior_batched_solve_reaches_scipys_minimum(size_prior_set) -> None:
+    problem, points, _, _, _ = size_prior_set
+    z0 = problem.start()
+    idx = np.arange(problem.n)
+    res = least_squares_batched(lambda z, i: problem.compressed(z, idx[i]), z0, max_iterations=200)
+    assert np.all(res.usable)
+    for b in range(problem.n):
+        _, cost_s = solve_scipy(problem.full_residuals(b, points[b]), z0[b])
+        r_f, _ = problem.full_residuals(b, points[b])(res.x[b])
+        assert 0.5 * float(r_f @ r_f) <= cost_s * (1 + 1e-6) + 1e-12
+
+
+def test_size_prior_must_match_k(basis: ShapeBasis, size_prior_set) -> None:
+    _, points, dims, _, prior = size_prior_set
+    with pytest.raises(ValueError, match="size prior has 5 coefficients, the fit 4"):
+        ShapeFitProblem(basis, K - 1, points, dims, PAPER, prior=prior)

@@ -74,3 +74,57 @@ def test_bad_inputs() -> None:
         fit_pca(np.zeros((3, 10)), GRID, ["a", "b", "c"])
     with pytest.raises(ValueError, match="model ids"):
         fit_pca(fields(3), GRID, ["a"])
+
+
+def _sized_fields(m: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Fields whose first modes move with a box (h, w, l) drawn per shape, plus free modes."""
+    rng = np.random.default_rng(seed)
+    dims = np.c_[rng.normal(1.5, 0.1, m), rng.normal(1.7, 0.1, m), rng.normal(4.2, 0.4, m)]
+    modes = rng.normal(size=(4, GRID.size))
+    amp = np.c_[(dims - dims.mean(axis=0)) @ [[3.0, 0.2], [0.5, 2.0], [4.0, -1.0]], rng.normal(size=(m, 2))]
+    return amp @ modes + 0.01 * rng.normal(size=(m, GRID.size)) + 2.0, dims
+
+
+def test_size_prior_is_the_conditional_gaussian_of_the_coefficients() -> None:
+    """z | d of the joint Gaussian over the training shapes, recomputed from np.cov with the
+    textbook formulas (mean S_zd S_dd^-1 (d - mu_d), covariance S_zz - S_zd S_dd^-1 S_dz)."""
+    x, dims = _sized_fields(40)
+    basis = fit_pca(x, GRID, [f"m{i}" for i in range(40)], model_dims=dims)
+    np.testing.assert_allclose(basis.model_coeffs, basis.project(x, basis.n_components), atol=1e-4)
+    k = 4
+    prior = basis.size_prior(k)
+    joint = np.cov(np.c_[basis.model_coeffs[:, :k], dims].T)
+    s_zz, s_zd, s_dd = joint[:k, :k], joint[:k, k:], joint[k:, k:]
+    d = np.array([[1.6, 1.8, 4.9], [1.4, 1.6, 3.6]])
+    expect_mean = (d - dims.mean(axis=0)) @ np.linalg.solve(s_dd, s_zd.T)
+    np.testing.assert_allclose(prior.mean(d), expect_mean, rtol=1e-8, atol=1e-8)
+    cond = s_zz - s_zd @ np.linalg.solve(s_dd, s_zd.T)
+    cov = np.linalg.inv(prior.root.T @ prior.root)
+    np.testing.assert_allclose(cov, cond + prior.FLOOR * np.diag(np.diag(s_zz)), rtol=1e-6, atol=1e-9)
+    assert np.allclose(prior.root, np.triu(prior.root))
+    # The box explains most of the size-driven first components, little of the free ones.
+    explained = 1 - np.diag(cond) / np.diag(s_zz)
+    assert explained[0] > 0.9 and explained.min() < 0.2
+
+
+def test_size_prior_of_equal_boxes_is_the_pca_prior_and_needs_the_boxes(tmp_path: Path) -> None:
+    x, _ = _sized_fields(12)
+    same = np.tile([1.5, 1.6, 3.9], (12, 1))  # a canonical basis: every model scaled to one box
+    basis = fit_pca(x, GRID, [f"m{i}" for i in range(12)], model_dims=same)
+    prior = basis.size_prior(3)
+    np.testing.assert_allclose(prior.mean([[1.4, 1.9, 5.0]]), 0, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.inv(prior.root.T @ prior.root),
+                               np.diag(basis.sigma[:3] ** 2) * (1 + prior.FLOOR), rtol=1e-6, atol=1e-9)
+    basis.save(tmp_path / "b.npz")
+    loaded = ShapeBasis.load(tmp_path / "b.npz")
+    assert np.array_equal(loaded.model_dims, same) and np.array_equal(loaded.model_coeffs, basis.model_coeffs)
+    with pytest.raises(ValueError, match="does not record its models' boxes"):
+        fit_pca(x, GRID, [f"m{i}" for i in range(12)]).size_prior(3)
+    with pytest.raises(ValueError, match="k must be"):
+        basis.size_prior(0)
+    with pytest.raises(ValueError, match="model_dims"):
+        fit_pca(x, GRID, [f"m{i}" for i in range(12)], model_dims=same[:5])
+    bad = same.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="model_dims"):
+        fit_pca(x, GRID, [f"m{i}" for i in range(12)], model_dims=bad)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import trimesh
 
 from shape_prior.grid import VoxelGrid
@@ -49,3 +50,24 @@ def test_iou_and_near_surface_error() -> None:
     assert np.isclose(volumetric_iou(a, b), inside_b / inside_a)
     assert np.isclose(near_surface_mae(b, a, 0.3), 0.05)
     assert volumetric_iou(np.ones(3), np.ones(3)) == 1.0
+
+
+def test_box_field_is_the_signed_distance_to_the_box_and_cuts_a_shape() -> None:
+    from shape_prior.surface import box_field
+
+    grid = VoxelGrid((30, 20, 24), 0.1, (-1.5, -1.2, -1.2))
+    lo, hi = np.array([-0.83, -0.61, -0.47]), np.array([0.77, 0.04, 0.52])
+    d = box_field(grid, lo, hi)
+    p = grid.centres()
+    # Outside: the distance to the nearest point of the box; inside: minus that to the nearest face.
+    outside = np.linalg.norm(p - np.clip(p, lo, hi), axis=-1)
+    inside = np.minimum(p - lo, hi - p).min(axis=-1)
+    np.testing.assert_allclose(d, np.where(outside > 0, outside, -inside), atol=1e-12)
+    # A ball poking out of the box on every side, cut to it: the mesh stays within the box, and
+    # where the ball was already inside (its centre region) the field is untouched.
+    ball = np.linalg.norm(p, axis=-1) - 0.9
+    v, f = field_mesh(np.maximum(ball, d), grid)
+    assert len(f) and np.all(v >= lo - 1e-6) and np.all(v <= hi + 1e-6)  # float32 marching cubes
+    assert np.ptp(v[:, 0]) > 1.5  # it still spans the box (cut, not shrunk)
+    with pytest.raises(ValueError, match="lower < upper"):
+        box_field(grid, hi, lo)

@@ -19,6 +19,8 @@ from pipeline.geometry import Boxes3D
 from pipeline.kitti import read_calib, read_label, write_velodyne
 from pipeline.runner import Pipeline, RunOptions
 from stages.dataset import dataset_root
+from shape_prior.objective import FitWeights, ShapeFitProblem
+from shape_prior.pca import ShapeBasis
 from stages.fit_shapes import STAGE, load_instances, load_points
 from testutil import REPO, tree_digest
 
@@ -68,6 +70,9 @@ def check_points(out: Path, rows: list[dict], params) -> None:
 def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) -> None:
     pipe, out = runs[variant]
     params = pipe.config["fit_shapes"]
+    assert params.size_prior  # the profiles' default
+    basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version) / "shape_basis.npz")
+    prior = basis.size_prior(params.k)
     rows = load_instances(out)
     root = dataset_root(pipe.store.version_dir("dataset", pipe.resolve("dataset").version))
     frames = [f["image_id"] for f in pq.read_table(out / "frames.parquet").to_pylist()]
@@ -85,13 +90,21 @@ def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) ->
             assert r["n_points"] >= params.min_points
             total = params.w_pc * r["l_pc"] + params.w_dim * r["l_dim"] + params.w_z * r["l_z"]
             assert r["loss"] == pytest.approx(total, rel=1e-9, abs=1e-12)
-        elif r["status"] in ("mean_shape", "no_points"):
-            assert r["z"] == [0.0] * params.k and r["iterations"] == 0
+        elif r["status"] in ("mean_shape", "no_points"):  # the box's mean shape (size_prior)
+            np.testing.assert_allclose(r["z"], prior.mean([r["h"], r["w"], r["l"]])[0], rtol=1e-12)
+            assert r["iterations"] == 0
     ok = [r for r in rows if r["status"] == "ok"]
     assert len(ok) >= len(rows) - 2, "nearly every synthetic car has enough points for a fit"
-    # The fit did something: on average well below the mean shape's loss, and for nearly every car.
-    assert np.mean([r["loss"] for r in ok]) < 0.8 * np.mean([r["loss_initial"] for r in ok])
-    assert np.mean([r["loss"] < 0.99 * r["loss_initial"] for r in ok]) > 0.9
+    # The fit did something: on average well below the loss where it started (the box's mean
+    # shape), and for nearly every car below that of the library's mean shape (z = 0, where the
+    # paper's fits start). The same objective, size prior included, rebuilt from the stored points.
+    problem = ShapeFitProblem(basis, params.k, [load_points(out, r["image_id"])[r["line"]] for r in ok],
+                              np.array([[r["h"], r["w"], r["l"]] for r in ok]),
+                              FitWeights(params.w_pc, params.w_dim, params.w_z), params.reach_sigmas, prior)
+    fitted = np.array([r["loss"] for r in ok])
+    np.testing.assert_allclose(problem.terms(np.array([r["z"] for r in ok]))["total"], fitted, rtol=1e-5)  # float32 points
+    assert fitted.mean() < 0.8 * np.mean([r["loss_initial"] for r in ok])
+    assert np.mean(fitted < 0.99 * problem.terms(np.zeros((len(ok), params.k)))["total"]) > 0.9
     check_points(out, rows, params)
     summary = pipe.store.manifest("fit-shapes", pipe.resolve("fit-shapes").version)["summary"]
     assert summary["variant"] == variant and summary["instances"] == len(rows)

@@ -26,6 +26,14 @@ RENDERED = ("ok", "mean_shape", "no_points")  # with render_mean_shapes = true (
 SCALED = ("shape_basis.canonical_size=true", "fit_shapes.box_normalise=true")
 
 
+def box_distance(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Signed distance to the box [lo, hi]: outside, to the nearest point of the box; inside, minus
+    the distance to the nearest face."""
+    outside = np.linalg.norm(p - np.clip(p, lo, hi), axis=-1)
+    inside = np.minimum(p - lo, hi - p).min(axis=-1)
+    return np.where(outside > 0, outside, -inside)
+
+
 class Run:
     def __init__(self, store: Path, variant: str, *overrides: str) -> None:
         self.pipe = tiny_pipeline(store, (f"pseudo_gt.variant={variant}", *overrides))
@@ -50,14 +58,22 @@ class Run:
             return z["disparity"], z["instance"]
 
     def meshes(self, image_id: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """Line -> the rendered instance's mesh in the rect frame, rebuilt from the fit table."""
+        """Line -> the rendered instance's mesh in the rect frame, rebuilt from the fit table
+        (each row's z: the fit, or for a mean-shape row the prior mean fit-shapes gave it)."""
+        params = self.pipe.config["render_pseudo_gt"]
         out = {}
         for r in self.fits:
             if r["image_id"] != image_id or r["status"] not in RENDERED:
                 continue
-            z = np.asarray(r["z"], float) if r["status"] == "ok" else np.zeros(1)
-            v, f = field_mesh(self.basis.field(z), self.basis.grid)
-            v = v / np.asarray(r["shape_scale"])  # the fit's basis frame back to the car's own box
+            s = np.asarray(r["shape_scale"])
+            field = self.basis.field(np.asarray(r["z"], float))
+            if params.clip_to_box:
+                m = params.clip_margin * s
+                lo = np.array([-r["l"] * s[0] / 2, -r["h"] * s[1], -r["w"] * s[2] / 2]) - m
+                hi = np.array([r["l"] * s[0] / 2, 0.0, r["w"] * s[2] / 2]) + m
+                field = np.maximum(field, box_distance(self.basis.grid.centres(), lo, hi))
+            v, f = field_mesh(field, self.basis.grid)
+            v = v / s  # the fit's basis frame back to the car's own box
             box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
             out[r["line"]] = (box.object_to_rect(v, 0), f)
         return out
@@ -77,6 +93,30 @@ def test_box_normalised_shapes_fill_their_own_boxes(runs: dict[str, Run]) -> Non
         extent = np.array([-v[:, 1].min(), np.ptp(v[:, 2]), np.ptp(v[:, 0])])
         np.testing.assert_allclose(extent, [r["h"], r["w"], r["l"]], atol=0.12)
     assert all(r["shape_scale"] == [1.0, 1.0, 1.0] for r in runs["vob"].fits)
+
+
+def test_shapes_are_cut_to_their_boxes_and_measured_uncut(runs: dict[str, Run]) -> None:
+    """clip_to_box (the profile's default): every rendered vertex lies in its GT box plus the
+    margin, while vertices_inside_box is the share of the *uncut* fitted shape's vertices inside
+    the box (the L_dim ablation's measure), which is below 1 for some car, so the cut did work."""
+    run = runs["vob"]
+    params = run.pipe.config["render_pseudo_gt"]
+    assert params.clip_to_box
+    rows = {(i["image_id"], i["line"]): i for i in run.instances}
+    shares = []
+    for r in run.fits:
+        if r["status"] not in RENDERED:
+            continue
+        box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+        v = box.rect_to_object(run.meshes(r["image_id"])[r["line"]][0], 0)
+        m, tol = params.clip_margin, 1e-6
+        assert np.all(np.abs(v[:, 0]) <= r["l"] / 2 + m + tol) and np.all(np.abs(v[:, 2]) <= r["w"] / 2 + m + tol)
+        assert np.all(v[:, 1] >= -r["h"] - m - tol) and np.all(v[:, 1] <= m + tol)
+        u, _ = field_mesh(run.basis.field(np.asarray(r["z"], float)), run.basis.grid)
+        inside = (np.abs(u[:, 0]) <= r["l"] / 2) & (np.abs(u[:, 2]) <= r["w"] / 2) & (u[:, 1] >= -r["h"]) & (u[:, 1] <= 0)
+        assert rows[(r["image_id"], r["line"])]["vertices_inside_box"] == pytest.approx(inside.mean(), abs=1e-12)
+        shares.append(inside.mean())
+    assert len(shares) >= 10 and min(shares) < 0.999
 
 
 @pytest.fixture(scope="module")

@@ -59,6 +59,12 @@ def test_fields_match_the_library_and_the_stage_is_deterministic(tiny_basis, tmp
     assert not basis.canonical
     ref = np.array([np.mean([r[key] for r in library]) for key in ("height", "width", "length")])
     np.testing.assert_allclose(basis.reference_dims, ref, rtol=1e-12)
+    # Each model's own box and coefficients, for fit_shapes.size_prior.
+    by_id = {r["model_id"]: r for r in library}
+    np.testing.assert_allclose(basis.model_dims, [[by_id[i][key] for key in ("height", "width", "length")]
+                                                  for i in basis.model_ids], rtol=1e-12)
+    fields = np.stack([np.load(out / f"fields/{i}.npz")["field"].reshape(-1) for i in basis.model_ids])
+    np.testing.assert_allclose(basis.model_coeffs, basis.project(fields, basis.n_components), atol=1e-3)
     m = trimesh.load(str(cad / "meshes" / f"{rows[0]['model_id']}.ply"), force="mesh", process=False)
     field = np.load(out / rows[0]["file"])["field"]
     assert np.array_equal(field, mesh_sdf(np.asarray(m.vertices), np.asarray(m.faces), basis.grid))
@@ -82,6 +88,7 @@ def test_a_canonical_basis_scales_every_model_to_the_mean_box(tmp_path: Path) ->
     assert basis.canonical
     ref = np.array([np.mean([r[key] for r in library]) for key in ("height", "width", "length")])
     np.testing.assert_allclose(basis.reference_dims, ref, rtol=1e-12)
+    np.testing.assert_allclose(basis.model_dims, np.tile(ref, (len(basis.model_ids), 1)), rtol=1e-12)
     m = trimesh.load(str(cad / "meshes" / f"{rows[0]['model_id']}.ply"), force="mesh", process=False)
     v = np.asarray(m.vertices, float)
     lo, hi = v.min(axis=0), v.max(axis=0)
