@@ -192,7 +192,7 @@ def _fit_problem(pipe):
         points.append(pts)
         dims.append(box)
     t0 = time.perf_counter()
-    prior = basis.size_prior(p.k) if p.size_prior else None
+    prior = basis.size_prior(p.k, p.box_noise, p.box_margin) if p.size_prior else None
     problem = ShapeFitProblem(basis, p.k, points, np.array(dims), FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas,
                               prior)
     return result.version, problem, points, p, time.perf_counter() - t0

@@ -67,14 +67,15 @@ class ShapeBasis:
         f = np.asarray(fields, dtype=np.float64).reshape(len(fields), -1)
         return (f - self._mean64) @ self._components64[:k].T
 
-    def size_prior(self, k: int) -> "SizePrior":
-        """The Gaussian prior of the first k coefficients given a box (see ``SizePrior``)."""
+    def size_prior(self, k: int, box_noise: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                   box_margin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> "SizePrior":
+        """The Gaussian prior of the first k coefficients given a labelled box (see ``SizePrior``)."""
         if self.model_dims is None or self.model_coeffs is None:
             raise ValueError("this shape basis does not record its models' boxes and coefficients "
                              "(built by an older shape-basis, or without a library): no size prior")
         if not 1 <= k <= self.n_components:
             raise ValueError(f"k must be in [1, {self.n_components}], got {k}")
-        return SizePrior.fit(self.model_coeffs[:, :k], self.model_dims)
+        return SizePrior.fit(self.model_coeffs[:, :k], self.model_dims, box_noise, box_margin)
 
     def save(self, path: Path) -> None:
         from pipeline.arrays import save_npz
@@ -184,12 +185,14 @@ class SizePrior:
     C) with C = S_zz - S_zd S_dd^-1 S_dz (sample covariances): the PCA prior L_z = sum (z_k /
     sigma_k)^2 with its mean moved to the shape the box predicts and its spread cut to what the box
     does not explain. ``root`` is upper-triangular with root^T root = C^-1, so the prior's residuals
-    are root (z - mean(d)). A small floor (``FLOOR`` times each marginal variance) keeps C
+    are root (z - mean(d)). A labelled box that is the car's own box up to noise (real labels:
+    annotators' margins and errors) makes the prior weaker (``fit``'s ``box_noise``); the synthetic
+    world's labels are exact. A small floor (``FLOOR`` times each marginal variance) keeps C
     invertible when K approaches the number of shapes. Boxes that do not vary (a canonical basis)
     give a zero regression and C = diag(sigma^2): the plain PCA prior.
     """
 
-    dims_mean: np.ndarray  # (3,)
+    dims_mean: np.ndarray  # (3,): the labelled boxes' mean
     coeffs_mean: np.ndarray  # (K,): zero for a PCA's own training shapes
     regression: np.ndarray  # (3, K)
     root: np.ndarray  # (K, K)
@@ -197,23 +200,35 @@ class SizePrior:
     FLOOR = 1e-3
 
     @classmethod
-    def fit(cls, coeffs: np.ndarray, dims: np.ndarray) -> "SizePrior":
+    def fit(cls, coeffs: np.ndarray, dims: np.ndarray, box_noise: tuple[float, float, float] = (0.0, 0.0, 0.0),
+            box_margin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> "SizePrior":
+        """The prior from training shapes' coefficients (M, K) and boxes (M, 3). A labelled box is
+        the car's own plus ``box_margin`` (h, w, l, metres: how much larger annotators draw it, on
+        average) plus noise of standard deviation ``box_noise``: the prior is conditioned on the
+        label, so the boxes' mean moves by the margin and S_dd becomes S_dd + diag(box_noise^2)."""
         z = np.asarray(coeffs, np.float64)
         d = np.asarray(dims, np.float64)
         if z.ndim != 2 or d.shape != (len(z), 3) or len(z) < 2:
             raise ValueError(f"need (M, K) coefficients and (M, 3) boxes, M >= 2; got {z.shape} and {d.shape}")
+        noise, margin = np.asarray(box_noise, np.float64), np.asarray(box_margin, np.float64)
+        if noise.shape != (3,) or not np.all(np.isfinite(noise)) or np.any(noise < 0):
+            raise ValueError(f"box_noise must be three standard deviations >= 0 (h, w, l), got {box_noise}")
+        if margin.shape != (3,) or not np.all(np.isfinite(margin)):
+            raise ValueError(f"box_margin must be three finite lengths (h, w, l), got {box_margin}")
         dims_mean, coeffs_mean = d.mean(axis=0), z.mean(axis=0)
         dc, zc = d - dims_mean, z - coeffs_mean
-        # A box axis that does not vary (to a nanometre) explains nothing: left out, not divided by.
-        varies = dc.std(axis=0) > 1e-9
+        n = len(z) - 1
+        s_zz, s_dz = zc.T @ zc / n, dc.T @ zc / n
+        s_obs = dc.T @ dc / n + np.diag(noise**2)  # the labelled box's covariance
+        # A box axis that neither varies nor is noisy (to a nanometre) explains nothing: left out.
+        use = np.diag(s_obs) > 1e-18
         regression = np.zeros((3, z.shape[1]))
-        if varies.any():
-            regression[varies] = np.linalg.lstsq(dc[:, varies], zc, rcond=None)[0]
-        resid = zc - dc @ regression
-        cov = resid.T @ resid / (len(z) - 1)
-        cov = cov + cls.FLOOR * np.diag(np.diag(zc.T @ zc) / (len(z) - 1) + 1e-12)
+        if use.any():
+            regression[use] = np.linalg.solve(s_obs[np.ix_(use, use)], s_dz[use])
+        cov = s_zz - s_dz.T @ regression  # S_zz - S_zd S_obs^-1 S_dz
+        cov = 0.5 * (cov + cov.T) + cls.FLOOR * np.diag(np.diag(s_zz) + 1e-12)
         lower = np.linalg.cholesky(np.linalg.inv(cov))
-        return cls(dims_mean=dims_mean, coeffs_mean=coeffs_mean, regression=regression, root=lower.T)
+        return cls(dims_mean=dims_mean + margin, coeffs_mean=coeffs_mean, regression=regression, root=lower.T)
 
     @property
     def k(self) -> int:

@@ -88,5 +88,9 @@ def box_field(grid: VoxelGrid, lower: np.ndarray, upper: np.ndarray) -> np.ndarr
     lo, hi = np.asarray(lower, float), np.asarray(upper, float)
     if lo.shape != (3,) or hi.shape != (3,) or np.any(hi <= lo) or not np.all(np.isfinite(lo + hi)):
         raise ValueError(f"a box needs finite corners with lower < upper, got {lo.tolist()} and {hi.tolist()}")
-    q = np.abs(grid.centres() - (lo + hi) / 2) - (hi - lo) / 2  # per axis: > 0 outside that slab
-    return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(axis=-1), 0)
+    # Per axis, the signed distance to that axis's slab (> 0 outside it), broadcast over the grid:
+    # separable, so no (N, 3) array of centres is built (a per-instance cost in render-pseudo-gt).
+    q = [np.abs(grid.axis_centres(a) - (lo[a] + hi[a]) / 2) - (hi[a] - lo[a]) / 2 for a in range(3)]
+    qx, qy, qz = q[0][:, None, None], q[1][None, :, None], q[2][None, None, :]
+    outside = np.sqrt(np.maximum(qx, 0) ** 2 + np.maximum(qy, 0) ** 2 + np.maximum(qz, 0) ** 2)
+    return outside + np.minimum(np.maximum(np.maximum(qx, qy), qz), 0)

@@ -71,6 +71,10 @@ class FitShapesParams:
     box_normalise: bool
     # L_z as the prior of z given the box (see the module doc).
     size_prior: bool
+    # Metres (h, w, l): the labelled box's standard deviation about the car's own box.
+    box_noise: tuple[float, float, float]
+    # Metres (h, w, l): how much larger than the car's own box a label is drawn, on average.
+    box_margin: tuple[float, float, float]
     seed: int
     chunk_size: int
 
@@ -81,6 +85,10 @@ class FitShapesParams:
             raise ValueError("weights must be >= 0 and w_pc > 0")
         if self.box_enlarge < 0 or self.max_iterations < 1 or self.reach_sigmas <= 0 or self.chunk_size < 1:
             raise ValueError("box_enlarge >= 0, max_iterations >= 1, reach_sigmas > 0, chunk_size >= 1 required")
+        if len(self.box_noise) != 3 or not all(np.isfinite(v) and v >= 0 for v in self.box_noise):
+            raise ValueError(f"box_noise must be three standard deviations >= 0 in metres (h, w, l), got {self.box_noise}")
+        if len(self.box_margin) != 3 or not all(np.isfinite(v) for v in self.box_margin):
+            raise ValueError(f"box_margin must be three lengths in metres (h, w, l), got {self.box_margin}")
 
 
 def point_source_upstream(config) -> tuple[str, ...]:
@@ -257,7 +265,7 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     frames = [in_basis_frame(r, points_of.get(id(r), np.zeros((0, 3)))) for r in boxed]
     pts = [f[0] for f in frames]
     dims = np.array([f[1] for f in frames])
-    prior = basis.size_prior(p.k) if p.size_prior else None
+    prior = basis.size_prior(p.k, p.box_noise, p.box_margin) if p.size_prior else None
     problem = ShapeFitProblem(basis, p.k, pts, dims, FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas, prior)
     z0 = problem.start()
     start = problem.terms(z0)

@@ -38,7 +38,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 7
+CODE_VERSION = 8
 RENDERED = ("ok", "mean_shape", "no_points")
 
 
@@ -102,7 +102,9 @@ def instance_mesh(basis, row: dict, params: RenderPseudoGtParams) -> tuple[np.nd
         half = np.array([row["l"] * s[0], 0.0, row["w"] * s[2]]) / 2
         lower = np.array([-half[0] - m[0], -row["h"] * s[1] - m[1], -half[2] - m[2]])
         upper = np.array([half[0] + m[0], m[1], half[2] + m[2]])
-        v, f = field_mesh(np.maximum(field, box_field(basis.grid, lower, upper)), basis.grid)
+        box = box_field(basis.grid, lower, upper)
+        if np.any(box > field):  # else the cut changes nothing: the same mesh
+            v, f = field_mesh(np.maximum(field, box), basis.grid)
     return v / s, f, uncut / s
 
 

@@ -105,6 +105,21 @@ def test_size_prior_is_the_conditional_gaussian_of_the_coefficients() -> None:
     # The box explains most of the size-driven first components, little of the free ones.
     explained = 1 - np.diag(cond) / np.diag(s_zz)
     assert explained[0] > 0.9 and explained.min() < 0.2
+    # A label = the car's box + margin + noise: conditioned on it, S_dd gains the noise's variance
+    # and the boxes' mean moves by the margin, so the prior is weaker and centred on smaller cars.
+    noise, margin = np.array([0.05, 0.1, 0.2]), np.array([0.02, 0.05, 0.1])
+    labelled = basis.size_prior(k, tuple(noise), tuple(margin))
+    s_obs = s_dd + np.diag(noise**2)
+    np.testing.assert_allclose(labelled.mean(d), (d - dims.mean(axis=0) - margin) @ np.linalg.solve(s_obs, s_zd.T),
+                               rtol=1e-8, atol=1e-8)
+    cond_noisy = s_zz - s_zd @ np.linalg.solve(s_obs, s_zd.T)
+    np.testing.assert_allclose(np.linalg.inv(labelled.root.T @ labelled.root),
+                               cond_noisy + prior.FLOOR * np.diag(np.diag(s_zz)), rtol=1e-6, atol=1e-9)
+    assert np.all(np.diag(cond_noisy) >= np.diag(cond) - 1e-12)
+    with pytest.raises(ValueError, match="box_noise"):
+        basis.size_prior(k, (0.1, -0.1, 0.1))
+    with pytest.raises(ValueError, match="box_margin"):
+        basis.size_prior(k, (0.1, 0.1, 0.1), (0.0, np.nan, 0.0))
 
 
 def test_size_prior_of_equal_boxes_is_the_pca_prior_and_needs_the_boxes(tmp_path: Path) -> None:

@@ -367,3 +367,38 @@ def test_a_car_smaller_than_the_library_fits_only_box_normalised(runs) -> None:
     normalised = fitted_distance(shape_scale(dims, basis.reference_dims))
     native = fitted_distance(np.ones(3))
     assert normalised < 0.03 and normalised < 0.5 * native, (normalised, native)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("fit_shapes.box_noise=[0.1,-0.1,0.1]", "box_noise must be three standard deviations >= 0"),
+    ("fit_shapes.box_noise=[0.1,0.1]", r"fit_shapes.box_noise: expected 3 values, got 2"),
+    ("fit_shapes.box_margin=[0.1,0.1,nan]", r"fit_shapes.box_margin\[2\]: expected a finite number, got nan"),
+    ("render_pseudo_gt.clip_margin=-0.1", "clip_margin must be a finite number of metres >= 0"),
+])
+def test_bad_size_prior_and_clip_parameters_are_named(tmp_path: Path, override: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        pipe = tiny_pipeline(tmp_path, (override,))
+        pipe.resolve("render-pseudo-gt")
+
+
+def test_a_size_prior_without_the_models_boxes_is_a_clear_error(runs, tmp_path: Path) -> None:
+    """A shape basis from before the size prior (no model boxes in shape_basis.npz): fit-shapes
+    stops with a message that says what is missing, instead of fitting with another prior."""
+    from shape_prior.pca import ShapeBasis
+    from stages.fit_shapes import _basis
+
+    pipe, _ = runs["vob"]
+    src = pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version) / "shape_basis.npz"
+    with np.load(src) as z:
+        keys = {k: z[k] for k in z.files if k not in ("model_dims", "model_coeffs")}
+    old = tmp_path / "basis"
+    old.mkdir()
+    np.savez(old / "shape_basis.npz", **keys)
+    assert ShapeBasis.load(old / "shape_basis.npz").model_dims is None
+
+    class Ctx:
+        params = pipe.config["fit_shapes"]
+        inputs = {"shape-basis": old}
+
+    with pytest.raises(ValueError, match="size_prior needs a shape basis that records its models' boxes"):
+        _basis(Ctx())
