@@ -201,9 +201,9 @@ def _fit_problem(pipe):
 def shape_solver(pipe, n_reference: int = 0) -> dict:
     """The batched LM solver against Ceres (pyceres, DENSE_QR, one problem per instance) and
     scipy's 'lm' on the profile's fitted instances: the same residuals and Jacobians, the same
-    start (the prior's mean, as fit-shapes), measured side by side. Ceres and scipy get every residual row
-    (points, hinge voxels, prior); ours the exactly equivalent compressed rows. ``n_reference``
-    limits the reference solvers to the first N instances (0 = all)."""
+    start (the prior's mean, as fit-shapes), measured side by side. Ceres and scipy get every
+    residual row (points, hinge voxels, prior); ours the exactly equivalent compressed rows.
+    ``n_reference`` limits the reference solvers to the first N instances (0 = all)."""
     from shape_prior.solver import least_squares_batched, solve_ceres, solve_scipy
 
     version, problem, points, p, setup = _fit_problem(pipe)

@@ -181,15 +181,15 @@ def fit_pca(fields: np.ndarray, grid: VoxelGrid, model_ids: list[str] | tuple[st
 class SizePrior:
     """The Gaussian prior of a shape's coefficients z (K) given its box d = (h, w, l).
 
-    Over the training shapes, (z, d) jointly Gaussian gives z | d ~ N(regression^T (d - dims_mean),
-    C) with C = S_zz - S_zd S_dd^-1 S_dz (sample covariances): the PCA prior L_z = sum (z_k /
+    Over the training shapes, (z, d) jointly Gaussian gives z | d ~ N(coeffs_mean + regression^T
+    (d - dims_mean), C) with C = S_zz - S_zd S_dd^-1 S_dz (sample covariances): the PCA prior L_z = sum (z_k /
     sigma_k)^2 with its mean moved to the shape the box predicts and its spread cut to what the box
     does not explain. ``root`` is upper-triangular with root^T root = C^-1, so the prior's residuals
     are root (z - mean(d)). A labelled box that is the car's own box up to noise (real labels:
     annotators' margins and errors) makes the prior weaker (``fit``'s ``box_noise``); the synthetic
     world's labels are exact. A small floor (``FLOOR`` times each marginal variance) keeps C
     invertible when K approaches the number of shapes. Boxes that do not vary (a canonical basis)
-    give a zero regression and C = diag(sigma^2): the plain PCA prior.
+    give a zero regression and C = diag(sigma^2) (times 1 + FLOOR): the plain PCA prior.
     """
 
     dims_mean: np.ndarray  # (3,): the labelled boxes' mean

@@ -5,15 +5,18 @@ inside the car's 2D box (``"pob"``, no LiDAR at all); either way those inside th
 (enlarged by ``box_enlarge``, bottom raised by ``ground_clearance``), in the box's object frame. z
 minimises w_pc L_pc + w_dim L_dim + w_z L_z (``shape_prior.objective``) with the batched
 Levenberg-Marquardt solver (``shape_prior.solver``): every instance of a chunk of frames in one
-vectorised solve. Fewer than ``min_points`` points: the mean shape (z = 0), as in the paper.
+vectorised solve. Fewer than ``min_points`` points: the mean shape (z = 0, as in the paper; the
+box's mean shape under ``size_prior``).
 
 ``size_prior`` (on in the profiles): L_z is the prior of z *given the car's box*
 (``shape_prior.pca.SizePrior``, regressed over the library's models and their boxes) instead of
 the PCA's zero-mean prior. A metric basis spends its first components on size (on the demo library
-the box explains 80-96 % of the first two components' variance), which the labelled box already
-tells; with the prior the points pay for shape alone, every fit starts from the box's mean shape,
-and a car with too few points gets that shape (z = its prior mean) instead of the library's mean.
-The shapes stay metric (DESIGN.md §4): the box informs the prior, it does not rescale the shape.
+the box explains 96 % and 86 % of the first two components' variance), which the labelled box
+already tells; with the prior the points pay for shape alone, every fit starts from the box's mean
+shape, and a car with too few points gets that shape (z = its prior mean) instead of the library's
+mean. The shapes stay metric (DESIGN.md §4): the box informs the prior, it does not rescale the
+shape. Real labels are drawn larger than their cars: ``box_margin`` (the mean excess) and
+``box_noise`` (its spread) condition the prior on such a label rather than on the car's own box.
 
 ``box_normalise`` (off by default: DESIGN.md §4 keeps shapes metric, not rescaled to the box): each
 car is fitted in its box scaled per axis to the basis's reference box (``shape_prior.pca``: the
@@ -86,7 +89,8 @@ class FitShapesParams:
         if self.box_enlarge < 0 or self.max_iterations < 1 or self.reach_sigmas <= 0 or self.chunk_size < 1:
             raise ValueError("box_enlarge >= 0, max_iterations >= 1, reach_sigmas > 0, chunk_size >= 1 required")
         if len(self.box_noise) != 3 or not all(np.isfinite(v) and v >= 0 for v in self.box_noise):
-            raise ValueError(f"box_noise must be three standard deviations >= 0 in metres (h, w, l), got {self.box_noise}")
+            raise ValueError("box_noise must be three standard deviations >= 0 in metres (h, w, l), "
+                             f"got {self.box_noise}")
         if len(self.box_margin) != 3 or not all(np.isfinite(v) for v in self.box_margin):
             raise ValueError(f"box_margin must be three lengths in metres (h, w, l), got {self.box_margin}")
 
