@@ -174,27 +174,23 @@ def field_sampling(pipe, batch: int = 256, points: int = 1024, k: int = 5, repea
 def _fit_problem(pipe):
     """The profile's fitted instances (status ok) with the points they were fitted to, as one
     ShapeFitProblem: the residuals every solver below is given."""
-    from shape_prior.objective import FitWeights, ShapeFitProblem
     from shape_prior.pca import ShapeBasis
-    from stages.fit_shapes import in_basis_frame, load_instances, load_points
+    from stages.fit_shapes import fit_problem, in_basis_frame, load_instances, load_points
 
     result = pipe.run("fit-shapes")[-1]
     p = pipe.config["fit_shapes"]
     manifest = pipe.store.manifest("fit-shapes", result.version)
     basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", manifest["inputs"]["shape-basis"]) / "shape_basis.npz")
     rows = [r for r in load_instances(result.path) if r["status"] == "ok"]
-    points, dims, cache = [], [], {}
+    raw, cache = [], {}
     for r in rows:
         if r["image_id"] not in cache:
             cache.clear()
             cache[r["image_id"]] = load_points(result.path, r["image_id"])
-        pts, box = in_basis_frame(r, cache[r["image_id"]][r["line"]])
-        points.append(pts)
-        dims.append(box)
+        raw.append(cache[r["image_id"]][r["line"]])
+    points = [in_basis_frame(r, pts)[0] for r, pts in zip(rows, raw)]  # the solvers' view
     t0 = time.perf_counter()
-    prior = basis.size_prior(p.k, p.box_noise, p.box_margin) if p.size_prior else None
-    problem = ShapeFitProblem(basis, p.k, points, np.array(dims), FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas,
-                              prior)
+    problem = fit_problem(basis, p, rows, raw)
     return result.version, problem, points, p, time.perf_counter() - t0
 
 

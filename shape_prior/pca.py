@@ -234,6 +234,11 @@ class SizePrior:
     def k(self) -> int:
         return self.regression.shape[1]
 
+    @property
+    def covariance(self) -> np.ndarray:
+        """(K, K) C, the prior's covariance given a box."""
+        return np.linalg.inv(self.root.T @ self.root)
+
     def mean(self, dims: np.ndarray) -> np.ndarray:
         """(B, K) the prior means of boxes (B, 3) as (h, w, l)."""
         return self.coeffs_mean + (np.asarray(dims, np.float64).reshape(-1, 3) - self.dims_mean) @ self.regression

@@ -151,6 +151,18 @@ def in_basis_frame(row: dict, points: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.asarray(points, float) * s, np.array([row["h"] * s[1], row["w"] * s[2], row["l"] * s[0]])
 
 
+def fit_problem(basis, params: FitShapesParams, rows: list[dict], points: list[np.ndarray]):
+    """The ``ShapeFitProblem`` fit-shapes solves for instance rows and their object-frame points:
+    both in the basis frame (``in_basis_frame``), the profile's weights, reach and prior. The
+    solver benchmark and the tests rebuild the stage's problem with it."""
+    from shape_prior.objective import FitWeights, ShapeFitProblem
+
+    frames = [in_basis_frame(r, pts) for r, pts in zip(rows, points)]
+    prior = basis.size_prior(params.k, params.box_noise, params.box_margin) if params.size_prior else None
+    return ShapeFitProblem(basis, params.k, [f[0] for f in frames], np.array([f[1] for f in frames]).reshape(-1, 3),
+                           FitWeights(params.w_pc, params.w_dim, params.w_z), params.reach_sigmas, prior)
+
+
 def _read_lidar(path: Path) -> tuple[np.ndarray, int]:
     """(N, 3) LiDAR-frame xyz of a velodyne .bin without its non-finite rows, and how many were
     dropped: a NaN or inf return is one bad point, not a reason to lose every instance of the frame
@@ -260,17 +272,12 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     """Fill in the rows of ``boxed`` instances: the terms at the prior's mean (where every fit
     starts, and the shape of those left without a fit), then one batched solve of those with
     enough points (``points_of``, keyed by row id)."""
-    from shape_prior.objective import FitWeights, ShapeFitProblem
     from shape_prior.solver import TERMINATION, least_squares_batched
 
     p = ctx.params
     if not boxed:
         return
-    frames = [in_basis_frame(r, points_of.get(id(r), np.zeros((0, 3)))) for r in boxed]
-    pts = [f[0] for f in frames]
-    dims = np.array([f[1] for f in frames])
-    prior = basis.size_prior(p.k, p.box_noise, p.box_margin) if p.size_prior else None
-    problem = ShapeFitProblem(basis, p.k, pts, dims, FitWeights(p.w_pc, p.w_dim, p.w_z), p.reach_sigmas, prior)
+    problem = fit_problem(basis, p, boxed, [points_of.get(id(r), np.zeros((0, 3))) for r in boxed])
     z0 = problem.start()
     start = problem.terms(z0)
     for i, r in enumerate(boxed):

@@ -91,17 +91,18 @@ def instance_mesh(basis, row: dict, params: RenderPseudoGtParams) -> tuple[np.nd
     fitted code, or the prior's mean for an instance left without a fit), cut to its box when
     ``clip_to_box``, divided by its fit's ``shape_scale``."""
     from shape_prior.surface import box_field, field_mesh
+    from stages.fit_shapes import in_basis_frame
 
     s = np.asarray(row["shape_scale"], float)  # basis frame -> this car's box (fit-shapes)
     field = basis.field(np.asarray(row["z"], float))
     v, f = field_mesh(field, basis.grid)
     uncut = v
     if params.clip_to_box:
-        # The box in the basis frame, x along l, y down from the bottom, z along w.
+        # The box in the basis frame: x along l, y down from the bottom (y = 0), z along w.
+        _, (h, w, l) = in_basis_frame(row, np.zeros((0, 3)))
         m = params.clip_margin * s
-        half = np.array([row["l"] * s[0], 0.0, row["w"] * s[2]]) / 2
-        lower = np.array([-half[0] - m[0], -row["h"] * s[1] - m[1], -half[2] - m[2]])
-        upper = np.array([half[0] + m[0], m[1], half[2] + m[2]])
+        upper = np.array([l / 2, 0.0, w / 2]) + m
+        lower = np.array([-l / 2, -h, -w / 2]) - m
         box = box_field(basis.grid, lower, upper)
         if np.any(box > field):  # else the cut changes nothing: the same mesh
             v, f = field_mesh(np.maximum(field, box), basis.grid)

@@ -234,8 +234,7 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     }
     # The share of each of the first components' variance that the box (h, w, l) explains.
     k = min(5, basis.n_components)
-    prior = basis.size_prior(k)
-    cond_var = np.diag(np.linalg.inv(prior.root.T @ prior.root))
+    cond_var = np.diag(basis.size_prior(k).covariance)
     summary["box_explained_variance_k5"] = [round(float(v), 4) for v in 1 - cond_var / basis.sigma[:k] ** 2]
     if 5 in at:
         summary.update(iou_k5=at[5]["iou"], chamfer_k5_cm=at[5]["chamfer_cm"], mae_near_k5_m=at[5]["mae_near_m"])

@@ -99,6 +99,8 @@ def test_shapes_are_cut_to_their_boxes_and_measured_uncut(runs: dict[str, Run]) 
     """clip_to_box (the profile's default): every rendered vertex lies in its GT box plus the
     margin, while vertices_inside_box is the share of the *uncut* fitted shape's vertices inside
     the box (the L_dim ablation's measure), which is below 1 for some car, so the cut did work."""
+    from stages.render_pseudo_gt import instance_mesh
+
     run = runs["vob"]
     params = run.pipe.config["render_pseudo_gt"]
     assert params.clip_to_box
@@ -107,15 +109,18 @@ def test_shapes_are_cut_to_their_boxes_and_measured_uncut(runs: dict[str, Run]) 
     for r in run.fits:
         if r["status"] not in RENDERED:
             continue
-        box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
-        v = box.rect_to_object(run.meshes(r["image_id"])[r["line"]][0], 0)
+        v, f, _ = instance_mesh(run.basis, r, params)  # the stage's mesh, object frame
         m, tol = params.clip_margin, 1e-6
         assert np.all(np.abs(v[:, 0]) <= r["l"] / 2 + m + tol) and np.all(np.abs(v[:, 2]) <= r["w"] / 2 + m + tol)
         assert np.all(v[:, 1] >= -r["h"] - m - tol) and np.all(v[:, 1] <= m + tol)
+        # ... and the rendered rect-frame mesh the maps tests check is that mesh.
+        box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+        np.testing.assert_allclose(box.object_to_rect(v, 0), run.meshes(r["image_id"])[r["line"]][0], atol=1e-9)
         u, _ = field_mesh(run.basis.field(np.asarray(r["z"], float)), run.basis.grid)
         inside = (np.abs(u[:, 0]) <= r["l"] / 2) & (np.abs(u[:, 2]) <= r["w"] / 2) & (u[:, 1] >= -r["h"]) & (u[:, 1] <= 0)
         assert rows[(r["image_id"], r["line"])]["vertices_inside_box"] == pytest.approx(inside.mean(), abs=1e-12)
         shares.append(inside.mean())
+    # Some uncut shape pokes out of its box, so the bounds above held because of the cut.
     assert len(shares) >= 10 and min(shares) < 0.999
 
 
