@@ -175,7 +175,7 @@ def _fit_problem(pipe):
     """The profile's fitted instances (status ok) with the points they were fitted to, as one
     ShapeFitProblem: the residuals every solver below is given."""
     from shape_prior.pca import ShapeBasis
-    from stages.fit_shapes import fit_problem, in_basis_frame, load_instances, load_points
+    from stages.fit_shapes import fit_problem, free_space_of, in_basis_frame, load_instances, load_points
 
     result = pipe.run("fit-shapes")[-1]
     p = pipe.config["fit_shapes"]
@@ -189,8 +189,9 @@ def _fit_problem(pipe):
             cache[r["image_id"]] = load_points(result.path, r["image_id"])
         raw.append(cache[r["image_id"]][r["line"]])
     points = [in_basis_frame(r, pts)[0] for r, pts in zip(rows, raw)]  # the solvers' view
+    free = free_space_of(pipe.context("fit-shapes"), rows)
     t0 = time.perf_counter()
-    problem = fit_problem(basis, p, rows, raw)
+    problem = fit_problem(basis, p, pipe.config["pseudo_gt"].variant, rows, raw, free)
     return result.version, problem, points, p, time.perf_counter() - t0
 
 
@@ -198,7 +199,8 @@ def shape_solver(pipe, n_reference: int = 0) -> dict:
     """The batched LM solver against Ceres (pyceres, DENSE_QR, one problem per instance) and
     scipy's 'lm' on the profile's fitted instances: the same residuals and Jacobians, the same
     start (the prior's mean, as fit-shapes), measured side by side. Ceres and scipy get every
-    residual row (points, hinge voxels, prior); ours the exactly equivalent compressed rows.
+    residual row (points, hinge voxels, prior, free-space samples); ours the exactly equivalent
+    compressed rows.
     ``n_reference`` limits the reference solvers to the first N instances (0 = all)."""
     from shape_prior.solver import least_squares_batched, solve_ceres, solve_scipy
 
@@ -216,7 +218,8 @@ def shape_solver(pipe, n_reference: int = 0) -> dict:
     sample = [problem.full_residuals(b, points[b]) for b in range(min(m, 200))]
     out: dict = {"fit_shapes_version": version, "instances": n, "k": p.k,
                  "residual_rows_full_median": int(np.median([len(f(z0[b])[0]) for b, f in enumerate(sample)])),
-                 "problem_setup_seconds": round(setup, 3), "size_prior": problem.prior is not None}
+                 "problem_setup_seconds": round(setup, 3), "size_prior": problem.prior is not None,
+                 "w_free": problem.weights.w_free, "free_points_median": float(np.median(problem.n_free))}
     solve_scipy(sample[0], z0[0])
     solve_ceres(sample[0], z0[0], max_iterations=p.max_iterations)  # warm up imports
     del sample

@@ -79,3 +79,90 @@ def subsample(points: np.ndarray, max_points: int, seed: list[int]) -> np.ndarra
         return points
     pick = np.random.default_rng(seed).choice(len(points), size=max_points, replace=False)
     return points[np.sort(pick)]
+
+
+def camera_centre(P: np.ndarray) -> np.ndarray:
+    """(3,) the optical centre of a 3x4 projection matrix in the frame it projects from."""
+    P = np.asarray(P, np.float64)
+    return -np.linalg.solve(P[:, :3], P[:, 3])
+
+
+class FrameRays:
+    """A frame's sensor rays, from ``origin`` (the LiDAR, or camera 2 for stereo points) to each
+    finite return, for sampling the space they crossed. Indexed by azimuth around the origin, so a
+    box only looks at the rays within its angular extent (the result equals testing every ray).
+
+    Space a ray crossed before its return is empty. ``free_space`` samples it inside one box: what
+    the shape fit's L_free keeps the shape out of (``shape_prior.objective``)."""
+
+    def __init__(self, origin: np.ndarray, returns: np.ndarray) -> None:
+        p = np.asarray(returns, np.float64).reshape(-1, 3)
+        self.origin = np.asarray(origin, np.float64).reshape(3)
+        if not np.all(np.isfinite(self.origin)):
+            raise ValueError(f"the rays' origin must be finite, got {self.origin.tolist()}")
+        self.returns = p[np.all(np.isfinite(p), axis=1)]
+        d = self.returns - self.origin
+        azimuth = np.arctan2(d[:, 0], d[:, 2])
+        self._order = np.argsort(azimuth, kind="stable")
+        self._azimuth = azimuth[self._order]
+        self._range = np.hypot(d[:, 0], d[:, 2])
+
+    def _candidates(self, box: Boxes3D) -> np.ndarray:
+        """Indices (ascending) of the rays whose horizontal extent can reach the box's footprint."""
+        h, w, l = box.dimensions[0]
+        x, _, z = box.location[0]
+        r = float(np.hypot(l / 2, w / 2))
+        cx, cz = x - self.origin[0], z - self.origin[2]
+        dist = float(np.hypot(cx, cz))
+        if dist <= r:  # the origin is within the footprint's circle: any ray may cross it
+            return np.arange(len(self.returns))
+        centre, half = float(np.arctan2(cx, cz)), float(np.arcsin(r / dist))
+        lo, hi = centre - half, centre + half
+        windows = [(lo, hi)]
+        if lo < -np.pi:
+            windows = [(-np.pi, hi), (lo + 2 * np.pi, np.pi)]
+        elif hi > np.pi:
+            windows = [(lo, np.pi), (-np.pi, hi - 2 * np.pi)]
+        idx = np.concatenate([self._order[np.searchsorted(self._azimuth, a, "left"):np.searchsorted(self._azimuth, b, "right")]
+                              for a, b in windows])
+        return np.sort(idx[self._range[idx] >= dist - r])
+
+    def free_space(self, box: Boxes3D, margin: float, step: float, ground_clearance: float,
+                   max_samples: int, seed: list[int]) -> np.ndarray:
+        """(M, 3) object-frame samples of the rays' free stretch inside the box (from
+        ``ground_clearance`` above its bottom up; the hinge of L_dim covers outside it): each ray
+        from where it enters the box to ``margin`` metres before its return, sampled every ``step``
+        metres at most (the midpoints of equal pieces, at least one per ray), then at most
+        ``max_samples`` of them (a seeded subset, in order)."""
+        if not (margin >= 0 and step > 0 and max_samples >= 0):
+            raise ValueError(f"free space needs margin >= 0, step > 0, max_samples >= 0; got {margin}, {step}, {max_samples}")
+        h, w, l = box.dimensions[0]
+        idx = self._candidates(box)
+        if not len(idx) or max_samples == 0:
+            return np.zeros((0, 3))
+        o = box.rect_to_object(self.origin[None], 0)[0]
+        d = box.rect_to_object(self.returns[idx], 0) - o
+        lower = np.array([-l / 2, -h, -w / 2])
+        upper = np.array([l / 2, -ground_clearance, w / 2])
+        with np.errstate(divide="ignore", invalid="ignore"):  # slabs: a ray parallel to one gives +-inf or NaN
+            t1, t2 = (lower - o) / d, (upper - o) / d
+        inside_slab = (o >= lower) & (o <= upper)
+        t_in = np.where(d == 0, np.where(inside_slab, -np.inf, np.inf), np.minimum(t1, t2))
+        t_out = np.where(d == 0, np.where(inside_slab, np.inf, -np.inf), np.maximum(t1, t2))
+        length = np.linalg.norm(d, axis=1)
+        with np.errstate(divide="ignore"):
+            start = np.maximum(t_in.max(axis=1), 0.0)
+            end = np.minimum(t_out.min(axis=1), 1.0 - margin / length)
+        keep = (end > start) & (length > 0)
+        if not keep.any():
+            return np.zeros((0, 3))
+        start, end, d, length = start[keep], end[keep], d[keep], length[keep]
+        n = np.ceil((end - start) * length / step - 1e-9).astype(np.int64) + 1  # 2 m / 0.1 m is 20 pieces + 1
+        ray = np.repeat(np.arange(len(n)), n)
+        piece = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+        t = start[ray] + (piece + 0.5) / n[ray] * (end - start)[ray]
+        samples = o + t[:, None] * d[ray]
+        if len(samples) > max_samples:
+            pick = np.random.default_rng(seed).choice(len(samples), size=max_samples, replace=False)
+            samples = samples[np.sort(pick)]
+        return samples

@@ -3,11 +3,18 @@
 For an instance with points ``p_i`` (object frame, inside its GT box) and box dimensions (h, w, l),
 the shape code z (K coefficients of a ``ShapeBasis``) minimises
 
-    L(z) = w_pc L_pc + w_dim L_dim + w_z L_z
-    L_pc  = mean_i phi(p_i; z)^2                      the points lie on the surface
-    L_dim = sum_{v outside the box} min(phi(v; z), 0)^2   nothing of the shape outside its box
-    L_z   = sum_k (z_k / sigma_k)^2                    the PCA prior
-          | |R (z - m_b)|^2                             or a prior per box (``SizePrior``)
+    L(z) = w_pc L_pc + w_dim L_dim + w_z L_z [+ w_free L_free]
+    L_pc   = mean_i phi(p_i; z)^2                      the points lie on the surface
+    L_dim  = sum_{v outside the box} min(phi(v; z), 0)^2   nothing of the shape outside its box
+    L_z    = sum_k (z_k / sigma_k)^2                    the PCA prior
+           | |R (z - m_b)|^2                             or a prior per box (``SizePrior``)
+    L_free = sum_j min(phi(q_j; z), 0)^2                nothing of the shape where a ray saw through
+
+The last term is ours, not the paper's: ``q_j`` are samples of the sensor's rays inside the box
+before they hit anything (``pipeline.instance_points.free_space_points``). Space a ray crossed is
+empty, so the shape must not cover it; L_dim says the same of the space outside the box. Points say
+where the surface is, free space where it is not, which is what fixes a shape's silhouette against
+what shows past it (a neighbour, the road through a pickup's bed).
 
 where phi is the shape's signed distance **in voxel units** (metres / voxel size), the usual unit of
 a TSDF. The unit matters: with phi in metres, a 2 cm misfit is 4e-4 against a prior term of order 1,
@@ -15,11 +22,12 @@ and the paper's weights (w_pc = 10/3, w_dim = w_z = 1) would return the mean sha
 in voxel units the first components follow the points and the last stay near the prior, as intended.
 L_dim is a sum over voxel centres: a hinge that is zero until the shape pokes out of the box.
 
-As least squares: residuals ``sqrt(w_pc / n) phi(p_i)``, ``sqrt(w_dim) min(phi(v), 0)`` and
-``sqrt(w_z) z_k / sigma_k``, cost ``0.5 * sum r^2 = 0.5 L``. The point residuals are affine in z
+As least squares: residuals ``sqrt(w_pc / n) phi(p_i)``, ``sqrt(w_dim) min(phi(v), 0)``,
+``sqrt(w_z) z_k / sigma_k`` and ``sqrt(w_free) min(phi(q_j), 0)``, cost ``0.5 * sum r^2 = 0.5 L``. The point residuals are affine in z
 (the points are fixed in the object frame), so their block is a constant quadratic form; only the
 hinge changes with z, and only on voxels where some shape within ``reach_sigmas`` of the mean can be
-inside. ``ShapeFitProblem.compressed`` hands the solver an exactly equivalent linearisation of
+inside; the free-space hinge's samples are few (thousands) and checked at every z.
+``ShapeFitProblem.compressed`` hands the solver an exactly equivalent linearisation of
 3K + 2 rows per instance (same cost, same J^T J and J^T r at every z), which is what makes thousands
 of instances one vectorised solve; ``ShapeFitProblem.full_residuals`` gives the uncompressed vectors
 that scipy and Ceres solve in the tests and benchmarks.
@@ -45,9 +53,10 @@ class FitWeights:
     w_pc: float
     w_dim: float
     w_z: float
+    w_free: float = 0.0
 
     def __post_init__(self) -> None:
-        if min(self.w_pc, self.w_dim, self.w_z) < 0:
+        if min(self.w_pc, self.w_dim, self.w_z, self.w_free) < 0:
             raise ValueError(f"weights must be >= 0, got {self}")
 
 
@@ -67,10 +76,12 @@ class ShapeFitProblem:
     (B, 3) as KITTI's (h, w, l). ``reach_sigmas`` bounds the hinge's voxel set (see the module
     docstring); ``outside_reach_violation`` checks afterwards that no voxel beyond it went inside.
     ``prior`` replaces the PCA prior by the size-conditioned one: L_z = |root (z - mean(dims_b))|^2.
+    ``free_points[b]`` is instance b's (m_b, 3) free-space samples (object frame), for L_free.
     """
 
     def __init__(self, basis: ShapeBasis, k: int, points: Sequence[np.ndarray], dims: np.ndarray,
-                 weights: FitWeights, reach_sigmas: float = 6.0, prior: SizePrior | None = None) -> None:
+                 weights: FitWeights, reach_sigmas: float = 6.0, prior: SizePrior | None = None,
+                 free_points: Sequence[np.ndarray] | None = None) -> None:
         if not 1 <= k <= basis.n_components:
             raise ValueError(f"k must be in [1, {basis.n_components}], got {k}")
         dims = np.asarray(dims, dtype=np.float64).reshape(-1, 3)
@@ -97,6 +108,7 @@ class ShapeFitProblem:
         self._centres_r = basis.grid.points()[self.reach]
         self.n_points = np.array([len(p) for p in points], np.int64)
         self._point_gram = self._point_quadratic_forms(points, scale)
+        self._set_free_points(free_points, scale)
         # Screening for the hinge (exact): phi_v(z) >= phi_v(c) - |c_v| |z - c| (Cauchy-Schwarz),
         # so a voxel with phi_v(c) > rho |c_v| stays outside the shape while z is within rho of c.
         # Each instance keeps the voxels that may become active near its last centre; a step
@@ -134,6 +146,35 @@ class ShapeFitProblem:
             gram[b] = block.T @ block
         return gram / np.maximum(self.n_points, 1)[:, None, None]
 
+    def _set_free_points(self, free_points: Sequence[np.ndarray] | None, scale: float) -> None:
+        """phi's affine form [phi at z = 0 | its Jacobian] at every free-space sample, flat, with
+        each instance's slice ``_free_start[b]:_free_start[b + 1]``."""
+        if free_points is None:
+            free_points = [np.zeros((0, 3))] * self.n
+        if len(free_points) != self.n:
+            raise ValueError(f"{len(free_points)} free-space sets for {self.n} boxes")
+        sets = [np.asarray(q, np.float64).reshape(-1, 3) for q in free_points]
+        self.n_free = np.array([len(q) for q in sets], np.int64)
+        self._free_start = np.concatenate([[0], np.cumsum(self.n_free)])
+        allq = np.concatenate(sets) if self.n_free.sum() else np.zeros((0, 3))
+        if not np.all(np.isfinite(allq)):
+            raise ValueError("free-space samples must be finite")
+        self._free_cols = (basis_at_points(self.basis.mean, self.basis.components, self.basis.grid, allq[None],
+                                           k=self.k)[0] * scale if len(allq) else np.zeros((0, self.k + 1)))
+
+    def _active_free(self, z: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The free-space samples inside the shape at z, flat: (owner position in idx, Jacobian
+        rows (a, K), phi < 0)."""
+        counts = self.n_free[idx]
+        if not counts.sum() or self.weights.w_free == 0:
+            return np.zeros(0, np.int64), np.zeros((0, self.k)), np.zeros(0)
+        owner = np.repeat(np.arange(len(idx)), counts)
+        rows = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(self._free_start[idx], counts)
+        cols = self._free_cols[rows]
+        phi = cols[:, 0] + np.einsum("ak,ak->a", cols[:, 1:], z[owner])
+        act = phi < 0
+        return owner[act], cols[act, 1:], phi[act]
+
     # -- the objective ------------------------------------------------------------------------
     def _active_hinge(self, z: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The active hinge rows at z, flat: (owner position in idx, reach-voxel index, phi < 0),
@@ -165,7 +206,7 @@ class ShapeFitProblem:
         return owner[act], vox[act], phi[act]
 
     def terms(self, z: np.ndarray, idx: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """The unweighted terms L_pc, L_dim, L_z and the weighted total L, each (b,)."""
+        """The unweighted terms L_pc, L_dim, L_z, L_free and the weighted total L, each (b,)."""
         idx = np.arange(self.n) if idx is None else np.asarray(idx)
         z = np.asarray(z, np.float64).reshape(len(idx), self.k)
         zz = np.concatenate([z, np.ones((len(idx), 1))], axis=1)
@@ -173,9 +214,11 @@ class ShapeFitProblem:
         owner, _, phi = self._active_hinge(z, idx)
         l_dim = np.bincount(owner, weights=phi**2, minlength=len(idx))
         l_z = np.sum(self._prior_residual(z, idx, 1.0) ** 2, axis=1)
+        f_owner, _, f_phi = self._active_free(z, idx)
+        l_free = np.bincount(f_owner, weights=f_phi**2, minlength=len(idx))
         w = self.weights
-        return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z,
-                "total": w.w_pc * l_pc + w.w_dim * l_dim + w.w_z * l_z}
+        return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z, "l_free": l_free,
+                "total": w.w_pc * l_pc + w.w_dim * l_dim + w.w_z * l_z + w.w_free * l_free}
 
     def compressed(self, z: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (b, 3K+2) and Jacobian (b, 3K+2, K) equivalent to the full ones at z:
@@ -188,14 +231,17 @@ class ShapeFitProblem:
         zz = np.concatenate([z, np.ones((b, 1))], axis=1)
         r_pc = np.einsum("bij,bj->bi", rp, zz)
         j_pc = rp[:, :, :k]
-        # Hinge: only active voxels have rows; [J_dim | r_dim] compressed through its Gram matrix.
+        # Hinges (box and free space): only active rows count; [J | r] compressed through one
+        # Gram matrix per instance.
         owner, vox, phi = self._active_hinge(z, np.asarray(idx))
+        f_owner, f_jac, f_phi = self._active_free(z, np.asarray(idx))
         gram = np.zeros((b, k + 1, k + 1))
-        if len(owner):
-            aug = np.concatenate([self._comps_r[:, vox].T, phi[:, None]], axis=1) * np.sqrt(w.w_dim)
-            outer = aug[:, :, None] * aug[:, None, :]
-            firsts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
-            gram[owner[firsts]] = np.add.reduceat(outer, firsts, axis=0)
+        for own, aug in ((owner, np.concatenate([self._comps_r[:, vox].T, phi[:, None]], axis=1) * np.sqrt(w.w_dim)),
+                         (f_owner, np.concatenate([f_jac, f_phi[:, None]], axis=1) * np.sqrt(w.w_free))):
+            if len(own):  # owners ascending: one reduceat per term
+                outer = aug[:, :, None] * aug[:, None, :]
+                firsts = np.flatnonzero(np.r_[True, own[1:] != own[:-1]])
+                gram[own[firsts]] += np.add.reduceat(outer, firsts, axis=0)
         rd = _chol_rows(gram)
         sw = np.sqrt(w.w_z)
         r = np.concatenate([r_pc, rd[:, :, k], self._prior_residual(z, idx, sw)], axis=1)
@@ -223,7 +269,8 @@ class ShapeFitProblem:
 
     def full_residuals(self, b: int, points: np.ndarray):
         """For instance b, ``fun(z) -> (r, J)`` with every residual row (points, reach voxels
-        outside the box, prior) uncompressed: what a one-problem solver (scipy, Ceres) is given."""
+        outside the box, prior, free-space samples) uncompressed: what a one-problem solver
+        (scipy, Ceres) is given."""
         w, k = self.weights, self.k
         scale = 1.0 / self.basis.grid.voxel_size
         pts = np.asarray(points, np.float64).reshape(-1, 3)
@@ -231,16 +278,19 @@ class ShapeFitProblem:
         wp = np.sqrt(w.w_pc / max(len(pts), 1))
         outside = self._outside(self._centres_r, np.array([b]))[0]
         mean_o, comps_o = self._mean_r[outside], self._comps_r[:, outside]
-        sw, sz = np.sqrt(w.w_dim), np.sqrt(w.w_z)
+        sw, sz, sf = np.sqrt(w.w_dim), np.sqrt(w.w_z), np.sqrt(w.w_free)
+        free = self._free_cols[self._free_start[b]:self._free_start[b + 1]] if w.w_free > 0 else np.zeros((0, k + 1))
 
         def fun(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             phi_p = cols[:, 0] + cols[:, 1:] @ z
             phi_v = mean_o + z @ comps_o
             act = phi_v < 0
+            phi_q = free[:, 0] + free[:, 1:] @ z
+            act_q = phi_q < 0
             r = np.concatenate([wp * phi_p, sw * np.where(act, phi_v, 0.0),
-                                self._prior_residual(z[None], np.array([b]), sz)[0]])
+                                self._prior_residual(z[None], np.array([b]), sz)[0], sf * np.where(act_q, phi_q, 0.0)])
             jac = np.concatenate([wp * cols[:, 1:], sw * np.where(act[:, None], comps_o.T, 0.0),
-                                  self._prior_jacobian(sz)])
+                                  self._prior_jacobian(sz), sf * np.where(act_q[:, None], free[:, 1:], 0.0)])
             return r, jac
 
         return fun

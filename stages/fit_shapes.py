@@ -3,7 +3,7 @@
 Points come from LiDAR (``pseudo_gt.variant = "vob"``) or from the init-disparity map back-projected
 inside the car's 2D box (``"pob"``, no LiDAR at all); either way those inside the GT 3D box
 (enlarged by ``box_enlarge``, bottom raised by ``ground_clearance``), in the box's object frame. z
-minimises w_pc L_pc + w_dim L_dim + w_z L_z (``shape_prior.objective``) with the batched
+minimises w_pc L_pc + w_dim L_dim + w_z L_z + w_free L_free (``shape_prior.objective``) with the batched
 Levenberg-Marquardt solver (``shape_prior.solver``): every instance of a chunk of frames in one
 vectorised solve. Fewer than ``min_points`` points: the mean shape (z = 0, as in the paper; the
 box's mean shape under ``size_prior``).
@@ -18,6 +18,16 @@ mean. The shapes stay metric (DESIGN.md §4): the box informs the prior, it does
 shape. Real labels are drawn larger than their cars: ``box_margin`` (the mean excess) and
 ``box_noise`` (its spread) condition the prior on such a label rather than on the car's own box.
 
+L_free (ours; weight ``w_free_lidar`` for vob, ``w_free_stereo`` for pob, 0 = the paper's
+objective): the space the sensor's rays crossed inside the box before their returns (from the
+LiDAR to its returns; from camera 2 through every stereo pixel;
+``pipeline.instance_points.FrameRays``) is empty, and L_free keeps the shape out of it. The points
+say where a car's surface is, but nothing in the paper's objective says where it is not: a shape
+filled out to the prior's mean covers the car behind it, the road seen past its roof or through a
+pickup's bed, and those pixels take the wrong car's disparity. ``free_margin`` metres before each
+return are left out (the return's own noise), samples every ``free_step`` metres, at most
+``max_free_points`` per car. On for LiDAR only: stereo rays that miss a glossy car carve it away.
+
 ``box_normalise`` (off by default: DESIGN.md §4 keeps shapes metric, not rescaled to the box): each
 car is fitted in its box scaled per axis to the basis's reference box (``shape_prior.pca``: the
 library's mean car), points and box alike, so the box gives the size and z the shape;
@@ -31,7 +41,8 @@ zero or non-finite size) or ``unsupported_class`` (a class the basis does not mo
 Output: ``instances.parquet`` (one row per instance: image id, label line, class, status, the K
 coefficients, every loss term before and after, iterations, termination, points used, fit time),
 ``points/<image_id>.npz`` (the object-frame points each instance was fitted to, before the
-``shape_scale``).
+``shape_scale``). The free-space samples are only counted (``n_free_points``): ``free_space_of``
+regenerates them.
 """
 from __future__ import annotations
 
@@ -47,7 +58,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 4
+CODE_VERSION = 5
 
 
 @dataclass(frozen=True)
@@ -78,6 +89,12 @@ class FitShapesParams:
     box_noise: tuple[float, float, float]
     # Metres (h, w, l): how much larger than the car's own box a label is drawn, on average.
     box_margin: tuple[float, float, float]
+    # L_free, the rays' free space inside the box (see the module doc), per point source; 0: off.
+    w_free_lidar: float
+    w_free_stereo: float
+    free_margin: float
+    free_step: float
+    max_free_points: int
     seed: int
     chunk_size: int
 
@@ -93,6 +110,14 @@ class FitShapesParams:
                              f"got {self.box_noise}")
         if len(self.box_margin) != 3 or not all(np.isfinite(v) for v in self.box_margin):
             raise ValueError(f"box_margin must be three lengths in metres (h, w, l), got {self.box_margin}")
+        free = (self.w_free_lidar, self.w_free_stereo, self.free_margin, self.free_step, self.max_free_points)
+        if not (min(free[:3]) >= 0 and all(np.isfinite(free[:4])) and self.free_step > 0 and self.max_free_points >= 0):
+            raise ValueError("w_free_lidar >= 0, w_free_stereo >= 0, free_margin >= 0, free_step > 0 and "
+                             f"max_free_points >= 0 required, got {free}")
+
+    def w_free(self, variant: str) -> float:
+        """L_free's weight for a point source (``pseudo_gt.variant``)."""
+        return self.w_free_lidar if variant == "vob" else self.w_free_stereo
 
 
 def point_source_upstream(config) -> tuple[str, ...]:
@@ -131,9 +156,9 @@ def _row(image_id: str, line: int, rec, k: int) -> dict:
             "h": float(rec.dimensions[0]), "w": float(rec.dimensions[1]), "l": float(rec.dimensions[2]),
             "loc_x": float(rec.location[0]), "loc_y": float(rec.location[1]), "loc_z": float(rec.location[2]),
             "ry": float(rec.rotation_y),
-            "n_points": 0, "n_points_in_box": 0, "z": [0.0] * k, "shape_scale": [1.0, 1.0, 1.0],
-            "l_pc_initial": 0.0, "l_dim_initial": 0.0, "l_z_initial": 0.0, "loss_initial": 0.0,
-            "l_pc": 0.0, "l_dim": 0.0, "l_z": 0.0, "loss": 0.0,
+            "n_points": 0, "n_points_in_box": 0, "n_free_points": 0, "z": [0.0] * k, "shape_scale": [1.0, 1.0, 1.0],
+            "l_pc_initial": 0.0, "l_dim_initial": 0.0, "l_z_initial": 0.0, "l_free_initial": 0.0, "loss_initial": 0.0,
+            "l_pc": 0.0, "l_dim": 0.0, "l_z": 0.0, "l_free": 0.0, "loss": 0.0,
             "iterations": 0, "termination": "", "fit_seconds": 0.0}
 
 
@@ -151,16 +176,38 @@ def in_basis_frame(row: dict, points: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.asarray(points, float) * s, np.array([row["h"] * s[1], row["w"] * s[2], row["l"] * s[0]])
 
 
-def fit_problem(basis, params: FitShapesParams, rows: list[dict], points: list[np.ndarray]):
-    """The ``ShapeFitProblem`` fit-shapes solves for instance rows and their object-frame points:
-    both in the basis frame (``in_basis_frame``), the profile's weights, reach and prior. The
-    solver benchmark and the tests rebuild the stage's problem with it."""
+def fit_problem(basis, params: FitShapesParams, variant: str, rows: list[dict], points: list[np.ndarray],
+                free: list[np.ndarray] | None = None):
+    """The ``ShapeFitProblem`` fit-shapes solves for instance rows, their object-frame points and
+    free-space samples (``instance_inputs``): all in the basis frame (``in_basis_frame``), the
+    profile's weights (L_free's for the ``variant``), reach and prior. The solver benchmark and
+    the tests rebuild the stage's problem with it."""
     from shape_prior.objective import FitWeights, ShapeFitProblem
 
     frames = [in_basis_frame(r, pts) for r, pts in zip(rows, points)]
+    free = None if free is None else [in_basis_frame(r, q)[0] for r, q in zip(rows, free)]
     prior = basis.size_prior(params.k, params.box_noise, params.box_margin) if params.size_prior else None
     return ShapeFitProblem(basis, params.k, [f[0] for f in frames], np.array([f[1] for f in frames]).reshape(-1, 3),
-                           FitWeights(params.w_pc, params.w_dim, params.w_z), params.reach_sigmas, prior)
+                           FitWeights(params.w_pc, params.w_dim, params.w_z, params.w_free(variant)), params.reach_sigmas,
+                           prior, free)
+
+
+def free_space_of(ctx: StageContext, rows: list[dict]) -> list[np.ndarray]:
+    """The free-space samples fit-shapes fitted each of ``rows`` with (instance rows of this
+    version; ``ctx`` its context): not stored, as they are thousands per car, but regenerated
+    exactly (the same frame rays, the same seeds). The solver benchmark and the tests use them."""
+    from pipeline.kitti import KittiLayout, read_calib, read_label
+    from stages.dataset import dataset_root
+
+    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    out: dict[tuple[str, int], np.ndarray] = {}
+    for image_id in sorted({r["image_id"] for r in rows}):
+        labels = read_label(layout.label_2(image_id))
+        lines = sorted({r["line"] for r in rows if r["image_id"] == image_id})
+        free = instance_inputs(ctx, layout, image_id, read_calib(layout.calib(image_id)),
+                               [(ln, labels[ln - 1]) for ln in lines])[2]
+        out.update({(image_id, ln): q for ln, q in zip(lines, free)})
+    return [out[(r["image_id"], r["line"])] for r in rows]
 
 
 def _read_lidar(path: Path) -> tuple[np.ndarray, int]:
@@ -179,11 +226,13 @@ def _read_lidar(path: Path) -> tuple[np.ndarray, int]:
     return pts[finite, :3], int(np.sum(~finite))
 
 
-def _instance_points(ctx: StageContext, layout, image_id: str, calib, records) -> tuple[list, list, int]:
+def instance_inputs(ctx: StageContext, layout, image_id: str, calib, records) -> tuple[list, list, list, int]:
     """(rect points of the frame for vob | the disparity map for pob) -> per-record point arrays,
-    their counts inside the box before subsampling, and the non-finite LiDAR rows dropped."""
+    their counts inside the box before subsampling, their free-space samples (none where the
+    variant's L_free weight is 0), and the non-finite LiDAR rows dropped. ``records``: (label line, KittiObject) pairs."""
     from pipeline.geometry import Boxes3D
-    from pipeline.instance_points import FramePoints, disparity_points, points_in_object_frame, subsample
+    from pipeline.instance_points import FramePoints, FrameRays, camera_centre, disparity_points, \
+        points_in_object_frame, subsample
 
     p, variant = ctx.params, ctx.extra["pseudo_gt"].variant
     rect = disp = None
@@ -195,18 +244,26 @@ def _instance_points(ctx: StageContext, layout, image_id: str, calib, records) -
             rect = FramePoints(calib.velo_to_rect(xyz))
         else:
             rect = FramePoints(np.zeros((0, 3)))
+        rays = FrameRays(calib.velo_to_rect(np.zeros((1, 3)))[0], rect.points) if p.w_free(variant) > 0 else None
     else:
         from stages.init_disparity import load_disparity
 
         disp = load_disparity(ctx.inputs["init-disparity"], image_id)
-    kept, in_box = [], []
+        rays = None
+        if p.w_free(variant) > 0:
+            h, w = disp.shape
+            rays = FrameRays(camera_centre(calib.P2), disparity_points(disp, calib, (0, 0, w - 1, h - 1)))
+    kept, in_box, free = [], [], []
     for line, rec in records:
         box = Boxes3D([[*rec.location, *rec.dimensions, rec.rotation_y]])
         src = rect.near(box, p.box_enlarge) if variant == "vob" else disparity_points(disp, calib, rec.bbox)
         obj = points_in_object_frame(src, box, p.box_enlarge, p.ground_clearance)
         in_box.append(len(obj))
-        kept.append(subsample(obj, p.max_points, [p.seed, zlib.crc32(image_id.encode()), line]))
-    return kept, in_box, dropped
+        seed = [p.seed, zlib.crc32(image_id.encode()), line]
+        kept.append(subsample(obj, p.max_points, seed))
+        free.append(np.zeros((0, 3)) if rays is None else
+                    rays.free_space(box, p.free_margin, p.free_step, p.ground_clearance, p.max_free_points, seed + [1]))
+    return kept, in_box, free, dropped
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
@@ -217,7 +274,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     basis = _basis(ctx)
     layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
     (ctx.workdir / "points").mkdir(parents=True, exist_ok=True)
-    frames, rows, fit_rows, fit_points = [], [], [], []
+    frames, rows, fit_rows, fit_points, free_of = [], [], [], [], {}
     for image_id in ids:
         frame = {"image_id": image_id, "status": "ok", "error": "", "lidar_nonfinite_dropped": 0, "instances": []}
         frames.append(frame)
@@ -240,15 +297,15 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
                 if p.box_normalise:
                     row["shape_scale"] = shape_scale(dims, basis.reference_dims).tolist()
         try:
-            pts, in_box, frame["lidar_nonfinite_dropped"] = _instance_points(
+            pts, in_box, free, frame["lidar_nonfinite_dropped"] = instance_inputs(
                 ctx, layout, image_id, calib, [(ln, rec) for ln, rec, _ in fittable])
         except (KittiFormatError, OSError, ValueError) as err:
             for _, _, row in fittable:
                 row.update(status="no_points", reason=f"points unreadable: {err}")
             frame.update(status="error", error=str(err))
-            pts, in_box, fittable = [], [], []
+            pts, in_box, free, fittable = [], [], [], []
         offsets = [0]
-        for (line, rec, row), obj, n_box in zip(fittable, pts, in_box):
+        for (line, rec, row), obj, n_box, q in zip(fittable, pts, in_box, free):
             row.update(n_points=len(obj), n_points_in_box=int(n_box))
             offsets.append(offsets[-1] + len(obj))
             if len(obj) == 0:
@@ -258,31 +315,36 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             else:
                 fit_rows.append(row)
                 fit_points.append(obj)
+                free_of[id(row)] = q
+                row["n_free_points"] = len(q)
         save_npz(ctx.workdir / "points" / f"{image_id}.npz",
                  points=np.concatenate(pts).astype(np.float32) if pts else np.zeros((0, 3), np.float32),
                  offsets=np.asarray(offsets, np.int64),
                  lines=np.asarray([ln for ln, _, _ in fittable], np.int64))
 
     _solve(ctx, basis, [r for r in rows if r["status"] in ("ok", "mean_shape", "no_points")],
-           dict(zip(map(id, fit_rows), fit_points)))
+           dict(zip(map(id, fit_rows), fit_points)), free_of)
     return frames
 
 
-def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.ndarray]) -> None:
+def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.ndarray],
+           free_of: dict[int, np.ndarray]) -> None:
     """Fill in the rows of ``boxed`` instances: the terms at the prior's mean (where every fit
     starts, and the shape of those left without a fit), then one batched solve of those with
-    enough points (``points_of``, keyed by row id)."""
+    enough points (``points_of`` and their free-space samples ``free_of``, keyed by row id)."""
     from shape_prior.solver import TERMINATION, least_squares_batched
 
     p = ctx.params
     if not boxed:
         return
-    problem = fit_problem(basis, p, boxed, [points_of.get(id(r), np.zeros((0, 3))) for r in boxed])
+    none = np.zeros((0, 3))
+    problem = fit_problem(basis, p, ctx.extra["pseudo_gt"].variant, boxed, [points_of.get(id(r), none) for r in boxed],
+                          [free_of.get(id(r), none) for r in boxed])
     z0 = problem.start()
     start = problem.terms(z0)
     for i, r in enumerate(boxed):
         initial = {"l_pc": float(start["l_pc"][i]), "l_dim": float(start["l_dim"][i]),
-                   "l_z": float(start["l_z"][i]), "loss": float(start["total"][i])}
+                   "l_z": float(start["l_z"][i]), "l_free": float(start["l_free"][i]), "loss": float(start["total"][i])}
         r.update(initial, z=[float(v) for v in z0[i]], **{f"{key}_initial": v for key, v in initial.items()})
     sel = np.flatnonzero([id(r) in points_of for r in boxed])
     if not len(sel):
@@ -298,7 +360,8 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     for j, i in enumerate(sel):
         r = boxed[i]
         r.update(z=[float(v) for v in res.x[j]], l_pc=float(end["l_pc"][j]), l_dim=float(end["l_dim"][j]),
-                 l_z=float(end["l_z"][j]), loss=float(end["total"][j]), iterations=int(res.iterations[j]),
+                 l_z=float(end["l_z"][j]), l_free=float(end["l_free"][j]), loss=float(end["total"][j]),
+                 iterations=int(res.iterations[j]),
                  termination=TERMINATION[int(res.termination[j])], fit_seconds=seconds)
         if not res.usable[j] or not np.isfinite(end["total"][j]):
             r.update(status="diverged", reason=res.message(j))
@@ -325,6 +388,8 @@ def _finalize(ctx: StageContext, frames: list[dict]) -> dict:
             l_pc_mean=round(float(np.mean([r["l_pc"] for r in fitted])), 4),
             l_dim_mean=round(float(np.mean([r["l_dim"] for r in fitted])), 4),
             l_z_mean=round(float(np.mean([r["l_z"] for r in fitted])), 4),
+            l_free_mean=round(float(np.mean([r["l_free"] for r in fitted])), 4),
+            free_points_median=float(np.median([r["n_free_points"] for r in fitted])),
             fit_ms_per_instance=round(1000 * float(np.mean([r["fit_seconds"] for r in fitted])), 3),
         )
     return summary

@@ -262,3 +262,76 @@ def test_size_prior_must_match_k(basis: ShapeBasis, size_prior_set) -> None:
     _, points, dims, _, prior = size_prior_set
     with pytest.raises(ValueError, match="size prior has 5 coefficients, the fit 4"):
         ShapeFitProblem(basis, K - 1, points, dims, PAPER, prior=prior)
+
+
+@pytest.fixture(scope="module")
+def free_space_set(basis: ShapeBasis, problem_set):
+    """The problem set's instances with free-space samples: instance 0 has samples spread over its
+    whole box (many inside a shape near the mean), 1 a few, 2 (no points) some, 3 none."""
+    _, points, dims, zs = problem_set
+    rng = np.random.default_rng(31)
+
+    def in_box(d: np.ndarray, n: int) -> np.ndarray:
+        h, w, l = d
+        return rng.uniform([-l / 2, -h, -w / 2], [l / 2, 0.0, w / 2], size=(n, 3))
+
+    free = [in_box(dims[0], 400), in_box(dims[1], 7), in_box(dims[2], 60), np.zeros((0, 3))]
+    weights = FitWeights(10.0 / 3.0, 1.0, 1.0, 0.5)
+    problem = ShapeFitProblem(basis, K, points, dims, weights, reach_sigmas=6.0, free_points=free)
+    return problem, points, dims, zs, free
+
+
+def test_free_space_term_compressed_and_brute_force(free_space_set) -> None:
+    """L_free is the hinge min(phi, 0)^2 summed over the samples, phi from scipy's trilinear
+    interpolation of the field; the compressed rows still equal the full ones with it."""
+    problem, points, dims, zs, free = free_space_set
+    grid = problem.basis.grid
+    axes = tuple(grid.axis_centres(a) for a in range(3))
+    active_seen = 0
+    for z in zs:
+        terms = problem.terms(np.tile(z, (problem.n, 1)))
+        phi = RegularGridInterpolator(axes, problem.basis.field(z) / grid.voxel_size, method="linear")
+        for b in range(problem.n):
+            at = phi(free[b]) if len(free[b]) else np.zeros(0)
+            _close(terms["l_free"][b], np.sum(np.minimum(at, 0.0) ** 2), rtol=1e-8)
+            active_seen = max(active_seen, int(np.sum(at < 0)))
+            ref = brute_terms(problem.basis, z, points[b], dims[b])
+            w = problem.weights
+            _close(terms["total"][b], w.w_pc * ref["l_pc"] + w.w_dim * ref["l_dim"] + w.w_z * ref["l_z"]
+                   + w.w_free * terms["l_free"][b], rtol=1e-8)
+            r_c, j_c = (a[0] for a in problem.compressed(z[None], np.array([b])))
+            r_f, j_f = problem.full_residuals(b, points[b])(z)
+            assert len(r_f) == len(problem.full_residuals(b, points[b])(np.zeros(K))[0])
+            _close(0.5 * r_c @ r_c, 0.5 * r_f @ r_f)
+            _close(j_c.T @ j_c, j_f.T @ j_f)
+            _close(j_c.T @ r_c, j_f.T @ r_f)
+    assert active_seen > 50  # the hinge really was exercised
+    # Off (w_free = 0): the samples change nothing.
+    off = ShapeFitProblem(problem.basis, K, points, dims, FitWeights(10.0 / 3.0, 1.0, 1.0), free_points=free)
+    plain = ShapeFitProblem(problem.basis, K, points, dims, FitWeights(10.0 / 3.0, 1.0, 1.0))
+    z = np.stack(zs[1:1 + problem.n])
+    np.testing.assert_array_equal(off.terms(z)["total"], plain.terms(z)["total"])
+
+
+def test_free_space_batched_solve_reaches_scipys_minimum_and_empties_the_samples(free_space_set) -> None:
+    problem, points, _, _, free = free_space_set
+    z0 = problem.start()
+    idx = np.arange(problem.n)
+    res = least_squares_batched(lambda z, i: problem.compressed(z, idx[i]), z0, max_iterations=200)
+    assert np.all(res.usable)
+    for b in range(problem.n):
+        _, cost_s = solve_scipy(problem.full_residuals(b, points[b]), z0[b])
+        r_f, _ = problem.full_residuals(b, points[b])(res.x[b])
+        assert 0.5 * float(r_f @ r_f) <= cost_s * (1 + 1e-6) + 1e-12
+    # The free space pushed the shape away: less of it inside the shape than at the start.
+    before, after = problem.terms(z0)["l_free"], problem.terms(res.x)["l_free"]
+    assert after[0] < 0.5 * before[0]
+
+
+def test_bad_free_space_arguments_raise(basis: ShapeBasis) -> None:
+    with pytest.raises(ValueError, match="free-space sets for"):
+        ShapeFitProblem(basis, K, [np.zeros((0, 3))], np.ones((1, 3)), PAPER, free_points=[np.zeros((0, 3))] * 2)
+    with pytest.raises(ValueError, match="free-space samples must be finite"):
+        ShapeFitProblem(basis, K, [np.zeros((0, 3))], np.ones((1, 3)), PAPER, free_points=[np.full((2, 3), np.nan)])
+    with pytest.raises(ValueError, match="weights must be >= 0"):
+        FitWeights(1.0, 1.0, 1.0, -0.1)

@@ -21,7 +21,7 @@ from pipeline.runner import Pipeline, RunOptions
 from stages.dataset import dataset_root
 from shape_prior.objective import FitWeights, ShapeFitProblem
 from shape_prior.pca import ShapeBasis
-from stages.fit_shapes import STAGE, load_instances, load_points
+from stages.fit_shapes import STAGE, free_space_of, load_instances, load_points
 from testutil import REPO, tree_digest
 
 STATUSES = {"ok", "mean_shape", "no_points", "diverged", "bad_box", "unsupported_class"}
@@ -82,13 +82,14 @@ def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) ->
     for r in rows:
         assert r["status"] in STATUSES, r
         assert len(r["z"]) == params.k and np.all(np.isfinite(r["z"]))
-        for key in ("loss", "loss_initial", "l_pc", "l_dim", "l_z"):
+        for key in ("loss", "loss_initial", "l_pc", "l_dim", "l_z", "l_free", "l_free_initial"):
             assert np.isfinite(r[key]) and r[key] >= 0
         if r["status"] == "ok":
             assert r["loss"] <= r["loss_initial"] + 1e-12
             assert r["iterations"] >= 1 and r["termination"] in ("CONVERGENCE", "NO_CONVERGENCE")
             assert r["n_points"] >= params.min_points
-            total = params.w_pc * r["l_pc"] + params.w_dim * r["l_dim"] + params.w_z * r["l_z"]
+            total = (params.w_pc * r["l_pc"] + params.w_dim * r["l_dim"] + params.w_z * r["l_z"]
+                     + params.w_free(variant) * r["l_free"])
             assert r["loss"] == pytest.approx(total, rel=1e-9, abs=1e-12)
         elif r["status"] in ("mean_shape", "no_points"):  # the box's mean shape (size_prior)
             np.testing.assert_allclose(r["z"], prior.mean([r["h"], r["w"], r["l"]])[0], rtol=1e-12)
@@ -97,10 +98,18 @@ def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) ->
     assert len(ok) >= len(rows) - 2, "nearly every synthetic car has enough points for a fit"
     # The fit did something: on average well below the loss where it started (the box's mean
     # shape), and for nearly every car below that of the library's mean shape (z = 0, where the
-    # paper's fits start). The same objective, size prior included, rebuilt from the stored points.
+    # paper's fits start). The same objective, size prior and free space included, rebuilt from the
+    # stored points and the regenerated free-space samples (as many as the rows counted).
+    free = free_space_of(pipe.context("fit-shapes"), ok)
+    assert [len(q) for q in free] == [r["n_free_points"] for r in ok]
+    if variant == "vob":  # LiDAR free space is on in the profiles, stereo's off
+        assert params.w_free(variant) > 0 and np.mean([len(q) > 0 for q in free]) > 0.9
+    else:
+        assert params.w_free(variant) == 0 and not any(len(q) for q in free)
     problem = ShapeFitProblem(basis, params.k, [load_points(out, r["image_id"])[r["line"]] for r in ok],
                               np.array([[r["h"], r["w"], r["l"]] for r in ok]),
-                              FitWeights(params.w_pc, params.w_dim, params.w_z), params.reach_sigmas, prior)
+                              FitWeights(params.w_pc, params.w_dim, params.w_z, params.w_free(variant)), params.reach_sigmas,
+                              prior, free)
     fitted = np.array([r["loss"] for r in ok])
     np.testing.assert_allclose(problem.terms(np.array([r["z"] for r in ok]))["total"], fitted, rtol=1e-5)  # float32 points
     assert fitted.mean() < 0.8 * np.mean([r["loss_initial"] for r in ok])
