@@ -92,8 +92,12 @@ class FrameRays:
     finite return, for sampling the space they crossed. Indexed by azimuth around the origin, so a
     box only looks at the rays within its angular extent (the result equals testing every ray).
 
-    Space a ray crossed before its return is empty. ``free_space`` samples it inside one box: what
-    the shape fit's L_free keeps the shape out of (``shape_prior.objective``)."""
+    Space a ray crossed before its return is empty. ``free_space`` samples it inside one box, for
+    the rays that leave the box before their return (past the car: a neighbour, the road, through
+    a pickup's bed): what the shape fit's L_free keeps the shape out of (``shape_prior.objective``).
+    A ray that ends inside the box ends on the car, or on its inside through a window (real LiDAR
+    sees through glass), and is left out: its stretch in front of the car changed nothing measured
+    on the synthetic set, and on real frames it carved cabins away."""
 
     def __init__(self, origin: np.ndarray, returns: np.ndarray) -> None:
         p = np.asarray(returns, np.float64).reshape(-1, 3)
@@ -131,9 +135,10 @@ class FrameRays:
                    max_samples: int, seed: list[int]) -> np.ndarray:
         """(M, 3) object-frame samples of the rays' free stretch inside the box (from
         ``ground_clearance`` above its bottom up; the hinge of L_dim covers outside it): each ray
-        from where it enters the box to ``margin`` metres before its return, sampled every ``step``
-        metres at most (the midpoints of equal pieces, at least one per ray), then at most
-        ``max_samples`` of them (a seeded subset, in order)."""
+        that leaves the box at least ``margin`` metres before its return, from where it enters the
+        box to where it leaves, sampled every ``step`` metres at most (the midpoints of equal
+        pieces, at least one per ray), then at most ``max_samples`` of them (a seeded subset, in
+        order)."""
         if not (margin >= 0 and step > 0 and max_samples >= 0):
             raise ValueError(f"free space needs margin >= 0, step > 0, max_samples >= 0; got {margin}, {step}, {max_samples}")
         h, w, l = box.dimensions[0]
@@ -152,8 +157,8 @@ class FrameRays:
         length = np.linalg.norm(d, axis=1)
         with np.errstate(divide="ignore"):
             start = np.maximum(t_in.max(axis=1), 0.0)
-            end = np.minimum(t_out.min(axis=1), 1.0 - margin / length)
-        keep = (end > start) & (length > 0)
+            end = t_out.min(axis=1)
+            keep = (end > start) & (length > 0) & (end <= 1.0 - margin / length)
         if not keep.any():
             return np.zeros((0, 3))
         start, end, d, length = start[keep], end[keep], d[keep], length[keep]

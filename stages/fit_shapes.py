@@ -19,14 +19,15 @@ shape. Real labels are drawn larger than their cars: ``box_margin`` (the mean ex
 ``box_noise`` (its spread) condition the prior on such a label rather than on the car's own box.
 
 L_free (ours; weight ``w_free_lidar`` for vob, ``w_free_stereo`` for pob, 0 = the paper's
-objective): the space the sensor's rays crossed inside the box before their returns (from the
-LiDAR to its returns; from camera 2 through every stereo pixel;
+objective): the space crossed by the sensor's rays that pass through the box and return beyond
+it (from the LiDAR to its returns; from camera 2 through every stereo pixel;
 ``pipeline.instance_points.FrameRays``) is empty, and L_free keeps the shape out of it. The points
 say where a car's surface is, but nothing in the paper's objective says where it is not: a shape
 filled out to the prior's mean covers the car behind it, the road seen past its roof or through a
 pickup's bed, and those pixels take the wrong car's disparity. ``free_margin`` metres before each
 return are left out (the return's own noise), samples every ``free_step`` metres, at most
-``max_free_points`` per car. On for LiDAR only: stereo rays that miss a glossy car carve it away.
+``max_free_points`` per car. On in demo for LiDAR only: stereo rays that miss a glossy car carve it
+away; off in the paper profile, where it cost the real fixtures (README).
 
 ``box_normalise`` (off by default: DESIGN.md §4 keeps shapes metric, not rescaled to the box): each
 car is fitted in its box scaled per axis to the basis's reference box (``shape_prior.pca``: the
@@ -58,7 +59,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 5
+CODE_VERSION = 6
 
 
 @dataclass(frozen=True)

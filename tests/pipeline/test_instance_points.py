@@ -12,9 +12,10 @@ STEP, MARGIN, CLEARANCE = 0.1, 0.2, 0.05
 
 
 def brute_free_space(origin: np.ndarray, returns: np.ndarray, box: Boxes3D) -> list[np.ndarray]:
-    """Per return (in order), its free samples: the ray o + t (q - o), t in [0, 1 - MARGIN /
-    length], clipped against the box's six faces one at a time (Liang-Barsky), then cut into
-    ceil(length / STEP) + 1 equal pieces whose midpoints are the samples."""
+    """Per return (in order), its free samples: the ray o + t (q - o), t in [0, 1], clipped
+    against the box's six faces one at a time (Liang-Barsky); kept if it leaves the box MARGIN
+    before the return, then cut into ceil(length / STEP) + 1 equal pieces whose midpoints are the
+    samples."""
     h, w, l = box.dimensions[0]
     lower, upper = (-l / 2, -h, -w / 2), (l / 2, -CLEARANCE, w / 2)
     out = []
@@ -22,7 +23,7 @@ def brute_free_space(origin: np.ndarray, returns: np.ndarray, box: Boxes3D) -> l
         o, q = box.rect_to_object(origin[None], 0)[0], box.rect_to_object(p[None], 0)[0]
         d = q - o
         length = float(np.linalg.norm(d))
-        t0, t1 = 0.0, 1.0 - MARGIN / length
+        t0, t1 = 0.0, 1.0
         for a in range(3):
             for bound, sign in ((lower[a], -1.0), (upper[a], 1.0)):
                 # keep sign * (o + t d - bound) <= 0
@@ -34,7 +35,7 @@ def brute_free_space(origin: np.ndarray, returns: np.ndarray, box: Boxes3D) -> l
                     t1 = min(t1, num / den)
                 else:
                     t0 = max(t0, num / den)
-        if t1 <= t0:
+        if t1 <= t0 or t1 > 1.0 - MARGIN / length:
             out.append(np.zeros((0, 3)))
             continue
         n = int(np.ceil(round((t1 - t0) * length / STEP, 9))) + 1
@@ -91,17 +92,18 @@ def test_a_capped_sample_is_a_seeded_ordered_subset(scene) -> None:
     assert len(rays.free_space(boxes[0], MARGIN, STEP, CLEARANCE, 0, [1])) == 0
 
 
-def test_returns_inside_the_margin_or_the_box_stop_their_ray_early() -> None:
-    """A return 0.1 m into the box (less than the margin from where its ray enters): nothing; a
-    return past the box: the whole crossing; a non-finite return is dropped, a return at the
-    origin gives nothing."""
-    box = Boxes3D([[0.0, 1.0, 10.0, 2.0, 2.0, 2.0, 0.0]])  # z from 9 to 11, y from -1 to 1
+def test_only_rays_that_leave_the_box_before_their_return_count() -> None:
+    """A return inside the box (on the car, or inside it through a window) and one just past it
+    (less than the margin): nothing; a return well past the box: the whole crossing; a
+    non-finite return is dropped, a return at the origin gives nothing."""
+    box = Boxes3D([[0.0, 1.0, 10.0, 2.0, 2.0, 2.0, 0.0]])  # z from 9 to 11, y from -2 to 0
     origin = np.zeros(3)
-    returns = np.array([[0.0, 0.0, 9.1], [0.0, 0.0, 20.0], [np.nan, 0.0, 10.0], [0.0, 0.0, 0.0]])
+    returns = np.array([[0.0, 0.0, 10.5], [0.0, 0.0, 11.1], [0.0, 0.0, 20.0], [np.nan, 0.0, 10.0],
+                        [0.0, 0.0, 0.0]])
     rays = FrameRays(origin, returns)
     got = rays.free_space(box, MARGIN, STEP, 0.0, 10**6, [0])
-    assert len(rays.returns) == 3
-    # Only the second ray: 2 m inside the box, 21 equal pieces.
+    assert len(rays.returns) == 4
+    # Only the third ray: 2 m inside the box, 21 equal pieces.
     assert len(got) == 21
     np.testing.assert_allclose(got[:, 2], -1 + (np.arange(21) + 0.5) * 2 / 21, atol=1e-12)
 
