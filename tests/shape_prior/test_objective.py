@@ -88,19 +88,25 @@ def _close(a: np.ndarray, b: np.ndarray, rtol: float = 1e-9) -> None:
     np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * max(1.0, float(np.abs(b).max(initial=0.0))))
 
 
+def assert_compressed_is_full(problem: ShapeFitProblem, b: int, points: np.ndarray, z: np.ndarray) -> tuple:
+    """Instance b's compressed rows at z against its full residuals: the same cost, J^T J and
+    J^T r. Returns both (r, J) pairs."""
+    r_c, j_c = (a[0] for a in problem.compressed(z[None], np.array([b])))
+    r_f, j_f = problem.full_residuals(b, points)(z)
+    _close(0.5 * r_c @ r_c, 0.5 * r_f @ r_f)
+    _close(j_c.T @ j_c, j_f.T @ j_f)
+    _close(j_c.T @ r_c, j_f.T @ r_f)
+    return (r_c, j_c), (r_f, j_f)
+
+
 def test_compressed_residuals_are_exactly_the_full_ones(problem_set) -> None:
     problem, points, dims, zs = problem_set
     active_seen = 0
     for z in zs:
         for b in range(problem.n):
-            r_c, j_c = problem.compressed(z[None], np.array([b]))
-            assert r_c.shape == (1, 3 * K + 2) and j_c.shape == (1, 3 * K + 2, K)
-            r_c, j_c = r_c[0], j_c[0]
-            r_f, j_f = problem.full_residuals(b, points[b])(z)
+            (r_c, j_c), (r_f, _) = assert_compressed_is_full(problem, b, points[b], z)
+            assert r_c.shape == (3 * K + 2,) and j_c.shape == (3 * K + 2, K)
             assert len(r_f) > len(r_c) or len(points[b]) == 0
-            _close(0.5 * r_c @ r_c, 0.5 * r_f @ r_f)
-            _close(j_c.T @ j_c, j_f.T @ j_f)
-            _close(j_c.T @ r_c, j_f.T @ r_f)
             total = problem.terms(z[None], np.array([b]))["total"][0]
             _close(total, r_f @ r_f)
             active_seen = max(active_seen, brute_terms(problem.basis, z, points[b], dims[b])["active"])
@@ -238,16 +244,13 @@ def test_size_prior_objective_compressed_terms_and_start(size_prior_set) -> None
             _close(terms["l_z"][b], dz @ (prior.root.T @ prior.root) @ dz, rtol=1e-9)
             ref = brute_terms(problem.basis, z, points[b], dims[b])
             _close(terms["l_pc"][b], ref["l_pc"], rtol=1e-8)
-            r_c, j_c = (a[0] for a in problem.compressed(z[None], np.array([b])))
-            r_f, j_f = problem.full_residuals(b, points[b])(z)
-            _close(0.5 * r_c @ r_c, 0.5 * r_f @ r_f)
-            _close(j_c.T @ j_c, j_f.T @ j_f)
-            _close(j_c.T @ r_c, j_f.T @ r_f)
+            _, (r_f, _) = assert_compressed_is_full(problem, b, points[b], z)
             _close(terms["total"][b], r_f @ r_f)
 
 
-def test_size_prior_batched_solve_reaches_scipys_minimum(size_prior_set) -> None:
-    problem, points, _, _, _ = size_prior_set
+def solve_against_scipy(problem: ShapeFitProblem, points: list[np.ndarray]):
+    """The batched solve from the problem's start; asserts it reaches scipy's minimum on the full
+    residuals (from the same start) or lower, for every instance."""
     z0 = problem.start()
     idx = np.arange(problem.n)
     res = least_squares_batched(lambda z, i: problem.compressed(z, idx[i]), z0, max_iterations=200)
@@ -256,6 +259,12 @@ def test_size_prior_batched_solve_reaches_scipys_minimum(size_prior_set) -> None
         _, cost_s = solve_scipy(problem.full_residuals(b, points[b]), z0[b])
         r_f, _ = problem.full_residuals(b, points[b])(res.x[b])
         assert 0.5 * float(r_f @ r_f) <= cost_s * (1 + 1e-6) + 1e-12
+    return res
+
+
+def test_size_prior_batched_solve_reaches_scipys_minimum(size_prior_set) -> None:
+    problem, points, _, _, _ = size_prior_set
+    solve_against_scipy(problem, points)
 
 
 def test_size_prior_must_match_k(basis: ShapeBasis, size_prior_set) -> None:
@@ -299,12 +308,9 @@ def test_free_space_term_compressed_and_brute_force(free_space_set) -> None:
             w = problem.weights
             _close(terms["total"][b], w.w_pc * ref["l_pc"] + w.w_dim * ref["l_dim"] + w.w_z * ref["l_z"]
                    + w.w_free * terms["l_free"][b], rtol=1e-8)
-            r_c, j_c = (a[0] for a in problem.compressed(z[None], np.array([b])))
-            r_f, j_f = problem.full_residuals(b, points[b])(z)
+            _, (r_f, _) = assert_compressed_is_full(problem, b, points[b], z)
             assert len(r_f) == len(problem.full_residuals(b, points[b])(np.zeros(K))[0])
-            _close(0.5 * r_c @ r_c, 0.5 * r_f @ r_f)
-            _close(j_c.T @ j_c, j_f.T @ j_f)
-            _close(j_c.T @ r_c, j_f.T @ r_f)
+            _close(terms["total"][b], r_f @ r_f)
     assert active_seen > 50  # the hinge really was exercised
     # Off (w_free = 0): the samples change nothing.
     off = ShapeFitProblem(problem.basis, K, points, dims, FitWeights(10.0 / 3.0, 1.0, 1.0), free_points=free)
@@ -314,17 +320,10 @@ def test_free_space_term_compressed_and_brute_force(free_space_set) -> None:
 
 
 def test_free_space_batched_solve_reaches_scipys_minimum_and_empties_the_samples(free_space_set) -> None:
-    problem, points, _, _, free = free_space_set
-    z0 = problem.start()
-    idx = np.arange(problem.n)
-    res = least_squares_batched(lambda z, i: problem.compressed(z, idx[i]), z0, max_iterations=200)
-    assert np.all(res.usable)
-    for b in range(problem.n):
-        _, cost_s = solve_scipy(problem.full_residuals(b, points[b]), z0[b])
-        r_f, _ = problem.full_residuals(b, points[b])(res.x[b])
-        assert 0.5 * float(r_f @ r_f) <= cost_s * (1 + 1e-6) + 1e-12
+    problem, points, _, _, _ = free_space_set
+    res = solve_against_scipy(problem, points)
     # The free space pushed the shape away: less of it inside the shape than at the start.
-    before, after = problem.terms(z0)["l_free"], problem.terms(res.x)["l_free"]
+    before, after = problem.terms(problem.start())["l_free"], problem.terms(res.x)["l_free"]
     assert after[0] < 0.5 * before[0]
 
 
