@@ -42,7 +42,7 @@ class FramePoints:
     def __init__(self, rect_points: np.ndarray) -> None:
         p = np.asarray(rect_points, np.float64).reshape(-1, 3)
         self.points = p[np.all(np.isfinite(p), axis=1)]
-        self._order = np.argsort(self.points[:, 0], kind="stable")
+        self._order = np.argsort(self.points[:, 0])  # any order among ties: near() sorts its picks
         self._xs = self.points[self._order, 0]
 
     def near(self, box: Boxes3D, enlarge: float) -> np.ndarray:
@@ -104,12 +104,12 @@ class FrameRays:
         self.origin = np.asarray(origin, np.float64).reshape(3)
         if not np.all(np.isfinite(self.origin)):
             raise ValueError(f"the rays' origin must be finite, got {self.origin.tolist()}")
-        self.returns = p[np.all(np.isfinite(p), axis=1)]
-        d = self.returns - self.origin
-        azimuth = np.arctan2(d[:, 0], d[:, 2])
-        self._order = np.argsort(azimuth, kind="stable")
+        self.returns = p if np.isfinite(p).all() else p[np.isfinite(p).all(axis=1)]
+        dx, dz = self.returns[:, 0] - self.origin[0], self.returns[:, 2] - self.origin[2]
+        azimuth = np.arctan2(dx, dz)
+        self._order = np.argsort(azimuth)  # any order: each box sorts its picks
         self._azimuth = azimuth[self._order]
-        self._range = np.hypot(d[:, 0], d[:, 2])
+        self._range = np.sqrt(dx * dx + dz * dz)
 
     def _candidates(self, box: Boxes3D) -> np.ndarray:
         """Indices (ascending) of the rays whose horizontal extent can reach the box's footprint."""
