@@ -383,6 +383,9 @@ def test_a_car_smaller_than_the_library_fits_only_box_normalised(runs) -> None:
     ("fit_shapes.box_noise=[0.1,0.1]", r"fit_shapes.box_noise: expected 3 values, got 2"),
     ("fit_shapes.box_margin=[0.1,0.1,nan]", r"fit_shapes.box_margin\[2\]: expected a finite number, got nan"),
     ("render_pseudo_gt.clip_margin=-0.1", "clip_margin must be a finite number of metres >= 0"),
+    ("fit_shapes.w_free_lidar=-1", r"w_free_lidar >= 0, .* required, got \(-1.0,"),
+    ("fit_shapes.free_step=0", r"free_step > 0 .* required, got .*, 0.0, 4096\)"),
+    ("fit_shapes.free_margin=nan", r"fit_shapes.free_margin: expected a finite number, got nan"),
 ])
 def test_bad_size_prior_and_clip_parameters_are_named(tmp_path: Path, override: str, message: str) -> None:
     with pytest.raises(ValueError, match=message):
