@@ -10,9 +10,9 @@ the shape code z (K coefficients of a ``ShapeBasis``) minimises
            | |R (z - m_b)|^2                             or a prior per box (``SizePrior``)
     L_free = sum_j min(phi(q_j; z), 0)^2                nothing of the shape where a ray saw through
 
-The last term is ours, not the paper's: ``q_j`` are samples of the sensor's rays inside the box
-before they hit anything (``pipeline.instance_points.free_space_points``). Space a ray crossed is
-empty, so the shape must not cover it; L_dim says the same of the space outside the box. Points say
+The last term is ours, not the paper's: ``q_j`` are samples, inside the box, of the sensor's rays
+that cross it and return beyond it (``pipeline.instance_points.FrameRays.free_space``). Space a ray
+crossed is empty, so the shape must not cover it; L_dim says the same of the space outside the box. Points say
 where the surface is, free space where it is not, which is what fixes a shape's silhouette against
 what shows past it (a neighbour, the road through a pickup's bed).
 
@@ -23,8 +23,8 @@ in voxel units the first components follow the points and the last stay near the
 L_dim is a sum over voxel centres: a hinge that is zero until the shape pokes out of the box.
 
 As least squares: residuals ``sqrt(w_pc / n) phi(p_i)``, ``sqrt(w_dim) min(phi(v), 0)``,
-``sqrt(w_z) z_k / sigma_k`` and ``sqrt(w_free) min(phi(q_j), 0)``, cost ``0.5 * sum r^2 = 0.5 L``. The point residuals are affine in z
-(the points are fixed in the object frame), so their block is a constant quadratic form; only the
+``sqrt(w_z) z_k / sigma_k`` and ``sqrt(w_free) min(phi(q_j), 0)``, cost ``0.5 * sum r^2 = 0.5 L``.
+The point residuals are affine in z (the points are fixed in the object frame), so their block is a constant quadratic form; only the
 hinge changes with z, and only on voxels where some shape within ``reach_sigmas`` of the mean can be
 inside; the free-space hinge's samples are few (thousands) and checked at every z.
 ``ShapeFitProblem.compressed`` hands the solver an exactly equivalent linearisation of

@@ -24,9 +24,9 @@ it (from the LiDAR to its returns; from camera 2 through every stereo pixel;
 ``pipeline.instance_points.FrameRays``) is empty, and L_free keeps the shape out of it. The points
 say where a car's surface is, but nothing in the paper's objective says where it is not: a shape
 filled out to the prior's mean covers the car behind it, the road seen past its roof or through a
-pickup's bed, and those pixels take the wrong car's disparity. ``free_margin`` metres before each
-return are left out (the return's own noise), samples every ``free_step`` metres, at most
-``max_free_points`` per car. On in demo for LiDAR only: stereo rays that miss a glossy car carve it
+pickup's bed, and those pixels take the wrong car's disparity. A ray counts if it leaves the box
+``free_margin`` metres before its return (the return's own noise); samples every ``free_step``
+metres, at most ``max_free_points`` per car. On in demo for LiDAR only: stereo rays that miss a glossy car carve it
 away; off in the paper profile, where it cost the real fixtures (README).
 
 ``box_normalise`` (off by default: DESIGN.md §4 keeps shapes metric, not rescaled to the box): each
