@@ -24,11 +24,11 @@ L_dim is a sum over voxel centres: a hinge that is zero until the shape pokes ou
 
 As least squares: residuals ``sqrt(w_pc / n) phi(p_i)``, ``sqrt(w_dim) min(phi(v), 0)``,
 ``sqrt(w_z) z_k / sigma_k`` and ``sqrt(w_free) min(phi(q_j), 0)``, cost ``0.5 * sum r^2 = 0.5 L``.
-The point residuals are affine in z (the points are fixed in the object frame), so their block is a constant quadratic form; only the
-hinge changes with z, and only on voxels where some shape within ``reach_sigmas`` of the mean can be
-inside; the free-space hinge's samples are few (thousands) and checked at every z.
-``ShapeFitProblem.compressed`` hands the solver an exactly equivalent linearisation of
-3K + 2 rows per instance (same cost, same J^T J and J^T r at every z), which is what makes thousands
+The point residuals are affine in z (the points are fixed in the object frame), so their block is a
+constant quadratic form; only the hinges change with z: the box's only on voxels where some shape
+within ``reach_sigmas`` of the mean can be inside, the free space's on its samples (hundreds to
+thousands per car, all checked at every z). ``ShapeFitProblem.compressed`` hands the solver an
+exactly equivalent linearisation of 3K + 2 rows per instance (same cost, same J^T J and J^T r at every z), which is what makes thousands
 of instances one vectorised solve; ``ShapeFitProblem.full_residuals`` gives the uncompressed vectors
 that scipy and Ceres solve in the tests and benchmarks.
 """
