@@ -81,12 +81,6 @@ def subsample(points: np.ndarray, max_points: int, seed: list[int]) -> np.ndarra
     return points[np.sort(pick)]
 
 
-def camera_centre(P: np.ndarray) -> np.ndarray:
-    """(3,) the optical centre of a 3x4 projection matrix in the frame it projects from."""
-    P = np.asarray(P, np.float64)
-    return -np.linalg.solve(P[:, :3], P[:, 3])
-
-
 class FrameRays:
     """A frame's sensor rays, from ``origin`` (the LiDAR, or camera 2 for stereo points) to each
     finite return, for sampling the space they crossed. Indexed by azimuth around the origin, so a
@@ -127,8 +121,8 @@ class FrameRays:
             windows = [(-np.pi, hi), (lo + 2 * np.pi, np.pi)]
         elif hi > np.pi:
             windows = [(lo, np.pi), (-np.pi, hi - 2 * np.pi)]
-        idx = np.concatenate([self._order[np.searchsorted(self._azimuth, a, "left"):np.searchsorted(self._azimuth, b, "right")]
-                              for a, b in windows])
+        spans = [(np.searchsorted(self._azimuth, a, "left"), np.searchsorted(self._azimuth, b, "right")) for a, b in windows]
+        idx = np.concatenate([self._order[i:j] for i, j in spans])
         return np.sort(idx[self._range[idx] >= dist - r])
 
     def free_space(self, box: Boxes3D, margin: float, step: float, ground_clearance: float,
@@ -140,7 +134,8 @@ class FrameRays:
         pieces, at least one per ray), then at most ``max_samples`` of them (a seeded subset, in
         order)."""
         if not (margin >= 0 and step > 0 and max_samples >= 0):
-            raise ValueError(f"free space needs margin >= 0, step > 0, max_samples >= 0; got {margin}, {step}, {max_samples}")
+            raise ValueError("free space needs margin >= 0, step > 0, max_samples >= 0; "
+                             f"got {margin}, {step}, {max_samples}")
         h, w, l = box.dimensions[0]
         idx = self._candidates(box)
         if not len(idx) or max_samples == 0:

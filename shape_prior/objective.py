@@ -28,9 +28,10 @@ The point residuals are affine in z (the points are fixed in the object frame), 
 constant quadratic form; only the hinges change with z: the box's only on voxels where some shape
 within ``reach_sigmas`` of the mean can be inside, the free space's on its samples (hundreds to
 thousands per car, all checked at every z). ``ShapeFitProblem.compressed`` hands the solver an
-exactly equivalent linearisation of 3K + 2 rows per instance (same cost, same J^T J and J^T r at every z), which is what makes thousands
-of instances one vectorised solve; ``ShapeFitProblem.full_residuals`` gives the uncompressed vectors
-that scipy and Ceres solve in the tests and benchmarks.
+exactly equivalent linearisation of 3K + 2 rows per instance (same cost, same J^T J and J^T r at
+every z), which is what makes thousands of instances one vectorised solve;
+``ShapeFitProblem.full_residuals`` gives the uncompressed vectors that scipy and Ceres solve in the
+tests and benchmarks.
 """
 from __future__ import annotations
 
@@ -169,7 +170,8 @@ class ShapeFitProblem:
         if not counts.sum() or self.weights.w_free == 0:
             return np.zeros(0, np.int64), np.zeros((0, self.k)), np.zeros(0)
         owner = np.repeat(np.arange(len(idx)), counts)
-        rows = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(self._free_start[idx], counts)
+        within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)  # position in its slice
+        rows = within + np.repeat(self._free_start[idx], counts)
         cols = self._free_cols[rows]
         phi = cols[:, 0] + np.einsum("ak,ak->a", cols[:, 1:], z[owner])
         act = phi < 0

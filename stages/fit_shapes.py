@@ -3,8 +3,8 @@
 Points come from LiDAR (``pseudo_gt.variant = "vob"``) or from the init-disparity map back-projected
 inside the car's 2D box (``"pob"``, no LiDAR at all); either way those inside the GT 3D box
 (enlarged by ``box_enlarge``, bottom raised by ``ground_clearance``), in the box's object frame. z
-minimises w_pc L_pc + w_dim L_dim + w_z L_z + w_free L_free (``shape_prior.objective``) with the batched
-Levenberg-Marquardt solver (``shape_prior.solver``): every instance of a chunk of frames in one
+minimises w_pc L_pc + w_dim L_dim + w_z L_z + w_free L_free (``shape_prior.objective``) with the
+batched Levenberg-Marquardt solver (``shape_prior.solver``): every instance of a chunk of frames in one
 vectorised solve. Fewer than ``min_points`` points: the mean shape (z = 0, as in the paper; the
 box's mean shape under ``size_prior``).
 
@@ -26,8 +26,8 @@ say where a car's surface is, but nothing in the paper's objective says where it
 filled out to the prior's mean covers the car behind it, the road seen past its roof or through a
 pickup's bed, and those pixels take the wrong car's disparity. A ray counts if it leaves the box
 ``free_margin`` metres before its return (the return's own noise); samples every ``free_step``
-metres, at most ``max_free_points`` per car. On in demo for LiDAR only: stereo rays that miss a glossy car carve it
-away; off in the paper profile, where it cost the real fixtures (README).
+metres, at most ``max_free_points`` per car. On in demo for LiDAR only: stereo rays that miss a
+glossy car carve it away; off in the paper profile, where it cost the real fixtures (README).
 
 ``box_normalise`` (off by default: DESIGN.md §4 keeps shapes metric, not rescaled to the box): each
 car is fitted in its box scaled per axis to the basis's reference box (``shape_prior.pca``: the
@@ -112,7 +112,8 @@ class FitShapesParams:
         if len(self.box_margin) != 3 or not all(np.isfinite(v) for v in self.box_margin):
             raise ValueError(f"box_margin must be three lengths in metres (h, w, l), got {self.box_margin}")
         free = (self.w_free_lidar, self.w_free_stereo, self.free_margin, self.free_step, self.max_free_points)
-        if not (min(free[:3]) >= 0 and all(np.isfinite(free[:4])) and self.free_step > 0 and self.max_free_points >= 0):
+        non_negative = all(np.isfinite(v) and v >= 0 for v in (self.w_free_lidar, self.w_free_stereo, self.free_margin))
+        if not (non_negative and np.isfinite(self.free_step) and self.free_step > 0 and self.max_free_points >= 0):
             raise ValueError("w_free_lidar >= 0, w_free_stereo >= 0, free_margin >= 0, free_step > 0 and "
                              f"max_free_points >= 0 required, got {free}")
 
@@ -189,8 +190,8 @@ def fit_problem(basis, params: FitShapesParams, variant: str, rows: list[dict], 
     free = None if free is None else [in_basis_frame(r, q)[0] for r, q in zip(rows, free)]
     prior = basis.size_prior(params.k, params.box_noise, params.box_margin) if params.size_prior else None
     return ShapeFitProblem(basis, params.k, [f[0] for f in frames], np.array([f[1] for f in frames]).reshape(-1, 3),
-                           FitWeights(params.w_pc, params.w_dim, params.w_z, params.w_free(variant)), params.reach_sigmas,
-                           prior, free)
+                           FitWeights(params.w_pc, params.w_dim, params.w_z, params.w_free(variant)),
+                           params.reach_sigmas, prior, free)
 
 
 def free_space_of(ctx: StageContext, rows: list[dict]) -> list[np.ndarray]:
@@ -230,10 +231,10 @@ def _read_lidar(path: Path) -> tuple[np.ndarray, int]:
 def instance_inputs(ctx: StageContext, layout, image_id: str, calib, records) -> tuple[list, list, list, int]:
     """(rect points of the frame for vob | the disparity map for pob) -> per-record point arrays,
     their counts inside the box before subsampling, their free-space samples (none where the
-    variant's L_free weight is 0), and the non-finite LiDAR rows dropped. ``records``: (label line, KittiObject) pairs."""
+    variant's L_free weight is 0), and the non-finite LiDAR rows dropped. ``records``: (label
+    line, KittiObject) pairs."""
     from pipeline.geometry import Boxes3D
-    from pipeline.instance_points import FramePoints, FrameRays, camera_centre, disparity_points, \
-        points_in_object_frame, subsample
+    from pipeline.instance_points import FramePoints, FrameRays, disparity_points, points_in_object_frame, subsample
 
     p, variant = ctx.params, ctx.extra["pseudo_gt"].variant
     rect = disp = None
@@ -253,7 +254,7 @@ def instance_inputs(ctx: StageContext, layout, image_id: str, calib, records) ->
         rays = None
         if p.w_free(variant) > 0:
             h, w = disp.shape
-            rays = FrameRays(camera_centre(calib.P2), disparity_points(disp, calib, (0, 0, w - 1, h - 1)))
+            rays = FrameRays(calib.camera_center(2), disparity_points(disp, calib, (0, 0, w - 1, h - 1)))
     kept, in_box, free = [], [], []
     for line, rec in records:
         box = Boxes3D([[*rec.location, *rec.dimensions, rec.rotation_y]])
@@ -328,6 +329,12 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     return frames
 
 
+def _loss_columns(terms: dict[str, np.ndarray], i: int) -> dict[str, float]:
+    """Instance i's row columns of ``ShapeFitProblem.terms``: each term and ``loss`` (the total)."""
+    columns = {key: float(terms[key][i]) for key in ("l_pc", "l_dim", "l_z", "l_free")}
+    return columns | {"loss": float(terms["total"][i])}
+
+
 def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.ndarray],
            free_of: dict[int, np.ndarray]) -> None:
     """Fill in the rows of ``boxed`` instances: the terms at the prior's mean (where every fit
@@ -344,8 +351,7 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     z0 = problem.start()
     start = problem.terms(z0)
     for i, r in enumerate(boxed):
-        initial = {"l_pc": float(start["l_pc"][i]), "l_dim": float(start["l_dim"][i]),
-                   "l_z": float(start["l_z"][i]), "l_free": float(start["l_free"][i]), "loss": float(start["total"][i])}
+        initial = _loss_columns(start, i)
         r.update(initial, z=[float(v) for v in z0[i]], **{f"{key}_initial": v for key, v in initial.items()})
     sel = np.flatnonzero([id(r) in points_of for r in boxed])
     if not len(sel):
@@ -360,9 +366,7 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     beyond = problem.outside_reach_violation(z_all)
     for j, i in enumerate(sel):
         r = boxed[i]
-        r.update(z=[float(v) for v in res.x[j]], l_pc=float(end["l_pc"][j]), l_dim=float(end["l_dim"][j]),
-                 l_z=float(end["l_z"][j]), l_free=float(end["l_free"][j]), loss=float(end["total"][j]),
-                 iterations=int(res.iterations[j]),
+        r.update(_loss_columns(end, j), z=[float(v) for v in res.x[j]], iterations=int(res.iterations[j]),
                  termination=TERMINATION[int(res.termination[j])], fit_seconds=seconds)
         if not res.usable[j] or not np.isfinite(end["total"][j]):
             r.update(status="diverged", reason=res.message(j))

@@ -1,12 +1,12 @@
-"""Free-space samples of sensor rays (pipeline.instance_points.FrameRays) against a brute-force
-march along every ray, and the camera centre against a constructed projection."""
+"""Free-space samples of sensor rays (pipeline.instance_points.FrameRays) against an independent
+clip of every ray against the box."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from pipeline.geometry import Boxes3D
-from pipeline.instance_points import FrameRays, camera_centre
+from pipeline.instance_points import FrameRays
 
 STEP, MARGIN, CLEARANCE = 0.1, 0.2, 0.05
 
@@ -118,12 +118,3 @@ def test_bad_arguments_are_refused() -> None:
     with pytest.raises(ValueError, match="free space needs"):
         rays.free_space(box, -1.0, STEP, 0.0, 10, [0])
 
-
-def test_camera_centre_of_a_constructed_projection() -> None:
-    k = np.array([[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1]])
-    angle = 0.2
-    r = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
-    centre = np.array([0.3, -1.2, 2.0])
-    P = k @ np.hstack([r, (-r @ centre)[:, None]])
-    np.testing.assert_allclose(camera_centre(P), centre, atol=1e-9)
-    np.testing.assert_allclose(P @ np.r_[camera_centre(P), 1.0], 0.0, atol=1e-9)

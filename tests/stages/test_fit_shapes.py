@@ -128,6 +128,55 @@ def test_the_variants_take_points_from_different_sources(runs) -> None:
     assert [r["n_points_in_box"] for r in a] != [r["n_points_in_box"] for r in b]
 
 
+
+def test_stereo_free_space_runs_from_camera_2(store_copy: Path) -> None:
+    """pob with w_free_stereo > 0 (off in the profiles): free-space samples for most cars, inside
+    their boxes, each on camera 2's ray through a pixel centre whose stereo point lies at least the
+    margin beyond it; the stored losses include L_free."""
+    from pipeline.geometry import Boxes3D
+    from pipeline.kitti import read_calib
+
+    pipe, out = run_fit(store_copy, "pseudo_gt.variant=pob", "fit_shapes.w_free_stereo=0.5")
+    params = pipe.config["fit_shapes"]
+    assert params.w_free("pob") == 0.5
+    ok = [r for r in load_instances(out) if r["status"] == "ok"]
+    free = free_space_of(pipe.context("fit-shapes"), ok)
+    assert [len(q) for q in free] == [r["n_free_points"] for r in ok]
+    assert np.mean([len(q) > 0 for q in free]) > 0.5
+    from stages.init_disparity import load_disparity
+
+    root = dataset_root(pipe.store.version_dir("dataset", pipe.resolve("dataset").version))
+    disp_dir = pipe.store.version_dir("init-disparity", pipe.resolve("init-disparity").version)
+
+    def calib_of(image_id: str):
+        return read_calib(root / "training" / "calib" / f"{image_id}.txt")
+
+    disparity = {i: load_disparity(disp_dir, i) for i in {r["image_id"] for r in ok}}
+    for r, q in zip(ok, free):
+        if not len(q):
+            continue
+        centre = calib_of(r["image_id"]).camera_center(2)
+        fb = calib_of(r["image_id"]).fu * calib_of(r["image_id"]).baseline
+        box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+        rect = box.object_to_rect(q, 0)
+        assert np.all(rect[:, 2] - centre[2] > 0)
+        assert np.all(np.abs(q[:, 0]) <= r["l"] / 2 + 1e-9) and np.all(np.abs(q[:, 2]) <= r["w"] / 2 + 1e-9)
+        # Each sample projects onto a pixel centre whose stereo point lies beyond it on its ray:
+        # farther by at least the margin (along the ray; in depth at least margin * cos).
+        uv, depth = calib_of(r["image_id"]).rect_to_img(rect, 2)
+        pix = np.round(uv).astype(int)
+        np.testing.assert_allclose(uv, pix, atol=1e-6)
+        d = disparity[r["image_id"]][pix[:, 1], pix[:, 0]]
+        assert np.all(d > 0)
+        ray_len = np.linalg.norm(rect - centre, axis=1)
+        assert np.all((fb / d - depth) * ray_len / depth >= params.free_margin - 1e-6)
+    assert any(r["l_free_initial"] > 0 for r in ok)
+    for r in ok:
+        total = (params.w_pc * r["l_pc"] + params.w_dim * r["l_dim"] + params.w_z * r["l_z"]
+                 + params.w_free("pob") * r["l_free"])
+        assert r["loss"] == pytest.approx(total, rel=1e-9, abs=1e-12)
+
+
 # ---- bad inputs ---------------------------------------------------------------------------------
 
 def _label(kind: str, h: float, w: float, l: float, x: float, y: float, z: float, ry: float = 0.0) -> str:
