@@ -9,12 +9,21 @@ the shape code z (K coefficients of a ``ShapeBasis``) minimises
     L_z    = sum_k (z_k / sigma_k)^2                    the PCA prior
            | |R (z - m_b)|^2                             or a prior per box (``SizePrior``)
     L_free = sum_j min(phi(q_j; z), 0)^2                nothing of the shape where a ray saw through
+    L_shift = sum_a (s_a / sigma_a)^2                      the shape's offset s in its box (optional)
 
 The last term is ours, not the paper's: ``q_j`` are samples, inside the box, of the sensor's rays
 that cross it and return beyond it (``pipeline.instance_points.FrameRays.free_space``). Space a ray
 crossed is empty, so the shape must not cover it; L_dim says the same of the space outside the box. Points say
 where the surface is, free space where it is not, which is what fixes a shape's silhouette against
 what shows past it (a neighbour, the road through a pickup's bed).
+
+The shift s (ours too) lets the shape sit off the box's centre: phi is the shape's field at
+``x - s``, the points and samples seen from a shape moved by s, and L_dim's box seen from it moved
+by -s. Real labels are drawn larger than their cars and not always around their middle (a box
+overhanging a car's rear by 25 cm); with s = 0 a shape centred in such a box cannot reach the
+points at the end it overhangs. L_shift, the Gaussian prior of the offset, has weight 1. At a
+fixed s the problem is the one above (the points are moved, not the shape), so the z-solve is
+unchanged; ``shift_fit`` solves for s at a fixed z, and fit-shapes alternates the two.
 
 where phi is the shape's signed distance **in voxel units** (metres / voxel size), the usual unit of
 a TSDF. The unit matters: with phi in metres, a 2 cm misfit is 4e-4 against a prior term of order 1,
@@ -78,11 +87,15 @@ class ShapeFitProblem:
     docstring); ``outside_reach_violation`` checks afterwards that no voxel beyond it went inside.
     ``prior`` replaces the PCA prior by the size-conditioned one: L_z = |root (z - mean(dims_b))|^2.
     ``free_points[b]`` is instance b's (m_b, 3) free-space samples (object frame), for L_free.
+    ``shifts`` (B, 3) are the shapes' offsets in their boxes (object frame, x y z; zeros by
+    default) and ``shift_sigma`` (3,) the prior's standard deviations in metres (0: that axis
+    stays fixed; None: no shift prior, and ``shifts`` must be zero).
     """
 
     def __init__(self, basis: ShapeBasis, k: int, points: Sequence[np.ndarray], dims: np.ndarray,
                  weights: FitWeights, reach_sigmas: float = 6.0, prior: SizePrior | None = None,
-                 free_points: Sequence[np.ndarray] | None = None) -> None:
+                 free_points: Sequence[np.ndarray] | None = None, shifts: np.ndarray | None = None,
+                 shift_sigma: Sequence[float] | None = None) -> None:
         if not 1 <= k <= basis.n_components:
             raise ValueError(f"k must be in [1, {basis.n_components}], got {k}")
         dims = np.asarray(dims, dtype=np.float64).reshape(-1, 3)
@@ -94,6 +107,7 @@ class ShapeFitProblem:
         if prior is not None and prior.k != k:
             raise ValueError(f"the size prior has {prior.k} coefficients, the fit {k}")
         self.prior = prior
+        self._set_shifts(shifts, shift_sigma)
         # None: the PCA prior, sum (z_k / sigma_k)^2 (kept on its own arithmetic path)
         self.prior_mean = prior.mean(dims) if prior is not None else None
         scale = 1.0 / basis.grid.voxel_size  # metres -> voxel units
@@ -108,6 +122,9 @@ class ShapeFitProblem:
         self._mean_all, self._comps_all = mean, comps
         self._centres_r = basis.grid.points()[self.reach]
         self.n_points = np.array([len(p) for p in points], np.int64)
+        self._point_start = np.concatenate([[0], np.cumsum(self.n_points)])
+        self._points_flat = (np.concatenate([np.asarray(q, np.float64).reshape(-1, 3) for q in points])
+                             if self.n_points.sum() else np.zeros((0, 3)))
         self._point_gram = self._point_quadratic_forms(points, scale)
         self._set_free_points(free_points, scale)
         # Screening for the hinge (exact): phi_v(z) >= phi_v(c) - |c_v| |z - c| (Cauchy-Schwarz),
@@ -120,11 +137,41 @@ class ShapeFitProblem:
         self._candidates: list[np.ndarray] = [np.zeros(0, np.int64)] * self.n
         self._wide = np.flatnonzero(self._mean_r < 3 * self._rho * self._cnorm_r)
 
+    def _set_shifts(self, shifts: np.ndarray | None, shift_sigma: Sequence[float] | None) -> None:
+        self.shifts = np.zeros((self.n, 3)) if shifts is None else np.array(shifts, np.float64).reshape(-1, 3)
+        if len(self.shifts) != self.n or not np.all(np.isfinite(self.shifts)):
+            raise ValueError(f"shifts must be ({self.n}, 3) finite offsets, got shape {np.shape(shifts)}")
+        if shift_sigma is None:
+            if np.any(self.shifts != 0):
+                raise ValueError("shifts other than zero need a shift_sigma (their prior)")
+            self.shift_sigma = None
+            return
+        sigma = np.asarray(shift_sigma, np.float64)
+        if sigma.shape != (3,) or not np.all(np.isfinite(sigma) & (sigma >= 0)):
+            raise ValueError(f"shift_sigma must be three standard deviations >= 0 (x, y, z), got {shift_sigma}")
+        fixed = sigma == 0
+        if np.any(self.shifts[:, fixed] != 0):
+            raise ValueError(f"shifts must be zero along the axes whose shift_sigma is 0, got {shift_sigma}")
+        self.shift_sigma = sigma
+
+    @property
+    def shift_axes(self) -> np.ndarray:
+        """The axes (0 x, 1 y, 2 z) along which a shape may move: those with shift_sigma > 0."""
+        return np.zeros(0, np.int64) if self.shift_sigma is None else np.flatnonzero(self.shift_sigma > 0)
+
+    def l_shift(self, shifts: np.ndarray | None = None, idx: np.ndarray | None = None) -> np.ndarray:
+        """(b,) L_shift of ``shifts`` (the problem's own by default)."""
+        idx = np.arange(self.n) if idx is None else np.asarray(idx)
+        s = self.shifts[idx] if shifts is None else np.asarray(shifts, np.float64).reshape(len(idx), 3)
+        axes = self.shift_axes
+        return np.sum((s[:, axes] / self.shift_sigma[axes]) ** 2, axis=1) if len(axes) else np.zeros(len(idx))
+
     def _outside(self, centres: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
-        """(b, V) voxel centres outside each instance's box."""
+        """(b, V) voxel centres (the shape's frame) outside each instance's box (at -shift)."""
         dims = self.dims if idx is None else self.dims[idx]
+        shift = self.shifts if idx is None else self.shifts[idx]
         h, w, l = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
-        x, y, z = centres[None, :, 0], centres[None, :, 1], centres[None, :, 2]
+        x, y, z = (centres[None, :, a] + shift[:, a:a + 1] for a in range(3))
         inside = (np.abs(x) <= l / 2) & (np.abs(z) <= w / 2) & (y >= -h) & (y <= 0)
         return ~inside
 
@@ -136,8 +183,7 @@ class ShapeFitProblem:
         nonempty = [b for b in range(self.n) if len(points[b])]
         if not nonempty:
             return gram
-        allp = np.concatenate([np.asarray(points[b], np.float64).reshape(-1, 3) for b in nonempty])
-        owner = np.repeat(nonempty, [len(points[b]) for b in nonempty])
+        allp = np.concatenate([np.asarray(points[b], np.float64).reshape(-1, 3) - self.shifts[b] for b in nonempty])
         cols = basis_at_points(self.basis.mean, self.basis.components, self.basis.grid, allp[None], k=self.k)[0]
         # Column order [components..., mean]: the constant is G's last row and column.
         a = np.concatenate([cols[:, 1:], cols[:, :1]], axis=1) * scale
@@ -160,7 +206,9 @@ class ShapeFitProblem:
         allq = np.concatenate(sets) if self.n_free.sum() else np.zeros((0, 3))
         if not np.all(np.isfinite(allq)):
             raise ValueError("free-space samples must be finite")
-        self._free_cols = (basis_at_points(self.basis.mean, self.basis.components, self.basis.grid, allq[None],
+        self._free_flat = allq
+        shifted = allq - np.repeat(self.shifts, self.n_free, axis=0)
+        self._free_cols = (basis_at_points(self.basis.mean, self.basis.components, self.basis.grid, shifted[None],
                                            k=self.k)[0] * scale if len(allq) else np.zeros((0, self.k + 1)))
 
     def _active_free(self, z: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -218,13 +266,15 @@ class ShapeFitProblem:
         l_z = np.sum(self._prior_residual(z, idx, 1.0) ** 2, axis=1)
         f_owner, _, f_phi = self._active_free(z, idx)
         l_free = np.bincount(f_owner, weights=f_phi**2, minlength=len(idx))
+        l_shift = self.l_shift(idx=idx)
         w = self.weights
-        return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z, "l_free": l_free,
-                "total": w.w_pc * l_pc + w.w_dim * l_dim + w.w_z * l_z + w.w_free * l_free}
+        return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z, "l_free": l_free, "l_shift": l_shift,
+                "total": w.w_pc * l_pc + w.w_dim * l_dim + w.w_z * l_z + w.w_free * l_free + l_shift}
 
     def compressed(self, z: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (b, 3K+2) and Jacobian (b, 3K+2, K) equivalent to the full ones at z:
-        0.5 |r|^2 = 0.5 L(z), and the same J^T J and J^T r."""
+        0.5 |r|^2 = 0.5 L(z), and the same J^T J and J^T r. With a shift prior, one more row:
+        sqrt(L_shift), constant in z."""
         k, w = self.k, self.weights
         b = len(idx)
         z = np.asarray(z, np.float64)
@@ -248,6 +298,9 @@ class ShapeFitProblem:
         sw = np.sqrt(w.w_z)
         r = np.concatenate([r_pc, rd[:, :, k], self._prior_residual(z, idx, sw)], axis=1)
         jac = np.concatenate([j_pc, rd[:, :, :k], np.broadcast_to(self._prior_jacobian(sw), (b, k, k))], axis=1)
+        if self.shift_sigma is not None:
+            r = np.concatenate([r, np.sqrt(self.l_shift(idx=idx))[:, None]], axis=1)
+            jac = np.concatenate([jac, np.zeros((b, 1, k))], axis=1)
         return r, jac
 
     def start(self) -> np.ndarray:
@@ -271,17 +324,20 @@ class ShapeFitProblem:
 
     def full_residuals(self, b: int, points: np.ndarray):
         """For instance b, ``fun(z) -> (r, J)`` with every residual row (points, reach voxels
-        outside the box, prior, free-space samples) uncompressed: what a one-problem solver
-        (scipy, Ceres) is given."""
+        outside the box, prior, free-space samples, and the shift prior's constant rows where
+        there is one) uncompressed: what a one-problem solver (scipy, Ceres) is given.
+        ``points`` as given to the problem (the box's frame)."""
         w, k = self.weights, self.k
         scale = 1.0 / self.basis.grid.voxel_size
-        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        pts = np.asarray(points, np.float64).reshape(-1, 3) - self.shifts[b]
         cols = basis_at_points(self.basis.mean, self.basis.components, self.basis.grid, pts[None], k=k)[0] * scale
         wp = np.sqrt(w.w_pc / max(len(pts), 1))
         outside = self._outside(self._centres_r, np.array([b]))[0]
         mean_o, comps_o = self._mean_r[outside], self._comps_r[:, outside]
         sw, sz, sf = np.sqrt(w.w_dim), np.sqrt(w.w_z), np.sqrt(w.w_free)
         free = self._free_cols[self._free_start[b]:self._free_start[b + 1]] if w.w_free > 0 else np.zeros((0, k + 1))
+        axes = self.shift_axes
+        shift_rows = self.shifts[b, axes] / self.shift_sigma[axes] if len(axes) else np.zeros(0)
 
         def fun(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             phi_p = cols[:, 0] + cols[:, 1:] @ z
@@ -290,12 +346,79 @@ class ShapeFitProblem:
             phi_q = free[:, 0] + free[:, 1:] @ z
             act_q = phi_q < 0
             r = np.concatenate([wp * phi_p, sw * np.where(act, phi_v, 0.0),
-                                self._prior_residual(z[None], np.array([b]), sz)[0], sf * np.where(act_q, phi_q, 0.0)])
+                                self._prior_residual(z[None], np.array([b]), sz)[0], sf * np.where(act_q, phi_q, 0.0),
+                                shift_rows])
             jac = np.concatenate([wp * cols[:, 1:], sw * np.where(act[:, None], comps_o.T, 0.0),
-                                  self._prior_jacobian(sz), sf * np.where(act_q[:, None], free[:, 1:], 0.0)])
+                                  self._prior_jacobian(sz), sf * np.where(act_q[:, None], free[:, 1:], 0.0),
+                                  np.zeros((len(shift_rows), k))])
             return r, jac
 
         return fun
+
+    def shift_fit(self, z: np.ndarray, idx: np.ndarray | None = None, start: np.ndarray | None = None,
+                  max_iterations: int = 20):
+        """The shifts that minimise L at a fixed z, from ``start`` (the problem's own shifts by
+        default), over ``shift_axes``:
+        (b, 3) shifts and the batched solver's result. L_dim is left out of this step: it is
+        piecewise constant in s (a voxel is in the box or not), so it has no gradient to follow;
+        fit-shapes keeps a new shift only where the whole L, L_dim included, went down."""
+        from shape_prior.solver import least_squares_batched_normal
+
+        axes = self.shift_axes
+        if not len(axes):
+            raise ValueError("shift_fit needs a shift_sigma with an axis > 0")
+        idx = np.arange(self.n) if idx is None else np.asarray(idx)
+        z = np.asarray(z, np.float64).reshape(len(idx), self.k)
+        inv_sigma = 1.0 / self.shift_sigma[axes]
+
+        def fun(x: np.ndarray, sub: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            ids = idx[sub]
+            s = np.zeros((len(ids), 3))
+            s[:, axes] = x
+            r_prior = x * inv_sigma
+            cost = np.sum(r_prior**2, axis=1)
+            grad = r_prior * inv_sigma
+            jtj = np.broadcast_to(np.diag(inv_sigma**2), (len(ids), len(axes), len(axes))).copy()
+            for flat, first, counts, weight, hinge in (
+                    (self._points_flat, self._point_start[ids], self.n_points[ids],
+                     np.sqrt(self.weights.w_pc / np.maximum(self.n_points[ids], 1)), False),
+                    (self._free_flat, self._free_start[ids], self.n_free[ids],
+                     np.full(len(ids), np.sqrt(self.weights.w_free)), True)):
+                c, g, h = self._shifted_field_normal(flat, first, counts, weight, hinge, z[sub], s, axes)
+                cost, grad, jtj = cost + c, grad + g, jtj + h
+            return 0.5 * cost, grad, jtj
+
+        start = self.shifts[idx] if start is None else np.asarray(start, np.float64).reshape(len(idx), 3)
+        res = least_squares_batched_normal(fun, start[:, axes], max_iterations=max_iterations)
+        out = start.copy()
+        out[:, axes] = res.x
+        return out, res
+
+    def _shifted_field_normal(self, flat: np.ndarray, first: np.ndarray, counts: np.ndarray, weight: np.ndarray,
+                              hinge: bool, z: np.ndarray, shifts: np.ndarray, axes: np.ndarray):
+        """Sum of squares (b,), J^T r (b, n) and J^T J (b, n, n) of the rows ``weight_b phi(q - s_b)``
+        (``hinge``: only where phi < 0) over instance b's ``counts[b]`` rows of ``flat`` from
+        ``first[b]``, as functions of s along ``axes``: d phi(q - s) / ds = -grad phi."""
+        from shape_prior.field import sample_field
+
+        b, n = len(counts), len(axes)
+        if not counts.sum() or not np.any(weight > 0):
+            return np.zeros(b), np.zeros((b, n)), np.zeros((b, n, n))
+        owner = np.repeat(np.arange(b), counts)
+        within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)  # position in its slice
+        q = flat[within + np.repeat(first, counts)] - shifts[owner]
+        scale = 1.0 / self.basis.grid.voxel_size
+        phi, grad_phi = sample_field(self.basis.mean, self.basis.components, z[owner], self.basis.grid, q[:, None, :])
+        r = weight[owner] * phi[:, 0] * scale
+        jac = -(weight[owner] * scale)[:, None] * grad_phi[:, 0, axes]
+        if hinge:
+            act = r < 0
+            r, jac = r * act, jac * act[:, None]
+        cost = np.bincount(owner, weights=r**2, minlength=b)
+        jtr = np.stack([np.bincount(owner, weights=jac[:, a] * r, minlength=b) for a in range(n)], axis=1)
+        jtj = np.stack([np.stack([np.bincount(owner, weights=jac[:, a] * jac[:, c], minlength=b) for c in range(n)],
+                                 axis=1) for a in range(n)], axis=1)
+        return cost, jtr, jtj
 
     def outside_reach_violation(self, z: np.ndarray) -> np.ndarray:
         """(B,) the most negative phi (voxel units) at voxels outside each box and beyond the reach

@@ -59,7 +59,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 6
+CODE_VERSION = 7
 
 
 @dataclass(frozen=True)
@@ -96,6 +96,10 @@ class FitShapesParams:
     free_margin: float
     free_step: float
     max_free_points: int
+    # Metres (h, w, l): the prior's spread of a car's centre about its label's (see the module
+    # doc); shift_rounds alternations of a shift step and a z-solve, 0: shapes centred in their boxes.
+    shift_sigma: tuple[float, float, float]
+    shift_rounds: int
     seed: int
     chunk_size: int
 
@@ -116,6 +120,22 @@ class FitShapesParams:
         if not (non_negative and np.isfinite(self.free_step) and self.free_step > 0 and self.max_free_points >= 0):
             raise ValueError("w_free_lidar >= 0, w_free_stereo >= 0, free_margin >= 0, free_step > 0 and "
                              f"max_free_points >= 0 required, got {free}")
+
+        if len(self.shift_sigma) != 3 or not all(np.isfinite(v) and v >= 0 for v in self.shift_sigma):
+            raise ValueError(f"shift_sigma must be three standard deviations >= 0 in metres (h, w, l), "
+                             f"got {self.shift_sigma}")
+        if self.shift_rounds < 0 or (self.shift_rounds and not any(v > 0 for v in self.shift_sigma)):
+            raise ValueError(f"shift_rounds must be >= 0, and > 0 only with a shift_sigma above 0, "
+                             f"got {self.shift_rounds} with {self.shift_sigma}")
+        if self.shift_rounds and self.box_normalise:
+            raise ValueError("shift_rounds > 0 and box_normalise exclude each other: a shift is metric, "
+                             "a box-normalised shape is not")
+
+    @property
+    def shift_sigma_xyz(self) -> tuple[float, float, float] | None:
+        """``shift_sigma`` along the object frame's x (l), y (h), z (w); None when shifts are off."""
+        h, w, l = self.shift_sigma
+        return (l, h, w) if self.shift_rounds else None
 
     def w_free(self, variant: str) -> float:
         """L_free's weight for a point source (``pseudo_gt.variant``)."""
@@ -159,8 +179,10 @@ def _row(image_id: str, line: int, rec, k: int) -> dict:
             "loc_x": float(rec.location[0]), "loc_y": float(rec.location[1]), "loc_z": float(rec.location[2]),
             "ry": float(rec.rotation_y),
             "n_points": 0, "n_points_in_box": 0, "n_free_points": 0, "z": [0.0] * k, "shape_scale": [1.0, 1.0, 1.0],
-            "l_pc_initial": 0.0, "l_dim_initial": 0.0, "l_z_initial": 0.0, "l_free_initial": 0.0, "loss_initial": 0.0,
-            "l_pc": 0.0, "l_dim": 0.0, "l_z": 0.0, "l_free": 0.0, "loss": 0.0,
+            "shift": [0.0, 0.0, 0.0],
+            "l_pc_initial": 0.0, "l_dim_initial": 0.0, "l_z_initial": 0.0, "l_free_initial": 0.0,
+            "l_shift_initial": 0.0, "loss_initial": 0.0,
+            "l_pc": 0.0, "l_dim": 0.0, "l_z": 0.0, "l_free": 0.0, "l_shift": 0.0, "loss": 0.0,
             "iterations": 0, "termination": "", "fit_seconds": 0.0}
 
 
@@ -179,19 +201,22 @@ def in_basis_frame(row: dict, points: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def fit_problem(basis, params: FitShapesParams, variant: str, rows: list[dict], points: list[np.ndarray],
-                free: list[np.ndarray] | None = None):
+                free: list[np.ndarray] | None = None, shifts: np.ndarray | None = None):
     """The ``ShapeFitProblem`` fit-shapes solves for instance rows, their object-frame points and
     free-space samples (``instance_inputs``): all in the basis frame (``in_basis_frame``), the
-    profile's weights (L_free's for the ``variant``), reach and prior. The solver benchmark and
-    the tests rebuild the stage's problem with it."""
+    profile's weights (L_free's for the ``variant``), reach and priors, and each shape's
+    ``shifts`` (B, 3) in its box (the rows' ``shift`` by default). The solver benchmark and the
+    tests rebuild the stage's problem with it."""
     from shape_prior.objective import FitWeights, ShapeFitProblem
 
     frames = [in_basis_frame(r, pts) for r, pts in zip(rows, points)]
     free = None if free is None else [in_basis_frame(r, q)[0] for r, q in zip(rows, free)]
     prior = basis.size_prior(params.k, params.box_noise, params.box_margin) if params.size_prior else None
+    if shifts is None:
+        shifts = np.array([r.get("shift", (0.0, 0.0, 0.0)) for r in rows], float).reshape(-1, 3)
     return ShapeFitProblem(basis, params.k, [f[0] for f in frames], np.array([f[1] for f in frames]).reshape(-1, 3),
                            FitWeights(params.w_pc, params.w_dim, params.w_z, params.w_free(variant)),
-                           params.reach_sigmas, prior, free)
+                           params.reach_sigmas, prior, free, shifts, params.shift_sigma_xyz)
 
 
 def free_space_of(ctx: StageContext, rows: list[dict]) -> list[np.ndarray]:
@@ -331,7 +356,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 def _loss_columns(terms: dict[str, np.ndarray], i: int) -> dict[str, float]:
     """Instance i's row columns of ``ShapeFitProblem.terms``: each term and ``loss`` (the total)."""
-    columns = {key: float(terms[key][i]) for key in ("l_pc", "l_dim", "l_z", "l_free")}
+    columns = {key: float(terms[key][i]) for key in ("l_pc", "l_dim", "l_z", "l_free", "l_shift")}
     return columns | {"loss": float(terms["total"][i])}
 
 
@@ -359,21 +384,71 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     t0 = time.perf_counter()
     res = least_squares_batched(lambda z, idx: problem.compressed(z, sel[idx]), z0[sel],
                                 max_iterations=p.max_iterations, chunk_size=512)
+    fit = _Fit(res, problem.terms(res.x, sel), np.zeros((len(sel), 3)),
+               problem.outside_reach_violation(_embed(z0, sel, res.x))[sel])
+    if p.shift_rounds:
+        _shift_rounds(ctx, basis, problem, fit, [boxed[i] for i in sel], sel, points_of, free_of)
     seconds = (time.perf_counter() - t0) / len(sel)
-    end = problem.terms(res.x, sel)
-    z_all = z0.copy()
-    z_all[sel] = res.x
-    beyond = problem.outside_reach_violation(z_all)
     for j, i in enumerate(sel):
         r = boxed[i]
-        r.update(_loss_columns(end, j), z=[float(v) for v in res.x[j]], iterations=int(res.iterations[j]),
-                 termination=TERMINATION[int(res.termination[j])], fit_seconds=seconds)
-        if not res.usable[j] or not np.isfinite(end["total"][j]):
-            r.update(status="diverged", reason=res.message(j))
-        elif beyond[i] < -0.5:
+        r.update(_loss_columns(fit.terms, j), z=[float(v) for v in fit.x[j]], shift=[float(v) for v in fit.shifts[j]],
+                 iterations=int(fit.iterations[j]), termination=TERMINATION[int(fit.termination[j])],
+                 fit_seconds=seconds)
+        if not fit.usable[j] or not np.isfinite(fit.terms["total"][j]):
+            r.update(status="diverged", reason=fit.messages[j])
+        elif fit.beyond[j] < -0.5:
             r.update(status="diverged",
-                     reason=f"the shape is {-beyond[i]:.2f} voxels inside at a voxel beyond the basis's reach "
+                     reason=f"the shape is {-fit.beyond[j]:.2f} voxels inside at a voxel beyond the basis's reach "
                             f"({p.reach_sigmas} sigma): raise fit_shapes.reach_sigmas")
+
+
+def _embed(base: np.ndarray, sel: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = base.copy()
+    out[sel] = values
+    return out
+
+
+class _Fit:
+    """The fitted instances' state: solution, terms, shifts, iterations spent and how the
+    accepted solve ended, updated where a shift round improves on it."""
+
+    def __init__(self, res, terms: dict[str, np.ndarray], shifts: np.ndarray, beyond: np.ndarray) -> None:
+        self.x, self.terms, self.shifts, self.beyond = res.x.copy(), terms, shifts, beyond
+        self.iterations, self.termination = res.iterations.copy(), res.termination.copy()
+        self.usable = res.usable.copy()
+        self.messages = [res.message(j) for j in range(len(res.x))]
+
+    def take(self, better: np.ndarray, res, terms: dict[str, np.ndarray], shifts: np.ndarray,
+             beyond: np.ndarray) -> None:
+        self.iterations = self.iterations + res.iterations  # every round's LM steps count
+        for j in np.flatnonzero(better):
+            self.messages[j] = res.message(j)
+        self.x[better], self.shifts[better], self.beyond[better] = res.x[better], shifts[better], beyond[better]
+        self.termination[better], self.usable[better] = res.termination[better], res.usable[better]
+        self.terms = {key: np.where(better, terms[key], v) for key, v in self.terms.items()}
+
+
+def _shift_rounds(ctx: StageContext, basis, problem, fit: _Fit, rows: list[dict], sel: np.ndarray,
+                  points_of: dict[int, np.ndarray], free_of: dict[int, np.ndarray]) -> None:
+    """Move each fitted shape within its box (``shift_sigma``): per round, the shift that fits its
+    points at its current z (``ShapeFitProblem.shift_fit``), then z solved again at that shift;
+    an instance keeps the round's (shift, z) only if its whole L, L_dim and L_shift included,
+    went down, so no round makes a fit worse."""
+    from shape_prior.solver import least_squares_batched
+
+    p, variant = ctx.params, ctx.extra["pseudo_gt"].variant
+    points, free = [points_of[id(r)] for r in rows], [free_of[id(r)] for r in rows]
+    current, idx = problem, sel  # the problem that holds the current shifts, and where the rows are in it
+    for _ in range(p.shift_rounds):
+        shifts, _ = current.shift_fit(fit.x, idx, start=fit.shifts)
+        trial = fit_problem(basis, p, variant, rows, points, free, shifts)
+        res = least_squares_batched(trial.compressed, fit.x, max_iterations=p.max_iterations, chunk_size=512)
+        terms = trial.terms(res.x)
+        better = res.usable & (terms["total"] < fit.terms["total"])
+        if not better.any():
+            break
+        fit.take(better, res, terms, shifts, trial.outside_reach_violation(res.x))
+        current, idx = trial, np.arange(len(rows))
 
 
 def _finalize(ctx: StageContext, frames: list[dict]) -> dict:
@@ -437,7 +512,7 @@ def _preview(version_dir: Path, png: Path, item: str | None = None, instance: st
     pts = load_points(version_dir, row["image_id"]).get(row["line"], np.zeros((0, 3)))
     fit_views(basis, np.asarray(row["z"]), pts, (row["h"], row["w"], row["l"]), np.asarray(row["shape_scale"]),
               f"{row['image_id']}:{row['line']}  {row['status']}  {row['n_points']} points  loss {row['loss_initial']:.3f} -> {row['loss']:.3f}",
-              png)
+              png, np.asarray(row.get("shift", (0.0, 0.0, 0.0)), float))
 
 
 STAGE = Stage(

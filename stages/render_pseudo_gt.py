@@ -38,7 +38,7 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 8
+CODE_VERSION = 9
 RENDERED = ("ok", "mean_shape", "no_points")
 
 
@@ -89,24 +89,26 @@ def instance_mesh(basis, row: dict, params: RenderPseudoGtParams) -> tuple[np.nd
     """An instance's rendered mesh in its object frame (vertices, faces) and the vertices of its
     fitted shape before the box cut (the L_dim ablation measures those): the field of its z (the
     fitted code, or the prior's mean for an instance left without a fit), cut to its box when
-    ``clip_to_box``, divided by its fit's ``shape_scale``."""
+    ``clip_to_box``, divided by its fit's ``shape_scale`` and moved by its ``shift`` in the box."""
     from shape_prior.surface import box_field, field_mesh
     from stages.fit_shapes import in_basis_frame
 
     s = np.asarray(row["shape_scale"], float)  # basis frame -> this car's box (fit-shapes)
+    shift = np.asarray(row.get("shift", (0.0, 0.0, 0.0)), float)  # the shape's offset in its box, metres
     field = basis.field(np.asarray(row["z"], float))
     v, f = field_mesh(field, basis.grid)
     uncut = v
     if params.clip_to_box:
-        # The box in the basis frame: x along l, y down from the bottom (y = 0), z along w.
+        # The box in the basis frame (as the shape sees it, moved by -shift): x along l, y down
+        # from the bottom (y = 0), z along w.
         _, (h, w, l) = in_basis_frame(row, np.zeros((0, 3)))
         m = params.clip_margin * s
-        upper = np.array([l / 2, 0.0, w / 2]) + m
-        lower = np.array([-l / 2, -h, -w / 2]) - m
+        upper = np.array([l / 2, 0.0, w / 2]) + m - shift * s
+        lower = np.array([-l / 2, -h, -w / 2]) - m - shift * s
         box = box_field(basis.grid, lower, upper)
         if np.any(box > field):  # else the cut changes nothing: the same mesh
             v, f = field_mesh(np.maximum(field, box), basis.grid)
-    return v / s, f, uncut / s
+    return v / s + shift, f, uncut / s + shift
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:

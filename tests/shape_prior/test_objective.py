@@ -334,3 +334,116 @@ def test_bad_free_space_arguments_raise(basis: ShapeBasis) -> None:
         ShapeFitProblem(basis, K, [np.zeros((0, 3))], np.ones((1, 3)), PAPER, free_points=[np.full((2, 3), np.nan)])
     with pytest.raises(ValueError, match="weights must be >= 0"):
         FitWeights(1.0, 1.0, 1.0, -0.1)
+
+
+# -- shapes moved within their boxes ---------------------------------------------------------------
+SHIFT_SIGMA = np.array([0.3, 0.0, 0.1])  # along x and z; y (height) fixed
+
+
+def brute_shifted(problem: ShapeFitProblem, b: int, z: np.ndarray, points: np.ndarray, free: np.ndarray,
+                  shift: np.ndarray) -> dict[str, float]:
+    """The objective with instance b's shape moved by ``shift`` in its box, by brute force: scipy's
+    interpolation of the field at the points and samples moved by -shift, the hinge over every
+    voxel whose centre, moved by +shift, lies outside the box, the shift prior by hand."""
+    basis, grid, w = problem.basis, problem.basis.grid, problem.weights
+    phi = basis.field(z) / grid.voxel_size
+    interp = RegularGridInterpolator(tuple(grid.axis_centres(a) for a in range(3)), phi, method="linear")
+    l_pc = float(np.mean(interp(points - shift) ** 2)) if len(points) else 0.0
+    l_free = float(np.sum(np.minimum(interp(free - shift), 0.0) ** 2)) if len(free) else 0.0
+    h, wd, l = problem.dims[b]
+    c = grid.points() + shift
+    inside = (np.abs(c[:, 0]) <= l / 2) & (np.abs(c[:, 2]) <= wd / 2) & (c[:, 1] >= -h) & (c[:, 1] <= 0)
+    l_dim = float(np.sum(np.minimum(phi.reshape(-1)[~inside], 0.0) ** 2))
+    l_z = float(np.sum((z / basis.sigma[:len(z)]) ** 2))
+    on = SHIFT_SIGMA > 0
+    l_shift = float(np.sum((shift[on] / SHIFT_SIGMA[on]) ** 2))
+    return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z, "l_free": l_free, "l_shift": l_shift,
+            "total": w.w_pc * l_pc + w.w_dim * l_dim + w.w_z * l_z + w.w_free * l_free + l_shift}
+
+
+@pytest.fixture(scope="module")
+def shift_set(free_space_set):
+    """The free-space set with every shape moved in its box (instance 1's box is smaller than its
+    shapes: many hinge voxels, which the shift moves in and out of the box)."""
+    problem, points, dims, zs, free = free_space_set
+    shifts = np.array([[0.12, 0.0, -0.05], [-0.2, 0.0, 0.03], [0.05, 0.0, 0.0], [0.0, 0.0, 0.08]])
+    moved = ShapeFitProblem(problem.basis, K, points, dims, problem.weights, free_points=free, shifts=shifts,
+                            shift_sigma=SHIFT_SIGMA)
+    return moved, points, zs, free, shifts
+
+
+def test_shifted_terms_match_a_brute_force_evaluation_and_compressed_is_full(shift_set) -> None:
+    problem, points, zs, free, shifts = shift_set
+    for z in zs:
+        terms = problem.terms(np.tile(z, (problem.n, 1)))
+        for b in range(problem.n):
+            ref = brute_shifted(problem, b, z, points[b], free[b], shifts[b])
+            for key, value in ref.items():
+                _close(terms[key][b], value, rtol=1e-8)
+            (r_c, _), (r_f, _) = assert_compressed_is_full(problem, b, points[b], z)
+            assert r_c.shape == (3 * K + 3,)  # one more row: sqrt(L_shift)
+            _close(terms["total"][b], r_f @ r_f)
+    # The shift matters: the same z scores differently than centred.
+    centred = ShapeFitProblem(problem.basis, K, points, problem.dims, problem.weights, free_points=free)
+    z = np.stack(zs[1:1 + problem.n])
+    assert np.all(np.abs(problem.terms(z)["total"] - centred.terms(z)["total"]) > 1e-6)
+
+
+def test_shifted_batched_solve_reaches_scipys_minimum(shift_set) -> None:
+    problem, points, _, _, _ = shift_set
+    solve_against_scipy(problem, points)
+
+
+def test_shift_fit_recovers_a_known_offset_and_matches_scipy(basis: ShapeBasis) -> None:
+    """Points on a known shape moved by a known offset in a roomy box: shift_fit at that shape
+    finds the offset (y stays fixed), and its cost (points, free-space hinge, prior; L_dim is not
+    part of the step) is scipy's minimum of the same residuals or lower."""
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(5)
+    zs = [rng.normal(size=K) * basis.sigma[:K] * 0.5 for _ in range(3)]
+    truth = np.array([[0.17, 0.0, -0.06], [-0.11, 0.0, 0.04], [0.0, 0.0, 0.0]])
+    points = [surface_points(basis, z, 400, seed=20 + i) + s for i, (z, s) in enumerate(zip(zs, truth))]
+    grid = basis.grid
+    free = []
+    for z, s in zip(zs, truth):  # samples of the box outside the true shape: free space
+        q = rng.uniform([-2.6, -1.9, -1.0], [2.6, 0.0, 1.0], size=(600, 3))
+        interp = RegularGridInterpolator(tuple(grid.axis_centres(a) for a in range(3)), basis.field(z), method="linear")
+        free.append(q[interp(q - s) > 0.05])
+    weights = FitWeights(10.0 / 3.0, 1.0, 1.0, 0.2)
+    sigma = np.array([1.0, 0.0, 1.0])  # a weak prior: the points decide
+    problem = ShapeFitProblem(basis, K, points, np.array([[2.0, 2.2, 5.6]] * 3), weights, free_points=free,
+                              shift_sigma=sigma)
+    z = np.stack(zs)
+    shifts, res = problem.shift_fit(z)
+    assert np.all(res.usable) and np.all(shifts[:, 1] == 0)
+    np.testing.assert_allclose(shifts, truth, atol=0.01)
+    for b in range(problem.n):
+        interp = RegularGridInterpolator(tuple(grid.axis_centres(a) for a in range(3)),
+                                         basis.field(z[b]) / grid.voxel_size, method="linear")
+
+        def residuals(x: np.ndarray) -> np.ndarray:
+            s = np.array([x[0], 0.0, x[1]])
+            return np.concatenate([np.sqrt(weights.w_pc / len(points[b])) * interp(points[b] - s),
+                                   np.sqrt(weights.w_free) * np.minimum(interp(free[b] - s), 0.0), x / sigma[[0, 2]]])
+
+        ref = least_squares(residuals, np.zeros(2), method="lm", xtol=1e-12, ftol=1e-12)
+        ours = 0.5 * np.sum(residuals(shifts[b, [0, 2]]) ** 2)
+        _close(ours, res.final_cost[b], rtol=1e-9)
+        assert ours <= ref.cost * (1 + 1e-6) + 1e-12
+
+
+def test_bad_shift_arguments_raise(basis: ShapeBasis) -> None:
+    one = ([np.zeros((0, 3))], np.ones((1, 3)), PAPER)
+    with pytest.raises(ValueError, match="need a shift_sigma"):
+        ShapeFitProblem(basis, K, *one, shifts=[[0.1, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="shift_sigma must be three standard deviations"):
+        ShapeFitProblem(basis, K, *one, shift_sigma=[0.1, -0.1, 0.1])
+    with pytest.raises(ValueError, match="shift_sigma must be three standard deviations"):
+        ShapeFitProblem(basis, K, *one, shift_sigma=[0.1, 0.1])
+    with pytest.raises(ValueError, match="zero along the axes whose shift_sigma is 0"):
+        ShapeFitProblem(basis, K, *one, shifts=[[0.0, 0.1, 0.0]], shift_sigma=SHIFT_SIGMA)
+    with pytest.raises(ValueError, match=r"shifts must be \(1, 3\) finite"):
+        ShapeFitProblem(basis, K, *one, shifts=[[np.nan, 0.0, 0.0]], shift_sigma=SHIFT_SIGMA)
+    with pytest.raises(ValueError, match="shift_fit needs a shift_sigma"):
+        ShapeFitProblem(basis, K, *one).shift_fit(np.zeros((1, K)))

@@ -21,7 +21,7 @@ from pipeline.runner import Pipeline, RunOptions
 from stages.dataset import dataset_root
 from shape_prior.objective import FitWeights, ShapeFitProblem
 from shape_prior.pca import ShapeBasis
-from stages.fit_shapes import STAGE, free_space_of, load_instances, load_points
+from stages.fit_shapes import STAGE, fit_problem, free_space_of, load_instances, load_points
 from testutil import REPO, tree_digest
 
 STATUSES = {"ok", "mean_shape", "no_points", "diverged", "bad_box", "unsupported_class"}
@@ -118,6 +118,41 @@ def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) ->
     summary = pipe.store.manifest("fit-shapes", pipe.resolve("fit-shapes").version)["summary"]
     assert summary["variant"] == variant and summary["instances"] == len(rows)
     assert sum(summary["statuses"].values()) == len(rows)
+
+
+SHIFTED = ("fit_shapes.shift_rounds=2", "fit_shapes.shift_sigma=[0.0,0.1,0.3]")
+
+
+def test_shapes_moved_in_their_boxes_only_lower_the_loss(runs, store_copy: Path) -> None:
+    """shift_rounds > 0: the same rows as the centred fit, each fitted car's loss (L_shift
+    included) no higher than centred, some cars moved along their length and none in height, and
+    the objective rebuilt at the stored shifts reproduces the stored losses."""
+    pipe, out = run_fit(store_copy, "pseudo_gt.variant=vob", *SHIFTED)
+    params = pipe.config["fit_shapes"]
+    rows, centred = load_instances(out), load_instances(runs["vob"][1])
+    assert [(r["image_id"], r["line"], r["status"]) for r in rows] == [
+        (r["image_id"], r["line"], r["status"]) for r in centred]
+    sigma = np.array(params.shift_sigma_xyz)
+    for r, c in zip(rows, centred):
+        shift = np.asarray(r["shift"])
+        assert shift[1] == 0.0
+        assert r["l_shift"] == pytest.approx(float(np.sum((shift[[0, 2]] / sigma[[0, 2]]) ** 2)), rel=1e-9, abs=1e-15)
+        if r["status"] != "ok":
+            assert np.all(shift == 0) and r["l_shift"] == 0
+            continue
+        assert r["loss"] <= c["loss"] * (1 + 1e-9) + 1e-12
+        total = (params.w_pc * r["l_pc"] + params.w_dim * r["l_dim"] + params.w_z * r["l_z"]
+                 + params.w_free("vob") * r["l_free"] + r["l_shift"])
+        assert r["loss"] == pytest.approx(total, rel=1e-9, abs=1e-12)
+        assert r["iterations"] >= c["iterations"]
+    ok = [r for r in rows if r["status"] == "ok"]
+    moved = [r for r in ok if abs(r["shift"][0]) > 0.01]
+    assert moved and all(r["loss"] < c["loss"] for r, c in zip(rows, centred) if r in moved)
+    basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version) / "shape_basis.npz")
+    problem = fit_problem(basis, params, "vob", ok, [load_points(out, r["image_id"])[r["line"]] for r in ok],
+                          free_space_of(pipe.context("fit-shapes"), ok))
+    np.testing.assert_allclose(problem.terms(np.array([r["z"] for r in ok]))["total"], [r["loss"] for r in ok],
+                               rtol=1e-5)  # float32 points
 
 
 def test_the_variants_take_points_from_different_sources(runs) -> None:
@@ -435,10 +470,15 @@ def test_a_car_smaller_than_the_library_fits_only_box_normalised(runs) -> None:
     ("fit_shapes.w_free_lidar=-1", r"w_free_lidar >= 0, .* required, got \(-1.0,"),
     ("fit_shapes.free_step=0", r"free_step > 0 .* required, got .*, 0.0, 4096\)"),
     ("fit_shapes.free_margin=nan", r"fit_shapes.free_margin: expected a finite number, got nan"),
+    ("fit_shapes.shift_sigma=[0.0,-0.1,0.3]", "shift_sigma must be three standard deviations >= 0"),
+    ("fit_shapes.shift_rounds=-1", "shift_rounds must be >= 0"),
+    ("fit_shapes.shift_rounds=2", r"> 0 only with a shift_sigma above 0, got 2 with \(0.0, 0.0, 0.0\)"),
+    ("fit_shapes.shift_rounds=2 fit_shapes.shift_sigma=[0,0,0.3] fit_shapes.box_normalise=true",
+     "shift_rounds > 0 and box_normalise exclude each other"),
 ])
 def test_bad_size_prior_and_clip_parameters_are_named(tmp_path: Path, override: str, message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        pipe = tiny_pipeline(tmp_path, (override,))
+        pipe = tiny_pipeline(tmp_path, tuple(override.split()))
         pipe.resolve("render-pseudo-gt")
 
 

@@ -24,6 +24,7 @@ RENDERED = ("ok", "mean_shape", "no_points")  # with render_mean_shapes = true (
 
 
 SCALED = ("shape_basis.canonical_size=true", "fit_shapes.box_normalise=true")
+SHIFTED = ("fit_shapes.shift_rounds=2", "fit_shapes.shift_sigma=[0.0,0.1,0.3]")  # shapes moved in their boxes
 
 
 def box_distance(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -59,21 +60,22 @@ class Run:
 
     def meshes(self, image_id: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Line -> the rendered instance's mesh in the rect frame, rebuilt from the fit table
-        (each row's z: the fit, or for a mean-shape row the prior mean fit-shapes gave it)."""
+        (each row's z: the fit, or for a mean-shape row the prior mean fit-shapes gave it), moved
+        by the row's shift: the box seen from the shape at -shift, the mesh at +shift."""
         params = self.pipe.config["render_pseudo_gt"]
         out = {}
         for r in self.fits:
             if r["image_id"] != image_id or r["status"] not in RENDERED:
                 continue
-            s = np.asarray(r["shape_scale"])
+            s, shift = np.asarray(r["shape_scale"]), np.asarray(r["shift"])
             field = self.basis.field(np.asarray(r["z"], float))
             if params.clip_to_box:
                 m = params.clip_margin * s
-                lo = np.array([-r["l"] * s[0] / 2, -r["h"] * s[1], -r["w"] * s[2] / 2]) - m
-                hi = np.array([r["l"] * s[0] / 2, 0.0, r["w"] * s[2] / 2]) + m
+                lo = np.array([-r["l"] * s[0] / 2, -r["h"] * s[1], -r["w"] * s[2] / 2]) - m - shift * s
+                hi = np.array([r["l"] * s[0] / 2, 0.0, r["w"] * s[2] / 2]) + m - shift * s
                 field = np.maximum(field, box_distance(self.basis.grid.centres(), lo, hi))
             v, f = field_mesh(field, self.basis.grid)
-            v = v / s  # the fit's basis frame back to the car's own box
+            v = v / s + shift  # the fit's basis frame back to the car's own box
             box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
             out[r["line"]] = (box.object_to_rect(v, 0), f)
         return out
@@ -95,13 +97,14 @@ def test_box_normalised_shapes_fill_their_own_boxes(runs: dict[str, Run]) -> Non
     assert all(r["shape_scale"] == [1.0, 1.0, 1.0] for r in runs["vob"].fits)
 
 
-def test_shapes_are_cut_to_their_boxes_and_measured_uncut(runs: dict[str, Run]) -> None:
+@pytest.mark.parametrize("name", ["vob", "shifted"])
+def test_shapes_are_cut_to_their_boxes_and_measured_uncut(runs: dict[str, Run], name: str) -> None:
     """clip_to_box (the profile's default): every rendered vertex lies in its GT box plus the
     margin, while vertices_inside_box is the share of the *uncut* fitted shape's vertices inside
     the box (the L_dim ablation's measure), which is below 1 for some car, so the cut did work."""
     from stages.render_pseudo_gt import instance_mesh
 
-    run = runs["vob"]
+    run = runs[name]
     params = run.pipe.config["render_pseudo_gt"]
     assert params.clip_to_box
     rows = {(i["image_id"], i["line"]): i for i in run.instances}
@@ -117,21 +120,25 @@ def test_shapes_are_cut_to_their_boxes_and_measured_uncut(runs: dict[str, Run]) 
         box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
         np.testing.assert_allclose(box.object_to_rect(v, 0), run.meshes(r["image_id"])[r["line"]][0], atol=1e-9)
         u, _ = field_mesh(run.basis.field(np.asarray(r["z"], float)), run.basis.grid)
+        u = u + np.asarray(r["shift"])  # the shape where the fit put it in its box
         inside = (np.abs(u[:, 0]) <= r["l"] / 2) & (np.abs(u[:, 2]) <= r["w"] / 2) & (u[:, 1] >= -r["h"]) & (u[:, 1] <= 0)
         assert rows[(r["image_id"], r["line"])]["vertices_inside_box"] == pytest.approx(inside.mean(), abs=1e-12)
         shares.append(inside.mean())
     # Some uncut shape pokes out of its box, so the bounds above held because of the cut.
     assert len(shares) >= 10 and min(shares) < 0.999
+    moved = [abs(r["shift"][0]) for r in run.fits if r["status"] == "ok"]
+    assert (max(moved) > 0.01) == (name == "shifted")  # the shifted run did move shapes
 
 
 @pytest.fixture(scope="module")
 def runs(store_copy: Path) -> dict[str, Run]:
     runs = {v: Run(store_copy, v) for v in ("vob", "pob")}
     runs["scaled"] = Run(store_copy, "vob", *SCALED)  # canonical basis, box-normalised fits
+    runs["shifted"] = Run(store_copy, "vob", *SHIFTED)
     return runs
 
 
-@pytest.mark.parametrize("name", ["vob", "scaled"])
+@pytest.mark.parametrize("name", ["vob", "scaled", "shifted"])
 def test_maps_masks_and_boxes_of_every_frame(runs: dict[str, Run], name: str) -> None:
     run = runs[name]
     assert len(run.frames) == 5 and all(f["status"] == "ok" for f in run.frames)
@@ -251,7 +258,7 @@ def test_depth_matches_a_brute_force_ray_cast(runs: dict[str, Run], name: str) -
 
 def test_quality_table_against_the_exact_gt(runs: dict[str, Run]) -> None:
     for name, run in runs.items():
-        variant = "vob" if name == "scaled" else name
+        variant = "vob" if name in ("scaled", "shifted") else name
         summary = run.manifest["summary"]
         assert summary["variant"] == variant
         assert summary["frames"] == 5 and summary["instances"] == len(run.instances)
