@@ -248,6 +248,13 @@ def _basis_table(mean: np.ndarray, components: np.ndarray, grid: VoxelGrid, k: i
     return table
 
 
+def basis_table(mean: np.ndarray, components: np.ndarray, grid: VoxelGrid, k: int,
+                dtype: np.dtype | type | None = None) -> np.ndarray:
+    """The ``(N, K+1)`` table ``sample_field`` samples (column 0 the mean, then the first K
+    components): build it once for many calls with the same basis and K (``table=``)."""
+    return _basis_table(mean, components, grid, int(k), _float_dtype(dtype))
+
+
 def _check_batch(points: np.ndarray, mask: np.ndarray | None) -> tuple[int, int]:
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape (B, P, 3), got {points.shape}")
@@ -279,15 +286,16 @@ def basis_at_points(mean: np.ndarray, components: np.ndarray, grid: VoxelGrid, p
 
 def sample_field(mean: np.ndarray, components: np.ndarray, coeffs: np.ndarray, grid: VoxelGrid,
                  points: np.ndarray, mask: np.ndarray | None = None, gradient: bool = True,
-                 stencil: TrilinearStencil | None = None, dtype: np.dtype | type | None = None
-                 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+                 stencil: TrilinearStencil | None = None, dtype: np.dtype | type | None = None,
+                 table: np.ndarray | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Each instance's field ``mean + coeffs[b] @ components[:K]`` at its points.
 
     ``coeffs (B, K)`` (only the first K components are used), ``points (B, P, 3)``, ``mask (B, P)``
     (masked-out points give 0 value and 0 gradient). Returns ``values (B, P)`` and, if ``gradient``,
     ``grad (B, P, 3)`` = d field / d point (field units per metre). A ``stencil`` built from the same
     points and mask (e.g. by an earlier call's caller) skips rebuilding it and fixes the dtype;
-    otherwise the computation is in ``dtype`` (float64 by default).
+    otherwise the computation is in ``dtype`` (float64 by default). ``table``: ``basis_table`` of
+    the same basis, K and dtype, built once by a caller that samples many times.
     """
     pts = np.asarray(points)
     b, p = _check_batch(pts, mask)
@@ -300,7 +308,10 @@ def sample_field(mean: np.ndarray, components: np.ndarray, coeffs: np.ndarray, g
         _check_stencil(stencil, grid, (b, p), mask)
     dt = stencil.dtype
     k = z.shape[1]
-    table = _basis_table(mean, components, grid, k, dt)
+    if table is None:
+        table = _basis_table(mean, components, grid, k, dt)
+    elif table.shape != (grid.size, k + 1) or table.dtype != dt:
+        raise ValueError(f"table must be ({grid.size}, {k + 1}) {dt}, got {table.shape} {table.dtype}")
     zaug = np.empty((b, k + 1, 1), dtype=dt)
     zaug[:, 0, 0] = 1.0
     zaug[:, 1:, 0] = z

@@ -399,7 +399,7 @@ class ShapeFitProblem:
         """Sum of squares (b,), J^T r (b, n) and J^T J (b, n, n) of the rows ``weight_b phi(q - s_b)``
         (``hinge``: only where phi < 0) over instance b's ``counts[b]`` rows of ``flat`` from
         ``first[b]``, as functions of s along ``axes``: d phi(q - s) / ds = -grad phi."""
-        from shape_prior.field import sample_field
+        from shape_prior.field import basis_table, sample_field
 
         b, n = len(counts), len(axes)
         if not counts.sum() or not np.any(weight > 0):
@@ -408,7 +408,10 @@ class ShapeFitProblem:
         within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)  # position in its slice
         q = flat[within + np.repeat(first, counts)] - shifts[owner]
         scale = 1.0 / self.basis.grid.voxel_size
-        phi, grad_phi = sample_field(self.basis.mean, self.basis.components, z[owner], self.basis.grid, q[:, None, :])
+        if not hasattr(self, "_table"):  # the basis's table, built once for every step
+            self._table = basis_table(self.basis.mean, self.basis.components, self.basis.grid, self.k)
+        phi, grad_phi = sample_field(self.basis.mean, self.basis.components, z[owner], self.basis.grid, q[:, None, :],
+                                     table=self._table)
         r = weight[owner] * phi[:, 0] * scale
         jac = -(weight[owner] * scale)[:, None] * grad_phi[:, 0, axes]
         if hinge:

@@ -29,6 +29,16 @@ pickup's bed, and those pixels take the wrong car's disparity. A ray counts if i
 metres, at most ``max_free_points`` per car. On in demo for LiDAR only: stereo rays that miss a
 glossy car carve it away; off in the paper profile, where it cost the real fixtures (README).
 
+Shapes moved within their boxes (ours; ``shift_rounds`` > 0, on in the paper profile): a real
+label is drawn larger than its car and not always around its middle (the fixtures' car 2:2 has
+its rear 25 cm inside the label), and a shape centred in such a box cannot reach the points at
+the end the label overhangs. Each shape gets an offset s in its box (object frame; a Gaussian
+prior of spread ``shift_sigma``, 0 along an axis keeps it there). Per round, s is solved at the
+current z (``ShapeFitProblem.shift_fit``: the points, free space and prior; L_dim has no gradient
+in s), then z at that s; an instance keeps the round only if its whole L went down. ``shift`` and
+``l_shift`` are recorded; render-pseudo-gt moves the mesh (and its box cut) by the shift. Not with
+``box_normalise``, whose shapes are not metric.
+
 ``box_normalise`` (off by default: DESIGN.md §4 keeps shapes metric, not rescaled to the box): each
 car is fitted in its box scaled per axis to the basis's reference box (``shape_prior.pca``: the
 library's mean car), points and box alike, so the box gives the size and z the shape;
@@ -40,7 +50,8 @@ Every label line except DontCare gets a row: status ``ok``, ``mean_shape`` (too 
 zero or non-finite size) or ``unsupported_class`` (a class the basis does not model).
 
 Output: ``instances.parquet`` (one row per instance: image id, label line, class, status, the K
-coefficients, every loss term before and after, iterations, termination, points used, fit time),
+coefficients, the shift, every loss term before and after, iterations (of every round),
+termination, points used, fit time),
 ``points/<image_id>.npz`` (the object-frame points each instance was fitted to, before the
 ``shape_scale``). The free-space samples are only counted (``n_free_points``): ``free_space_of``
 regenerates them.
@@ -60,6 +71,10 @@ from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
 CODE_VERSION = 7
+
+SETTLED = 1e-3
+"""A shift round that lowers a car's objective by less than this share ends its rounds (it is
+kept, but the car has settled): most cars settle in one or two of the paper profile's four."""
 
 
 @dataclass(frozen=True)
@@ -418,14 +433,17 @@ class _Fit:
         self.usable = res.usable.copy()
         self.messages = [res.message(j) for j in range(len(res.x))]
 
-    def take(self, better: np.ndarray, res, terms: dict[str, np.ndarray], shifts: np.ndarray,
-             beyond: np.ndarray) -> None:
-        self.iterations = self.iterations + res.iterations  # every round's LM steps count
+    def take(self, which: np.ndarray, res, terms: dict[str, np.ndarray], shifts: np.ndarray,
+             beyond: np.ndarray, better: np.ndarray) -> None:
+        """A round solved the instances ``which``; those where ``better`` keep its results."""
+        self.iterations[which] += res.iterations  # every round's LM steps count
+        won = which[better]
         for j in np.flatnonzero(better):
-            self.messages[j] = res.message(j)
-        self.x[better], self.shifts[better], self.beyond[better] = res.x[better], shifts[better], beyond[better]
-        self.termination[better], self.usable[better] = res.termination[better], res.usable[better]
-        self.terms = {key: np.where(better, terms[key], v) for key, v in self.terms.items()}
+            self.messages[which[j]] = res.message(j)
+        self.x[won], self.shifts[won], self.beyond[won] = res.x[better], shifts[better], beyond[better]
+        self.termination[won], self.usable[won] = res.termination[better], res.usable[better]
+        for key, v in self.terms.items():
+            v[won] = terms[key][better]
 
 
 def _shift_rounds(ctx: StageContext, basis, problem, fit: _Fit, rows: list[dict], sel: np.ndarray,
@@ -437,18 +455,21 @@ def _shift_rounds(ctx: StageContext, basis, problem, fit: _Fit, rows: list[dict]
     from shape_prior.solver import least_squares_batched
 
     p, variant = ctx.params, ctx.extra["pseudo_gt"].variant
-    points, free = [points_of[id(r)] for r in rows], [free_of[id(r)] for r in rows]
-    current, idx = problem, sel  # the problem that holds the current shifts, and where the rows are in it
+    # Only the cars the last round improved by more than SETTLED go on.
+    active, current, idx = np.arange(len(rows)), problem, sel  # current holds the active cars' points at idx
     for _ in range(p.shift_rounds):
-        shifts, _ = current.shift_fit(fit.x, idx, start=fit.shifts)
-        trial = fit_problem(basis, p, variant, rows, points, free, shifts)
-        res = least_squares_batched(trial.compressed, fit.x, max_iterations=p.max_iterations, chunk_size=512)
+        shifts, _ = current.shift_fit(fit.x[active], idx, start=fit.shifts[active])
+        trial = fit_problem(basis, p, variant, [rows[a] for a in active], [points_of[id(rows[a])] for a in active],
+                            [free_of[id(rows[a])] for a in active], shifts)
+        res = least_squares_batched(trial.compressed, fit.x[active], max_iterations=p.max_iterations, chunk_size=512)
         terms = trial.terms(res.x)
-        better = res.usable & (terms["total"] < fit.terms["total"])
-        if not better.any():
+        before = fit.terms["total"][active]
+        better = res.usable & (terms["total"] < before)
+        fit.take(active, res, terms, shifts, trial.outside_reach_violation(res.x), better)
+        going = better & (terms["total"] < (1 - SETTLED) * before)
+        active, current, idx = active[going], trial, np.flatnonzero(going)
+        if not len(active):
             break
-        fit.take(better, res, terms, shifts, trial.outside_reach_violation(res.x))
-        current, idx = trial, np.arange(len(rows))
 
 
 def _finalize(ctx: StageContext, frames: list[dict]) -> dict:
@@ -470,6 +491,8 @@ def _finalize(ctx: StageContext, frames: list[dict]) -> dict:
             l_z_mean=round(float(np.mean([r["l_z"] for r in fitted])), 4),
             l_free_mean=round(float(np.mean([r["l_free"] for r in fitted])), 4),
             free_points_median=float(np.median([r["n_free_points"] for r in fitted])),
+            l_shift_mean=round(float(np.mean([r["l_shift"] for r in fitted])), 4),
+            shift_abs_mean_m=[round(float(v), 4) for v in np.mean([np.abs(r["shift"]) for r in fitted], axis=0)],
             fit_ms_per_instance=round(1000 * float(np.mean([r["fit_seconds"] for r in fitted])), 3),
         )
     return summary
