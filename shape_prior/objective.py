@@ -358,8 +358,8 @@ class ShapeFitProblem:
     def shift_fit(self, z: np.ndarray, idx: np.ndarray | None = None, start: np.ndarray | None = None,
                   max_iterations: int = 20):
         """The shifts that minimise L at a fixed z, from ``start`` (the problem's own shifts by
-        default), over ``shift_axes``:
-        (b, 3) shifts and the batched solver's result. L_dim is left out of this step: it is
+        default), over ``shift_axes``: (b, 3) shifts and the batched solver's result. L_dim is
+        left out of this step: it is
         piecewise constant in s (a voxel is in the box or not), so it has no gradient to follow;
         fit-shapes keeps a new shift only where the whole L, L_dim included, went down."""
         from shape_prior.solver import least_squares_batched_normal

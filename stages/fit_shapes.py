@@ -74,7 +74,7 @@ CODE_VERSION = 7
 
 SETTLED = 1e-3
 """A shift round that lowers a car's objective by less than this share ends its rounds (it is
-kept, but the car has settled): most cars settle in one or two of the paper profile's four."""
+kept, but the car has settled)."""
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,6 @@ class FitShapesParams:
         if not (non_negative and np.isfinite(self.free_step) and self.free_step > 0 and self.max_free_points >= 0):
             raise ValueError("w_free_lidar >= 0, w_free_stereo >= 0, free_margin >= 0, free_step > 0 and "
                              f"max_free_points >= 0 required, got {free}")
-
         if len(self.shift_sigma) != 3 or not all(np.isfinite(v) and v >= 0 for v in self.shift_sigma):
             raise ValueError(f"shift_sigma must be three standard deviations >= 0 in metres (h, w, l), "
                              f"got {self.shift_sigma}")
