@@ -44,6 +44,7 @@ tests and benchmarks.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -121,11 +122,7 @@ class ShapeFitProblem:
         self._comps_r = comps[:, self.reach]  # (K, R)
         self._mean_all, self._comps_all = mean, comps
         self._centres_r = basis.grid.points()[self.reach]
-        self.n_points = np.array([len(p) for p in points], np.int64)
-        self._point_start = np.concatenate([[0], np.cumsum(self.n_points)])
-        self._points_flat = (np.concatenate([np.asarray(q, np.float64).reshape(-1, 3) for q in points])
-                             if self.n_points.sum() else np.zeros((0, 3)))
-        self._point_gram = self._point_quadratic_forms(points, scale)
+        self._set_points(points)
         self._set_free_points(free_points, scale)
         # Screening for the hinge (exact): phi_v(z) >= phi_v(c) - |c_v| |z - c| (Cauchy-Schwarz),
         # so a voxel with phi_v(c) > rho |c_v| stays outside the shape while z is within rho of c.
@@ -133,9 +130,35 @@ class ShapeFitProblem:
         # leaving that ball re-centres it on all reach voxels.
         self._cnorm_r = np.linalg.norm(self._comps_r, axis=0)
         self._rho = SCREEN_RADIUS * float(np.sqrt(np.sum(self.sigma**2)))
-        self._centre = np.full((self.n, k), np.nan)
-        self._candidates: list[np.ndarray] = [np.zeros(0, np.int64)] * self.n
         self._wide = np.flatnonzero(self._mean_r < 3 * self._rho * self._cnorm_r)
+        self._reset_screening()
+
+    def _set_points(self, points: Sequence[np.ndarray]) -> None:
+        self.n_points = np.array([len(p) for p in points], np.int64)
+        self._point_start = np.concatenate([[0], np.cumsum(self.n_points)])
+        self._points_flat = (np.concatenate([np.asarray(q, np.float64).reshape(-1, 3) for q in points])
+                             if self.n_points.sum() else np.zeros((0, 3)))
+        self._point_gram = self._point_quadratic_forms(points, 1.0 / self.basis.grid.voxel_size)
+        self.__dict__.pop("_rows_cache", None)
+
+    def _reset_screening(self) -> None:
+        self._centre = np.full((self.n, self.k), np.nan)
+        self._candidates: list[np.ndarray] = [np.zeros(0, np.int64)] * self.n
+
+    def moved(self, idx: np.ndarray, shifts: np.ndarray) -> ShapeFitProblem:
+        """The problem of instances ``idx`` with their shapes at ``shifts`` (len(idx), 3): what a
+        new problem of their points, samples and boxes at those shifts would be, without redoing
+        the basis's share of the work (the reach set and its screening)."""
+        idx = np.asarray(idx, np.int64)
+        new = copy.copy(self)
+        new.n, new.dims = len(idx), self.dims[idx]
+        new.prior_mean = None if self.prior_mean is None else self.prior_mean[idx]
+        new._set_shifts(shifts, self.shift_sigma)
+        new._set_points([self._points_flat[self._point_start[b]:self._point_start[b + 1]] for b in idx])
+        new._set_free_points([self._free_flat[self._free_start[b]:self._free_start[b + 1]] for b in idx],
+                             1.0 / self.basis.grid.voxel_size)
+        new._reset_screening()
+        return new
 
     def _set_shifts(self, shifts: np.ndarray | None, shift_sigma: Sequence[float] | None) -> None:
         self.shifts = np.zeros((self.n, 3)) if shifts is None else np.array(shifts, np.float64).reshape(-1, 3)
@@ -171,8 +194,14 @@ class ShapeFitProblem:
         dims = self.dims if idx is None else self.dims[idx]
         shift = self.shifts if idx is None else self.shifts[idx]
         h, w, l = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
-        x, y, z = (centres[None, :, a] + shift[:, a:a + 1] for a in range(3))
-        inside = (np.abs(x) <= l / 2) & (np.abs(z) <= w / 2) & (y >= -h) & (y <= 0)
+        x, y, z = centres[None, :, 0], centres[None, :, 1], centres[None, :, 2]
+        if not shift.any():
+            inside = (np.abs(x) <= l / 2) & (np.abs(z) <= w / 2) & (y >= -h) & (y <= 0)
+            return ~inside
+        # The box as the moved shape sees it: [lower, upper] - shift.
+        sx, sy, sz = shift[:, 0:1], shift[:, 1:2], shift[:, 2:3]
+        inside = ((x >= -l / 2 - sx) & (x <= l / 2 - sx) & (z >= -w / 2 - sz) & (z <= w / 2 - sz)
+                  & (y >= -h - sy) & (y <= -sy))
         return ~inside
 
     def _point_quadratic_forms(self, points: Sequence[np.ndarray], scale: float) -> np.ndarray:
@@ -356,12 +385,13 @@ class ShapeFitProblem:
         return fun
 
     def shift_fit(self, z: np.ndarray, idx: np.ndarray | None = None, start: np.ndarray | None = None,
-                  max_iterations: int = 20):
+                  max_iterations: int = 20, tolerance: float = 1e-6):
         """The shifts that minimise L at a fixed z, from ``start`` (the problem's own shifts by
         default), over ``shift_axes``: (b, 3) shifts and the batched solver's result. L_dim is
-        left out of this step: it is
-        piecewise constant in s (a voxel is in the box or not), so it has no gradient to follow;
-        fit-shapes keeps a new shift only where the whole L, L_dim included, went down."""
+        left out of this step: it is piecewise constant in s (a voxel is in the box or not), so it
+        has no gradient to follow; fit-shapes keeps a new shift only where the whole L, L_dim
+        included, went down. ``tolerance`` is the solver's relative ftol and xtol: 1e-6 is far
+        below a voxel, and z is solved again after the step."""
         from shape_prior.solver import least_squares_batched_normal
 
         axes = self.shift_axes
@@ -389,7 +419,8 @@ class ShapeFitProblem:
             return 0.5 * cost, grad, jtj
 
         start = self.shifts[idx] if start is None else np.asarray(start, np.float64).reshape(len(idx), 3)
-        res = least_squares_batched_normal(fun, start[:, axes], max_iterations=max_iterations)
+        res = least_squares_batched_normal(fun, start[:, axes], max_iterations=max_iterations, ftol=tolerance,
+                                           xtol=tolerance)
         out = start.copy()
         out[:, axes] = res.x
         return out, res

@@ -70,11 +70,11 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 7
+CODE_VERSION = 9
 
-SETTLED = 1e-3
-"""A shift round that lowers a car's objective by less than this share ends its rounds (it is
-kept, but the car has settled)."""
+SHIFT_SETTLED_VOXELS = 0.1
+"""A shift step shorter than this (in voxels) settles a car without solving z again: its points
+would be sampled a tenth of a voxel from where they were."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +115,8 @@ class FitShapesParams:
     # doc); shift_rounds alternations of a shift step and a z-solve, 0: shapes centred in their boxes.
     shift_sigma: tuple[float, float, float]
     shift_rounds: int
+    # A round that lowers a car's objective by less than this share ends its rounds (kept, settled).
+    shift_settled: float
     seed: int
     chunk_size: int
 
@@ -141,6 +143,8 @@ class FitShapesParams:
         if self.shift_rounds < 0 or (self.shift_rounds and not any(v > 0 for v in self.shift_sigma)):
             raise ValueError(f"shift_rounds must be >= 0, and > 0 only with a shift_sigma above 0, "
                              f"got {self.shift_rounds} with {self.shift_sigma}")
+        if not (np.isfinite(self.shift_settled) and 0 <= self.shift_settled < 1):
+            raise ValueError(f"shift_settled must be a share in [0, 1), got {self.shift_settled}")
         if self.shift_rounds and self.box_normalise:
             raise ValueError("shift_rounds > 0 and box_normalise exclude each other: a shift is metric, "
                              "a box-normalised shape is not")
@@ -401,7 +405,7 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     fit = _Fit(res, problem.terms(res.x, sel), np.zeros((len(sel), 3)),
                problem.outside_reach_violation(_embed(z0, sel, res.x))[sel])
     if p.shift_rounds:
-        _shift_rounds(ctx, basis, problem, fit, [boxed[i] for i in sel], sel, points_of, free_of)
+        _shift_rounds(ctx, problem, fit, sel)
     seconds = (time.perf_counter() - t0) / len(sel)
     for j, i in enumerate(sel):
         r = boxed[i]
@@ -445,27 +449,31 @@ class _Fit:
             v[won] = terms[key][better]
 
 
-def _shift_rounds(ctx: StageContext, basis, problem, fit: _Fit, rows: list[dict], sel: np.ndarray,
-                  points_of: dict[int, np.ndarray], free_of: dict[int, np.ndarray]) -> None:
+def _shift_rounds(ctx: StageContext, problem, fit: _Fit, sel: np.ndarray) -> None:
     """Move each fitted shape within its box (``shift_sigma``): per round, the shift that fits its
     points at its current z (``ShapeFitProblem.shift_fit``), then z solved again at that shift;
     an instance keeps the round's (shift, z) only if its whole L, L_dim and L_shift included,
-    went down, so no round makes a fit worse."""
+    went down, so no round makes a fit worse. A car stops when its shift step is shorter than
+    SHIFT_SETTLED_VOXELS or its round gained less than ``shift_settled`` of its objective.
+    ``sel``: where the fitted cars are in ``problem``."""
     from shape_prior.solver import least_squares_batched
 
-    p, variant = ctx.params, ctx.extra["pseudo_gt"].variant
-    # Only the cars the last round improved by more than SETTLED go on.
-    active, current, idx = np.arange(len(rows)), problem, sel  # current holds the active cars' points at idx
+    p = ctx.params
+    active, current, idx = np.arange(len(sel)), problem, sel  # current holds the active cars at idx
+    step_min = SHIFT_SETTLED_VOXELS * problem.basis.grid.voxel_size
     for _ in range(p.shift_rounds):
         shifts, _ = current.shift_fit(fit.x[active], idx, start=fit.shifts[active])
-        trial = fit_problem(basis, p, variant, [rows[a] for a in active], [points_of[id(rows[a])] for a in active],
-                            [free_of[id(rows[a])] for a in active], shifts)
+        far = np.abs(shifts - fit.shifts[active]).max(axis=1) >= step_min
+        active, idx, shifts = active[far], idx[far], shifts[far]
+        if not len(active):
+            break
+        trial = current.moved(idx, shifts)
         res = least_squares_batched(trial.compressed, fit.x[active], max_iterations=p.max_iterations, chunk_size=512)
         terms = trial.terms(res.x)
         before = fit.terms["total"][active]
         better = res.usable & (terms["total"] < before)
         fit.take(active, res, terms, shifts, trial.outside_reach_violation(res.x), better)
-        going = better & (terms["total"] < (1 - SETTLED) * before)
+        going = better & (terms["total"] < (1 - p.shift_settled) * before)
         active, current, idx = active[going], trial, np.flatnonzero(going)
         if not len(active):
             break

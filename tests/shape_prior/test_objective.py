@@ -415,7 +415,7 @@ def test_shift_fit_recovers_a_known_offset_and_matches_scipy(basis: ShapeBasis) 
     problem = ShapeFitProblem(basis, K, points, np.array([[2.0, 2.2, 5.6]] * 3), weights, free_points=free,
                               shift_sigma=sigma)
     z = np.stack(zs)
-    shifts, res = problem.shift_fit(z)
+    shifts, res = problem.shift_fit(z, tolerance=1e-10)
     assert np.all(res.usable) and np.all(shifts[:, 1] == 0)
     np.testing.assert_allclose(shifts, truth, atol=0.01)
     for b in range(problem.n):

@@ -472,6 +472,7 @@ def test_a_car_smaller_than_the_library_fits_only_box_normalised(runs) -> None:
     ("fit_shapes.free_margin=nan", r"fit_shapes.free_margin: expected a finite number, got nan"),
     ("fit_shapes.shift_sigma=[0.0,-0.1,0.3]", "shift_sigma must be three standard deviations >= 0"),
     ("fit_shapes.shift_rounds=-1", "shift_rounds must be >= 0"),
+    ("fit_shapes.shift_settled=1", r"shift_settled must be a share in \[0, 1\), got 1.0"),
     ("fit_shapes.shift_rounds=2", r"> 0 only with a shift_sigma above 0, got 2 with \(0.0, 0.0, 0.0\)"),
     ("fit_shapes.shift_rounds=2 fit_shapes.shift_sigma=[0,0,0.3] fit_shapes.box_normalise=true",
      "shift_rounds > 0 and box_normalise exclude each other"),
