@@ -37,8 +37,9 @@ The point residuals are affine in z (the points are fixed in the object frame), 
 constant quadratic form; only the hinges change with z: the box's only on voxels where some shape
 within ``reach_sigmas`` of the mean can be inside, the free space's on its samples (hundreds to
 thousands per car, all checked at every z). ``ShapeFitProblem.compressed`` hands the solver an
-exactly equivalent linearisation of 3K + 2 rows per instance (same cost, same J^T J and J^T r at
-every z), which is what makes thousands of instances one vectorised solve;
+exactly equivalent linearisation of 3K + 2 rows per instance, 3K + 3 with a shift prior (same
+cost, same J^T J and J^T r at every z), which is what makes thousands of instances one vectorised
+solve;
 ``ShapeFitProblem.full_residuals`` gives the uncompressed vectors that scipy and Ceres solve in the
 tests and benchmarks.
 """
@@ -285,7 +286,7 @@ class ShapeFitProblem:
         return owner[act], vox[act], phi[act]
 
     def terms(self, z: np.ndarray, idx: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """The unweighted terms L_pc, L_dim, L_z, L_free and the weighted total L, each (b,)."""
+        """The unweighted terms L_pc, L_dim, L_z, L_free, L_shift and the weighted total L, each (b,)."""
         idx = np.arange(self.n) if idx is None else np.asarray(idx)
         z = np.asarray(z, np.float64).reshape(len(idx), self.k)
         zz = np.concatenate([z, np.ones((len(idx), 1))], axis=1)

@@ -50,7 +50,7 @@ Every label line except DontCare gets a row: status ``ok``, ``mean_shape`` (too 
 zero or non-finite size) or ``unsupported_class`` (a class the basis does not model).
 
 Output: ``instances.parquet`` (one row per instance: image id, label line, class, status, the K
-coefficients, the shift, every loss term before and after, iterations (of every round),
+coefficients, the shift, every loss term before and after, iterations (the z-solves' of every round),
 termination, points used, fit time),
 ``points/<image_id>.npz`` (the object-frame points each instance was fitted to, before the
 ``shape_scale``). The free-space samples are only counted (``n_free_points``): ``free_space_of``
@@ -70,7 +70,11 @@ import numpy as np
 from pipeline.arrays import save_npz, write_table
 from pipeline.stage import Stage, StageContext
 
-CODE_VERSION = 9
+CODE_VERSION = 10
+
+BEYOND_REACH_VOXELS = 0.5
+"""A fit whose shape is more than this far (voxels) inside at a voxel beyond the basis's reach is
+``diverged``: L_dim does not see those voxels."""
 
 SHIFT_SETTLED_VOXELS = 0.1
 """A shift step shorter than this (in voxels) settles a car without solving z again: its points
@@ -223,7 +227,8 @@ def fit_problem(basis, params: FitShapesParams, variant: str, rows: list[dict], 
     """The ``ShapeFitProblem`` fit-shapes solves for instance rows, their object-frame points and
     free-space samples (``instance_inputs``): all in the basis frame (``in_basis_frame``), the
     profile's weights (L_free's for the ``variant``), reach and priors, and each shape's
-    ``shifts`` (B, 3) in its box (the rows' ``shift`` by default). The solver benchmark and the
+    ``shifts`` (B, 3) in its box (the rows' ``shift`` by default; metres in the object frame,
+    which is the basis frame, as shifts and ``box_normalise`` exclude each other). The solver benchmark and the
     tests rebuild the stage's problem with it."""
     from shape_prior.objective import FitWeights, ShapeFitProblem
 
@@ -414,7 +419,7 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
                  fit_seconds=seconds)
         if not fit.usable[j] or not np.isfinite(fit.terms["total"][j]):
             r.update(status="diverged", reason=fit.messages[j])
-        elif fit.beyond[j] < -0.5:
+        elif fit.beyond[j] < -BEYOND_REACH_VOXELS:
             r.update(status="diverged",
                      reason=f"the shape is {-fit.beyond[j]:.2f} voxels inside at a voxel beyond the basis's reach "
                             f"({p.reach_sigmas} sigma): raise fit_shapes.reach_sigmas")
@@ -462,17 +467,19 @@ def _shift_rounds(ctx: StageContext, problem, fit: _Fit, sel: np.ndarray) -> Non
     active, current, idx = np.arange(len(sel)), problem, sel  # current holds the active cars at idx
     step_min = SHIFT_SETTLED_VOXELS * problem.basis.grid.voxel_size
     for _ in range(p.shift_rounds):
-        shifts, _ = current.shift_fit(fit.x[active], idx, start=fit.shifts[active])
-        far = np.abs(shifts - fit.shifts[active]).max(axis=1) >= step_min
+        shifts, step = current.shift_fit(fit.x[active], idx, start=fit.shifts[active])
+        far = (step.usable & np.isfinite(shifts).all(axis=1)
+               & (np.abs(shifts - fit.shifts[active]).max(axis=1) >= step_min))
         active, idx, shifts = active[far], idx[far], shifts[far]
         if not len(active):
             break
         trial = current.moved(idx, shifts)
         res = least_squares_batched(trial.compressed, fit.x[active], max_iterations=p.max_iterations, chunk_size=512)
-        terms = trial.terms(res.x)
+        terms, beyond = trial.terms(res.x), trial.outside_reach_violation(res.x)
         before = fit.terms["total"][active]
-        better = res.usable & (terms["total"] < before)
-        fit.take(active, res, terms, shifts, trial.outside_reach_violation(res.x), better)
+        # Lower, and not by a shape that pokes out where L_dim does not look (which would be diverged).
+        better = res.usable & (terms["total"] < before) & (beyond >= -BEYOND_REACH_VOXELS)
+        fit.take(active, res, terms, shifts, beyond, better)
         going = better & (terms["total"] < (1 - p.shift_settled) * before)
         active, current, idx = active[going], trial, np.flatnonzero(going)
         if not len(active):

@@ -447,3 +447,29 @@ def test_bad_shift_arguments_raise(basis: ShapeBasis) -> None:
         ShapeFitProblem(basis, K, *one, shifts=[[np.nan, 0.0, 0.0]], shift_sigma=SHIFT_SIGMA)
     with pytest.raises(ValueError, match="shift_fit needs a shift_sigma"):
         ShapeFitProblem(basis, K, *one).shift_fit(np.zeros((1, K)))
+
+
+def test_moved_equals_a_new_problem_at_those_shifts(basis: ShapeBasis, size_prior_set, free_space_set) -> None:
+    """``moved`` (a subset at new shifts, the basis's work kept) is the problem built afresh from
+    the same points, samples, boxes and prior at those shifts, also when chained."""
+    _, points, dims, zs, prior = size_prior_set
+    free = free_space_set[4]
+    weights = FitWeights(10.0 / 3.0, 1.0, 1.0, 0.5)
+
+    def fresh(idx: list[int], shifts: np.ndarray) -> ShapeFitProblem:
+        return ShapeFitProblem(basis, K, [points[b] for b in idx], dims[idx], weights, prior=prior,
+                               free_points=[free[b] for b in idx], shifts=shifts, shift_sigma=SHIFT_SIGMA)
+
+    base = fresh([0, 1, 2, 3], np.zeros((4, 3)))
+    first = base.moved(np.array([3, 0, 1]), np.array([[0.1, 0.0, 0.02], [-0.05, 0.0, 0.0], [0.2, 0.0, -0.04]]))
+    second = first.moved(np.array([2, 0]), np.array([[0.15, 0.0, -0.01], [0.0, 0.0, 0.05]]))
+    for got, idx, shifts in ((first, [3, 0, 1], first.shifts), (second, [1, 3], second.shifts)):
+        want = fresh(idx, shifts)
+        z = np.stack(zs[1:1 + len(idx)])
+        for key, value in want.terms(z).items():
+            np.testing.assert_array_equal(got.terms(z)[key], value)
+        r_got, j_got = got.compressed(z, np.arange(len(idx)))
+        r_want, j_want = want.compressed(z, np.arange(len(idx)))
+        _close(np.einsum("bi,bi->b", r_got, r_got), np.einsum("bi,bi->b", r_want, r_want))
+        _close(np.einsum("bik,bil->bkl", j_got, j_got), np.einsum("bik,bil->bkl", j_want, j_want))
+    np.testing.assert_array_equal(second.prior_mean, prior.mean(dims[[1, 3]]))

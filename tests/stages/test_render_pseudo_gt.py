@@ -81,6 +81,35 @@ class Run:
         return out
 
 
+def test_shifted_shapes_sit_where_their_fit_put_them(runs: dict[str, Run]) -> None:
+    """The convention both stages share, checked independently: a fit's l_pc is its shape's field
+    (scipy's interpolation of the basis) at its points moved by -shift, and the rendered uncut
+    mesh of the moved cars lies closer to their points at +shift than it would at -shift."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    from shape_prior.tsdf import unsigned_distance
+    from stages.fit_shapes import load_points
+
+    run = runs["shifted"]
+    grid = run.basis.grid
+    axes = tuple(grid.axis_centres(a) for a in range(3))
+    gains = []
+    for r in run.fits:
+        if r["status"] != "ok":
+            continue
+        pts = load_points(run.fit_dir, r["image_id"])[r["line"]].astype(np.float64)
+        shift = np.asarray(r["shift"])
+        field = run.basis.field(np.asarray(r["z"], float))
+        phi = RegularGridInterpolator(axes, field / grid.voxel_size, method="linear", bounds_error=False,
+                                      fill_value=None)(pts - shift)
+        assert float(np.mean(phi**2)) == pytest.approx(r["l_pc"], rel=1e-4, abs=1e-8)
+        if np.abs(shift).max() > 0.005:
+            u, f = field_mesh(field, grid)
+            gains.append(np.mean(unsigned_distance(pts, u - shift, f)) - np.mean(unsigned_distance(pts, u + shift, f)))
+    # The synthetic labels are exact, so the shifts are small: on average, not car by car.
+    assert len(gains) >= 3 and np.mean(gains) > 0, gains
+
+
 def test_box_normalised_shapes_fill_their_own_boxes(runs: dict[str, Run]) -> None:
     """A canonical basis's shapes fill its reference box, so a box-normalised fit, scaled back,
     spans the car's own labelled box (to about a voxel of the reference grid per axis), whatever
