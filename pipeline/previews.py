@@ -239,14 +239,14 @@ def _ortho_panel(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, di
 
 
 def fit_views(basis, z: np.ndarray, points: np.ndarray, dims: tuple[float, float, float],
-              shape_scale: np.ndarray, title: str, png: Path, shift: np.ndarray = np.zeros(3)) -> None:
+              shape_scale: np.ndarray, title: str, png: Path, shift: np.ndarray | None = None) -> None:
     """An instance's points (red) over its fitted shape (the basis-frame mesh divided by the fit's
     ``shape_scale``, moved by its ``shift`` in the box) and its GT box (green), from above and from
     the side, in the object frame."""
     from shape_prior.surface import field_mesh
 
     v, f = field_mesh(basis.field(np.asarray(z, float)), basis.grid)
-    v = v / np.asarray(shape_scale, float) + np.asarray(shift, float)
+    v = v / np.asarray(shape_scale, float) + (0.0 if shift is None else np.asarray(shift, float))
     top = _ortho_panel(v, f, points, dims, (0, 2), 1, "from above (x forward, z left)")
     side = _ortho_panel(v, f, points, dims, (0, 1), 2, "from the side (x forward, y down)")
     banner = np.full((28, top.shape[1], 3), 255, np.uint8)

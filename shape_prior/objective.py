@@ -183,10 +183,10 @@ class ShapeFitProblem:
         """The axes (0 x, 1 y, 2 z) along which a shape may move: those with shift_sigma > 0."""
         return np.zeros(0, np.int64) if self.shift_sigma is None else np.flatnonzero(self.shift_sigma > 0)
 
-    def l_shift(self, shifts: np.ndarray | None = None, idx: np.ndarray | None = None) -> np.ndarray:
-        """(b,) L_shift of ``shifts`` (the problem's own by default)."""
+    def l_shift(self, idx: np.ndarray | None = None) -> np.ndarray:
+        """(b,) L_shift of the instances' shifts."""
         idx = np.arange(self.n) if idx is None else np.asarray(idx)
-        s = self.shifts[idx] if shifts is None else np.asarray(shifts, np.float64).reshape(len(idx), 3)
+        s = self.shifts[idx]
         axes = self.shift_axes
         return np.sum((s[:, axes] / self.shift_sigma[axes]) ** 2, axis=1) if len(axes) else np.zeros(len(idx))
 
@@ -196,10 +196,8 @@ class ShapeFitProblem:
         shift = self.shifts if idx is None else self.shifts[idx]
         h, w, l = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
         x, y, z = centres[None, :, 0], centres[None, :, 1], centres[None, :, 2]
-        if not shift.any():
-            inside = (np.abs(x) <= l / 2) & (np.abs(z) <= w / 2) & (y >= -h) & (y <= 0)
-            return ~inside
-        # The box as the moved shape sees it: [lower, upper] - shift.
+        # The box as the moved shape sees it, [lower, upper] - shift (with no shift exactly the
+        # old |x| <= l / 2 tests: negating and subtracting 0 round nothing).
         sx, sy, sz = shift[:, 0:1], shift[:, 1:2], shift[:, 2:3]
         inside = ((x >= -l / 2 - sx) & (x <= l / 2 - sx) & (z >= -w / 2 - sz) & (z <= w / 2 - sz)
                   & (y >= -h - sy) & (y <= -sy))
@@ -296,7 +294,7 @@ class ShapeFitProblem:
         l_z = np.sum(self._prior_residual(z, idx, 1.0) ** 2, axis=1)
         f_owner, _, f_phi = self._active_free(z, idx)
         l_free = np.bincount(f_owner, weights=f_phi**2, minlength=len(idx))
-        l_shift = self.l_shift(idx=idx)
+        l_shift = self.l_shift(idx)
         w = self.weights
         return {"l_pc": l_pc, "l_dim": l_dim, "l_z": l_z, "l_free": l_free, "l_shift": l_shift,
                 "total": w.w_pc * l_pc + w.w_dim * l_dim + w.w_z * l_z + w.w_free * l_free + l_shift}
@@ -329,7 +327,7 @@ class ShapeFitProblem:
         r = np.concatenate([r_pc, rd[:, :, k], self._prior_residual(z, idx, sw)], axis=1)
         jac = np.concatenate([j_pc, rd[:, :, :k], np.broadcast_to(self._prior_jacobian(sw), (b, k, k))], axis=1)
         if self.shift_sigma is not None:
-            r = np.concatenate([r, np.sqrt(self.l_shift(idx=idx))[:, None]], axis=1)
+            r = np.concatenate([r, np.sqrt(self.l_shift(idx))[:, None]], axis=1)
             jac = np.concatenate([jac, np.zeros((b, 1, k))], axis=1)
         return r, jac
 

@@ -236,7 +236,7 @@ def fit_problem(basis, params: FitShapesParams, variant: str, rows: list[dict], 
     free = None if free is None else [in_basis_frame(r, q)[0] for r, q in zip(rows, free)]
     prior = basis.size_prior(params.k, params.box_noise, params.box_margin) if params.size_prior else None
     if shifts is None:
-        shifts = np.array([r.get("shift", (0.0, 0.0, 0.0)) for r in rows], float).reshape(-1, 3)
+        shifts = np.array([r["shift"] for r in rows], float).reshape(-1, 3)
     return ShapeFitProblem(basis, params.k, [f[0] for f in frames], np.array([f[1] for f in frames]).reshape(-1, 3),
                            FitWeights(params.w_pc, params.w_dim, params.w_z, params.w_free(variant)),
                            params.reach_sigmas, prior, free, shifts, params.shift_sigma_xyz)
@@ -407,8 +407,9 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     t0 = time.perf_counter()
     res = least_squares_batched(lambda z, idx: problem.compressed(z, sel[idx]), z0[sel],
                                 max_iterations=p.max_iterations, chunk_size=512)
-    fit = _Fit(res, problem.terms(res.x, sel), np.zeros((len(sel), 3)),
-               problem.outside_reach_violation(_embed(z0, sel, res.x))[sel])
+    z_all = z0.copy()
+    z_all[sel] = res.x
+    fit = _Fit(res, problem.terms(res.x, sel), np.zeros((len(sel), 3)), problem.outside_reach_violation(z_all)[sel])
     if p.shift_rounds:
         _shift_rounds(ctx, problem, fit, sel)
     seconds = (time.perf_counter() - t0) / len(sel)
@@ -423,12 +424,6 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
             r.update(status="diverged",
                      reason=f"the shape is {-fit.beyond[j]:.2f} voxels inside at a voxel beyond the basis's reach "
                             f"({p.reach_sigmas} sigma): raise fit_shapes.reach_sigmas")
-
-
-def _embed(base: np.ndarray, sel: np.ndarray, values: np.ndarray) -> np.ndarray:
-    out = base.copy()
-    out[sel] = values
-    return out
 
 
 class _Fit:
@@ -549,7 +544,7 @@ def _preview(version_dir: Path, png: Path, item: str | None = None, instance: st
     pts = load_points(version_dir, row["image_id"]).get(row["line"], np.zeros((0, 3)))
     fit_views(basis, np.asarray(row["z"]), pts, (row["h"], row["w"], row["l"]), np.asarray(row["shape_scale"]),
               f"{row['image_id']}:{row['line']}  {row['status']}  {row['n_points']} points  loss {row['loss_initial']:.3f} -> {row['loss']:.3f}",
-              png, np.asarray(row.get("shift", (0.0, 0.0, 0.0)), float))
+              png, np.asarray(row.get("shift", (0.0, 0.0, 0.0)), float))  # versions before shifts have none
 
 
 STAGE = Stage(

@@ -96,7 +96,7 @@ def instance_mesh(basis, row: dict, params: RenderPseudoGtParams) -> tuple[np.nd
     s = np.asarray(row["shape_scale"], float)  # basis frame -> this car's box (fit-shapes)
     # The shape's offset in its box (object frame, metres; fit-shapes allows no shift with a
     # shape_scale other than 1, so it is the basis frame's too).
-    shift = np.asarray(row.get("shift", (0.0, 0.0, 0.0)), float)
+    shift = np.asarray(row["shift"], float)
     field = basis.field(np.asarray(row["z"], float))
     v, f = field_mesh(field, basis.grid)
     uncut = v
