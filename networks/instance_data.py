@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Iterable
 
 import numpy as np
@@ -193,9 +192,3 @@ def random_crop_origin(height: int, width: int, crop: tuple[int, int], generator
     top = int(torch.randint(0, height - ch + 1, (1,), generator=generator))
     left = int(torch.randint(0, width - cw + 1, (1,), generator=generator))
     return top, left
-
-
-def load_pseudo_gt(version_dir: Path, image_id: str) -> tuple[np.ndarray, np.ndarray]:
-    """(disparity float32, instance uint16) of one frame of a render-pseudo-gt version."""
-    with np.load(version_dir / "pseudo_gt" / f"{image_id}.npz") as z:
-        return z["disparity"], z["instance"]

@@ -27,6 +27,7 @@ from networks.idispnet import IDispNet, IDispNetConfig, masked_smooth_l1
 from networks.instance_data import RoISet, normalise, pad_to_multiple, random_crop_origin
 from networks.roi_align import photometric_jitter
 from networks.training import TrainResult, TrainSchedule, train
+from pipeline.atomic import atomic_write_text, atomic_write_with
 
 PAYLOAD = "payload.pt"
 SPEC = "spec.json"
@@ -216,9 +217,7 @@ def launch(task, schedule: TrainSchedule, out_dir: Path, nproc: int = 1, progres
     if nproc == 1:
         return _result_summary(train(task, schedule, out_dir, progress=progress, description=description))
     payload_path = out_dir / PAYLOAD
-    tmp = payload_path.with_suffix(".tmp")
-    torch.save(_payload(task), tmp)
-    os.replace(tmp, payload_path)
+    atomic_write_with(payload_path, lambda handle: torch.save(_payload(task), handle))
     spec = {"schedule": dataclasses.asdict(schedule), "out_dir": str(out_dir), "progress": progress,
             "description": description}
     (out_dir / SPEC).write_text(json.dumps(spec, indent=1))
@@ -253,9 +252,7 @@ def _main(spec_path: str) -> None:
                    description=spec["description"])
     rank, _, _ = distributed_env()
     if rank == 0:
-        tmp = out_dir / "result.json.tmp"
-        tmp.write_text(json.dumps(_result_summary(result)))
-        os.replace(tmp, out_dir / "result.json")
+        atomic_write_text(out_dir / "result.json", json.dumps(_result_summary(result)))
 
 
 if __name__ == "__main__":

@@ -32,7 +32,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -42,6 +41,8 @@ from typing import Any, Protocol
 import torch
 import torch.distributed as dist
 from torch import nn
+
+from pipeline.atomic import atomic_write_with
 
 __all__ = [
     "CheckpointError",
@@ -239,7 +240,11 @@ def _checkpoint_step(path: Path) -> int | None:
 
 
 def _checkpoints(out_dir: Path) -> list[tuple[int, Path]]:
-    directory = Path(out_dir) / CHECKPOINT_DIR
+    return _checkpoints_in(Path(out_dir) / CHECKPOINT_DIR)
+
+
+def _checkpoints_in(directory: Path) -> list[tuple[int, Path]]:
+    directory = Path(directory)
     if not directory.is_dir():
         return []
     found = [(step, p) for p in directory.iterdir() if (step := _checkpoint_step(p)) is not None and p.is_file()]
@@ -248,7 +253,12 @@ def _checkpoints(out_dir: Path) -> list[tuple[int, Path]]:
 
 def latest_checkpoint(out_dir: Path) -> Path | None:
     """The checkpoint of the highest step in ``out_dir/checkpoints``, or None if there is none."""
-    found = _checkpoints(out_dir)
+    return latest_checkpoint_in(Path(out_dir) / CHECKPOINT_DIR)
+
+
+def latest_checkpoint_in(directory: Path) -> Path | None:
+    """The checkpoint of the highest step in a checkpoint folder, or None if there is none."""
+    found = _checkpoints_in(directory)
     return found[-1][1] if found else None
 
 
@@ -300,40 +310,12 @@ def _check_resumable(checkpoint: dict, schedule: TrainSchedule, path: Path) -> N
         raise CheckpointError(f"{path}: step {step!r} is outside 1..{schedule.steps}")
 
 
-def _fsync_dir(directory: Path) -> None:
-    # Makes the rename itself durable; not every file system lets a directory be opened.
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
 def _write_log(out_dir: Path, rows: list[dict]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     table = pa.Table.from_pylist(rows)
-    _atomic_write(Path(out_dir) / LOG_FILE, lambda handle: pq.write_table(table, handle))
+    atomic_write_with(Path(out_dir) / LOG_FILE, lambda handle: pq.write_table(table, handle), fsync=True)
 
 
 def _add_row(rows: list[dict], row: dict) -> None:
@@ -522,7 +504,7 @@ def _save_checkpoint(path: Path, step: int, model: nn.Module, optimizer: torch.o
         "world_size": world_size,
         "seconds": seconds,
     }
-    _atomic_write(path, lambda handle: torch.save(state, handle))
-    found = _checkpoints(path.parent.parent)
+    atomic_write_with(path, lambda handle: torch.save(state, handle), fsync=True)
+    found = _checkpoints_in(path.parent)
     for _, old in found[:-schedule.keep_checkpoints]:
         old.unlink(missing_ok=True)

@@ -6,10 +6,7 @@ are written here with a fixed timestamp (what ``np.load`` reads back is unchange
 """
 from __future__ import annotations
 
-import contextlib
 import io
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -18,12 +15,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.atomic import atomic_path
+
 _FIXED_TIME = (1980, 1, 1, 0, 0, 0)
-
-
-def _atomic_target(path: Path) -> tuple[int, str]:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
 
 
 def save_npz(path: Path | str, compress: bool | int = True, **arrays: np.ndarray) -> None:
@@ -31,11 +25,8 @@ def save_npz(path: Path | str, compress: bool | int = True, **arrays: np.ndarray
 
     ``compress``: True (zlib level 6), False (stored), or a zlib level 1..9 (1 is several times
     faster for large, mostly-empty maps)."""
-    path = Path(path)
-    fd, tmp = _atomic_target(path)
-    os.close(fd)
-    try:
-        method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with atomic_path(path) as tmp:
         with zipfile.ZipFile(tmp, "w", compression=method) as zf:
             for name in sorted(arrays):
                 buf = io.BytesIO()
@@ -48,25 +39,12 @@ def save_npz(path: Path | str, compress: bool | int = True, **arrays: np.ndarray
                 info.external_attr = 0o644 << 16
                 zf.writestr(info, buf.getvalue(),
                             compresslevel=None if isinstance(compress, bool) else int(compress))
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def write_table(path: Path | str, rows: Sequence[Mapping[str, Any]] | pa.Table,
                 schema: pa.Schema | None = None) -> pa.Table:
     """Write rows (list of dicts) or a table as Parquet, atomically; returns the table written."""
-    path = Path(path)
     table = rows if isinstance(rows, pa.Table) else pa.Table.from_pylist(list(rows), schema=schema)
-    fd, tmp = _atomic_target(path)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
     return table

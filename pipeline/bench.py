@@ -7,11 +7,14 @@ from typing import Callable
 
 import numpy as np
 
+from pipeline.synthetic.exact_gt import instance_gt_path, read_disparity_gt
+
 
 def _synth_root(pipe) -> tuple[str, Path]:
     """The profile's synth-data version and directory, generated first when missing."""
-    result = pipe.run("synth-data")[-1]
-    return result.version, result.path
+    pipe.run("synth-data")
+    synth = pipe.artifact("synth-data")
+    return synth.version, synth.kitti_root()
 
 
 def synth_sgbm(pipe) -> dict:
@@ -26,8 +29,8 @@ def synth_sgbm(pipe) -> dict:
     seconds = []
     for image_id in ids:
         left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
-        gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
-        inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
+        gt = read_disparity_gt(root, image_id)
+        inst = read_png_uint16(instance_gt_path(root, image_id))
         labels = read_label(layout.label_2(image_id))
         car_lines = np.array([0] + [1 if lab.type == "Car" else 0 for lab in labels], bool)
         t0 = time.perf_counter()
@@ -76,10 +79,10 @@ def synth_speed(pipe, n_frames: int = 6) -> dict:
 
 
 def _library_meshes(pipe) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:
-    from stages.cad_library import load_mesh, load_models
+    from stages.common import load_mesh, load_models
 
-    result = pipe.run("cad-library")[-1]
-    return result.version, [load_mesh(result.path, row) for row in load_models(result.path) if row["status"] == "ok"]
+    cad = pipe.artifact(pipe.run("cad-library")[-1].stage)
+    return cad.version, [load_mesh(cad, row) for row in load_models(cad) if row["status"] == "ok"]
 
 
 def _sdf_of(args: tuple) -> float:
@@ -174,25 +177,26 @@ def field_sampling(pipe, batch: int = 256, points: int = 1024, k: int = 5, repea
 def _fit_problem(pipe):
     """The profile's fitted instances (status ok) with the points they were fitted to, as one
     ShapeFitProblem: the residuals every solver below is given."""
-    from shape_prior.pca import ShapeBasis
-    from stages.fit_shapes import fit_problem, free_space_of, in_basis_frame, load_instances, load_points
+    from shape_prior.fitting import in_basis_frame
+    from stages.common import load_basis, load_instances, load_points
+    from stages.fit_shapes import fit_problem, free_space_of
 
-    result = pipe.run("fit-shapes")[-1]
+    pipe.run("fit-shapes")
+    fit = pipe.artifact("fit-shapes")
     p = pipe.config["fit_shapes"]
-    manifest = pipe.store.manifest("fit-shapes", result.version)
-    basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", manifest["inputs"]["shape-basis"]) / "shape_basis.npz")
-    rows = [r for r in load_instances(result.path) if r["status"] == "ok"]
+    basis = load_basis(fit.input("shape-basis"))
+    rows = [r for r in load_instances(fit) if r["status"] == "ok"]
     raw, cache = [], {}
     for r in rows:
         if r["image_id"] not in cache:
             cache.clear()
-            cache[r["image_id"]] = load_points(result.path, r["image_id"])
+            cache[r["image_id"]] = load_points(fit, r["image_id"])
         raw.append(cache[r["image_id"]][r["line"]])
     points = [in_basis_frame(r, pts)[0] for r, pts in zip(rows, raw)]  # the solvers' view
     free = free_space_of(pipe.context("fit-shapes"), rows)
     t0 = time.perf_counter()
     problem = fit_problem(basis, p, pipe.config["pseudo_gt"].variant, rows, raw, free)
-    return result.version, problem, points, p, time.perf_counter() - t0
+    return fit.version, problem, points, p, time.perf_counter() - t0
 
 
 def shape_solver(pipe, n_reference: int = 0) -> dict:
@@ -245,11 +249,9 @@ def shape_solver(pipe, n_reference: int = 0) -> dict:
     return out
 
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
-
-
-def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
-    """vob pseudo-GT on real KITTI frames (``root``: the shared fixtures by default): for each
+def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
+    """vob pseudo-GT on real KITTI frames (``root``; else the profile's ``dataset.root`` when it
+    names one, else the shared fixtures, ``pipeline.fixtures.kitti_fixtures``): for each
     labelled car, the rendered depth against the LiDAR points that project into its rendered mask
     (median absolute depth error). The profile's settings, except: dataset.root = ``root``,
     pseudo_gt.variant = vob, and a procedural CAD library scaled to KITTI's car sizes
@@ -265,10 +267,12 @@ def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
     from pipeline.config import Config
     from pipeline.geometry import Boxes3D
     from pipeline.instance_points import in_box_mask
+    from pipeline.fixtures import kitti_fixtures
     from pipeline.runner import Pipeline, RunOptions
     from stages import STAGES
-    from stages.fit_shapes import load_instances
+    from stages.common import load_instances, load_pseudo_gt
 
+    root = Path(root or pipe.config["dataset"].root or kitti_fixtures())
     if not root.is_dir():
         raise FileNotFoundError(f"no KITTI frames at {root}")
     sections = dict(pipe.config.sections)
@@ -277,17 +281,15 @@ def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
     if not sections["cad"].dir:
         sections["cad"] = dataclasses.replace(sections["cad"], size_rule="dims")
     real = Pipeline(STAGES, Config(pipe.config.profile, sections), pipe.store)
-    results = real.run("render-pseudo-gt", RunOptions(quiet=True))
-    render = results[-1].path
-    fit = real.store.version_dir("fit-shapes", real.resolve("fit-shapes").version)
+    real.run("render-pseudo-gt", RunOptions(quiet=True))
+    render, fit = real.artifact("render-pseudo-gt"), real.artifact("fit-shapes")
     layout = KittiLayout(root)
     cars = []
     for r in load_instances(fit):
         if r["type"] != "Car":
             continue
         calib = read_calib(layout.calib(r["image_id"]))
-        with np.load(render / "pseudo_gt" / f"{r['image_id']}.npz") as z:
-            disp, inst = z["disparity"], z["instance"]
+        disp, inst = load_pseudo_gt(render, r["image_id"])
         pts = calib.velo_to_rect(read_velodyne(layout.velodyne(r["image_id"]))[:, :3])
         pts = pts[pts[:, 2] > 0.5]
         uv, depth = calib.rect_to_img(pts, 2)
@@ -308,7 +310,7 @@ def real_pseudo_gt(pipe, root: Path = FIXTURES) -> dict:
         for key, sel in (("median_abs_depth_error_m", hit & in_box), ("median_abs_depth_error_all_in_mask_m", hit)):
             row[key] = round(float(np.median(err[sel])), 4) if sel.any() else None
         cars.append(row)
-    out: dict = {"root": str(root), "render_pseudo_gt_version": results[-1].version, "cars": cars}
+    out: dict = {"root": str(root), "render_pseudo_gt_version": render.version, "cars": cars}
     for key in ("median_abs_depth_error_m", "median_abs_depth_error_all_in_mask_m"):
         errs = [c[key] for c in cars if c[key] is not None]
         name = "car_points" if key == "median_abs_depth_error_m" else "all_in_mask"
@@ -342,11 +344,9 @@ def pseudo_gt_throughput(pipe, n_frames: int = 120, workers: int = 2, target: in
     import multiprocessing as mp
     import tempfile
 
-    import pyarrow.parquet as pq
-
     pipe.run("render-pseudo-gt")  # inputs of both stages exist
-    frames = pq.read_table(pipe.store.version_dir("dataset", pipe.resolve("dataset").version) / "frames.parquet")
-    ids = [f["image_id"] for f in frames.to_pylist() if f["status"] == "ok"][:n_frames]
+    frames = pipe.artifact("dataset").rows("frames")
+    ids = [f["image_id"] for f in frames if f["status"] == "ok"][:n_frames]
     chunks = [ids[i:i + 10] for i in range(0, len(ids), 10)]
     import os
 

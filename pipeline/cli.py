@@ -9,9 +9,10 @@ from typing import Any
 
 import click
 
+from pipeline.catalog import ArtifactError
 from pipeline.config import ConfigError, load_config
 from pipeline.kitti import KittiFormatError
-from pipeline.runner import Pipeline, RunOptions, parse_shard
+from pipeline.runner import OptionError, Pipeline, RunOptions, parse_shard, run_standalone
 from pipeline.store import LockedError, Store
 
 
@@ -26,7 +27,14 @@ def make_pipeline(profile: str, overrides: tuple[str, ...], artifacts: Path) -> 
     return Pipeline(STAGES, config, Store(artifacts))
 
 
-USER_ERRORS = (ConfigError, KittiFormatError, LockedError, FileNotFoundError, KeyError)
+USER_ERRORS = (ConfigError, KittiFormatError, LockedError, FileNotFoundError, KeyError, OptionError, ArtifactError)
+
+
+def declared_outputs() -> dict:
+    """Every stage's declared outputs, for read handles on a store opened without a profile."""
+    from stages import STAGES
+
+    return {st.name: tuple(st.outputs) for st in STAGES}
 
 
 def _fail(err: BaseException) -> None:
@@ -94,10 +102,49 @@ def _stage_command(name: str, help_text: str) -> None:
         run_stage_command(name, profile, overrides, artifacts, workers, shard, merge, no_upstream)
 
 
-def register_stage_commands() -> None:
-    from stages import STAGES, standalone_commands
+def synth_data_command() -> click.Command:
+    """``disprcnn synth-data``: a stage run, or ``--out DIR`` to write a dataset anywhere."""
+    from stages.synth_data import STAGE as SYNTH
 
-    special = standalone_commands()
+    @click.command("synth-data", help=SYNTH.description + " With --out, writes to DIR outside the store.")
+    @profile_options
+    @run_options
+    @click.option("--out", type=click.Path(path_type=Path), default=None, help="Write the dataset here.")
+    @click.option("--n-frames", type=int, default=None, help="Frames in all (2/3 train, 1/3 val).")
+    @click.option("--seed", type=int, default=None)
+    def command(profile, overrides, artifacts, workers, shard, merge, no_upstream, out, n_frames, seed):
+        overrides = tuple(overrides)
+        if n_frames is not None and n_frames < 1:
+            raise click.BadParameter("must be at least 1", param_hint="--n-frames")
+        if n_frames is not None:
+            n_train = max(1, round(n_frames * 2 / 3)) if n_frames > 1 else n_frames
+            overrides += (f"synth_data.n_train={n_train}", f"synth_data.n_val={n_frames - n_train}")
+        if seed is not None:
+            overrides += (f"synth_data.seed={seed}",)
+        if out is None:
+            run_stage_command("synth-data", profile, overrides, artifacts, workers, shard, merge, no_upstream)
+            return
+        if shard or merge:
+            raise click.UsageError("--shard and --merge apply to stage runs in the artifact store, not to --out")
+        try:
+            pipe = make_pipeline(profile, overrides, artifacts or Path("artifacts"))
+        except ConfigError as err:
+            raise click.UsageError(str(err)) from None
+        try:
+            summary = run_standalone(pipe, "synth-data", out.resolve(), workers)
+        except (RuntimeError, OptionError) as err:
+            raise click.UsageError(str(err)) from None
+        click.echo(f"synth-data: wrote {summary['frames']} frames to {out} "
+                   f"({summary['cars']} cars, median {summary['median_seconds_per_frame']} s/frame)", err=False)
+        sys.stdout.flush()
+
+    return command
+
+
+def register_stage_commands() -> None:
+    from stages import STAGES
+
+    special = {"synth-data": synth_data_command()}
     for st in STAGES:
         if st.name in special:
             main.add_command(special[st.name], st.name)
@@ -153,12 +200,39 @@ def inspect_cmd(ref: str, artifacts: Path | None, png: Path | None, item: str | 
     store = Store(artifacts or default_artifacts())
     try:
         stage, version = store.resolve(ref)
-        click.echo(inspect_version(store, stage, version))
+        artifact = store.artifact(stage, version, declared_outputs())
+        click.echo(inspect_version(artifact))
         if png is not None:
-            out = write_preview(store, stage, version, png, item=item, instance=instance)
+            out = write_preview(artifact, png, item=item, instance=instance)
             click.echo(f"preview written to {out}")
     except (*USER_ERRORS, ValueError, OSError) as err:
         _fail(err)
+
+
+@main.command("verify")
+@click.argument("refs", metavar="STAGE[@VERSION]...", nargs=-1, required=True)
+@click.option("--artifacts", type=click.Path(path_type=Path), default=None)
+def verify_cmd(refs: tuple[str, ...], artifacts: Path | None) -> None:
+    """Re-hash published versions and name every file that differs from its manifest (exit 1 if any)."""
+    store = Store(artifacts or default_artifacts())
+    damaged = 0
+    try:
+        for ref in refs:
+            stage, version = store.resolve(ref)
+            artifact = store.artifact(stage, version, declared_outputs())
+            problems = artifact.verify()
+            n_files = len(artifact.manifest["files"]["entries"])
+            if problems:
+                damaged += 1
+                click.echo(f"{artifact.ref}: {len(problems)} of {n_files} files differ from the manifest")
+                for line in problems:
+                    click.echo(f"  {line}")
+            else:
+                click.echo(f"{artifact.ref}: intact ({n_files} files)")
+    except (*USER_ERRORS, ValueError, OSError) as err:
+        _fail(err)
+    if damaged:
+        sys.exit(1)
 
 
 @main.command("diff")

@@ -537,3 +537,17 @@ class Boxes2D:
                 & (p[..., 1] >= a[..., 1] - tol)
                 & (p[..., 1] <= a[..., 3] + tol)
             )
+
+
+def lidar_disparity(points_rect: np.ndarray, calib, height: int, width: int, min_depth: float) -> np.ndarray:
+    """Sparse image_2 disparity from rect-frame LiDAR points: f*B/Z at the pixel each point projects
+    to (rounded), the nearest return where several share a pixel, 0 elsewhere."""
+    p = points_rect[points_rect[:, 2] > min_depth]
+    uv, z = calib.rect_to_img(p, 2)
+    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    ok = (u >= 0) & (v >= 0) & (u < width) & (v < height)
+    u, v, z = u[ok], v[ok], z[ok]
+    order = np.argsort(-z, kind="stable")  # far first: the nearest is written last and wins
+    disp = np.zeros((height, width))
+    disp[v[order], u[order]] = calib.fu * calib.baseline / z[order]
+    return disp

@@ -10,6 +10,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from pipeline.catalog import Artifact
 from pipeline.store import Store
 
 
@@ -72,9 +73,25 @@ def table_summary(path: Path, root: Path) -> list[str]:
     return lines
 
 
-def inspect_version(store: Store, stage: str, version: str) -> str:
-    root = store.version_dir(stage, version)
-    m = store.manifest(stage, version)
+def _file_groups(files: dict) -> tuple[dict[str, int], dict[str, dict[str, int]]]:
+    """Top-level files with their sizes and folders with file counts and bytes, from a manifest's
+    per-file entries."""
+    top: dict[str, int] = {}
+    dirs: dict[str, dict[str, int]] = {}
+    for rel, entry in (files.get("entries") or {}).items():
+        folder, _, name = rel.rpartition("/")
+        if not folder:
+            top[name] = entry["bytes"]
+        else:
+            d = dirs.setdefault(folder, {"files": 0, "bytes": 0})
+            d["files"] += 1
+            d["bytes"] += entry["bytes"]
+    return top, dict(sorted(dirs.items()))
+
+
+def inspect_version(artifact: Artifact) -> str:
+    root, stage, version = artifact.root, artifact.stage, artifact.version
+    m = artifact.manifest
     lines = [f"{stage}@{version}  ({m.get('status')}, created {m.get('created')}, profile {m.get('profile')})",
              f"  path: {root}",
              f"  wall {m.get('wall_seconds')} s, work {m.get('work_seconds')} s, code version {m.get('code_version')}"]
@@ -92,32 +109,35 @@ def inspect_version(store: Store, stage: str, version: str) -> str:
         lines.append("  summary:")
         lines += [f"    {k}: {_fmt(v)}" for k, v in m["summary"].items()]
     files = m.get("files", {})
-    lines.append(f"  files: {files.get('total_bytes', 0) / 1e6:.1f} MB")
-    for name, size in files.get("top", {}).items():
+    top, dirs = _file_groups(files)
+    lines.append(f"  files: {files.get('total_bytes', 0) / 1e6:.1f} MB (sha256 of each in the manifest; "
+                 f"`disprcnn verify {artifact.ref}` checks them)")
+    for name, size in top.items():
         lines.append(f"    {name}  {size / 1e3:.1f} kB")
-    for name, entry in files.get("dirs", {}).items():
+    for name, entry in dirs.items():
         lines.append(f"    {name}/  {entry['files']} files, {entry['bytes'] / 1e6:.1f} MB")
-    for path in sorted(root.rglob("*.parquet")):
-        lines += ["  " + s for s in table_summary(path, root)]
-    for path in sorted(root.glob("*.npz")):
-        with np.load(path) as data:
-            lines.append(f"  arrays {path.name}: " + ", ".join(f"{k} {data[k].dtype}{list(data[k].shape)}" for k in data.files))
-    report = root / "report.md"
-    if report.is_file():  # a stage that writes a report (evaluate) shows its tables as written
-        lines += ["", report.read_text().rstrip()]
+    for out in artifact.outputs_of.get(stage, ()):
+        if out.per_item or out.folder or not artifact.has(out.name):
+            continue
+        if out.kind == "table":
+            lines += ["  " + s for s in artifact.read(out.name, None, lambda p: table_summary(p, root))]
+        elif out.kind == "npz":
+            data = artifact.npz(out.name)
+            lines.append(f"  arrays {out.pattern}: " + ", ".join(f"{k} {v.dtype}{list(v.shape)}" for k, v in data.items()))
+    if any(o.name == "report_md" for o in artifact.outputs_of.get(stage, ())) and artifact.has("report_md"):
+        lines += ["", artifact.text("report_md").rstrip()]  # a stage's report, shown as written
     return "\n".join(lines)
 
 
-def write_preview(store: Store, stage: str, version: str, png: Path, item: str | None = None,
-                  instance: str | None = None) -> Path:
+def write_preview(artifact: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> Path:
     from stages import STAGES
 
     by_name = {st.name: st for st in STAGES}
-    st = by_name.get(stage)
+    st = by_name.get(artifact.stage)
     if st is None or st.preview is None:
-        raise ValueError(f"stage {stage!r} defines no PNG preview")
+        raise ValueError(f"stage {artifact.stage!r} defines no PNG preview")
     png.parent.mkdir(parents=True, exist_ok=True)
-    st.preview(store.version_dir(stage, version), png, item=item, instance=instance)
+    st.preview(artifact, png, item=item, instance=instance)
     return png
 
 

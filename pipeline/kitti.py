@@ -10,7 +10,6 @@ import math
 import os
 import re
 import struct
-import uuid
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
+from pipeline.atomic import atomic_write_bytes
 from pipeline.geometry import Calibration
 
 __all__ = [
@@ -80,24 +80,6 @@ class _FieldError(ValueError):
         self.field = field
         self.message = message
         super().__init__(f"field '{field}': {message}")
-
-
-# ---- atomic writes ------------------------------------------------------------------------------
-
-
-def _atomic_write(path: PathLike, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    # os.open with 0o666 respects the umask (mkstemp would leave files 0600 after the rename).
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _read_text_lines(path: PathLike) -> list[str]:
@@ -312,7 +294,7 @@ def format_label_line(rec: LabelRecord, precision: int = 2) -> str:
 def write_label(path: PathLike, records: Iterable[LabelRecord], precision: int = 2) -> None:
     """Write a label file atomically (no records -> an empty file, as KITTI has for empty frames)."""
     text = "".join(format_label_line(r, precision) + "\n" for r in records)
-    _atomic_write(path, text.encode("utf-8"))
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 # ---- calibration --------------------------------------------------------------------------------
@@ -415,7 +397,7 @@ def write_calib(path: PathLike, calib: Calibration) -> None:
         ("Tr_velo_to_cam", calib.Tr_velo_to_cam), ("Tr_imu_to_velo", imu),
     ]  # fmt: skip
     text = "".join(f"{key}: " + " ".join(_exact(float(v)) for v in np.ravel(m)) + "\n" for key, m in rows)
-    _atomic_write(path, text.encode("ascii"))
+    atomic_write_bytes(path, text.encode("ascii"))
 
 
 # ---- LiDAR --------------------------------------------------------------------------------------
@@ -439,7 +421,7 @@ def write_velodyne(path: PathLike, pts: np.ndarray) -> None:
     a = np.asarray(pts)
     if a.ndim != 2 or a.shape[1] != 4:
         raise ValueError(f"velodyne points must have shape (N, 4) (x, y, z, reflectance), got {a.shape}")
-    _atomic_write(path, np.ascontiguousarray(a, dtype="<f4").tobytes())
+    atomic_write_bytes(path, np.ascontiguousarray(a, dtype="<f4").tobytes())
 
 
 # ---- images -------------------------------------------------------------------------------------
@@ -485,7 +467,7 @@ def _encode_png(path: PathLike, img: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise ValueError(f"could not encode {path} as PNG")
-    _atomic_write(path, buf.tobytes())
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def write_image(path: PathLike, rgb: np.ndarray) -> None:
@@ -564,7 +546,7 @@ def write_split(path: PathLike, ids: Iterable[str]) -> None:
     ids = [check_image_id(i) for i in ids]
     if len(set(ids)) != len(ids):
         raise ValueError("split ids must be unique")
-    _atomic_write(path, "".join(i + "\n" for i in ids).encode("ascii"))
+    atomic_write_bytes(path, "".join(i + "\n" for i in ids).encode("ascii"))
 
 
 @dataclass(frozen=True)
@@ -613,3 +595,17 @@ class KittiLayout:
         if not folder.is_dir():
             return []
         return sorted(p.stem for p in folder.glob("*.png") if _ID.match(p.stem))
+
+
+def read_velodyne_finite(path: PathLike) -> tuple[np.ndarray, int]:
+    """(N, 3) LiDAR-frame xyz of a velodyne .bin without its non-finite rows, and how many were
+    dropped: a NaN or inf return is one bad point, not a reason to lose every instance of the frame
+    (``read_velodyne`` refuses the file). A file of the wrong size still raises KittiFormatError."""
+    try:
+        return read_velodyne(path)[:, :3], 0
+    except KittiFormatError as err:
+        if not (err.field or "").startswith("point["):
+            raise
+    pts = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    finite = np.all(np.isfinite(pts), axis=1)
+    return pts[finite, :3], int(np.sum(~finite))

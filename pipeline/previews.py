@@ -8,6 +8,7 @@ import numpy as np
 
 from pipeline.geometry import BOX_EDGES, Boxes3D
 from pipeline.kitti import KittiLayout, read_calib, read_image, read_label, read_png_uint16
+from pipeline.synthetic.exact_gt import disparity_gt_path, instance_gt_path, read_disparity_gt
 
 _FRONT_EDGES = {(0, 1), (4, 5), (0, 4), (1, 5)}
 
@@ -75,10 +76,9 @@ def draw_frame_boxes(root: Path, image_id: str | None, png: Path) -> str:
     calib = read_calib(layout.calib(image_id))
     labels = read_label(layout.label_2(image_id))
     panels = [draw_boxes(image, labels, calib)]
-    disp_path = root / "training" / "disparity_gt_2" / f"{image_id}.npz"
-    inst_path = root / "training" / "instance_gt_2" / f"{image_id}.png"
-    if disp_path.is_file():
-        disp = np.load(disp_path)["disparity"]
+    inst_path = instance_gt_path(root, image_id)
+    if disparity_gt_path(root, image_id).is_file():
+        disp = read_disparity_gt(root, image_id)
         panels.append(colorize(disp, invalid=disp <= 0))
     if inst_path.is_file():
         panels.append(colorize_instances(read_png_uint16(inst_path)))

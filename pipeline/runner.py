@@ -6,9 +6,11 @@ anything runs. Running a target runs each missing ancestor first; complete versi
 """
 from __future__ import annotations
 
+import errno
 import json
 import multiprocessing
 import os
+import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -19,9 +21,16 @@ from typing import Any, Callable, Sequence
 
 from tqdm import tqdm
 
+from pipeline.atomic import atomic_write_text
+from pipeline.catalog import Artifact, ArtifactError
 from pipeline.config import Config, params_to_dict
 from pipeline.stage import Stage, StageContext, check_dag
-from pipeline.store import CHUNKS_DIR, LockedError, Store, atomic_write_json, now_iso, version_id
+from pipeline.store import (CHUNKS_DIR, MANIFEST_SCHEMA, LockedError, Store, atomic_write_json, file_lock, now_iso,
+                            remove_temp_files, version_id)
+
+
+class OptionError(ValueError):
+    """A run option the user gave is not valid (``--workers 0``, ``--shard 3/2``)."""
 
 
 @dataclass(frozen=True)
@@ -41,6 +50,10 @@ class RunOptions:
     merge: bool = False  # only publish a version whose chunks are all done
     quiet: bool = False
 
+    def __post_init__(self) -> None:
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise OptionError(f"--workers {self.workers!r}: give a number of processes >= 1")
+
 
 @dataclass
 class RunResult:
@@ -58,9 +71,9 @@ def parse_shard(text: str) -> tuple[int, int]:
         index_s, count_s = text.split("/")
         index, count = int(index_s), int(count_s)
     except ValueError:
-        raise ValueError(f"--shard {text!r}: expected I/N, e.g. 0/4") from None
+        raise OptionError(f"--shard {text!r}: expected I/N, e.g. 0/4") from None
     if count < 1 or not 0 <= index < count:
-        raise ValueError(f"--shard {text!r}: need 0 <= I < N")
+        raise OptionError(f"--shard {text!r}: shard I of N needs 0 <= I < N, e.g. 0/4 to 3/4")
     return index, count
 
 
@@ -96,7 +109,9 @@ class Pipeline:
         self.config = config
         self.store = store
         self.order = check_dag(list(stages), config)
+        self.outputs_of = {st.name: tuple(st.outputs) for st in stages}
         self._resolved: dict[str, Resolved] = {}
+        self._verified: set[tuple[str, str]] = set()
 
     def stage(self, name: str) -> Stage:
         if name not in self.stages:
@@ -137,12 +152,42 @@ class Pipeline:
         visit(name)
         return [n for n in self.order if n in needed]
 
+    def artifact(self, stage: str, version: str | None = None) -> Artifact:
+        """A read handle on a published version: ``version`` (a unique prefix is enough), or the
+        one this profile resolves to."""
+        if version is None:
+            version = self.resolve(stage).version
+        else:
+            stage, version = self.store.resolve(f"{stage}@{version}")
+        return self.store.artifact(stage, version, self.outputs_of)
+
     def context(self, name: str, workdir: Path | None = None) -> StageContext:
         res = self.resolve(name)
-        inputs = {up: self.store.version_dir(up, v) for up, v in res.inputs.items()}
+        inputs = {up: self.store.artifact(up, v, self.outputs_of) for up, v in res.inputs.items()}
         extra = {sec: self.config[sec] for sec in res.stage.reads}
         wd = workdir if workdir is not None else self.store.partial_dir(name, res.version)
-        return StageContext(name, res.version, res.params, inputs, wd, extra)
+        return StageContext(name, res.version, res.params, inputs, wd, extra, tuple(res.stage.outputs))
+
+    def verify_upstream(self, name: str) -> None:
+        """Re-hash every version ``name`` is made from (once per process each) and refuse to run on
+        one whose files differ from its manifest: a damaged input would otherwise publish under the
+        same version id as a clean run, with other content."""
+        todo = [(up, v) for up, v in self.resolve(name).inputs.items()]
+        while todo:
+            stage, version = todo.pop()
+            if (stage, version) in self._verified:
+                continue
+            art = self.store.artifact(stage, version, self.outputs_of)
+            try:
+                problems = art.verify()
+            except ArtifactError:
+                problems = []  # published before manifests held hashes: nothing to check against
+            if problems:
+                shown = "\n  ".join(problems[:10]) + (f"\n  ... {len(problems) - 10} more" if len(problems) > 10 else "")
+                raise ArtifactError(f"{name}: its input {art.ref} is damaged, refusing to run on it:\n  {shown}\n"
+                                    f"remove {art.root} and rerun to rebuild it")
+            self._verified.add((stage, version))
+            todo += list((art.manifest.get("inputs") or {}).items())
 
     def run(self, target: str, options: RunOptions = RunOptions(), upstream: bool = True) -> list[RunResult]:
         """Run ``target`` (and, with ``upstream``, its missing ancestors). Execution options
@@ -166,13 +211,13 @@ class Pipeline:
         st = res.stage
         final = self.store.version_dir(name, res.version)
         if self.store.is_complete(name, res.version):
-            self.store.tidy(name, res.version)
-            self.store.set_latest(name, res.version)
+            self._note_up_to_date(name, res.version)
             return self._up_to_date(res)
         for up, v in res.inputs.items():
             if not self.store.is_complete(up, v):
                 raise RuntimeError(f"{name}: upstream {up}@{v} is not published; run `disprcnn {up}` "
                                    "with the same profile and --set values first")
+        self.verify_upstream(name)
         if st.per_item:
             return self._run_items(res, options)
         if options.shard is not None or options.merge:
@@ -187,6 +232,18 @@ class Pipeline:
             wall = time.perf_counter() - start
             self._publish(res, summary, wall, wall, None)
         return RunResult(name, res.version, "published", final, self._done_line(res, summary, wall), summary)
+
+    def _note_up_to_date(self, name: str, version: str) -> None:
+        """Tidy a version a kill left chunk markers in and point ``latest`` at it, where the store
+        is writable: an up-to-date run on a read-only store must still succeed."""
+        try:
+            self.store.tidy(name, version)
+            self.store.set_latest(name, version)
+        except PermissionError:
+            pass
+        except OSError as err:
+            if err.errno != errno.EROFS:
+                raise
 
     def _up_to_date(self, res: Resolved) -> RunResult:
         name = res.stage.name
@@ -315,7 +372,7 @@ class Pipeline:
 
     def _publish(self, res: Resolved, summary: dict, wall: float, work: float, items: dict | None) -> None:
         manifest = {
-            "schema": "disprcnn-manifest/1",
+            "schema": MANIFEST_SCHEMA,
             "stage": res.stage.name,
             "version": res.version,
             "code_version": res.stage.code_version,
@@ -330,8 +387,9 @@ class Pipeline:
             "items": items,
             "summary": summary,
             "status": "complete",
+            "outputs": {o.name: {"pattern": o.pattern, "kind": o.kind} for o in res.stage.outputs},
         }
-        self.store.publish(res.stage.name, res.version, manifest)
+        self.store.publish(res.stage.name, res.version, manifest, res.stage.outputs)
 
     @staticmethod
     def _done_line(res: Resolved, summary: dict, wall: float, counts: dict | None = None) -> str:
@@ -363,10 +421,6 @@ def run_standalone(pipe: Pipeline, name: str, out_dir: Path, workers: int = 1) -
     and ``_chunks/VERSION``), which is resumed; anything else is refused rather than mixed in.
     The markers are removed once the output is complete.
     """
-    import shutil
-
-    from pipeline.store import atomic_write_text, file_lock, remove_temp_files
-
     st = pipe.stage(name)
     if not st.per_item:
         raise ValueError(f"stage {name} cannot run standalone")

@@ -14,6 +14,10 @@ Two shapes of stage exist:
   chunks, records each finished chunk, fans chunks out to ``--workers`` processes or ``--shard I/N``
   machines, resumes a killed run where it stopped, and publishes the union.
 
+Every stage declares its ``outputs`` (``pipeline.catalog.Output``). It writes them through
+``ctx.output(name, item)`` and reads its upstream versions through the handles in ``ctx.inputs``
+(``pipeline.catalog.Artifact``); the runner refuses to publish anything else.
+
 Library code never sees a ``StageContext``: stages unpack it and call the libraries with plain
 arguments.
 """
@@ -24,19 +28,33 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from pipeline.catalog import Artifact, Output, check_outputs
+
 
 @dataclass(frozen=True)
 class StageContext:
-    """What a running stage may see: its params, its inputs' directories and its work directory."""
+    """What a running stage may see: its params, handles on its inputs, and where its declared
+    outputs go (``workdir``, the version's partial directory, reached through ``output``)."""
 
     stage: str
     version: str
     params: Any
-    inputs: Mapping[str, Path]
+    inputs: Mapping[str, Artifact]
     workdir: Path
     # Sections of other stages this one is allowed to read (declared in ``reads``), e.g. the
     # dataset root; they are part of the version id.
     extra: Mapping[str, Any] = field(default_factory=dict)
+    outputs: Sequence[Output] = ()
+
+    def output(self, name: str, item: str | None = None) -> Path:
+        """The path to write a declared output to (its folder is made)."""
+        for out in self.outputs:
+            if out.name == name:
+                path = self.workdir / out.relpath(item)
+                (path if out.folder else path.parent).mkdir(parents=True, exist_ok=True)
+                return path
+        raise KeyError(f"stage {self.stage} declares no output {name!r} "
+                       f"(declared: {', '.join(o.name for o in self.outputs) or 'none'})")
 
 
 @dataclass(frozen=True)
@@ -54,13 +72,14 @@ class Stage:
     params_cls: type
     code_version: int
     upstream: Sequence[str] | Callable[[Any], Sequence[str]] = ()
+    outputs: Sequence[Output] = ()
     reads: Sequence[str] = ()
     run: Callable[[StageContext], dict] | None = None
     items: Callable[[StageContext], list[str]] | None = None
     process: Callable[[StageContext, list[str]], list[dict]] | None = None
     finalize: Callable[[StageContext, list[dict]], dict] | None = None
     fingerprint: Callable[[Any], str | None] | None = None
-    preview: Callable[..., None] | None = None  # preview(version_dir, png_path, **options)
+    preview: Callable[..., None] | None = None  # preview(artifact, png_path, item=, instance=)
     chunk_size: Callable[[Any], int] | int = 8
     description: str = ""
     # Params that change how the work is scheduled but never what it produces (e.g. chunk_size):
@@ -73,6 +92,9 @@ class Stage:
             raise ValueError(f"stage {self.name}: give run, or all of items/process/finalize")
         if self.run is not None and any(f is not None for f in per_item):
             raise ValueError(f"stage {self.name}: run and items/process/finalize are exclusive")
+        if not self.outputs:
+            raise ValueError(f"stage {self.name}: declare its outputs")
+        check_outputs(self.name, self.outputs)
         if not dataclasses.is_dataclass(self.params_cls):
             raise ValueError(f"stage {self.name}: params_cls must be a dataclass")
         unknown = set(self.unversioned) - {f.name for f in dataclasses.fields(self.params_cls)}

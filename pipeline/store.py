@@ -21,14 +21,16 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, Sequence
 
-MANIFEST_SCHEMA = "1"
+from pipeline.atomic import atomic_write_text
+from pipeline.catalog import Artifact, Output, conformance_errors, hash_files, walk_files
+
+MANIFEST_SCHEMA = "disprcnn-manifest/2"
 CHUNKS_DIR = "_chunks"
 
 
@@ -58,21 +60,6 @@ def version_id(
     return hashlib.sha256(canonical.encode()).hexdigest()[:12]
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
 def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
@@ -85,7 +72,7 @@ class Store:
         return self.root / stage
 
     def version_dir(self, stage: str, version: str) -> Path:
-        return self.stage_dir(stage) / version
+        return self.stage_dir(stage) / version  # as Artifact.root
 
     def partial_dir(self, stage: str, version: str) -> Path:
         return self.stage_dir(stage) / f".partial-{version}"
@@ -105,7 +92,16 @@ class Store:
         return path.read_text().strip() if path.is_file() else None
 
     def set_latest(self, stage: str, version: str) -> None:
-        atomic_write_text(self.stage_dir(stage) / "latest", version + "\n")
+        """Point ``latest`` at ``version``; a no-op when it already does, so reading a complete
+        store needs no write access."""
+        if self.latest(stage) != version:
+            atomic_write_text(self.stage_dir(stage) / "latest", version + "\n")
+
+    def artifact(self, stage: str, version: str, outputs_of: Mapping[str, tuple[Output, ...]]) -> Artifact:
+        """A read handle on a published version (``outputs_of``: every stage's declared outputs)."""
+        if not self.is_complete(stage, version):
+            raise FileNotFoundError(f"{stage}@{version}: no published version under {self.root}")
+        return Artifact(stage, version, self.root, outputs_of)
 
     def stages(self) -> list[str]:
         if not self.root.is_dir():
@@ -147,17 +143,25 @@ class Store:
         with file_lock(path, shared=shared, wait=wait, what=f"{stage}@{version}"):
             yield
 
-    def publish(self, stage: str, version: str, manifest: dict) -> Path:
-        """Write the manifest into the partial directory and rename it into place.
+    def publish(self, stage: str, version: str, manifest: dict, outputs: Sequence[Output]) -> Path:
+        """Check the partial directory against the stage's declared ``outputs``, record every
+        file's sha256 in the manifest, and rename the directory into place.
 
         Temp files of writers killed mid-write (``.<name>.*.tmp``) are removed first, so they never
-        become part of a version. Chunk markers are removed only after the rename, so a kill at any
-        point either leaves a resumable partial or a complete version.
+        become part of a version. An undeclared file or a missing required output refuses the
+        publish (the partial stays, for a look). Chunk markers are removed only after the rename,
+        so a kill at any point either leaves a resumable partial or a complete version.
         """
         partial = self.partial_dir(stage, version)
         remove_temp_files(partial)
+        errors = conformance_errors(outputs, walk_files(partial, skip=(CHUNKS_DIR,)))
+        if errors:
+            shown = "; ".join(errors[:8]) + (f"; ... {len(errors) - 8} more" if len(errors) > 8 else "")
+            raise RuntimeError(f"{stage}@{version}: not published, its files do not match the stage's declared "
+                               f"outputs: {shown} (in {partial})")
         manifest = dict(manifest)
-        manifest["files"] = summarize_files(partial, skip=(CHUNKS_DIR,))
+        entries = hash_files(partial, skip=(CHUNKS_DIR,))
+        manifest["files"] = {"total_bytes": sum(e["bytes"] for e in entries.values()), "entries": entries}
         atomic_write_json(partial / "manifest.json", manifest)
         final = self.version_dir(stage, version)
         os.replace(partial, final)
@@ -199,28 +203,6 @@ def remove_temp_files(root: Path) -> int:
             path.unlink()
             n += 1
     return n
-
-
-def summarize_files(root: Path, skip: tuple[str, ...] = ()) -> dict:
-    """Top-level files listed with their sizes; sub-directories as file counts and bytes."""
-    top: dict[str, int] = {}
-    dirs: dict[str, dict[str, int]] = {}
-    for dirpath, dirnames, filenames in os.walk(root):
-        rel = Path(dirpath).relative_to(root)
-        if rel == Path("."):
-            dirnames[:] = [d for d in dirnames if d not in skip]
-        for fname in filenames:
-            if fname == "manifest.json" and rel == Path("."):
-                continue
-            size = (Path(dirpath) / fname).stat().st_size
-            if rel == Path("."):
-                top[fname] = size
-            else:
-                entry = dirs.setdefault(rel.as_posix(), {"files": 0, "bytes": 0})
-                entry["files"] += 1
-                entry["bytes"] += size
-    total = sum(top.values()) + sum(d["bytes"] for d in dirs.values())
-    return {"total_bytes": total, "top": dict(sorted(top.items())), "dirs": dict(sorted(dirs.items()))}
 
 
 def now_iso() -> str:

@@ -21,7 +21,6 @@ status).
 from __future__ import annotations
 
 import hashlib
-import os
 import zlib
 from collections import Counter
 from dataclasses import dataclass
@@ -29,10 +28,16 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+import trimesh
 
 from pipeline.arrays import write_table
+from pipeline.atomic import atomic_write_bytes
 from pipeline.config import ConfigError
+from pipeline.catalog import Artifact, Output
+from pipeline.previews import mesh_gallery
 from pipeline.stage import Stage, StageContext
+from shape_prior.cars import make_car
+from stages.common import load_mesh, load_models
 from shape_prior.meshes import (MeshReadError, check_mesh, find_mesh_files, parse_axes, read_mesh, rescale,
                                 to_object_frame)
 
@@ -132,14 +137,10 @@ def _apply_size_rule(params: CadParams, model_id: str, vertices: np.ndarray, fac
 
 
 def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    import trimesh
-
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(mesh.export(file_type=path.suffix.lstrip(".")) if path.suffix == ".ply"
-                    else mesh.export(file_type="obj", include_normals=False, include_color=False,
-                                     include_texture=False).encode())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, mesh.export(file_type=path.suffix.lstrip(".")) if path.suffix == ".ply"
+                       else mesh.export(file_type="obj", include_normals=False, include_color=False,
+                                        include_texture=False).encode())
 
 
 def _row(model_id: str, source: str) -> dict:
@@ -157,16 +158,13 @@ def _finish_row(row: dict, ctx: StageContext, vertices: np.ndarray, faces: np.nd
     used = vertices[np.unique(faces)]
     ext = used.max(axis=0) - used.min(axis=0)
     row.update(length=float(ext[0]), height=float(ext[1]), width=float(ext[2]))
-    rel = Path("meshes") / f"{row['model_id']}.{ctx.params.format}"
-    _write_mesh(ctx.workdir / rel, vertices, faces)
-    row["file"] = rel.as_posix()
+    path = ctx.output("meshes", f"{row['model_id']}.{ctx.params.format}")
+    _write_mesh(path, vertices, faces)
+    row["file"] = path.relative_to(ctx.workdir).as_posix()
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
-    from shape_prior.cars import make_car
-
     p = ctx.params
-    (ctx.workdir / "meshes").mkdir(parents=True, exist_ok=True)
     rows = []
     if not p.dir:
         for model_id in ids:
@@ -203,7 +201,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
-    write_table(ctx.workdir / "models.parquet", rows)
+    write_table(ctx.output("models"), rows)
     ok = [r for r in rows if r["status"] == "ok"]
     statuses = dict(Counter(r["status"] for r in rows))
     summary: dict = {"source": "folder" if ctx.params.dir else "procedural", "models": len(rows),
@@ -222,35 +220,28 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     return summary
 
 
-def load_models(version_dir: Path) -> list[dict]:
-    """The rows of ``models.parquet`` of a published version (for downstream stages)."""
-    import pyarrow.parquet as pq
-
-    return pq.read_table(version_dir / "models.parquet").to_pylist()
-
-
-def load_mesh(version_dir: Path, row: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices, faces) of a usable model of a published version (a ``models.parquet`` row)."""
-    return read_mesh(version_dir / row["file"])
-
-
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    from pipeline.previews import mesh_gallery
-
-    rows = [r for r in load_models(version_dir) if r["status"] == "ok"]
+def _preview(cad: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    rows = [r for r in load_models(cad) if r["status"] == "ok"]
     if item:
         rows = [r for r in rows if r["model_id"] == item]
         if not rows:
-            raise KeyError(f"no usable model {item!r} in {version_dir / 'models.parquet'}")
-    meshes = [(*load_mesh(version_dir, r), f"{r['model_id']} {r['car_class']}".strip()) for r in rows[:16]]
+            raise KeyError(f"no usable model {item!r} in {cad.path('models')}")
+    meshes = [(*load_mesh(cad, r), f"{r['model_id']} {r['car_class']}".strip()) for r in rows[:16]]
     mesh_gallery(meshes, png)
 
+
+OUTPUTS = (
+    Output("models", "models.parquet", "table", description="per model: source, size, checks, status"),
+    Output("meshes", "meshes/{item}", "mesh", required=False,
+           description="each usable mesh in the object frame (.ply or .obj, cad.format)"),
+)
 
 STAGE = Stage(
     name="cad-library",
     section="cad",
     params_cls=CadParams,
     code_version=CODE_VERSION,
+    outputs=OUTPUTS,
     items=_items,
     process=_process,
     finalize=_finalize,

@@ -19,12 +19,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.arrays import write_table
+from pipeline.atomic import atomic_write_text
+from pipeline.catalog import Artifact, Output
 from pipeline.config import ConfigError
 from pipeline.kitti import (KittiFormatError, KittiLayout, difficulty, read_calib, read_image, read_label,
                             read_split)
+from pipeline.previews import draw_frame_boxes
 from pipeline.stage import Stage, StageContext
+from stages.common import kitti_root
 
-CODE_VERSION = 2
+CODE_VERSION = 3  # 3: an empty velodyne scan is a frame error, not 0 points
 SPLIT_NAMES = ("train", "val", "trainval", "test")
 
 
@@ -76,30 +80,17 @@ def fingerprint_root(params: DatasetParams) -> str | None:
     return h.hexdigest()[:16]
 
 
+OUTPUTS = (
+    Output("dataset", "dataset.json", "json", description="where the indexed KITTI root is (stages.common.kitti_root)"),
+    Output("frames", "frames.parquet", "table", description="per frame: status, error, size, LiDAR points"),
+    Output("objects", "objects.parquet", "table", description="every label line with its KITTI difficulty"),
+)
+
+
 def resolve_root(ctx: StageContext) -> Path:
     if ctx.params.root:
         return Path(ctx.params.root).resolve()
-    return ctx.inputs["synth-data"].resolve()
-
-
-def dataset_root(dataset_dir: Path) -> Path:
-    """The KITTI root a published ``dataset`` version indexes (for downstream stages).
-
-    A synthetic root is found through the store (``<store>/synth-data/<version>``), so a store that
-    is moved or reached through a symlink still resolves."""
-    info = json.loads((dataset_dir / "dataset.json").read_text())
-    if info["source"] == "synthetic":
-        return dataset_dir.parent.parent / "synth-data" / info["synth_data_version"]
-    return Path(info["root"])
-
-
-def load_frames(dataset_dir: Path, ok_only: bool = False) -> list[dict]:
-    """The rows of a published ``frames.parquet`` (for downstream stages); ``ok_only`` keeps the
-    frames whose status is ``ok``, the ones later stages work on."""
-    import pyarrow.parquet as pq
-
-    frames = pq.read_table(dataset_dir / "frames.parquet").to_pylist()
-    return [f for f in frames if f["status"] == "ok"] if ok_only else frames
+    return ctx.inputs["synth-data"].kitti_root().resolve()
 
 
 def _split_membership(layout: KittiLayout) -> dict[str, list[str]]:
@@ -144,6 +135,10 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
                 size = velo.stat().st_size
                 if size % 16:
                     raise KittiFormatError(velo, f"size {size} bytes is not a multiple of 16 (x, y, z, r float32)")
+                if size == 0:
+                    # Not a frame without LiDAR (its cars would silently get the mean shape): a
+                    # scan that was cut off, which the user must see.
+                    raise KittiFormatError(velo, "empty scan (0 points); remove the file if the frame has no LiDAR")
                 row["has_velodyne"], row["n_lidar_points"] = True, size // 16
             records = read_label(layout.label_2(image_id)) if layout.label_2(image_id).exists() else []
         except (KittiFormatError, FileNotFoundError, OSError) as err:
@@ -171,11 +166,11 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
         info = {"source": "kitti", "root": str(root)}
     else:
         info = {"source": "synthetic", "root": str(root), "synth_data_version": root.name}
-    (ctx.workdir / "dataset.json").write_text(json.dumps(info, indent=2) + "\n")
+    atomic_write_text(ctx.output("dataset"), json.dumps(info, indent=2) + "\n")
     frames = [{k: v for k, v in r.items() if k != "objects"} for r in rows]
     objects = [o for r in rows for o in r["objects"]]
-    write_table(ctx.workdir / "frames.parquet", frames)
-    write_table(ctx.workdir / "objects.parquet", objects)
+    write_table(ctx.output("frames"), frames)
+    write_table(ctx.output("objects"), objects)
     errors = [r for r in rows if r["status"] != "ok"]
     for r in errors[:20]:
         print(f"dataset: frame {r['image_id']} skipped: {r['error']}", file=sys.stderr)
@@ -195,10 +190,8 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     }
 
 
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    from pipeline.previews import draw_frame_boxes
-
-    draw_frame_boxes(dataset_root(version_dir), item, png)
+def _preview(dataset: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    draw_frame_boxes(kitti_root(dataset), item, png)
 
 
 STAGE = Stage(
@@ -207,6 +200,7 @@ STAGE = Stage(
     params_cls=DatasetParams,
     code_version=CODE_VERSION,
     upstream=_upstream,
+    outputs=OUTPUTS,
     items=_items,
     process=_process,
     finalize=_finalize,

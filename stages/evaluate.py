@@ -20,15 +20,24 @@ Output: ``disparity.parquet``, ``runtime.parquet``, ``report.md`` and a self-con
 from __future__ import annotations
 
 import base64
-import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import markdown
 import numpy as np
 
 from pipeline.arrays import write_table
+from pipeline.atomic import atomic_write_text
+from pipeline.catalog import Artifact, Output
+from pipeline.disparity_metrics import DisparityAccumulator
+from pipeline.geometry import lidar_disparity
+from pipeline.kitti import KittiLayout, read_calib, read_velodyne
 from pipeline.stage import Stage, StageContext
+from pipeline.synthetic.exact_gt import exact_car_truth, has_exact_gt
+from stages.common import frames as frames_of
+from stages.common import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
 
 CODE_VERSION = 2
 
@@ -48,31 +57,12 @@ def _upstream(config) -> tuple[str, ...]:
     return ("dataset", "render-pseudo-gt", "init-disparity", "predict-idisp", "predict-fullframe")
 
 
-def lidar_disparity(points_rect: np.ndarray, calib, height: int, width: int, min_depth: float) -> np.ndarray:
-    """Sparse image_2 disparity from rect-frame LiDAR points: f*B/Z at the pixel each point projects
-    to (rounded), the nearest return where several share a pixel, 0 elsewhere."""
-    p = points_rect[points_rect[:, 2] > min_depth]
-    uv, z = calib.rect_to_img(p, 2)
-    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-    ok = (u >= 0) & (v >= 0) & (u < width) & (v < height)
-    u, v, z = u[ok], v[ok], z[ok]
-    order = np.argsort(-z, kind="stable")  # far first: the nearest is written last and wins
-    disp = np.zeros((height, width))
-    disp[v[order], u[order]] = calib.fu * calib.baseline / z[order]
-    return disp
-
-
 def _frames(ctx: StageContext) -> list[dict]:
-    from stages.dataset import load_frames
-
-    frames = load_frames(ctx.inputs["dataset"], ok_only=True)
+    frames = frames_of(ctx.inputs["dataset"], ok_only=True)
     if ctx.params.split != "all":
         frames = [f for f in frames if ctx.params.split in f["split"].split(",")]
     # Every method on the same frames: those the (slow) full-frame network predicted.
-    import pyarrow.parquet as pq
-
-    covered = set(pq.read_table(ctx.inputs["predict-fullframe"] / "frames.parquet", columns=["image_id"])
-                  .column("image_id").to_pylist())
+    covered = set(ctx.inputs["predict-fullframe"].table("frames", columns=["image_id"]).column("image_id").to_pylist())
     frames = [f for f in frames if f["image_id"] in covered]
     if not frames:
         raise ValueError(f"evaluate: no usable frame in split {ctx.params.split!r}")
@@ -80,14 +70,7 @@ def _frames(ctx: StageContext) -> list[dict]:
 
 
 def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
-    from pipeline.disparity_metrics import DisparityAccumulator
-    from pipeline.kitti import KittiLayout, read_calib, read_velodyne
-    from stages.dataset import dataset_root
-    from stages.init_disparity import load_disparity
-    from stages.predict_idisp import load_prediction
-    from stages.synth_data import exact_car_truth, has_exact_gt
-
-    root = dataset_root(ctx.inputs["dataset"])
+    root = kitti_root(ctx.inputs["dataset"])
     layout = KittiLayout(root)
     synthetic = has_exact_gt(root)
     acc: dict[tuple[str, str, str], DisparityAccumulator] = {}
@@ -99,8 +82,8 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
         image_id = f["image_id"]
         calib = read_calib(layout.calib(image_id))
         fb = calib.fu * calib.baseline
-        with np.load(ctx.inputs["render-pseudo-gt"] / "pseudo_gt" / f"{image_id}.npz") as z:
-            pgt, pinst = z["disparity"].astype(np.float64), z["instance"].astype(np.int64)
+        pgt, pinst = load_pseudo_gt(ctx.inputs["render-pseudo-gt"], image_id)
+        pgt, pinst = pgt.astype(np.float64), pinst.astype(np.int64)
         refs: dict[str, np.ndarray] = {}
         if synthetic:
             refs["exact"], masks, _ = exact_car_truth(root, image_id)
@@ -109,7 +92,7 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
         if layout.velodyne(image_id).exists():
             pts = calib.velo_to_rect(read_velodyne(layout.velodyne(image_id))[:, :3])
             refs["lidar"] = lidar_disparity(pts, calib, f["height"], f["width"], ctx.params.lidar_min_depth)
-        idisp = load_prediction(ctx.inputs["predict-idisp"], image_id)
+        idisp = ctx.inputs["predict-idisp"].npz("predictions", image_id)
         idisp_inst = idisp["instance"].astype(np.int64)
         methods = {"pseudo_gt": pgt, "sgbm": load_disparity(ctx.inputs["init-disparity"], image_id),
                    "idispnet": idisp["disparity"].astype(np.float64),
@@ -133,26 +116,24 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
     return rows
 
 
-def _runtime_table(ctx: StageContext, stages_dir: Path) -> list[dict]:
-    """Wall seconds per item of every stage this evaluation depends on, from their manifests."""
+def _runtime_table(ctx: StageContext) -> list[dict]:
+    """Wall seconds per item of every stage this evaluation depends on, from their manifests, in
+    the order the stages first ran."""
     rows, seen = [], set()
-    todo = list(ctx.inputs.items())
+    todo = list(ctx.inputs.values())
     while todo:
-        name, path = todo.pop()
-        if name in seen:
+        art = todo.pop()
+        if art.stage in seen:
             continue
-        seen.add(name)
-        manifest = json.loads((Path(path) / "manifest.json").read_text())
+        seen.add(art.stage)
+        manifest = art.manifest
         items = (manifest.get("items") or {}).get("total") or 0
         wall = float(manifest.get("wall_seconds", 0.0))
-        rows.append({"stage": name, "version": manifest["version"], "items": int(items), "wall_seconds": wall,
-                     "seconds_per_item": wall / items if items else None})
-        for up, version in manifest.get("inputs", {}).items():
-            todo.append((up, stages_dir / up / version))
-    from stages import STAGES
-
-    order = {st.name: i for i, st in enumerate(STAGES)}
-    return sorted(rows, key=lambda r: order.get(r["stage"], 99))
+        rows.append({"stage": art.stage, "version": manifest["version"], "items": int(items), "wall_seconds": wall,
+                     "seconds_per_item": wall / items if items else None, "_created": manifest.get("created", "")})
+        todo += [art.input(up) for up in manifest.get("inputs", {})]
+    rows.sort(key=lambda r: (r["_created"], r["stage"]))
+    return [{k: v for k, v in r.items() if k != "_created"} for r in rows]
 
 
 def _markdown_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
@@ -181,10 +162,9 @@ def _run(ctx: StageContext) -> dict:
     t0 = time.perf_counter()
     frames = _frames(ctx)
     disparity = _disparity_table(ctx, frames)
-    runtime = _runtime_table(ctx, Path(ctx.inputs["dataset"]).parent.parent)
-    ctx.workdir.mkdir(parents=True, exist_ok=True)
-    write_table(ctx.workdir / "disparity.parquet", disparity)
-    write_table(ctx.workdir / "runtime.parquet", runtime)
+    runtime = _runtime_table(ctx)
+    write_table(ctx.output("disparity"), disparity)
+    write_table(ctx.output("runtime"), runtime)
     table2 = table2_rows(disparity)
     md = [f"# Evaluation ({ctx.params.split}: {len(frames)} frames)", "",
           "## Table 2: disparity on the same object pixels", "",
@@ -197,8 +177,8 @@ def _run(ctx: StageContext) -> dict:
           "`full_frame`: the map whatever instance it shows.", "",
           _markdown_table(disparity, DISPARITY_COLUMNS), "",
           "## Runtime", "", _markdown_table(runtime, RUNTIME_COLUMNS), ""]
-    (ctx.workdir / "report.md").write_text("\n".join(md))
-    _write_html(ctx, md)
+    atomic_write_text(ctx.output("report_md"), "\n".join(md))
+    _write_html(ctx, "\n".join(md))
     best = {(r["method"], r["reference"], r["region"]): r for r in disparity}
     summary: dict = {"split": ctx.params.split, "frames": len(frames), "seconds": round(time.perf_counter() - t0, 2)}
     for key in (("pseudo_gt", "exact", "instance"), ("sgbm", "exact", "full_frame"),
@@ -234,51 +214,35 @@ def idisp_gain(table2: list[dict], reference: str) -> float | None:
     return 1.0 - by["idispnet"] / min(base)
 
 
-def _write_html(ctx: StageContext, md_lines: list[str]) -> None:
-    """A self-contained page: the Markdown tables as HTML and a pseudo-GT preview inlined."""
-    import html
-
-    from stages.render_pseudo_gt import STAGE as RENDER
-
-    png = ctx.workdir / "pseudo_gt_preview.png"
-    RENDER.preview(Path(ctx.inputs["render-pseudo-gt"]), png)
-    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>Disp R-CNN evaluation</title>",
-             "<style>body{font-family:sans-serif;max-width:1300px;margin:2em auto}table{border-collapse:collapse}"
-             "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}</style></head><body>"]
-    in_table = False
-    for line in md_lines:
-        if line.startswith("|"):
-            cells = [c.strip() for c in line.strip("|").split("|")]
-            if set(line) <= set("|-"):
-                continue
-            if not in_table:
-                parts.append("<table>")
-                in_table = True
-                parts.append("<tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cells) + "</tr>")
-            else:
-                parts.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
-            continue
-        if in_table:
-            parts.append("</table>")
-            in_table = False
-        if line.startswith("## "):
-            parts.append(f"<h2>{html.escape(line[3:])}</h2>")
-        elif line.startswith("# "):
-            parts.append(f"<h1>{html.escape(line[2:])}</h1>")
-        elif line:
-            parts.append(f"<p>{html.escape(line)}</p>")
-    if in_table:
-        parts.append("</table>")
+def _write_html(ctx: StageContext, markdown_text: str) -> None:
+    """A self-contained page: the report rendered by the ``markdown`` package (its tables
+    extension) and a pseudo-GT preview inlined."""
+    png = ctx.output("preview")
+    pseudo_gt_preview(ctx.inputs["render-pseudo-gt"], png)
+    body = markdown.markdown(markdown_text, extensions=["tables"], output_format="html")
     data = base64.b64encode(png.read_bytes()).decode()
-    parts.append(f"<h2>Pseudo-GT preview</h2><img style='max-width:100%' src='data:image/png;base64,{data}'>")
-    parts.append("</body></html>")
-    (ctx.workdir / "report.html").write_text("\n".join(parts))
+    page = ("<!doctype html>\n<html><head><meta charset='utf-8'><title>Disp R-CNN evaluation</title>\n"
+            "<style>body{font-family:sans-serif;max-width:1300px;margin:2em auto}"
+            "table{border-collapse:collapse;margin:1em 0}"
+            "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f3f3f3}</style>"
+            f"</head><body>\n{body}\n<h2>Pseudo-GT preview</h2>\n"
+            f"<img style='max-width:100%' alt='pseudo-GT preview' src='data:image/png;base64,{data}'>\n"
+            "</body></html>\n")
+    atomic_write_text(ctx.output("report_html"), page)
 
 
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    import shutil
+def _preview(evaluation: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    evaluation.read("preview", None, lambda path: shutil.copyfile(path, png))
 
-    shutil.copyfile(version_dir / "pseudo_gt_preview.png", png)
+
+OUTPUTS = (
+    Output("disparity", "disparity.parquet", "table",
+           description="per (method, reference, region): pooled object-pixel metrics"),
+    Output("runtime", "runtime.parquet", "table", description="per upstream stage: version, items, wall seconds"),
+    Output("report_md", "report.md", "text", description="the tables as Markdown"),
+    Output("report_html", "report.html", "text", description="the report as a self-contained page"),
+    Output("preview", "pseudo_gt_preview.png", "png", description="a pseudo-GT frame"),
+)
 
 
 STAGE = Stage(
@@ -287,6 +251,7 @@ STAGE = Stage(
     params_cls=EvaluateParams,
     code_version=CODE_VERSION,
     upstream=_upstream,
+    outputs=OUTPUTS,
     reads=("pseudo_gt",),
     run=_run,
     preview=_preview,

@@ -63,12 +63,21 @@ import zlib
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
 from pipeline.arrays import save_npz, write_table
+from pipeline.catalog import Artifact, Output
+from pipeline.geometry import Boxes3D
+from pipeline.instance_points import FramePoints, FrameRays, disparity_points, points_in_object_frame, subsample
+from pipeline.kitti import KittiFormatError, KittiLayout, read_calib, read_label, read_velodyne_finite
+from pipeline.previews import fit_views
 from pipeline.stage import Stage, StageContext
+from shape_prior.fitting import in_basis_frame, shape_scale
+from shape_prior.objective import FitWeights, ShapeFitProblem
+from shape_prior.solver import TERMINATION, least_squares_batched
+from stages.common import (frames, kitti_root, load_basis, load_disparity, load_instances, load_points,
+                           point_source_upstream)
 
 CODE_VERSION = 10
 
@@ -79,13 +88,6 @@ BEYOND_REACH_VOXELS = 0.5
 SHIFT_SETTLED_VOXELS = 0.1
 """A shift step shorter than this (in voxels) settles a car without solving z again: its points
 would be sampled a tenth of a voxel from where they were."""
-
-
-@dataclass(frozen=True)
-class PseudoGtParams:
-    """Shared by fit-shapes and render-pseudo-gt: where the points come from."""
-
-    variant: Literal["pob", "vob"]
 
 
 @dataclass(frozen=True)
@@ -164,26 +166,16 @@ class FitShapesParams:
         return self.w_free_lidar if variant == "vob" else self.w_free_stereo
 
 
-def point_source_upstream(config) -> tuple[str, ...]:
-    """The stage the points come from, for every stage that reads them: init-disparity for the
-    stereo variant (pob), none for LiDAR (vob), which dataset already indexes."""
-    return ("init-disparity",) if config["pseudo_gt"].variant == "pob" else ()
-
-
 def _upstream(config) -> tuple[str, ...]:
     return ("dataset", "shape-basis") + point_source_upstream(config)
 
 
 def _items(ctx: StageContext) -> list[str]:
-    from stages.dataset import load_frames
-
-    return [f["image_id"] for f in load_frames(ctx.inputs["dataset"], ok_only=True)]
+    return [f["image_id"] for f in frames(ctx.inputs["dataset"], ok_only=True)]
 
 
 def _basis(ctx: StageContext):
-    from shape_prior.pca import ShapeBasis
-
-    basis = ShapeBasis.load_cached(ctx.inputs["shape-basis"] / "shape_basis.npz")
+    basis = load_basis(ctx.inputs["shape-basis"])
     if ctx.params.k > basis.n_components:
         raise ValueError(f"fit_shapes.k = {ctx.params.k} but the shape basis has {basis.n_components} components")
     if ctx.params.box_normalise and basis.reference_dims is None:
@@ -208,20 +200,6 @@ def _row(image_id: str, line: int, rec, k: int) -> dict:
             "iterations": 0, "termination": "", "fit_seconds": 0.0}
 
 
-def shape_scale(dims_hwl: np.ndarray, reference_hwl: tuple[float, float, float]) -> np.ndarray:
-    """(x, y, z) factors that take a box of ``dims_hwl`` (h, w, l) onto the reference box: the
-    object frame (x along l, y along h, z along w) into the basis frame."""
-    h, w, l = np.asarray(dims_hwl, float)
-    rh, rw, rl = reference_hwl
-    return np.array([rl / l, rh / h, rw / w])
-
-
-def in_basis_frame(row: dict, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """An instance row's points (object frame) and box (h, w, l) as its fit saw them."""
-    s = np.asarray(row["shape_scale"], float)
-    return np.asarray(points, float) * s, np.array([row["h"] * s[1], row["w"] * s[2], row["l"] * s[0]])
-
-
 def fit_problem(basis, params: FitShapesParams, variant: str, rows: list[dict], points: list[np.ndarray],
                 free: list[np.ndarray] | None = None, shifts: np.ndarray | None = None):
     """The ``ShapeFitProblem`` fit-shapes solves for instance rows, their object-frame points and
@@ -230,8 +208,6 @@ def fit_problem(basis, params: FitShapesParams, variant: str, rows: list[dict], 
     ``shifts`` (B, 3) in its box (the rows' ``shift`` by default; metres in the object frame,
     which is the basis frame, as shifts and ``box_normalise`` exclude each other). The solver benchmark and the
     tests rebuild the stage's problem with it."""
-    from shape_prior.objective import FitWeights, ShapeFitProblem
-
     frames = [in_basis_frame(r, pts) for r, pts in zip(rows, points)]
     free = None if free is None else [in_basis_frame(r, q)[0] for r, q in zip(rows, free)]
     prior = basis.size_prior(params.k, params.box_noise, params.box_margin) if params.size_prior else None
@@ -246,10 +222,7 @@ def free_space_of(ctx: StageContext, rows: list[dict]) -> list[np.ndarray]:
     """The free-space samples fit-shapes fitted each of ``rows`` with (instance rows of this
     version; ``ctx`` its context): not stored, as they are thousands per car, but regenerated
     exactly (the same frame rays, the same seeds). The solver benchmark and the tests use them."""
-    from pipeline.kitti import KittiLayout, read_calib, read_label
-    from stages.dataset import dataset_root
-
-    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     out: dict[tuple[str, int], np.ndarray] = {}
     for image_id in sorted({r["image_id"] for r in rows}):
         labels = read_label(layout.label_2(image_id))
@@ -260,44 +233,23 @@ def free_space_of(ctx: StageContext, rows: list[dict]) -> list[np.ndarray]:
     return [out[(r["image_id"], r["line"])] for r in rows]
 
 
-def _read_lidar(path: Path) -> tuple[np.ndarray, int]:
-    """(N, 3) LiDAR-frame xyz of a velodyne .bin without its non-finite rows, and how many were
-    dropped: a NaN or inf return is one bad point, not a reason to lose every instance of the frame
-    (``read_velodyne`` refuses the file). A file of the wrong size still raises KittiFormatError."""
-    from pipeline.kitti import KittiFormatError, read_velodyne
-
-    try:
-        return read_velodyne(path)[:, :3], 0
-    except KittiFormatError as err:
-        if not (err.field or "").startswith("point["):
-            raise
-    pts = np.fromfile(path, dtype="<f4").reshape(-1, 4)
-    finite = np.all(np.isfinite(pts), axis=1)
-    return pts[finite, :3], int(np.sum(~finite))
-
-
 def instance_inputs(ctx: StageContext, layout, image_id: str, calib, records) -> tuple[list, list, list, int]:
     """(rect points of the frame for vob | the disparity map for pob) -> per-record point arrays,
     their counts inside the box before subsampling, their free-space samples (none where the
     variant's L_free weight is 0), and the non-finite LiDAR rows dropped. ``records``: (label
     line, KittiObject) pairs."""
-    from pipeline.geometry import Boxes3D
-    from pipeline.instance_points import FramePoints, FrameRays, disparity_points, points_in_object_frame, subsample
-
     p, variant = ctx.params, ctx.extra["pseudo_gt"].variant
     rect = disp = None
     dropped = 0
     if variant == "vob":
         velo = layout.velodyne(image_id)
         if velo.exists():
-            xyz, dropped = _read_lidar(velo)
+            xyz, dropped = read_velodyne_finite(velo)
             rect = FramePoints(calib.velo_to_rect(xyz))
         else:
             rect = FramePoints(np.zeros((0, 3)))
         rays = FrameRays(calib.velo_to_rect(np.zeros((1, 3)))[0], rect.points) if p.w_free(variant) > 0 else None
     else:
-        from stages.init_disparity import load_disparity
-
         disp = load_disparity(ctx.inputs["init-disparity"], image_id)
         rays = None
         if p.w_free(variant) > 0:
@@ -317,13 +269,9 @@ def instance_inputs(ctx: StageContext, layout, image_id: str, calib, records) ->
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
-    from pipeline.kitti import KittiFormatError, KittiLayout, read_calib, read_label
-    from stages.dataset import dataset_root
-
     p = ctx.params
     basis = _basis(ctx)
-    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
-    (ctx.workdir / "points").mkdir(parents=True, exist_ok=True)
+    layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     frames, rows, fit_rows, fit_points, free_of = [], [], [], [], {}
     for image_id in ids:
         frame = {"image_id": image_id, "status": "ok", "error": "", "lidar_nonfinite_dropped": 0, "instances": []}
@@ -367,7 +315,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
                 fit_points.append(obj)
                 free_of[id(row)] = q
                 row["n_free_points"] = len(q)
-        save_npz(ctx.workdir / "points" / f"{image_id}.npz",
+        save_npz(ctx.output("points", image_id),
                  points=np.concatenate(pts).astype(np.float32) if pts else np.zeros((0, 3), np.float32),
                  offsets=np.asarray(offsets, np.int64),
                  lines=np.asarray([ln for ln, _, _ in fittable], np.int64))
@@ -388,8 +336,6 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     """Fill in the rows of ``boxed`` instances: the terms at the prior's mean (where every fit
     starts, and the shape of those left without a fit), then one batched solve of those with
     enough points (``points_of`` and their free-space samples ``free_of``, keyed by row id)."""
-    from shape_prior.solver import TERMINATION, least_squares_batched
-
     p = ctx.params
     if not boxed:
         return
@@ -456,8 +402,6 @@ def _shift_rounds(ctx: StageContext, problem, fit: _Fit, sel: np.ndarray) -> Non
     went down, so no round makes a fit worse. A car stops when its shift step is shorter than
     SHIFT_SETTLED_VOXELS or its round gained less than ``shift_settled`` of its objective.
     ``sel``: where the fitted cars are in ``problem``."""
-    from shape_prior.solver import least_squares_batched
-
     p = ctx.params
     active, current, idx = np.arange(len(sel)), problem, sel  # current holds the active cars at idx
     step_min = SHIFT_SETTLED_VOXELS * problem.basis.grid.voxel_size
@@ -483,8 +427,8 @@ def _shift_rounds(ctx: StageContext, problem, fit: _Fit, sel: np.ndarray) -> Non
 
 def _finalize(ctx: StageContext, frames: list[dict]) -> dict:
     rows = sorted((r for f in frames for r in f["instances"]), key=lambda r: (r["image_id"], r["line"]))
-    write_table(ctx.workdir / "instances.parquet", rows)
-    write_table(ctx.workdir / "frames.parquet",
+    write_table(ctx.output("instances"), rows)
+    write_table(ctx.output("frames"),
                 [{k: v for k, v in f.items() if k != "instances"} | {"instances": len(f["instances"])} for f in frames])
     statuses = dict(Counter(r["status"] for r in rows))
     fitted = [r for r in rows if r["status"] == "ok"]
@@ -507,44 +451,31 @@ def _finalize(ctx: StageContext, frames: list[dict]) -> dict:
     return summary
 
 
-def load_instances(version_dir: Path, image_ids: list[str] | None = None) -> list[dict]:
-    """The rows of a published ``instances.parquet``, all or those of ``image_ids``."""
-    import pyarrow.parquet as pq
-
-    filters = None if image_ids is None else [("image_id", "in", list(image_ids))]
-    return pq.read_table(version_dir / "instances.parquet", filters=filters).to_pylist()
-
-
-def load_points(version_dir: Path, image_id: str) -> dict[int, np.ndarray]:
-    """Label line -> the object-frame points that instance was fitted to."""
-    with np.load(version_dir / "points" / f"{image_id}.npz") as z:
-        pts, off, lines = z["points"], z["offsets"], z["lines"]
-    return {int(ln): pts[off[i]:off[i + 1]] for i, ln in enumerate(lines)}
-
-
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    import json
-
-    from pipeline.previews import fit_views
-    from shape_prior.pca import ShapeBasis
-
+def _preview(fit: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
     if instance:  # that instance, whatever its status
         image_id, _, line = instance.partition(":")
-        rows = [r for r in load_instances(version_dir, [image_id]) if str(r["line"]) == line]
+        rows = [r for r in load_instances(fit, [image_id]) if str(r["line"]) == line]
         if not rows:
-            raise KeyError(f"no instance {instance!r} (IMAGE_ID:LINE, e.g. 000004:2) in {version_dir / 'instances.parquet'}")
+            raise KeyError(f"no instance {instance!r} (IMAGE_ID:LINE, e.g. 000004:2) in {fit.path('instances')}")
     else:  # the fitted instance with the most points (of frame ``item``, when given)
-        rows = [r for r in load_instances(version_dir, [item] if item else None) if r["status"] == "ok"]
+        rows = [r for r in load_instances(fit, [item] if item else None) if r["status"] == "ok"]
         if not rows:
-            raise KeyError(f"no fitted instance to draw in {version_dir}")
+            raise KeyError(f"no fitted instance to draw in {fit.ref}")
     row = max(rows, key=lambda r: r["n_points"])
-    manifest = json.loads((version_dir / "manifest.json").read_text())
-    basis_dir = version_dir.parent.parent / "shape-basis" / manifest["inputs"]["shape-basis"]
-    basis = ShapeBasis.load(basis_dir / "shape_basis.npz")
-    pts = load_points(version_dir, row["image_id"]).get(row["line"], np.zeros((0, 3)))
+    basis = load_basis(fit.input("shape-basis"))
+    pts = load_points(fit, row["image_id"]).get(row["line"], np.zeros((0, 3)))
     fit_views(basis, np.asarray(row["z"]), pts, (row["h"], row["w"], row["l"]), np.asarray(row["shape_scale"]),
               f"{row['image_id']}:{row['line']}  {row['status']}  {row['n_points']} points  loss {row['loss_initial']:.3f} -> {row['loss']:.3f}",
               png, np.asarray(row.get("shift", (0.0, 0.0, 0.0)), float))  # versions before shifts have none
+
+
+OUTPUTS = (
+    Output("instances", "instances.parquet", "table",
+           description="per non-DontCare label line: status, box, points, z, shift, loss terms"),
+    Output("points", "points/{item}.npz", "npz", required=False,
+           description="the object-frame points each instance was fitted to (stages.common.load_points)"),
+    Output("frames", "frames.parquet", "table", description="per frame: status, non-finite LiDAR rows dropped"),
+)
 
 
 STAGE = Stage(
@@ -553,6 +484,7 @@ STAGE = Stage(
     params_cls=FitShapesParams,
     code_version=CODE_VERSION,
     upstream=_upstream,
+    outputs=OUTPUTS,
     reads=("pseudo_gt",),
     items=_items,
     process=_process,

@@ -22,7 +22,6 @@ against the synthetic GT is the evaluation's business (and the tests').
 from __future__ import annotations
 
 import hashlib
-import json
 import sys
 import time
 from dataclasses import dataclass
@@ -30,18 +29,16 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from pipeline.arrays import write_table
+from pipeline.catalog import Artifact, Output
 from pipeline.config import ConfigError
-from pipeline.kitti import (KittiFormatError, KittiLayout, read_disparity_png, read_image, read_png_uint16,
-                            write_png_uint16)
+from pipeline.kitti import KittiFormatError, KittiLayout, read_image, read_png_uint16, write_png_uint16
 from pipeline.stage import Stage, StageContext
 from pipeline.stereo import left_right_check, sgbm_disparity, sgbm_disparity_right
-from stages.dataset import dataset_root
+from stages.common import disparity_preview, kitti_root
 
 CODE_VERSION = 1
-DISPARITY_DIR = "disparity"
 
 FRAMES_SCHEMA = pa.schema([
     ("image_id", pa.string()), ("status", pa.string()), ("error", pa.string()), ("width", pa.int64()),
@@ -104,20 +101,15 @@ def fingerprint_source(params: InitDisparityParams) -> str | None:
     return h.hexdigest()[:16]
 
 
-def disparity_path(version_dir: Path, image_id: str) -> Path:
-    return version_dir / DISPARITY_DIR / f"{image_id}.png"
+OUTPUTS = (
+    Output("disparity", "disparity/{item}.png", "png", required=False,
+           description="KITTI 16-bit disparity of image_2 (value / 256 = px, 0 = invalid): stages.common.load_disparity"),
+    Output("frames", "frames.parquet", "table", description="per frame: status, density, left-right rejects, seconds"),
+)
 
 
-def load_disparity(version_dir: Path, image_id: str) -> np.ndarray:
-    """The published HxW float32 disparity of one frame in pixels, 0 = invalid (for downstream stages).
-
-    Raises FileNotFoundError for a frame without a map (its status in frames.parquet says why)."""
-    return read_disparity_png(disparity_path(version_dir, image_id))
-
-
-def _dataset_frames(dataset_dir: Path) -> dict[str, dict]:
-    rows = pq.read_table(dataset_dir / "frames.parquet",
-                         columns=["image_id", "status", "error", "width", "height", "has_image_3"]).to_pylist()
+def _dataset_frames(dataset: Artifact) -> dict[str, dict]:
+    rows = dataset.rows("frames", columns=["image_id", "status", "error", "width", "height", "has_image_3"])
     return {r["image_id"]: r for r in rows}
 
 
@@ -155,7 +147,7 @@ def _from_source(params: InitDisparityParams, image_id: str, frame: dict) -> np.
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     params: InitDisparityParams = ctx.params
     frames = _dataset_frames(ctx.inputs["dataset"])
-    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     rows = []
     for image_id in ids:
         frame = frames[image_id]
@@ -171,7 +163,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
                 raw, rejected = _from_source(params, image_id, frame), 0.0
             else:
                 raw, rejected = _from_sgbm(params, layout, image_id, frame)
-            write_png_uint16(disparity_path(ctx.workdir, image_id), raw)
+            write_png_uint16(ctx.output("disparity", image_id), raw)
         except FileNotFoundError as err:
             row["status"], row["error"] = "missing", str(err)
             continue
@@ -184,7 +176,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
-    write_table(ctx.workdir / "frames.parquet", rows, schema=FRAMES_SCHEMA)
+    write_table(ctx.output("frames"), rows, schema=FRAMES_SCHEMA)
     bad = [r for r in rows if r["status"] != "ok"]
     for r in bad[:20]:
         print(f"init-disparity: frame {r['image_id']} {r['status']}: {r['error']}", file=sys.stderr)
@@ -207,40 +199,18 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     }
 
 
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    """The left image above its colour-mapped disparity (black = invalid)."""
-    from pipeline.kitti import write_image
-    from pipeline.previews import colorize
-
-    rows = {r["image_id"]: r for r in pq.read_table(version_dir / "frames.parquet").to_pylist()}
-    if item is None:
-        item = next((i for i, r in rows.items() if r["status"] == "ok"), None)
-        if item is None:
-            raise ValueError(f"{version_dir}: no frame has a disparity map")
-    elif item not in rows:
-        raise ValueError(f"{version_dir}: no frame {item!r}")
-    elif rows[item]["status"] != "ok":
-        raise ValueError(f"frame {item} has no disparity map: {rows[item]['status']}: {rows[item]['error']}")
-    manifest = json.loads((version_dir / "manifest.json").read_text())
-    dataset_dir = version_dir.parent.parent / "dataset" / manifest["inputs"]["dataset"]
-    image = read_image(KittiLayout(dataset_root(dataset_dir)).image_2(item))
-    disp = load_disparity(version_dir, item)
-    if png.suffix.lower() != ".png":
-        raise ValueError(f"preview path {png} must end in .png")
-    write_image(png, np.concatenate([image, colorize(disp, invalid=disp <= 0)], axis=0))
-
-
 STAGE = Stage(
     name="init-disparity",
     section="init_disparity",
     params_cls=InitDisparityParams,
     code_version=CODE_VERSION,
     upstream=("dataset",),
+    outputs=OUTPUTS,
     items=_items,
     process=_process,
     finalize=_finalize,
     fingerprint=fingerprint_source,
-    preview=_preview,
+    preview=disparity_preview,
     chunk_size=lambda p: p.chunk_size,
     unversioned=("chunk_size",),
     description="Full-frame disparity for the LiDAR-free pseudo-GT: SGBM with a left-right check, or a folder of maps.",

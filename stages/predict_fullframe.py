@@ -10,12 +10,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
+import torch
 
+from networks.instance_data import image_tensor
+from networks.tasks import predict_full_frame
 from pipeline.arrays import write_table
+from pipeline.catalog import Output
+from pipeline.kitti import KittiLayout, read_image, write_png_uint16
 from pipeline.stage import Stage, StageContext
+from stages.common import cached_network, disparity_preview, frames_of_split, kitti_root
 
 CODE_VERSION = 1
 
@@ -32,24 +37,13 @@ class PredictFullFrameParams:
 
 
 def _items(ctx: StageContext) -> list[str]:
-    from stages.train_idisp import frames_of_split
-
     ids = [f["image_id"] for f in frames_of_split(ctx.inputs["dataset"], ctx.params.split) if f["has_image_3"]]
     return ids[: ctx.params.max_frames] if ctx.params.max_frames else ids
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
-    import torch
-
-    from networks.instance_data import image_tensor
-    from networks.tasks import predict_full_frame
-    from pipeline.kitti import KittiLayout, read_image, write_png_uint16
-    from stages.dataset import dataset_root
-    from stages.init_disparity import disparity_path
-    from stages.train_idisp import cached_network
-
     _, model = cached_network(ctx.inputs["train-fullframe"])
-    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     rows = []
     for image_id in ids:
         t0 = time.perf_counter()
@@ -58,7 +52,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         with torch.no_grad():
             disp = predict_full_frame(model, left, right, "cpu")[0].numpy()
         raw = np.round(np.clip(disp, 0, 65535 / 256.0) * 256.0).astype(np.uint16)
-        write_png_uint16(disparity_path(ctx.workdir, image_id), raw)
+        write_png_uint16(ctx.output("disparity", image_id), raw)
         rows.append({"image_id": image_id, "status": "ok", "error": "", "width": disp.shape[1],
                      "height": disp.shape[0], "density": float((raw > 0).mean()),
                      "seconds": round(time.perf_counter() - t0, 4)})
@@ -67,16 +61,17 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     rows = sorted(rows, key=lambda r: r["image_id"])
-    write_table(ctx.workdir / "frames.parquet", rows)
+    write_table(ctx.output("frames"), rows)
     seconds = [r["seconds"] for r in rows]
     return {"split": ctx.params.split, "frames": len(rows),
             "seconds_per_frame": round(float(np.mean(seconds)), 4) if seconds else 0.0}
 
 
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    from stages.init_disparity import STAGE as INIT
-
-    INIT.preview(version_dir, png, item=item)
+OUTPUTS = (
+    Output("disparity", "disparity/{item}.png", "png", required=False,
+           description="KITTI 16-bit disparity of image_2, as init-disparity's (stages.common.load_disparity)"),
+    Output("frames", "frames.parquet", "table", description="per frame: status, size, density, seconds"),
+)
 
 
 STAGE = Stage(
@@ -85,10 +80,11 @@ STAGE = Stage(
     params_cls=PredictFullFrameParams,
     code_version=CODE_VERSION,
     upstream=("dataset", "train-fullframe"),
+    outputs=OUTPUTS,
     items=_items,
     process=_process,
     finalize=_finalize,
-    preview=_preview,
+    preview=disparity_preview,
     chunk_size=lambda p: p.chunk_size,
     unversioned=("chunk_size",),
     description="The full-frame baseline network's disparity over whole frames (Table 2's PSMNet row).",

@@ -15,16 +15,23 @@ Output: ``predictions/<image_id>.npz`` with ``disparity`` (H, W float32, 0 = non
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise
+from networks.roi_align import crop_pair, to_full_frame, to_points
 from pipeline.arrays import save_npz, write_table
+from pipeline.catalog import Artifact, Output
+from pipeline.kitti import KittiLayout, read_calib, read_image, write_image
+from pipeline.previews import colorize
 from pipeline.stage import Stage, StageContext
+from stages.common import cached_network, frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances
 
 CODE_VERSION = 1
-PREDICTIONS = "predictions"
 
 
 @dataclass(frozen=True)
@@ -43,8 +50,6 @@ class PredictIDispParams:
 
 
 def _items(ctx: StageContext) -> list[str]:
-    from stages.train_idisp import frames_of_split
-
     ids: list[str] = []
     for split in ctx.params.splits:
         ids += [f["image_id"] for f in frames_of_split(ctx.inputs["dataset"], split) if f["image_id"] not in ids]
@@ -54,11 +59,6 @@ def _items(ctx: StageContext) -> list[str]:
 def predict_frame(model, config, left: np.ndarray, right: np.ndarray, instance_map: np.ndarray,
                   instances: list[dict], calib, batch_size: int, resample: str = "nearest"):
     """One frame: ``(disparity (H, W), rows, points, point_line)`` from its instance rows."""
-    import torch
-
-    from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise
-    from networks.roi_align import crop_pair, to_full_frame, to_points
-
     height, width = instance_map.shape
     usable, rows = instance_rois(instances, height, width)
     disparity = np.zeros((height, width), np.float32)
@@ -95,16 +95,10 @@ def predict_frame(model, config, left: np.ndarray, right: np.ndarray, instance_m
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
-    from networks.instance_data import load_pseudo_gt
-    from pipeline.kitti import KittiLayout, read_calib, read_image
-    from stages.dataset import dataset_root
-    from stages.train_idisp import cached_network, pseudo_gt_instances
-
     p: PredictIDispParams = ctx.params
     config, model = cached_network(ctx.inputs["train-idisp"])
-    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     by_frame = pseudo_gt_instances(ctx.inputs["render-pseudo-gt"])
-    (ctx.workdir / PREDICTIONS).mkdir(parents=True, exist_ok=True)
     rows = []
     for image_id in ids:
         t0 = time.perf_counter()
@@ -113,7 +107,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             model, config, read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id)), instance_map,
             by_frame.get(image_id, []), read_calib(layout.calib(image_id)), p.batch_size, p.resample)
         instance = np.where(disparity > 0, instance_map, 0).astype(np.uint16)
-        save_npz(ctx.workdir / PREDICTIONS / f"{image_id}.npz", compress=1, disparity=disparity, instance=instance,
+        save_npz(ctx.output("predictions", image_id), compress=1, disparity=disparity, instance=instance,
                  points=points, point_line=point_line)
         rows.append({"image_id": image_id, "status": "ok", "instances": len(inst_rows),
                      "rois": sum(1 for r in inst_rows if r["status"] == "ok"), "points": len(points),
@@ -122,13 +116,11 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
-    from collections import Counter
-
     rows = sorted(rows, key=lambda r: r["image_id"])
     instances = [dict(i, reason=i.get("reason", "")) for r in rows for i in r["instance_rows"]]
     cols = ("image_id", "line", "status", "reason", "points", "mean_disparity", "median_depth")
-    write_table(ctx.workdir / "instances.parquet", [{k: i.get(k) for k in cols} for i in instances])
-    write_table(ctx.workdir / "frames.parquet", [{k: v for k, v in r.items() if k != "instance_rows"} for r in rows])
+    write_table(ctx.output("instances"), [{k: i.get(k) for k in cols} for i in instances])
+    write_table(ctx.output("frames"), [{k: v for k, v in r.items() if k != "instance_rows"} for r in rows])
     seconds = sum(r["seconds"] for r in rows)
     rois = sum(r["rois"] for r in rows)
     return {"frames": len(rows), "instances": dict(sorted(Counter(i["status"] for i in instances).items())),
@@ -137,32 +129,24 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
             "rois_per_second": round(rois / seconds, 2) if seconds else 0.0}
 
 
-def load_prediction(version_dir: Path, image_id: str) -> dict[str, np.ndarray]:
-    """A frame's arrays of a published predict-idisp version (for evaluate and later stages)."""
-    with np.load(version_dir / PREDICTIONS / f"{image_id}.npz") as z:
-        return {k: z[k] for k in z.files}
-
-
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    import json
-
-    import pyarrow.parquet as pq
-
-    from pipeline.kitti import KittiLayout, read_image, write_image
-    from pipeline.previews import colorize
-    from stages.dataset import dataset_root
-
-    frames = pq.read_table(version_dir / "frames.parquet").to_pylist()
+def _preview(predictions: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    frames = predictions.rows("frames")
     if item is None:
         item = max(frames, key=lambda r: r["rois"])["image_id"]
     elif item not in {r["image_id"] for r in frames}:
-        raise ValueError(f"{version_dir}: no frame {item!r}")
-    manifest = json.loads((version_dir / "manifest.json").read_text())
-    dataset_dir = version_dir.parent.parent / "dataset" / manifest["inputs"]["dataset"]
-    image = read_image(KittiLayout(dataset_root(dataset_dir)).image_2(item))
-    disp = load_prediction(version_dir, item)["disparity"]
+        raise ValueError(f"{predictions.ref}: no frame {item!r}")
+    image = read_image(KittiLayout(kitti_root(predictions.input("dataset"))).image_2(item))
+    disp = predictions.npz("predictions", item)["disparity"]
     over = np.where((disp > 0)[..., None], colorize(disp, invalid=disp <= 0), image // 2)
     write_image(png, np.concatenate([image, over], axis=0))
+
+
+OUTPUTS = (
+    Output("predictions", "predictions/{item}.npz", "npz", required=False,
+           description="disparity (H, W) float32 on the masks, instance uint16, points (N, 3) rect, point_line"),
+    Output("instances", "instances.parquet", "table", description="per instance: status, points, disparity, depth"),
+    Output("frames", "frames.parquet", "table", description="per frame: instances, RoIs, points, seconds"),
+)
 
 
 STAGE = Stage(
@@ -171,6 +155,7 @@ STAGE = Stage(
     params_cls=PredictIDispParams,
     code_version=CODE_VERSION,
     upstream=("dataset", "render-pseudo-gt", "train-idisp"),
+    outputs=OUTPUTS,
     items=_items,
     process=_process,
     finalize=_finalize,

@@ -32,11 +32,22 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from pipeline.arrays import save_npz, write_table
+from pipeline.catalog import Artifact, Output
+from pipeline.disparity_metrics import DisparityAccumulator, mask_iou, mean_mask_iou
+from pipeline.geometry import Boxes3D
+from pipeline.kitti import KittiLayout, read_calib
 from pipeline.stage import Stage, StageContext
+from pipeline.synthetic.exact_gt import exact_car_truth, has_exact_gt
+from shape_prior.fitting import in_basis_frame
+from shape_prior.render import in_view, mask_boxes, project_box, render_instances
+from shape_prior.surface import box_field, field_mesh
+from stages.common import (frames, kitti_root, load_basis, load_disparity, load_instances, point_source_upstream,
+                           pseudo_gt_preview)
 
 CODE_VERSION = 9
 RENDERED = ("ok", "mean_shape", "no_points")
@@ -60,15 +71,11 @@ class RenderPseudoGtParams:
 
 
 def _upstream(config) -> tuple[str, ...]:
-    from stages.fit_shapes import point_source_upstream
-
     # init-disparity (pob) only for the SGBM rows of the quality table
     return ("dataset", "shape-basis", "fit-shapes") + point_source_upstream(config)
 
 
 def _instances_by_frame(ctx: StageContext, image_ids: list[str]) -> dict[str, list[dict]]:
-    from stages.fit_shapes import load_instances
-
     out: dict[str, list[dict]] = {}
     for r in load_instances(ctx.inputs["fit-shapes"], image_ids):
         out.setdefault(r["image_id"], []).append(r)
@@ -76,9 +83,7 @@ def _instances_by_frame(ctx: StageContext, image_ids: list[str]) -> dict[str, li
 
 
 def _items(ctx: StageContext) -> list[str]:
-    from stages.dataset import load_frames
-
-    return [f["image_id"] for f in load_frames(ctx.inputs["dataset"], ok_only=True)]
+    return [f["image_id"] for f in frames(ctx.inputs["dataset"], ok_only=True)]
 
 
 def _renders(row: dict, params: RenderPseudoGtParams) -> bool:
@@ -90,9 +95,6 @@ def instance_mesh(basis, row: dict, params: RenderPseudoGtParams) -> tuple[np.nd
     fitted shape before the box cut (the L_dim ablation measures those): the field of its z (the
     fitted code, or the prior's mean for an instance left without a fit), cut to its box when
     ``clip_to_box``, divided by its fit's ``shape_scale`` and moved by its ``shift`` in the box."""
-    from shape_prior.surface import box_field, field_mesh
-    from stages.fit_shapes import in_basis_frame
-
     s = np.asarray(row["shape_scale"], float)  # basis frame -> this car's box (fit-shapes)
     # The shape's offset in its box (object frame, metres; fit-shapes allows no shift with a
     # shape_scale other than 1, so it is the basis frame's too).
@@ -114,18 +116,11 @@ def instance_mesh(basis, row: dict, params: RenderPseudoGtParams) -> tuple[np.nd
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
-    from pipeline.geometry import Boxes3D
-    from pipeline.kitti import KittiLayout, read_calib
-    from shape_prior.pca import ShapeBasis
-    from shape_prior.render import in_view, mask_boxes, project_box, render_instances
-    from stages.dataset import dataset_root, load_frames
-
     p = ctx.params
-    basis = ShapeBasis.load_cached(ctx.inputs["shape-basis"] / "shape_basis.npz")
-    layout = KittiLayout(dataset_root(ctx.inputs["dataset"]))
+    basis = load_basis(ctx.inputs["shape-basis"])
+    layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     by_frame = _instances_by_frame(ctx, ids)
-    (ctx.workdir / "pseudo_gt").mkdir(parents=True, exist_ok=True)
-    sizes = {f["image_id"]: (f["height"], f["width"]) for f in load_frames(ctx.inputs["dataset"])}
+    sizes = {f["image_id"]: (f["height"], f["width"]) for f in frames(ctx.inputs["dataset"])}
     rows = []
     for image_id in ids:
         t0 = time.perf_counter()
@@ -144,7 +139,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             records.append((r, rect, float(inside.mean()) if len(uncut) else 0.0))
         rendered = render_instances(meshes, calib.P2, width, height, p.min_depth)
         disparity = np.where(rendered.depth > 0, calib.fu * calib.baseline / np.maximum(rendered.depth, 1e-9), 0.0)
-        save_npz(ctx.workdir / "pseudo_gt" / f"{image_id}.npz", compress=1, disparity=disparity.astype(np.float32),
+        save_npz(ctx.output("pseudo_gt", image_id), compress=1, disparity=disparity.astype(np.float32),
                  instance=rendered.instance)
         instances = []
         boxes = mask_boxes(rendered.instance)
@@ -176,7 +171,8 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     return rows
 
 
-def evaluate_against_gt(version_dir: Path, root: Path, frames: list[str], sgbm_dir: Path | None) -> dict:
+def evaluate_against_gt(pseudo_gt: Callable[[str], dict], root: Path, image_ids: list[str],
+                        sgbm: Artifact | None) -> dict:
     """Pseudo-GT (and the SGBM it was fitted to) against the synthetic world's exact disparity on
     the GT car pixels, two ways:
 
@@ -187,46 +183,37 @@ def evaluate_against_gt(version_dir: Path, root: Path, frames: list[str], sgbm_d
       pixel: a pixel where a neighbour's rendered shape overlaps car k counts with the neighbour's
       disparity, so occlusion boundaries add their depth jumps.
 
-    SGBM is measured on the same pixel sets.
+    SGBM is measured on the same pixel sets. ``pseudo_gt(image_id)``: a frame's arrays.
     """
-    from pipeline.disparity_metrics import DisparityAccumulator, mask_iou, mean_mask_iou
-    from pipeline.kitti import KittiLayout, read_calib
-    from stages.synth_data import exact_car_truth
-
     layout = KittiLayout(root)
-    names = ("instance", "full_frame") + (("sgbm_instance", "sgbm_full_frame") if sgbm_dir is not None else ())
+    names = ("instance", "full_frame") + (("sgbm_instance", "sgbm_full_frame") if sgbm is not None else ())
     acc = {name: DisparityAccumulator() for name in names}
     ious = []
-    for image_id in frames:
+    for image_id in image_ids:
         gt, car_inst, cars = exact_car_truth(root, image_id)
         calib = read_calib(layout.calib(image_id))
         fb = calib.fu * calib.baseline
-        with np.load(version_dir / "pseudo_gt" / f"{image_id}.npz") as z:
-            pgt, inst = z["disparity"], z["instance"]
+        z = pseudo_gt(image_id)
+        pgt, inst = z["disparity"], z["instance"]
         matched = (inst == car_inst) & (car_inst > 0)
         acc["instance"].add(pgt, gt, car_inst, fb, valid_pred=matched)
         acc["full_frame"].add(pgt, gt, car_inst, fb)
         ious.append(mask_iou(np.where(np.isin(inst, cars), inst, 0), car_inst, match="id"))
-        if sgbm_dir is not None:
-            from stages.init_disparity import load_disparity
-
-            sgbm = load_disparity(sgbm_dir, image_id)
-            acc["sgbm_instance"].add(sgbm, gt, car_inst, fb, valid_pred=matched)
-            acc["sgbm_full_frame"].add(sgbm, gt, car_inst, fb)
-    out: dict = {"frames": len(frames)}
+        if sgbm is not None:
+            sgbm_map = load_disparity(sgbm, image_id)
+            acc["sgbm_instance"].add(sgbm_map, gt, car_inst, fb, valid_pred=matched)
+            acc["sgbm_full_frame"].add(sgbm_map, gt, car_inst, fb)
+    out: dict = {"frames": len(image_ids)}
     out.update({name: a.summary() for name, a in acc.items()})
     out["mask_iou"] = mean_mask_iou(ious)
     return out
 
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
-    from stages.dataset import dataset_root
-    from stages.synth_data import has_exact_gt
-
     rows = sorted(rows, key=lambda r: r["image_id"])
     instances = [i for r in rows for i in r["instances"]]
-    write_table(ctx.workdir / "frames.parquet", [{k: v for k, v in r.items() if k != "instances"} for r in rows])
-    write_table(ctx.workdir / "instances.parquet", instances)
+    write_table(ctx.output("frames"), [{k: v for k, v in r.items() if k != "instances"} for r in rows])
+    write_table(ctx.output("instances"), instances)
     inside = np.array([i["vertices_inside_box"] for i in instances if i["fit_status"] == "ok"])
     summary: dict = {
         "variant": ctx.extra["pseudo_gt"].variant, "frames": len(rows), "instances": len(instances),
@@ -236,27 +223,28 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
         "share_vertices_inside_box_gt_70": round(float(np.mean(inside > 0.7)), 4) if len(inside) else None,
         "vertices_inside_box_mean": round(float(inside.mean()), 4) if len(inside) else None,
     }
-    root = dataset_root(ctx.inputs["dataset"])
+    root = kitti_root(ctx.inputs["dataset"])
     if has_exact_gt(root):
-        quality = evaluate_against_gt(ctx.workdir, root, [r["image_id"] for r in rows], ctx.inputs.get("init-disparity"))
+        def own(image_id: str) -> dict:  # this version's own files, not yet published
+            with np.load(ctx.output("pseudo_gt", image_id)) as z:
+                return {k: z[k] for k in z.files}
+
+        quality = evaluate_against_gt(own, root, [r["image_id"] for r in rows], ctx.inputs.get("init-disparity"))
         summary["quality_vs_exact_gt"] = quality
     return summary
 
 
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    from pipeline.previews import pseudo_gt_frame
-    from stages.dataset import dataset_root
-    import json
-    import pyarrow.parquet as pq
+def _preview(render: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    pseudo_gt_preview(render, png, item)
 
-    manifest = json.loads((version_dir / "manifest.json").read_text())
-    root = dataset_root(version_dir.parent.parent / "dataset" / manifest["inputs"]["dataset"])
-    frames = pq.read_table(version_dir / "frames.parquet").to_pylist()
-    if item is None:
-        item = max(frames, key=lambda f: (f["instances_rendered"], f["object_pixels"]))["image_id"]
-    rows = [r for r in pq.read_table(version_dir / "instances.parquet").to_pylist() if r["image_id"] == item]
-    with np.load(version_dir / "pseudo_gt" / f"{item}.npz") as z:
-        pseudo_gt_frame(root, item, z["disparity"], z["instance"], rows, png)
+
+OUTPUTS = (
+    Output("pseudo_gt", "pseudo_gt/{item}.npz", "npz", required=False,
+           description="disparity float32 (px, image_2, 0 = no object), instance uint16 (label line)"),
+    Output("instances", "instances.parquet", "table",
+           description="per rendered instance: pixels, left/right boxes, RoI pair, mean disparity"),
+    Output("frames", "frames.parquet", "table", description="per frame: instances rendered, object pixels, seconds"),
+)
 
 
 STAGE = Stage(
@@ -265,6 +253,7 @@ STAGE = Stage(
     params_cls=RenderPseudoGtParams,
     code_version=CODE_VERSION,
     upstream=_upstream,
+    outputs=OUTPUTS,
     reads=("pseudo_gt",),
     items=_items,
     process=_process,

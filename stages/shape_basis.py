@@ -30,8 +30,15 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.arrays import save_npz, write_table
+from pipeline.catalog import Artifact, Output
+from pipeline.previews import shape_basis_sheet
 from pipeline.stage import Stage, StageContext
 from shape_prior.grid import VoxelGrid
+from shape_prior.heldout import heldout_table, summarise_heldout
+from shape_prior.meshes import rescale
+from shape_prior.pca import fit_pca
+from shape_prior.tsdf import mesh_sdf
+from stages.common import load_basis, load_mesh, load_models
 
 CODE_VERSION = 3
 
@@ -66,8 +73,6 @@ class ShapeBasisParams:
 
 
 def _models(ctx: StageContext) -> dict[str, dict]:
-    from stages.cad_library import load_models
-
     return {r["model_id"]: r for r in load_models(ctx.inputs["cad-library"])}
 
 
@@ -91,9 +96,6 @@ def _canonical_box(ctx: StageContext, models: dict[str, dict]) -> tuple[float, f
 
 def model_mesh(ctx: StageContext, model: dict, box: tuple[float, float, float] | None) -> tuple[np.ndarray, np.ndarray]:
     """A usable model's mesh as the basis sees it: scaled per axis to ``box`` (h, w, l) if given."""
-    from shape_prior.meshes import rescale
-    from stages.cad_library import load_mesh
-
     v, f = load_mesh(ctx.inputs["cad-library"], model)
     if box is not None:
         h, w, l = box
@@ -102,13 +104,10 @@ def model_mesh(ctx: StageContext, model: dict, box: tuple[float, float, float] |
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
-    from shape_prior.tsdf import mesh_sdf
-
     p = ctx.params
     grid = p.grid()
     models = _models(ctx)
     box = _canonical_box(ctx, models)
-    (ctx.workdir / "fields").mkdir(parents=True, exist_ok=True)
     span_lo = np.asarray(grid.lower) + grid.voxel_size
     span_hi = np.asarray(grid.upper) - grid.voxel_size
     rows = []
@@ -136,71 +135,24 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         if inside == 0:
             row.update(status="no_interior", reason="no voxel centre is inside the mesh (too thin, or open)")
             continue
-        rel = Path("fields") / f"{model_id}.npz"
-        save_npz(ctx.workdir / rel, field=field.astype(np.float32))
-        row["file"] = rel.as_posix()
+        path = ctx.output("fields", model_id)
+        save_npz(path, field=field.astype(np.float32))
+        row["file"] = path.relative_to(ctx.workdir).as_posix()
     return rows
-
-
-def heldout_table(fields: np.ndarray, meshes: list[tuple[np.ndarray, np.ndarray]], ids: list[str],
-                  grid: VoxelGrid, holdout: float, k_max: int, near_band: float, chamfer_points: int,
-                  seed: int, truncation: float | None) -> list[dict]:
-    """Per held-out shape and K: the quality of its projection onto a basis built without it.
-
-    K = 0 is the mean shape alone; the row with ``k = -1`` compares the shape's own field (its
-    marching-cubes surface) with its mesh, the floor that voxelisation sets for the chamfer.
-    """
-    from shape_prior.pca import fit_pca
-    from shape_prior.surface import chamfer_distance, field_mesh, near_surface_mae, volumetric_iou
-
-    m = len(fields)
-    n_hold = max(1, int(round(holdout * m)))
-    if m - n_hold < 2:
-        return []
-    order = np.random.default_rng(seed).permutation(m)
-    held, train = np.sort(order[:n_hold]), np.sort(order[n_hold:])
-    basis = fit_pca(fields[train], grid, [ids[i] for i in train], truncation)
-    ks = list(range(0, min(k_max, basis.n_components) + 1))
-    rows = []
-    for i in held:
-        truth = fields[i]
-        coeffs = basis.project(truth[None], basis.n_components)[0]
-        for k in [-1] + ks:
-            rec = truth.reshape(grid.shape) if k < 0 else basis.field(coeffs[:k]).reshape(grid.shape)
-            rows.append({
-                "model_id": ids[i], "k": k,
-                "mae_near": near_surface_mae(rec, truth.reshape(grid.shape), near_band),
-                "iou": volumetric_iou(rec, truth.reshape(grid.shape)),
-                "chamfer": chamfer_distance(field_mesh(rec, grid), meshes[i], chamfer_points, seed=int(i)),
-            })
-    return rows
-
-
-def _summarise_heldout(rows: list[dict]) -> list[dict]:
-    out = []
-    for k in sorted({r["k"] for r in rows}):
-        sel = [r for r in rows if r["k"] == k]
-        out.append({"k": "own field" if k < 0 else k, "shapes": len(sel),
-                    "mae_near_m": round(float(np.mean([r["mae_near"] for r in sel])), 4),
-                    "iou": round(float(np.mean([r["iou"] for r in sel])), 4),
-                    "chamfer_cm": round(100 * float(np.mean([r["chamfer"] for r in sel])), 3)})
-    return out
 
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
-    from shape_prior.pca import fit_pca
-
     p = ctx.params
     grid = p.grid()
     rows = sorted(rows, key=lambda r: r["model_id"])
-    write_table(ctx.workdir / "models.parquet", rows)
+    write_table(ctx.output("models"), rows)
     ok = [r for r in rows if r["status"] == "ok"]
     statuses = dict(Counter(r["status"] for r in rows))
     if len(ok) < 2:
         raise ValueError(f"shape-basis: only {len(ok)} usable models of {len(rows)} ({statuses}); "
                          "a PCA needs at least 2 (see models.parquet for the reasons)")
     ids = [r["model_id"] for r in ok]
-    fields = np.stack([np.load(ctx.workdir / r["file"])["field"].reshape(-1) for r in ok])
+    fields = np.stack([np.load(ctx.output("fields", r["model_id"]))["field"].reshape(-1) for r in ok])
     truncation = p.truncation or None
     models = _models(ctx)
     box = _canonical_box(ctx, models)
@@ -210,14 +162,14 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     dims = np.array([box if box is not None else [models[i][key] for key in ("height", "width", "length")]
                      for i in ids], np.float64)
     basis = fit_pca(fields, grid, ids, truncation, reference_dims=ref, canonical=p.canonical_size, model_dims=dims)
-    basis.save(ctx.workdir / "shape_basis.npz")
+    basis.save(ctx.output("shape_basis"))
 
     meshes = [model_mesh(ctx, models[i], box) for i in ids]
     t0 = time.perf_counter()
     held = heldout_table(fields, meshes, ids, grid, p.holdout, p.eval_k_max, p.near_band,
                          p.chamfer_points, p.seed, truncation)
-    write_table(ctx.workdir / "heldout.parquet", held)
-    table = _summarise_heldout(held)
+    write_table(ctx.output("heldout"), held)
+    table = summarise_heldout(held)
     cum = np.cumsum(basis.explained_variance_ratio)
     at = {r["k"]: r for r in table}
     summary = {
@@ -241,11 +193,16 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     return summary
 
 
-def _preview(version_dir: Path, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    from pipeline.previews import shape_basis_sheet
-    from shape_prior.pca import ShapeBasis
+def _preview(basis: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    shape_basis_sheet(load_basis(basis), png)
 
-    shape_basis_sheet(ShapeBasis.load(version_dir / "shape_basis.npz"), png)
+
+OUTPUTS = (
+    Output("shape_basis", "shape_basis.npz", "npz", description="the PCA shape space (shape_prior.pca.ShapeBasis)"),
+    Output("fields", "fields/{item}.npz", "npz", required=False, description="each usable model's signed distance"),
+    Output("models", "models.parquet", "table", description="per model: status, seconds, inside voxels, volume"),
+    Output("heldout", "heldout.parquet", "table", description="held-out models' error per K"),
+)
 
 
 STAGE = Stage(
@@ -254,6 +211,7 @@ STAGE = Stage(
     params_cls=ShapeBasisParams,
     code_version=CODE_VERSION,
     upstream=("cad-library",),
+    outputs=OUTPUTS,
     items=_items,
     process=_process,
     finalize=_finalize,

@@ -4,7 +4,7 @@ LiDAR disparity (no pseudo-GT, no masks) with the same optimiser and schedule as
 
 Samples: the dataset's ``train`` frames with LiDAR, each a random ``crop`` window per draw (PSMNet
 trains on 256 x 512 crops); the target is the LiDAR returns projected into image_2 (nearest return
-per pixel, ``stages.evaluate.lidar_disparity``). Validation: the first ``val_frames`` val frames,
+per pixel, ``pipeline.geometry.lidar_disparity``). Validation: the first ``val_frames`` val frames,
 whole, against their LiDAR. Frames without LiDAR or a right image are listed in ``frames.parquet``
 with their status and left out.
 
@@ -16,13 +16,19 @@ import dataclasses
 import json
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
+import torch
 
+from networks.tasks import FullFrameSet, FullFrameTask, launch, network_config
 from pipeline.arrays import write_table
+from pipeline.atomic import atomic_write_text
+from pipeline.catalog import Artifact, Output
+from pipeline.geometry import lidar_disparity
+from pipeline.kitti import KittiLayout, read_calib, read_image, read_velodyne
 from pipeline.stage import Stage, StageContext
-from stages.train_idisp import NETWORK_JSON, TRAINING_UNVERSIONED, TrainingParams, frames_of_split, training_preview
+from stages.common import (TRAINING_OUTPUTS, TRAINING_UNVERSIONED, TrainingParams, frames_of_split, kitti_root,
+                           training_preview)
 
 CODE_VERSION = 1
 
@@ -36,8 +42,6 @@ class TrainFullFrameParams(TrainingParams):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        from networks.tasks import network_config
-
         object.__setattr__(self, "crop", tuple(int(c) for c in self.crop))
         network_config(self.network, min_disp=0, max_disp=self.max_disp)
         if len(self.crop) != 2 or any(c < 16 or c % 16 for c in self.crop):
@@ -46,16 +50,9 @@ class TrainFullFrameParams(TrainingParams):
             raise ValueError("val_frames must be >= 0 and lidar_min_depth > 0")
 
 
-def lidar_frames(dataset_dir: Path, frames: list[dict], min_depth: float, limit: int | None = None):
+def lidar_frames(dataset: Artifact, frames: list[dict], min_depth: float, limit: int | None = None):
     """``(FullFrameSet, status rows)`` of frames: images and sparse LiDAR disparity targets."""
-    import torch
-
-    from networks.tasks import FullFrameSet
-    from pipeline.kitti import KittiLayout, read_calib, read_image, read_velodyne
-    from stages.dataset import dataset_root
-    from stages.evaluate import lidar_disparity
-
-    layout = KittiLayout(dataset_root(dataset_dir))
+    layout = KittiLayout(kitti_root(dataset))
     lefts, rights, sparse, rows = [], [], [], []
     shape = None
     for f in frames:
@@ -93,8 +90,6 @@ def lidar_frames(dataset_dir: Path, frames: list[dict], min_depth: float, limit:
 
 
 def _run(ctx: StageContext) -> dict:
-    from networks.tasks import FullFrameTask, launch, network_config
-
     t0 = time.perf_counter()
     p: TrainFullFrameParams = ctx.params
     config = network_config(p.network, min_disp=0, max_disp=p.max_disp)
@@ -102,8 +97,8 @@ def _run(ctx: StageContext) -> dict:
                                          p.lidar_min_depth)
     val_set, val_rows = lidar_frames(ctx.inputs["dataset"], frames_of_split(ctx.inputs["dataset"], "val"),
                                      p.lidar_min_depth, limit=p.val_frames)
-    write_table(ctx.workdir / "frames.parquet", train_rows + val_rows)
-    (ctx.workdir / NETWORK_JSON).write_text(json.dumps(dataclasses.asdict(config), indent=1))
+    write_table(ctx.output("frames"), train_rows + val_rows)
+    atomic_write_text(ctx.output("network"), json.dumps(dataclasses.asdict(config), indent=1))
     if len(train_set) and any(c > s for c, s in zip(p.crop, train_set.left.shape[-2:])):
         raise ValueError(f"train_fullframe.crop {p.crop} is larger than the frames "
                          f"({train_set.left.shape[-1]}x{train_set.left.shape[-2]})")
@@ -120,6 +115,9 @@ STAGE = Stage(
     params_cls=TrainFullFrameParams,
     code_version=CODE_VERSION,
     upstream=("dataset",),
+    outputs=TRAINING_OUTPUTS + (
+        Output("frames", "frames.parquet", "table", description="per frame: status, reason, LiDAR pixels"),
+    ),
     run=_run,
     preview=training_preview,
     unversioned=TRAINING_UNVERSIONED,

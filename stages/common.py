@@ -1,0 +1,246 @@
+"""What several stages share: readers of declared outputs, and the params sections two stages use.
+
+No stage module imports another; they meet here and in the declared outputs. Every reader takes a
+read handle (``pipeline.catalog.Artifact``) on an upstream version and returns plain arrays and
+rows, so a damaged file is reported with its path by the handle.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from networks.idispnet import IDispNet, IDispNetConfig
+from networks.tasks import network_config
+from networks.training import TrainSchedule, latest_checkpoint_in, load_model_weights
+from pipeline.catalog import READ_ERRORS, Artifact, ArtifactError, MissingArtifactError, Output
+from pipeline.kitti import KittiLayout, read_disparity_png, read_image, write_image
+from pipeline.previews import colorize, loss_curves, pseudo_gt_frame
+from shape_prior.meshes import MeshReadError, read_mesh
+from shape_prior.pca import ShapeBasis
+
+# -- dataset ----------------------------------------------------------------------------------------
+
+
+def kitti_root(dataset: Artifact) -> Path:
+    """The KITTI root a published ``dataset`` version indexes: synth-data's version (found through
+    the store, so a moved store still resolves) or the real root it was given."""
+    info = dataset.json("dataset")
+    if info["source"] == "synthetic":
+        return dataset.input("synth-data").kitti_root()
+    return Path(info["root"])
+
+
+def frames(dataset: Artifact, ok_only: bool = False) -> list[dict]:
+    """The dataset's frame rows; ``ok_only`` keeps those whose status is ``ok``, the ones later
+    stages work on."""
+    rows = dataset.rows("frames")
+    return [f for f in rows if f["status"] == "ok"] if ok_only else rows
+
+
+def frames_of_split(dataset: Artifact, split: str) -> list[dict]:
+    """The dataset's ``ok`` frames in ``split`` (a frame may belong to several, comma-separated;
+    ``"all"``: every frame)."""
+    rows = frames(dataset, ok_only=True)
+    return rows if split == "all" else [f for f in rows if split in (f["split"] or "").split(",")]
+
+
+# -- cad-library ----------------------------------------------------------------------------------
+
+
+def load_models(cad: Artifact) -> list[dict]:
+    """cad-library's model rows."""
+    return cad.rows("models")
+
+
+def load_mesh(cad: Artifact, row: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of a usable model (a ``models`` row)."""
+    name = Path(row["file"]).name
+    try:
+        return cad.read("meshes", name, read_mesh)
+    except MeshReadError as err:
+        raise ArtifactError(f"{cad.path('meshes', name)}: unreadable mesh ({err}); "
+                            f"`disprcnn verify {cad.ref}` checks the version's files") from err
+
+
+# -- shape-basis ------------------------------------------------------------------------------------
+
+
+def load_basis(basis: Artifact) -> ShapeBasis:
+    """The shape basis of a shape-basis version (cached per process: per-item stages load it per chunk)."""
+    return basis.read("shape_basis", None, ShapeBasis.load_cached)
+
+
+# -- disparity maps (init-disparity, predict-fullframe) ----------------------------------------------
+
+
+def load_disparity(maps: Artifact, image_id: str) -> np.ndarray:
+    """A published HxW float32 disparity map in pixels, 0 = invalid.
+
+    Raises MissingArtifactError (a FileNotFoundError) for a frame without a map: its status in
+    the stage's frames table says why."""
+    return maps.read("disparity", image_id, read_disparity_png)
+
+
+def disparity_preview(maps: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    """The left image above its colour-mapped disparity (black = invalid); predict-fullframe's too."""
+    rows = {r["image_id"]: r for r in maps.rows("frames")}
+    if item is None:
+        item = next((i for i, r in rows.items() if r["status"] == "ok"), None)
+        if item is None:
+            raise ValueError(f"{maps.ref}: no frame has a disparity map")
+    elif item not in rows:
+        raise ValueError(f"{maps.ref}: no frame {item!r}")
+    elif rows[item]["status"] != "ok":
+        raise ValueError(f"frame {item} has no disparity map: {rows[item]['status']}: {rows[item].get('error', '')}")
+    image = read_image(KittiLayout(kitti_root(maps.input("dataset"))).image_2(item))
+    disp = load_disparity(maps, item)
+    if png.suffix.lower() != ".png":
+        raise ValueError(f"preview path {png} must end in .png")
+    write_image(png, np.concatenate([image, colorize(disp, invalid=disp <= 0)], axis=0))
+
+
+# -- the point source shared by fit-shapes and render-pseudo-gt ---------------------------------------
+
+
+@dataclass(frozen=True)
+class PseudoGtParams:
+    """Shared by fit-shapes and render-pseudo-gt: where the points come from."""
+
+    variant: Literal["pob", "vob"]
+
+
+def point_source_upstream(config) -> tuple[str, ...]:
+    """The stage the points come from, for every stage that reads them: init-disparity for the
+    stereo variant (pob), none for LiDAR (vob), which dataset already indexes."""
+    return ("init-disparity",) if config["pseudo_gt"].variant == "pob" else ()
+
+
+# -- fit-shapes ---------------------------------------------------------------------------------------
+
+
+def load_instances(fit: Artifact, image_ids: list[str] | None = None) -> list[dict]:
+    """fit-shapes' instance rows, all or those of ``image_ids``."""
+    filters = None if image_ids is None else [("image_id", "in", list(image_ids))]
+    return fit.rows("instances", filters=filters)
+
+
+def load_points(fit: Artifact, image_id: str) -> dict[int, np.ndarray]:
+    """Label line -> the object-frame points that instance was fitted to."""
+    z = fit.npz("points", image_id)
+    pts, off, lines = z["points"], z["offsets"], z["lines"]
+    return {int(ln): pts[off[i]:off[i + 1]] for i, ln in enumerate(lines)}
+
+
+# -- render-pseudo-gt ---------------------------------------------------------------------------------
+
+
+def load_pseudo_gt(render: Artifact, image_id: str) -> tuple[np.ndarray, np.ndarray]:
+    """(disparity float32, instance uint16) of one frame of a render-pseudo-gt version."""
+    z = render.npz("pseudo_gt", image_id)
+    return z["disparity"], z["instance"]
+
+
+def pseudo_gt_preview(render: Artifact, png: Path, item: str | None = None) -> None:
+    """A frame's image, pseudo-GT disparity and masks with its boxes (render-pseudo-gt, evaluate)."""
+    root = kitti_root(render.input("dataset"))
+    if item is None:
+        item = max(render.rows("frames"), key=lambda f: (f["instances_rendered"], f["object_pixels"]))["image_id"]
+    rows = render.rows("instances", filters=[("image_id", "=", item)])
+    disparity, instance = load_pseudo_gt(render, item)
+    pseudo_gt_frame(root, item, disparity, instance, rows, png)
+
+
+def pseudo_gt_instances(render: Artifact) -> dict[str, list[dict]]:
+    """render-pseudo-gt's instance rows, grouped by frame."""
+    by_frame: dict[str, list[dict]] = {}
+    for r in render.rows("instances"):
+        by_frame.setdefault(r["image_id"], []).append(r)
+    return by_frame
+
+
+# -- the two trainings and their networks --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrainingParams:
+    """The fields both network-training stages share."""
+
+    network: str  # IDispNetConfig preset: tiny | demo | paper
+    steps: int
+    batch_size: int  # global: split across nproc processes
+    lr: float
+    warmup_steps: int
+    weight_decay: float
+    min_lr_ratio: float
+    jitter: float  # photometric augmentation strength (brightness and contrast), 0 = off
+    nproc: int  # processes; > 1 runs under torchrun
+    seed: int
+    checkpoint_every: int
+    keep_checkpoints: int
+    log_every: int
+    val_every: int
+
+    def __post_init__(self) -> None:
+        network_config(self.network)
+        if self.nproc < 1:
+            raise ValueError("nproc must be >= 1")
+        if not 0 <= self.jitter < 1:
+            raise ValueError("jitter must be in [0, 1)")
+        if self.batch_size % self.nproc:
+            raise ValueError(f"batch_size {self.batch_size} must divide by nproc {self.nproc}")
+        self.schedule()  # validates the rest
+
+    def schedule(self) -> TrainSchedule:
+        return TrainSchedule(steps=self.steps, batch_size=self.batch_size, lr=self.lr, warmup_steps=self.warmup_steps,
+                             weight_decay=self.weight_decay, min_lr_ratio=self.min_lr_ratio,
+                             checkpoint_every=self.checkpoint_every, log_every=self.log_every,
+                             val_every=self.val_every, keep_checkpoints=self.keep_checkpoints, seed=self.seed)
+
+
+# Scheduling and reporting only: the weights do not depend on them.
+TRAINING_UNVERSIONED = ("checkpoint_every", "keep_checkpoints", "log_every", "val_every")
+
+
+def training_preview(trained: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
+    """The training log's curves."""
+    trained.read("log", None, lambda path: loss_curves(path, png))
+
+
+TRAINING_OUTPUTS = (
+    Output("checkpoints", "checkpoints/", "checkpoints",
+           description="step_*.pt, the newest keep_checkpoints; the last is the model the predictions load"),
+    Output("network", "network.json", "json", description="the architecture (networks.idispnet.IDispNetConfig)"),
+    Output("log", "log.parquet", "table", description="losses, learning rates, validation EPE per logged step"),
+    Output("torchrun_spec", "spec.json", "json", required=False, description="the torchrun job (nproc > 1)"),
+    Output("torchrun_result", "result.json", "json", required=False, description="rank 0's summary (nproc > 1)"),
+)
+
+
+def load_network(trained: Artifact, device: str = "cpu") -> tuple[IDispNetConfig, IDispNet]:
+    """The trained network of a published train-idisp (or train-fullframe) version, in eval mode."""
+    raw = trained.json("network")
+    config = IDispNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+    model = IDispNet.from_config(config)
+    checkpoint = latest_checkpoint_in(trained.folder("checkpoints"))
+    if checkpoint is None:
+        raise MissingArtifactError(f"{trained.folder('checkpoints')}: no checkpoint ({trained.ref})")
+    try:
+        load_model_weights(model, checkpoint)
+    except (RuntimeError, *READ_ERRORS) as err:
+        raise ArtifactError(f"{checkpoint}: unreadable checkpoint ({type(err).__name__}: {err}); "
+                            f"`disprcnn verify {trained.ref}` checks the version's files") from err
+    return config, model.to(device).eval()
+
+
+_LOADED: dict[str, tuple] = {}
+
+
+def cached_network(trained: Artifact) -> tuple[IDispNetConfig, IDispNet]:
+    """:func:`load_network`, once per process (per-item stages call it for every chunk)."""
+    if trained.ref not in _LOADED:
+        _LOADED.clear()
+        _LOADED[trained.ref] = load_network(trained)
+    return _LOADED[trained.ref]
