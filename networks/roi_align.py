@@ -11,12 +11,12 @@ Conventions (the only ones used here):
 * **RoI coordinates are pixel-edge coordinates**, the convention of ``torchvision.ops.roi_align``
   with ``aligned=True`` (and Detectron2): pixel column ``u`` covers ``[u, u + 1)`` and its centre is at
   ``u + 0.5``; a box ``(x1, y1, x2, y2)`` is the continuous region ``[x1, x2] x [y1, y2]`` and its width
-  is ``x2 - x1``. KITTI labels and ``pipeline.geometry.Boxes2D`` put pixel centres at integer
+  is ``x2 - x1``. KITTI labels and ``kitti.geometry.Boxes2D`` put pixel centres at integer
   coordinates and name the first and last pixel a box contains: :func:`edge_boxes` converts them
   (``x2 + 1``, ``y2 + 1``). The offset ``b_l - b_r`` and all disparities are differences of columns, so
   they are the same in either convention; full-frame arrays are indexed ``[row v, column u]`` and
   pixel ``[v, u]`` projects (``Calibration``) at image coordinates ``(u, v)``.
-* Disparity is positive and referenced to the left image (``pipeline.geometry.Calibration``):
+* Disparity is positive and referenced to the left image (``kitti.geometry.Calibration``):
   ``D_f = u_left - u_right``, ``0`` (or less, or NaN) means "no measurement".
 * **Clipping**: :func:`make_rois` clips both boxes to the image ``[0, W_img] x [0, H_img]`` *before*
   anything else, so ``b_l``, ``b_r``, the widths and the offset are those of the clipped boxes (a
@@ -49,7 +49,7 @@ import numpy as np
 import torch
 from torchvision.ops import roi_align
 
-from pipeline.geometry import Boxes2D, Calibration
+from kitti.geometry import Boxes2D, Calibration
 
 __all__ = [
     "StereoRoIs",

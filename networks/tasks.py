@@ -26,8 +26,8 @@ from torch import nn
 from networks.idispnet import IDispNet, IDispNetConfig, masked_smooth_l1
 from networks.instance_data import RoISet, normalise, pad_to_multiple, random_crop_origin
 from networks.roi_align import photometric_jitter
-from networks.training import TrainResult, TrainSchedule, train
-from pipeline.atomic import atomic_write_text, atomic_write_with
+from networks.training import TrainResult, TrainSchedule, fixed_threads, train
+from fileio.atomic import atomic_write_text, atomic_write_with
 
 PAYLOAD = "payload.pt"
 SPEC = "spec.json"
@@ -207,22 +207,27 @@ def _payload(task) -> dict:
 
 
 def launch(task, schedule: TrainSchedule, out_dir: Path, nproc: int = 1, progress: bool = True,
-           description: str = "train") -> dict:
+           description: str = "train", threads: int | None = None) -> dict:
     """Train ``task`` into ``out_dir`` with ``nproc`` processes; returns the log's last row plus
     ``steps``, ``resumed_from`` and ``seconds``. With ``nproc > 1`` the payload (the samples) is
-    written once to ``out_dir/payload.pt`` and removed when training ends."""
+    written once to ``out_dir/payload.pt`` and removed when training ends. ``threads``: torch's
+    intra-op threads per process (CPU kernels reduce in thread-dependent order, so the weights'
+    bytes depend on it); None keeps torch's default."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if nproc < 1:
         raise ValueError(f"nproc must be >= 1, got {nproc}")
     if nproc == 1:
-        return _result_summary(train(task, schedule, out_dir, progress=progress, description=description))
+        with fixed_threads(threads):
+            return _result_summary(train(task, schedule, out_dir, progress=progress, description=description))
     payload_path = out_dir / PAYLOAD
     atomic_write_with(payload_path, lambda handle: torch.save(_payload(task), handle))
     spec = {"schedule": dataclasses.asdict(schedule), "out_dir": str(out_dir), "progress": progress,
             "description": description}
     (out_dir / SPEC).write_text(json.dumps(spec, indent=1))
     env = dict(os.environ)
-    # One BLAS thread per rank: the ranks share the machine's cores.
+    # The ranks share the machine's cores: by default an equal share each.
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
     env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // nproc)))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
            "-m", "networks.tasks", str(out_dir / SPEC)]

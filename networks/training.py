@@ -27,6 +27,7 @@ Conventions (the only ones used here):
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -36,13 +37,13 @@ import time
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Iterator, Protocol
 
 import torch
 import torch.distributed as dist
 from torch import nn
 
-from pipeline.atomic import atomic_write_with
+from fileio.atomic import atomic_write_with
 
 __all__ = [
     "CheckpointError",
@@ -249,6 +250,24 @@ def _checkpoints_in(directory: Path) -> list[tuple[int, Path]]:
         return []
     found = [(step, p) for p in directory.iterdir() if (step := _checkpoint_step(p)) is not None and p.is_file()]
     return sorted(found)
+
+
+@contextlib.contextmanager
+def fixed_threads(threads: int | None) -> Iterator[None]:
+    """torch's intra-op thread count set to ``threads`` for the block (None: unchanged). CPU
+    kernels split their reductions by thread, so the bytes of weights and predictions depend on
+    it: a stage that fixes it makes the same bytes under any ``--workers``."""
+    if threads is None:
+        yield
+        return
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def latest_checkpoint(out_dir: Path) -> Path | None:

@@ -18,6 +18,7 @@ import json
 import os
 import re
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence, TypeVar
@@ -166,7 +167,8 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
 
 
 # What a damaged file raises while it is parsed (zip CRC, Parquet pages, JSON, PNG decoding).
-READ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, pa.ArrowException, json.JSONDecodeError)
+READ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error, pa.ArrowException,
+               json.JSONDecodeError)
 
 
 @dataclass(frozen=True)

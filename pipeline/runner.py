@@ -21,7 +21,7 @@ from typing import Any, Callable, Sequence
 
 from tqdm import tqdm
 
-from pipeline.atomic import atomic_write_text
+from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, ArtifactError
 from pipeline.config import Config, params_to_dict
 from pipeline.stage import Stage, StageContext, check_dag

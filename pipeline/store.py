@@ -27,7 +27,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
-from pipeline.atomic import atomic_write_text
+from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, Output, conformance_errors, hash_files, walk_files
 
 MANIFEST_SCHEMA = "disprcnn-manifest/2"

@@ -12,7 +12,7 @@ the shape code z (K coefficients of a ``ShapeBasis``) minimises
     L_shift = sum_a (s_a / sigma_a)^2                      the shape's offset s in its box (optional)
 
 The last term is ours, not the paper's: ``q_j`` are samples, inside the box, of the sensor's rays
-that cross it and return beyond it (``pipeline.instance_points.FrameRays.free_space``). Space a ray
+that cross it and return beyond it (``kitti.instance_points.FrameRays.free_space``). Space a ray
 crossed is empty, so the shape must not cover it; L_dim says the same of the space outside the box. Points say
 where the surface is, free space where it is not, which is what fixes a shape's silhouette against
 what shows past it (a neighbour, the road through a pickup's bed).

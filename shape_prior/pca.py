@@ -78,7 +78,7 @@ class ShapeBasis:
         return SizePrior.fit(self.model_coeffs[:, :k], self.model_dims, box_noise, box_margin)
 
     def save(self, path: Path) -> None:
-        from pipeline.arrays import save_npz
+        from fileio.arrays import save_npz
 
         extra = {}
         if self.model_dims is not None and self.model_coeffs is not None:

@@ -51,8 +51,8 @@ def in_view(vertices_rect: np.ndarray, P: np.ndarray, width: int, height: int, m
 def render_instances(meshes: list[tuple[np.ndarray, np.ndarray, int]], P: np.ndarray, width: int, height: int,
                      min_depth: float = 0.5) -> InstanceRender:
     """Render ``(vertices in the rect frame, faces, instance id >= 1)`` meshes with camera P."""
-    from pipeline.synthetic.render import RayCaster, camera_center
-    from pipeline.synthetic.scene import Scene
+    from synthetic.render import RayCaster, camera_center
+    from synthetic.scene import Scene
 
     depth = np.zeros((height, width))
     instance = np.zeros((height, width), np.uint16)

@@ -30,13 +30,13 @@ from typing import Literal
 import numpy as np
 import trimesh
 
-from pipeline.arrays import write_table
-from pipeline.atomic import atomic_write_bytes
+from fileio.arrays import write_table
+from fileio.atomic import atomic_write_bytes
 from pipeline.config import ConfigError
 from pipeline.catalog import Artifact, Output
-from pipeline.previews import mesh_gallery
+from viz.previews import mesh_gallery
 from pipeline.stage import Stage, StageContext
-from shape_prior.cars import make_car
+from synthetic.cars import make_car
 from stages.common import load_mesh, load_models
 from shape_prior.meshes import (MeshReadError, check_mesh, find_mesh_files, parse_axes, read_mesh, rescale,
                                 to_object_frame)

@@ -15,9 +15,9 @@ import numpy as np
 from networks.idispnet import IDispNet, IDispNetConfig
 from networks.tasks import network_config
 from networks.training import TrainSchedule, latest_checkpoint_in, load_model_weights
-from pipeline.catalog import READ_ERRORS, Artifact, ArtifactError, MissingArtifactError, Output
-from pipeline.kitti import KittiLayout, read_disparity_png, read_image, write_image
-from pipeline.previews import colorize, loss_curves, pseudo_gt_frame
+from pipeline.catalog import Artifact, ArtifactError, MissingArtifactError, Output
+from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
+from viz.previews import colorize, loss_curves, pseudo_gt_frame
 from shape_prior.meshes import MeshReadError, read_mesh
 from shape_prior.pca import ShapeBasis
 
@@ -169,6 +169,8 @@ class TrainingParams:
     """The fields both network-training stages share."""
 
     network: str  # IDispNetConfig preset: tiny | demo | paper
+    # torch's intra-op threads per training process: the weights' bytes depend on it (versioned)
+    threads: int
     steps: int
     batch_size: int  # global: split across nproc processes
     lr: float
@@ -185,6 +187,8 @@ class TrainingParams:
 
     def __post_init__(self) -> None:
         network_config(self.network)
+        if self.threads < 1:
+            raise ValueError("threads must be >= 1")
         if self.nproc < 1:
             raise ValueError("nproc must be >= 1")
         if not 0 <= self.jitter < 1:
@@ -227,11 +231,7 @@ def load_network(trained: Artifact, device: str = "cpu") -> tuple[IDispNetConfig
     checkpoint = latest_checkpoint_in(trained.folder("checkpoints"))
     if checkpoint is None:
         raise MissingArtifactError(f"{trained.folder('checkpoints')}: no checkpoint ({trained.ref})")
-    try:
-        load_model_weights(model, checkpoint)
-    except (RuntimeError, *READ_ERRORS) as err:
-        raise ArtifactError(f"{checkpoint}: unreadable checkpoint ({type(err).__name__}: {err}); "
-                            f"`disprcnn verify {trained.ref}` checks the version's files") from err
+    load_model_weights(model, checkpoint)  # a CheckpointError names the file
     return config, model.to(device).eval()
 
 

@@ -18,13 +18,13 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.arrays import write_table
-from pipeline.atomic import atomic_write_text
+from fileio.arrays import write_table
+from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, Output
 from pipeline.config import ConfigError
-from pipeline.kitti import (KittiFormatError, KittiLayout, difficulty, read_calib, read_image, read_label,
+from kitti.formats import (KittiFormatError, KittiLayout, difficulty, read_calib, read_image, read_label,
                             read_split)
-from pipeline.previews import draw_frame_boxes
+from viz.previews import draw_frame_boxes
 from pipeline.stage import Stage, StageContext
 from stages.common import kitti_root
 

@@ -1,6 +1,6 @@
 """``evaluate``: the numbers the project claims, in one artifact with a report.
 
-- **Disparity** on object pixels (paper Table 2 definitions, ``pipeline.disparity_metrics``) of every
+- **Disparity** on object pixels (paper Table 2 definitions, ``kitti.disparity_metrics``) of every
   disparity the pipeline made -- the init-disparity SGBM maps, the pseudo-GT, iDispNet's
   (predict-idisp) and the full-frame network's (predict-fullframe) -- against every reference the
   dataset has: the synthetic world's exact disparity, LiDAR projected into image_2 (nearest return
@@ -11,7 +11,7 @@
   of k agree) and ``idisp_pixels`` (every method on the pixels where iDispNet predicted the
   reference car: the same pixels for all, paper Table 2). The frames are the split's frames that
   predict-fullframe covers.
-- **KITTI AP** (``pipeline.kitti_eval``, the devkit's rules) once a stage writes 3D detections.
+- **KITTI AP** (``kitti.evaluation``, the devkit's rules) once a stage writes 3D detections.
 - **Runtime**: each upstream stage's wall time per frame (or per model), from the manifests.
 
 Output: ``disparity.parquet``, ``runtime.parquet``, ``report.md`` and a self-contained
@@ -28,14 +28,14 @@ from pathlib import Path
 import markdown
 import numpy as np
 
-from pipeline.arrays import write_table
-from pipeline.atomic import atomic_write_text
+from fileio.arrays import write_table
+from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, Output
-from pipeline.disparity_metrics import DisparityAccumulator
-from pipeline.geometry import lidar_disparity
-from pipeline.kitti import KittiLayout, read_calib, read_velodyne
+from kitti.disparity_metrics import DisparityAccumulator
+from kitti.geometry import lidar_disparity
+from kitti.formats import KittiLayout, read_calib, read_velodyne
 from pipeline.stage import Stage, StageContext
-from pipeline.synthetic.exact_gt import exact_car_truth, has_exact_gt
+from synthetic.exact_gt import exact_car_truth, has_exact_gt
 from stages.common import frames as frames_of
 from stages.common import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
 

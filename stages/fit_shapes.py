@@ -21,7 +21,7 @@ shape. Real labels are drawn larger than their cars: ``box_margin`` (the mean ex
 L_free (ours; weight ``w_free_lidar`` for vob, ``w_free_stereo`` for pob, 0 = the paper's
 objective): the space crossed by the sensor's rays that pass through the box and return beyond
 it (from the LiDAR to its returns; from camera 2 through every stereo pixel;
-``pipeline.instance_points.FrameRays``) is empty, and L_free keeps the shape out of it. The points
+``kitti.instance_points.FrameRays``) is empty, and L_free keeps the shape out of it. The points
 say where a car's surface is, but nothing in the paper's objective says where it is not: a shape
 filled out to the prior's mean covers the car behind it, the road seen past its roof or through a
 pickup's bed, and those pixels take the wrong car's disparity. A ray counts if it leaves the box
@@ -66,12 +66,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.arrays import save_npz, write_table
+from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
-from pipeline.geometry import Boxes3D
-from pipeline.instance_points import FramePoints, FrameRays, disparity_points, points_in_object_frame, subsample
-from pipeline.kitti import KittiFormatError, KittiLayout, read_calib, read_label, read_velodyne_finite
-from pipeline.previews import fit_views
+from kitti.geometry import Boxes3D
+from kitti.instance_points import FramePoints, FrameRays, disparity_points, points_in_object_frame, subsample
+from kitti.formats import KittiFormatError, KittiLayout, read_calib, read_label, read_velodyne_finite
+from viz.previews import fit_views
 from pipeline.stage import Stage, StageContext
 from shape_prior.fitting import in_basis_frame, shape_scale
 from shape_prior.objective import FitWeights, ShapeFitProblem

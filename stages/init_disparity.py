@@ -3,7 +3,7 @@
 Per frame of the dataset (frames whose dataset status is not ``ok`` get a ``skipped`` row carrying the
 dataset's error), either
 
-* ``source = ""``: OpenCV SGBM on the rectified pair (``pipeline.stereo.sgbm_disparity``), and with
+* ``source = ""``: OpenCV SGBM on the rectified pair (``kitti.stereo.sgbm_disparity``), and with
   ``lr_check`` a left-right consistency check against the right view's SGBM disparity
   (``left_right_check``: |d_L(x) - d_R(round(x - d_L(x)))| <= ``lr_max_diff``, nearest pixel).
   OpenCV's own ``disp12MaxDiff`` is always off: its 3-way SGBM mode ignores it, and one check in one
@@ -30,12 +30,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from pipeline.arrays import write_table
+from fileio.arrays import write_table
 from pipeline.catalog import Artifact, Output
 from pipeline.config import ConfigError
-from pipeline.kitti import KittiFormatError, KittiLayout, read_image, read_png_uint16, write_png_uint16
+from kitti.formats import KittiFormatError, KittiLayout, read_image, read_png_uint16, write_png_uint16
 from pipeline.stage import Stage, StageContext
-from pipeline.stereo import left_right_check, sgbm_disparity, sgbm_disparity_right
+from kitti.stereo import left_right_check, sgbm_disparity, sgbm_disparity_right
 from stages.common import disparity_preview, kitti_root
 
 CODE_VERSION = 1

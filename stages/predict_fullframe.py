@@ -16,9 +16,10 @@ import torch
 
 from networks.instance_data import image_tensor
 from networks.tasks import predict_full_frame
-from pipeline.arrays import write_table
+from networks.training import fixed_threads
+from fileio.arrays import write_table
 from pipeline.catalog import Output
-from pipeline.kitti import KittiLayout, read_image, write_png_uint16
+from kitti.formats import KittiLayout, read_image, write_png_uint16
 from pipeline.stage import Stage, StageContext
 from stages.common import cached_network, disparity_preview, frames_of_split, kitti_root
 
@@ -29,11 +30,13 @@ CODE_VERSION = 1
 class PredictFullFrameParams:
     split: str
     max_frames: int  # 0 = every frame of the split
+    # torch's intra-op threads per worker process: the maps' bytes depend on it (versioned)
+    threads: int
     chunk_size: int
 
     def __post_init__(self) -> None:
-        if not self.split or self.max_frames < 0 or self.chunk_size < 1:
-            raise ValueError("split must be named, max_frames >= 0 and chunk_size >= 1")
+        if not self.split or self.max_frames < 0 or self.chunk_size < 1 or self.threads < 1:
+            raise ValueError("split must be named, max_frames >= 0, threads and chunk_size >= 1")
 
 
 def _items(ctx: StageContext) -> list[str]:
@@ -42,6 +45,11 @@ def _items(ctx: StageContext) -> list[str]:
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    with fixed_threads(ctx.params.threads):
+        return _predict(ctx, ids)
+
+
+def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
     _, model = cached_network(ctx.inputs["train-fullframe"])
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     rows = []

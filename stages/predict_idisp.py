@@ -24,10 +24,11 @@ import torch
 
 from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise
 from networks.roi_align import crop_pair, to_full_frame, to_points
-from pipeline.arrays import save_npz, write_table
+from networks.training import fixed_threads
+from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
-from pipeline.kitti import KittiLayout, read_calib, read_image, write_image
-from pipeline.previews import colorize
+from kitti.formats import KittiLayout, read_calib, read_image, write_image
+from viz.previews import colorize
 from pipeline.stage import Stage, StageContext
 from stages.common import cached_network, frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances
 
@@ -37,14 +38,16 @@ CODE_VERSION = 1
 @dataclass(frozen=True)
 class PredictIDispParams:
     splits: tuple[str, ...]
+    # torch's intra-op threads per worker process: the predictions' bytes depend on it (versioned)
+    threads: int
     batch_size: int  # RoIs per forward pass
     resample: str  # crop grid -> image: "nearest" or "bilinear" (among valid crop pixels)
     chunk_size: int
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "splits", tuple(self.splits))
-        if not self.splits or self.batch_size < 1 or self.chunk_size < 1:
-            raise ValueError("splits must be named, batch_size and chunk_size >= 1")
+        if not self.splits or self.batch_size < 1 or self.chunk_size < 1 or self.threads < 1:
+            raise ValueError("splits must be named, threads, batch_size and chunk_size >= 1")
         if self.resample not in ("nearest", "bilinear"):
             raise ValueError(f"resample must be nearest or bilinear, got {self.resample!r}")
 
@@ -95,6 +98,11 @@ def predict_frame(model, config, left: np.ndarray, right: np.ndarray, instance_m
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    with fixed_threads(ctx.params.threads):
+        return _predict(ctx, ids)
+
+
+def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
     p: PredictIDispParams = ctx.params
     config, model = cached_network(ctx.inputs["train-idisp"])
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))

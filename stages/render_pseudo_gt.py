@@ -23,7 +23,7 @@ Output: ``pseudo_gt/<image_id>.npz`` (``disparity`` float32, 0 = no object; ``in
 fraction of mesh vertices inside the GT box) and ``frames.parquet``.
 
 On the synthetic world the finalize step also measures the pseudo-GT against the exact GT on the GT
-car pixels (paper Table 2 definitions, ``pipeline.disparity_metrics``), and, for pob, the SGBM maps
+car pixels (paper Table 2 definitions, ``kitti.disparity_metrics``), and, for pob, the SGBM maps
 it was fitted to on the same pixels. That reads the synthetic-only GT after the pseudo-GT is made;
 nothing it produces depends on it.
 """
@@ -36,13 +36,13 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.arrays import save_npz, write_table
+from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
-from pipeline.disparity_metrics import DisparityAccumulator, mask_iou, mean_mask_iou
-from pipeline.geometry import Boxes3D
-from pipeline.kitti import KittiLayout, read_calib
+from kitti.disparity_metrics import DisparityAccumulator, mask_iou, mean_mask_iou
+from kitti.geometry import Boxes3D
+from kitti.formats import KittiLayout, read_calib
 from pipeline.stage import Stage, StageContext
-from pipeline.synthetic.exact_gt import exact_car_truth, has_exact_gt
+from synthetic.exact_gt import exact_car_truth, has_exact_gt
 from shape_prior.fitting import in_basis_frame
 from shape_prior.render import in_view, mask_boxes, project_box, render_instances
 from shape_prior.surface import box_field, field_mesh

@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.arrays import save_npz, write_table
+from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
-from pipeline.previews import shape_basis_sheet
+from viz.previews import shape_basis_sheet
 from pipeline.stage import Stage, StageContext
 from shape_prior.grid import VoxelGrid
 from shape_prior.heldout import heldout_table, summarise_heldout

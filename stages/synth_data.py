@@ -22,13 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.arrays import save_npz, write_table
+from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
-from pipeline.kitti import write_calib, write_image, write_label, write_png_uint16, write_split, write_velodyne
-from pipeline.previews import draw_frame_boxes
+from kitti.formats import write_calib, write_image, write_label, write_png_uint16, write_split, write_velodyne
+from viz.previews import draw_frame_boxes
 from pipeline.stage import Stage, StageContext
-from pipeline.synthetic.spec import WorldSpec
-from pipeline.synthetic.world import generate_frame
+from synthetic.spec import WorldSpec
+from synthetic.world import generate_frame
 
 CODE_VERSION = 5
 

@@ -4,7 +4,7 @@ LiDAR disparity (no pseudo-GT, no masks) with the same optimiser and schedule as
 
 Samples: the dataset's ``train`` frames with LiDAR, each a random ``crop`` window per draw (PSMNet
 trains on 256 x 512 crops); the target is the LiDAR returns projected into image_2 (nearest return
-per pixel, ``pipeline.geometry.lidar_disparity``). Validation: the first ``val_frames`` val frames,
+per pixel, ``kitti.geometry.lidar_disparity``). Validation: the first ``val_frames`` val frames,
 whole, against their LiDAR. Frames without LiDAR or a right image are listed in ``frames.parquet``
 with their status and left out.
 
@@ -21,11 +21,11 @@ import numpy as np
 import torch
 
 from networks.tasks import FullFrameSet, FullFrameTask, launch, network_config
-from pipeline.arrays import write_table
-from pipeline.atomic import atomic_write_text
+from fileio.arrays import write_table
+from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, Output
-from pipeline.geometry import lidar_disparity
-from pipeline.kitti import KittiLayout, read_calib, read_image, read_velodyne
+from kitti.geometry import lidar_disparity
+from kitti.formats import KittiLayout, read_calib, read_image, read_velodyne
 from pipeline.stage import Stage, StageContext
 from stages.common import (TRAINING_OUTPUTS, TRAINING_UNVERSIONED, TrainingParams, frames_of_split, kitti_root,
                            training_preview)
@@ -104,7 +104,8 @@ def _run(ctx: StageContext) -> dict:
                          f"({train_set.left.shape[-1]}x{train_set.left.shape[-2]})")
     prep = time.perf_counter() - t0
     result = launch(FullFrameTask(config, train_set, val_set, p.crop, p.jitter), p.schedule(), ctx.workdir,
-                    p.nproc, description="train-fullframe")
+                    p.nproc,
+                    description="train-fullframe", threads=p.threads)
     return {"network": p.network, "max_disp": p.max_disp, "train_frames": len(train_set),
             "val_frames": len(val_set), "prepare_seconds": round(prep, 2), **result}
 

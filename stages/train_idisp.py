@@ -25,10 +25,10 @@ from dataclasses import dataclass
 
 from networks.instance_data import RoISet, build_roi_set
 from networks.tasks import RoITask, launch, network_config
-from pipeline.arrays import write_table
-from pipeline.atomic import atomic_write_text
+from fileio.arrays import write_table
+from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, Output
-from pipeline.kitti import KittiLayout, read_image
+from kitti.formats import KittiLayout, read_image
 from pipeline.stage import Stage, StageContext
 from stages.common import (TRAINING_OUTPUTS, TRAINING_UNVERSIONED, TrainingParams, frames_of_split, kitti_root,
                            load_pseudo_gt, pseudo_gt_instances, training_preview)
@@ -96,7 +96,7 @@ def _run(ctx: StageContext) -> dict:
     atomic_write_text(ctx.output("network"), json.dumps(dataclasses.asdict(config), indent=1))
     prep = time.perf_counter() - t0
     result = launch(RoITask(config, train_set, val_set, p.jitter), p.schedule(), ctx.workdir, p.nproc,
-                    description="train-idisp")
+                    description="train-idisp", threads=p.threads)
     counts = Counter(r["status"] for r in train_rows)
     return {"network": p.network, "train_rois": len(train_set), "val_rois": len(val_set),
             "train_instances": dict(sorted(counts.items())), "prepare_seconds": round(prep, 2), **result}

@@ -1,15 +1,25 @@
 """Shared fixtures: one tiny-profile run of the data stages for the whole session."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
+from disprcnn.fixtures import FIXTURES_ENV, kitti_fixtures
 from pipeline.config import load_config
 from pipeline.runner import Pipeline
 from pipeline.store import Store
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
+FIXTURES = kitti_fixtures()
+
+
+def missing_fixtures(reason: str) -> None:
+    """Skip a test whose real KITTI frames are absent; under CI (``CI=true``) fail instead, so a
+    checkout without them cannot pass as green."""
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"{reason} (CI=true: fixtures are required; set {FIXTURES_ENV})", pytrace=False)
+    pytest.skip(reason)
 
 
 def tiny_pipeline(artifacts: Path, overrides: tuple[str, ...] = ()) -> Pipeline:
@@ -36,8 +46,8 @@ def tiny_synth_root(tiny_run: Pipeline) -> Path:
 
 @pytest.fixture(scope="session")
 def kitti_fixtures() -> Path:
-    if not FIXTURES.is_dir():
-        pytest.skip(f"real KITTI fixtures not found at {FIXTURES}")
+    if not (FIXTURES / "training").is_dir():
+        missing_fixtures(f"real KITTI fixtures not found at {FIXTURES}")
     return FIXTURES
 
 

@@ -15,7 +15,7 @@ from networks.roi_align import (
     to_full_frame,
     to_points,
 )
-from pipeline.geometry import Boxes2D, Calibration
+from kitti.geometry import Boxes2D, Calibration
 
 
 def _rng(seed: int = 0) -> np.random.Generator:

@@ -6,9 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.arrays import save_npz, write_table
+from disprcnn.inspect import diff_versions, inspect_version, list_artifacts
+from fileio.arrays import save_npz, write_table
+from pipeline.catalog import Output
 from pipeline.config import Config
-from pipeline.inspect import diff_versions, inspect_version, list_artifacts
 from pipeline.runner import Pipeline, RunOptions
 from pipeline.stage import Stage, StageContext, check_dag
 from pipeline.store import LockedError, Store
@@ -43,33 +44,32 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             raise RuntimeError("simulated crash")
         CALLS.append(image_id)
         value = int(image_id) * ctx.params.scale
-        save_npz(ctx.workdir / "items" / f"{image_id}.npz", value=np.full((4, 4), value))
+        save_npz(ctx.output("item", image_id), value=np.full((4, 4), value))
         rows.append({"image_id": image_id, "status": "ok" if int(image_id) % 5 else "empty", "value": value})
     return rows
 
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
-    write_table(ctx.workdir / "items.parquet", rows)
+    write_table(ctx.output("items"), rows)
     return {"total": float(sum(r["value"] for r in rows))}
 
 
 def _sum_run(ctx: StageContext) -> dict:
-    import pyarrow.parquet as pq
-
-    values = pq.read_table(ctx.inputs["source"] / "items.parquet")["value"].to_pylist()
+    values = ctx.inputs["source"].table("items")["value"].to_pylist()
     total = sum(values) + ctx.params.offset
-    (ctx.workdir / "sum.txt").write_text(f"{total}\n")
+    ctx.output("sum").write_text(f"{total}\n")
     return {"sum": total}
 
 
-SOURCE = Stage("source", "source", SourceParams, 1, (), items=_items, process=_process, finalize=_finalize,
-               chunk_size=3)
-SUM = Stage("sum", "sum", SumParams, 1, ("source",), run=_sum_run)
+SOURCE_OUTPUTS = (Output("item", "items/{item}.npz", "npz", required=False), Output("items", "items.parquet", "table"))
+SOURCE = Stage("source", "source", SourceParams, 1, (), outputs=SOURCE_OUTPUTS, items=_items, process=_process,
+               finalize=_finalize, chunk_size=3)
+SUM = Stage("sum", "sum", SumParams, 1, ("source",), outputs=(Output("sum", "sum.txt", "text"),), run=_sum_run)
 
 
 def make(tmp_path: Path, n_items: int = 10, scale: float = 1.0, offset: float = 0.0, code: int = 1) -> Pipeline:
     cfg = Config("test", {"source": SourceParams(n_items, scale), "sum": SumParams(offset)})
-    source = Stage("source", "source", SourceParams, code, (), items=_items, process=_process,
+    source = Stage("source", "source", SourceParams, code, (), outputs=SOURCE_OUTPUTS, items=_items, process=_process,
                    finalize=_finalize, chunk_size=3)
     return Pipeline([source, SUM], cfg, Store(tmp_path / "artifacts"))
 
@@ -183,8 +183,9 @@ def test_lock_stops_a_second_writer(tmp_path: Path) -> None:
 
 
 def test_dag_rejects_cycles_duplicates_and_unknown_upstream() -> None:
-    a = Stage("a", "a", SumParams, 1, ("b",), run=_sum_run)
-    b = Stage("b", "b", SumParams, 1, ("a",), run=_sum_run)
+    out = (Output("sum", "sum.txt", "text"),)
+    a = Stage("a", "a", SumParams, 1, ("b",), outputs=out, run=_sum_run)
+    b = Stage("b", "b", SumParams, 1, ("a",), outputs=out, run=_sum_run)
     with pytest.raises(ValueError, match="cycle"):
         check_dag([a, b], None)
     with pytest.raises(ValueError, match="duplicate"):
@@ -197,7 +198,7 @@ def test_inspect_and_artifacts_listing(tmp_path: Path) -> None:
     pipe = make(tmp_path)
     pipe.run("sum")
     v = pipe.resolve("source").version
-    text = inspect_version(pipe.store, "source", v)
+    text = inspect_version(pipe.artifact("source"))
     assert "table items.parquet: 10 rows" in text
     assert "value" in text and "min 0  mean 4.5  max 9" in text
     assert "status" in text and "ok: 8" in text
@@ -210,15 +211,15 @@ def test_inspect_and_artifacts_listing(tmp_path: Path) -> None:
 
 def test_unversioned_params_must_exist() -> None:
     with pytest.raises(ValueError, match=r"unversioned names unknown params \['chunks'\]"):
-        Stage("x", "x", SourceParams, 1, (), items=_items, process=_process, finalize=_finalize,
-              unversioned=("chunks",))
+        Stage("x", "x", SourceParams, 1, (), outputs=SOURCE_OUTPUTS, items=_items, process=_process,
+              finalize=_finalize, unversioned=("chunks",))
 
 
 def test_a_failing_worker_stops_the_run_and_keeps_finished_chunks(tmp_path: Path) -> None:
     pipe = make(tmp_path, n_items=12)
     v = pipe.resolve("source").version
-    bad = Stage("source", "source", SourceParams, 1, (), items=_items, process=_process_failing_on_9,
-                finalize=_finalize, chunk_size=3)
+    bad = Stage("source", "source", SourceParams, 1, (), outputs=SOURCE_OUTPUTS, items=_items,
+                process=_process_failing_on_9, finalize=_finalize, chunk_size=3)
     failing = Pipeline([bad, SUM], pipe.config, pipe.store)
     with pytest.raises(RuntimeError, match="item 000009 is broken"):
         failing.run("source", RunOptions(workers=2, quiet=True))
@@ -246,7 +247,8 @@ def test_temp_files_of_killed_writers_are_not_published(tmp_path: Path) -> None:
     make(tmp_path).run("source")
     final = pipe.store.version_dir("source", v)
     assert not list(final.rglob("*.tmp")) and not (final / "_chunks").exists()
-    assert pipe.store.manifest("source", v)["files"]["dirs"]["items"]["files"] == 10
+    entries = pipe.store.manifest("source", v)["files"]["entries"]
+    assert sorted(e for e in entries if e.startswith("items/")) == [f"items/{i:06d}.npz" for i in range(10)]
 
 
 def test_merge_without_any_shard_run_says_so(tmp_path: Path) -> None:

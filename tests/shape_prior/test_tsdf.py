@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from shape_prior.cars import make_car
+from synthetic.cars import make_car
 from shape_prior.grid import VoxelGrid
 from shape_prior.tsdf import (
     LATTICE_DIRECTIONS,

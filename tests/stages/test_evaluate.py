@@ -9,7 +9,8 @@ import pytest
 
 from conftest import tiny_pipeline
 from pipeline.runner import RunOptions
-from stages.evaluate import lidar_disparity
+from kitti.geometry import lidar_disparity
+from stages.common import kitti_root, load_disparity, load_pseudo_gt
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +21,7 @@ def evaluated(tmp_path_factory: pytest.TempPathFactory):
 
 
 def test_lidar_projection_keeps_the_nearest_return() -> None:
-    from pipeline.geometry import Calibration
+    from kitti.geometry import Calibration
 
     calib = Calibration.from_stereo(fu=700.0, cu=300.0, cv=100.0, baseline=0.5)
     # Two points on the same ray (same pixel), the near one second; one point behind the camera.
@@ -34,23 +35,21 @@ def test_lidar_projection_keeps_the_nearest_return() -> None:
 
 
 def test_tables_match_an_independent_recomputation(evaluated) -> None:
-    from pipeline.kitti import KittiLayout, read_label, read_png_uint16
-    from stages.dataset import dataset_root
+    from kitti.formats import KittiLayout, read_label, read_png_uint16
 
     pipe, out = evaluated
     rows = {(r["method"], r["reference"], r["region"]): r for r in pq.read_table(out / "disparity.parquet").to_pylist()}
     assert {("pseudo_gt", "exact", "instance"), ("sgbm", "exact", "full_frame"), ("pseudo_gt", "lidar", "full_frame"),
             ("sgbm", "pseudo_gt", "full_frame")} <= set(rows)
     # Recompute the pseudo-GT's object EPE against the exact GT by plain loops over cars.
-    root = dataset_root(pipe.store.version_dir("dataset", pipe.resolve("dataset").version))
-    render = pipe.store.version_dir("render-pseudo-gt", pipe.resolve("render-pseudo-gt").version)
+    root = kitti_root(pipe.artifact("dataset"))
+    render = pipe.artifact("render-pseudo-gt")
     layout = KittiLayout(root)
     per_car = []
     for image_id in layout.ids():
         gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
         inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
-        with np.load(render / "pseudo_gt" / f"{image_id}.npz") as z:
-            pgt, pinst = z["disparity"], z["instance"]
+        pgt, pinst = load_pseudo_gt(render, image_id)
         for line, rec in enumerate(read_label(layout.label_2(image_id)), start=1):
             if rec.type != "Car":
                 continue
@@ -65,26 +64,21 @@ def test_tables_match_an_independent_recomputation(evaluated) -> None:
 def test_table2_compares_every_method_on_idispnet_pixels(evaluated) -> None:
     """Table 2's rows, and SGBM's and the full-frame network's object EPE recomputed by loops over
     cars on the pixels where iDispNet predicted each car."""
-    from pipeline.kitti import KittiLayout, read_label, read_png_uint16
-    from stages.dataset import dataset_root
-    from stages.init_disparity import load_disparity
-    from stages.predict_idisp import load_prediction
+    from kitti.formats import KittiLayout, read_label, read_png_uint16
 
     pipe, out = evaluated
     rows = {(r["method"], r["reference"]): r for r in pq.read_table(out / "disparity.parquet").to_pylist()
             if r["region"] == "idisp_pixels"}
     methods = ("idispnet", "sgbm", "fullframe_net")
     assert {(m, ref) for m in methods for ref in ("exact", "lidar", "pseudo_gt")} <= set(rows)
-    v = pipe.resolve
-    root = dataset_root(pipe.store.version_dir("dataset", v("dataset").version))
-    dirs = {name: pipe.store.version_dir(name, v(name).version)
-            for name in ("init-disparity", "predict-fullframe", "predict-idisp")}
+    root = kitti_root(pipe.artifact("dataset"))
+    dirs = {name: pipe.artifact(name) for name in ("init-disparity", "predict-fullframe", "predict-idisp")}
     layout = KittiLayout(root)
     per_car: dict[str, list[float]] = {"sgbm": [], "fullframe_net": []}
     for image_id in layout.ids():
         gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
         inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
-        idisp_inst = load_prediction(dirs["predict-idisp"], image_id)["instance"]
+        idisp_inst = dirs["predict-idisp"].npz("predictions", image_id)["instance"]
         maps = {"sgbm": load_disparity(dirs["init-disparity"], image_id),
                 "fullframe_net": load_disparity(dirs["predict-fullframe"], image_id)}
         for line, rec in enumerate(read_label(layout.label_2(image_id)), start=1):
@@ -116,14 +110,71 @@ def test_runtime_and_report(evaluated) -> None:
     md = (out / "report.md").read_text()
     assert "| pseudo_gt | exact | instance |" in md and "## Runtime" in md
     page = (out / "report.html").read_text()
-    assert "<table>" in page and "data:image/png;base64," in page and "src='http" not in page
+    assert "data:image/png;base64," in page and "src='http" not in page
+    # The page as a browser reads it: each Markdown table a <table> with a header row and one row
+    # per table row, every row as wide as its header.
+    tables = _html_tables(page)
+    md_tables = _markdown_tables(md)
+    assert len(tables) == len(md_tables) == 3
+    for html_rows, md_rows in zip(tables, md_tables):
+        assert [len(r) for r in html_rows] == [len(r) for r in md_rows]
+        assert html_rows == md_rows  # the same cells, in the same places
+    assert tables[2][0] == ["stage", "version", "items", "wall (s)", "s per item"]
+
+
+def _markdown_tables(md: str) -> list[list[list[str]]]:
+    """Each table of a Markdown text as rows of cells, its |---| rule left out."""
+    tables, current = [], None
+    for line in md.splitlines() + [""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if current is None:
+                current = []
+                tables.append(current)
+            if not all(set(c) <= set("-:") and c for c in cells):
+                current.append(cells)
+        else:
+            current = None
+    return tables
+
+
+def _html_tables(page: str) -> list[list[list[str]]]:
+    """Each <table> of a page as rows of cell texts, parsed by the standard library's HTML parser."""
+    from html.parser import HTMLParser
+
+    class Tables(HTMLParser):
+        def __init__(self) -> None:
+            super().__init__()
+            self.tables: list[list[list[str]]] = []
+            self.cell: list[str] | None = None
+
+        def handle_starttag(self, tag, attrs):
+            if tag == "table":
+                self.tables.append([])
+            elif tag == "tr":
+                self.tables[-1].append([])
+            elif tag in ("td", "th"):
+                self.cell = []
+
+        def handle_endtag(self, tag):
+            if tag in ("td", "th"):
+                self.tables[-1][-1].append("".join(self.cell).strip())
+                self.cell = None
+
+        def handle_data(self, data):
+            if self.cell is not None:
+                self.cell.append(data)
+
+    parser = Tables()
+    parser.feed(page)
+    return parser.tables
 
 
 def test_inspect_prints_the_tables(evaluated) -> None:
-    from pipeline.inspect import inspect_version
+    from disprcnn.inspect import inspect_version
 
     pipe, out = evaluated
-    text = inspect_version(pipe.store, "evaluate", out.name)
+    text = inspect_version(pipe.artifact("evaluate"))
     assert "| method | reference |" in text and "## Runtime" in text
 
 

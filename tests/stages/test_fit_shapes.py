@@ -11,17 +11,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from conftest import tiny_pipeline
-from pipeline.geometry import Boxes3D
-from pipeline.kitti import read_calib, read_label, write_velodyne
+from kitti.geometry import Boxes3D
+from kitti.formats import read_calib, read_label, write_velodyne
 from pipeline.runner import Pipeline, RunOptions
-from stages.dataset import dataset_root
+from pipeline.catalog import Artifact
+from stages.common import kitti_root, load_disparity, load_instances, load_mesh, load_models, load_points
 from shape_prior.objective import FitWeights, ShapeFitProblem
 from shape_prior.pca import ShapeBasis
-from stages.fit_shapes import STAGE, fit_problem, free_space_of, load_instances, load_points
+from stages.fit_shapes import STAGE, fit_problem, free_space_of
 from testutil import REPO, tree_digest
 
 STATUSES = {"ok", "mean_shape", "no_points", "diverged", "bad_box", "unsupported_class"}
@@ -32,7 +32,7 @@ def run_fit(store: Path, *overrides: str) -> tuple[Pipeline, Path]:
     pipe = tiny_pipeline(store, overrides)
     result = pipe.run("fit-shapes", RunOptions(quiet=True))[-1]
     assert result.status in ("published", "up to date"), result.message
-    return pipe, result.path
+    return pipe, pipe.artifact("fit-shapes", result.version)
 
 
 @pytest.fixture(scope="module")
@@ -74,8 +74,8 @@ def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) ->
     basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version) / "shape_basis.npz")
     prior = basis.size_prior(params.k)
     rows = load_instances(out)
-    root = dataset_root(pipe.store.version_dir("dataset", pipe.resolve("dataset").version))
-    frames = [f["image_id"] for f in pq.read_table(out / "frames.parquet").to_pylist()]
+    root = kitti_root(pipe.artifact("dataset"))
+    frames = [f["image_id"] for f in out.rows("frames")]
     assert len(frames) == 5
     expected = [(i, ln) for i in frames for ln, _ in label_lines(root, i)]
     assert [(r["image_id"], r["line"]) for r in rows] == expected
@@ -168,8 +168,8 @@ def test_stereo_free_space_runs_from_camera_2(store_copy: Path) -> None:
     """pob with w_free_stereo > 0 (off in the profiles): free-space samples for most cars, inside
     their boxes, each on camera 2's ray through a pixel centre whose stereo point lies at least the
     margin beyond it; the stored losses include L_free."""
-    from pipeline.geometry import Boxes3D
-    from pipeline.kitti import read_calib
+    from kitti.geometry import Boxes3D
+    from kitti.formats import read_calib
 
     pipe, out = run_fit(store_copy, "pseudo_gt.variant=pob", "fit_shapes.w_free_stereo=0.5")
     params = pipe.config["fit_shapes"]
@@ -178,10 +178,8 @@ def test_stereo_free_space_runs_from_camera_2(store_copy: Path) -> None:
     free = free_space_of(pipe.context("fit-shapes"), ok)
     assert [len(q) for q in free] == [r["n_free_points"] for r in ok]
     assert np.mean([len(q) > 0 for q in free]) > 0.5
-    from stages.init_disparity import load_disparity
-
-    root = dataset_root(pipe.store.version_dir("dataset", pipe.resolve("dataset").version))
-    disp_dir = pipe.store.version_dir("init-disparity", pipe.resolve("init-disparity").version)
+    root = kitti_root(pipe.artifact("dataset"))
+    disp_dir = pipe.artifact("init-disparity")
 
     def calib_of(image_id: str):
         return read_calib(root / "training" / "calib" / f"{image_id}.txt")
@@ -237,7 +235,7 @@ def bad_root(runs, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]
     """A copy of the tiny root whose first frame holds one broken case per label line, with a
     velodyne file written point by point."""
     pipe, _ = runs["vob"]
-    src = dataset_root(pipe.store.version_dir("dataset", pipe.resolve("dataset").version))
+    src = kitti_root(pipe.artifact("dataset"))
     root = tmp_path_factory.mktemp("bad_kitti") / "kitti"
     shutil.copytree(src, root, ignore=shutil.ignore_patterns("manifest.json", "*.parquet"))
     image_id = "000000"
@@ -277,7 +275,7 @@ def bad_root(runs, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]
 
 
 def read_label_line(text: str):
-    from pipeline.kitti import parse_label_line
+    from kitti.formats import parse_label_line
 
     return parse_label_line(text)
 
@@ -300,7 +298,7 @@ def test_broken_instances_end_in_a_recorded_status(runs, bad_root, store_copy: P
     for r in rows.values():
         assert r["reason"] or r["status"] == "ok"
     check_points(out, list(rows.values()), pipe.config["fit_shapes"])
-    frames = {f["image_id"]: f for f in pq.read_table(out / "frames.parquet").to_pylist()}
+    frames = {f["image_id"]: f for f in out.rows("frames")}
     assert frames[image_id]["status"] == "ok" and frames[image_id]["instances"] == 8
     assert frames[image_id]["lidar_nonfinite_dropped"] == 4  # the four NaN / inf rows, counted
     # The other frames of the copy are untouched and fit as in the synthetic run.
@@ -333,7 +331,7 @@ SLOW_CLI = ("import time, stages.fit_shapes as fs\n"
             "    _save(*a, **k)\n"
             "    time.sleep(0.4)\n"
             "fs.save_npz = slow\n"
-            "from pipeline.cli import main\n"
+            "from disprcnn.cli import main\n"
             "main()\n")
 
 
@@ -342,7 +340,7 @@ def _store_with_upstream(src: Path, dst: Path) -> None:
         shutil.copytree(src / stage, dst / stage, symlinks=True, ignore=shutil.ignore_patterns(".partial-*", ".lock*"))
 
 
-def _comparable(out: Path) -> list[dict]:
+def _comparable(out) -> list[dict]:
     return [{k: v for k, v in r.items() if k != "fit_seconds"} for r in load_instances(out)]
 
 
@@ -373,9 +371,9 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(runs, store_copy: Path, 
     resumed = tiny_pipeline(killed_root, overrides)
     assert not resumed.store.is_complete("fit-shapes", version)
     assert resumed.run("fit-shapes", RunOptions(quiet=True))[-1].status == "published"
-    killed_out = resumed.store.version_dir("fit-shapes", version)
+    killed_out = resumed.artifact("fit-shapes")
     assert _comparable(killed_out) == _comparable(clean_out)
-    a, b = tree_digest(killed_out), tree_digest(clean_out)
+    a, b = tree_digest(killed_out.root), tree_digest(clean_out.root)
     a.pop("instances.parquet"), b.pop("instances.parquet")  # (fit_seconds differ)
     assert a == b and "frames.parquet" in a and len([k for k in a if k.startswith("points/")]) == 5
     # Chunking never changes a fit: the module's run did all five frames in one batch.
@@ -404,7 +402,7 @@ def test_preview_draws_an_instance_and_refuses_an_unknown_one(runs, tmp_path: Pa
 
 def test_box_normalise_scales_each_car_onto_the_reference_box(runs, store_copy: Path) -> None:
     from shape_prior.pca import ShapeBasis
-    from stages.fit_shapes import in_basis_frame
+    from shape_prior.fitting import in_basis_frame
 
     assert all(r["shape_scale"] == [1.0, 1.0, 1.0] for r in load_instances(runs["vob"][1]))  # the default
     pipe, out = run_fit(store_copy, "pseudo_gt.variant=vob", "fit_shapes.box_normalise=true")
@@ -431,13 +429,12 @@ def test_a_car_smaller_than_the_library_fits_only_box_normalised(runs) -> None:
     from shape_prior.solver import least_squares_batched
     from shape_prior.surface import field_mesh
     from shape_prior.tsdf import unsigned_distance
-    from stages.cad_library import load_mesh, load_models
-    from stages.fit_shapes import shape_scale
+    from shape_prior.fitting import shape_scale
 
     pipe, _ = runs["vob"]
     basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)
                             / "shape_basis.npz")
-    cad = pipe.store.version_dir("cad-library", pipe.resolve("cad-library").version)
+    cad = pipe.artifact("cad-library")
     v, f = load_mesh(cad, next(r for r in load_models(cad) if r["status"] == "ok"))
     dims = np.array([1.45, 1.55, 2.5])  # h, w, l
     v, _ = rescale(v, f, dims=(dims[2], dims[1], dims[0]))
@@ -493,10 +490,10 @@ def test_a_size_prior_without_the_models_boxes_is_a_clear_error(runs, tmp_path: 
     src = pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version) / "shape_basis.npz"
     with np.load(src) as z:
         keys = {k: z[k] for k in z.files if k not in ("model_dims", "model_coeffs")}
-    old = tmp_path / "basis"
-    old.mkdir()
-    np.savez(old / "shape_basis.npz", **keys)
-    assert ShapeBasis.load(old / "shape_basis.npz").model_dims is None
+    old = Artifact("shape-basis", "old", tmp_path / "store", pipe.outputs_of)
+    old.root.mkdir(parents=True)
+    np.savez(old.path("shape_basis"), **keys)
+    assert ShapeBasis.load(old.path("shape_basis")).model_dims is None
 
     class Ctx:
         params = pipe.config["fit_shapes"]

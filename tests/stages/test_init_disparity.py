@@ -2,36 +2,33 @@
 folder of maps with bad files in it, and on real KITTI frames that have no right image."""
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from conftest import tiny_pipeline
-from pipeline.kitti import read_image, read_png_uint16, write_disparity_png, write_png_uint16
+from kitti.formats import read_image, read_png_uint16, write_disparity_png, write_png_uint16
+from pipeline.catalog import Artifact
 from pipeline.runner import Pipeline, RunOptions
-from stages.dataset import dataset_root
-from stages.init_disparity import load_disparity
+from stages.common import kitti_root, load_disparity
 
 
-def run_stage(store: Path, *overrides: str) -> tuple[Pipeline, Path]:
+def run_stage(store: Path, *overrides: str) -> tuple[Pipeline, Artifact]:
     pipe = tiny_pipeline(store, overrides)
     result = pipe.run("init-disparity", RunOptions(quiet=True))[-1]
     assert result.status in ("published", "up to date"), result.message
-    return pipe, result.path
+    return pipe, pipe.artifact("init-disparity")
 
 
-def frames_of(out: Path) -> dict[str, dict]:
-    return {r["image_id"]: r for r in pq.read_table(out / "frames.parquet").to_pylist()}
+def frames_of(out: Artifact) -> dict[str, dict]:
+    return {r["image_id"]: r for r in out.rows("frames")}
 
 
-def synth_root(out: Path) -> Path:
+def synth_root(out: Artifact) -> Path:
     """The KITTI root behind a published init-disparity version (through its dataset input)."""
-    version = json.loads((out / "manifest.json").read_text())["inputs"]["dataset"]
-    return dataset_root(out.parent.parent / "dataset" / version)
+    return kitti_root(out.input("dataset"))
 
 
 def gt_of(root: Path, image_id: str) -> tuple[np.ndarray, np.ndarray]:
@@ -40,11 +37,11 @@ def gt_of(root: Path, image_id: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def sgbm_runs(store_copy: Path) -> dict[str, Path]:
+def sgbm_runs(store_copy: Path) -> dict[str, Artifact]:
     return {"lr": run_stage(store_copy)[1], "plain": run_stage(store_copy, "init_disparity.lr_check=false")[1]}
 
 
-def test_every_frame_gets_a_map_close_to_the_gt_on_the_background(sgbm_runs: dict[str, Path]) -> None:
+def test_every_frame_gets_a_map_close_to_the_gt_on_the_background(sgbm_runs: dict[str, Artifact]) -> None:
     out = sgbm_runs["lr"]
     root = synth_root(out)
     frames = frames_of(out)
@@ -64,13 +61,13 @@ def test_every_frame_gets_a_map_close_to_the_gt_on_the_background(sgbm_runs: dic
     # Measured on the tiny set: background EPE 0.41 px, density 0.84 of the GT background pixels.
     assert err.mean() < 0.6 and np.median(err) < 0.4
     assert len(err) / region > 0.75
-    summary = json.loads((out / "manifest.json").read_text())["summary"]
+    summary = out.manifest["summary"]
     assert summary["frames"] == summary["frames_ok"] == 5 and summary["source"] == "sgbm"
     assert summary["density_mean"] == pytest.approx(np.mean([r["density"] for r in frames.values()]))
     assert summary["seconds_per_frame"] > 0
 
 
-def test_left_right_check_rejects_some_pixels_and_lowers_the_error(sgbm_runs: dict[str, Path]) -> None:
+def test_left_right_check_rejects_some_pixels_and_lowers_the_error(sgbm_runs: dict[str, Artifact]) -> None:
     lr, plain = sgbm_runs["lr"], sgbm_runs["plain"]
     assert lr != plain  # lr_check is part of the version
     root = synth_root(lr)
@@ -96,12 +93,11 @@ def test_left_right_check_rejects_some_pixels_and_lowers_the_error(sgbm_runs: di
     assert (kept_e > 3).mean() < 0.85 * (all_e > 3).mean()
 
 
-def test_preview_stacks_the_image_over_its_disparity(sgbm_runs: dict[str, Path], tmp_path: Path) -> None:
-    from pipeline.inspect import write_preview
-    from pipeline.store import Store
+def test_preview_stacks_the_image_over_its_disparity(sgbm_runs: dict[str, Artifact], tmp_path: Path) -> None:
+    from disprcnn.inspect import write_preview
 
     out = sgbm_runs["lr"]
-    png = write_preview(Store(out.parent.parent), "init-disparity", out.name, tmp_path / "p.png", item="000002")
+    png = write_preview(out, tmp_path / "p.png", item="000002")
     panel = read_image(png)
     image = read_image(synth_root(out) / "training" / "image_2" / "000002.png")
     h = image.shape[0]
@@ -111,9 +107,9 @@ def test_preview_stacks_the_image_over_its_disparity(sgbm_runs: dict[str, Path],
     assert (panel[h:][invalid] == 0).all() and (panel[h:][~invalid] != 0).any(axis=-1).all()
 
 
-def test_a_folder_of_maps_with_bad_files(sgbm_runs: dict[str, Path], store_copy: Path, tmp_path: Path) -> None:
+def test_a_folder_of_maps_with_bad_files(sgbm_runs: dict[str, Artifact], store_copy: Path, tmp_path: Path) -> None:
     src = tmp_path / "maps"
-    shutil.copytree(sgbm_runs["lr"] / "disparity", src)
+    shutil.copytree(sgbm_runs["lr"].root / "disparity", src)
     (src / "000001.png").unlink()
     truncated = src / "000002.png"
     truncated.write_bytes(truncated.read_bytes()[: truncated.stat().st_size // 2])
@@ -126,9 +122,9 @@ def test_a_folder_of_maps_with_bad_files(sgbm_runs: dict[str, Path], store_copy:
     assert "000002.png" in rows["000002"]["error"] and "truncated" in rows["000002"]["error"]
     assert "000003.png" in rows["000003"]["error"] and "20x10 differs from image_2's 414x125" in rows["000003"]["error"]
     for image_id in ("000000", "000004"):
-        copied = read_png_uint16(out / "disparity" / f"{image_id}.png")
+        copied = read_png_uint16(out.path("disparity", image_id))
         assert (copied == read_png_uint16(src / f"{image_id}.png")).all()
-    assert not (out / "disparity" / "000001.png").exists()
+    assert not out.has("disparity", "000001")
     summary = pipe.store.manifest("init-disparity", pipe.resolve("init-disparity").version)["summary"]
     assert summary["source"] == "dir" and summary["frames_ok"] == 2 and summary["frames_error"] == 2
     assert summary["frames_missing"] == 1
@@ -163,4 +159,4 @@ def test_real_frames_without_a_right_image_and_a_bad_dataset_frame(kitti_fixture
     assert rows["000004"]["status"] == "skipped" and "000004.txt" in rows["000004"]["error"]
     others = [r for i, r in rows.items() if i != "000004"]
     assert others and all(r["status"] == "missing" and "image_3" in r["error"] for r in others)
-    assert not (out / "disparity").exists()
+    assert out.items("disparity") == []

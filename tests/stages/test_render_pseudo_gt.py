@@ -11,13 +11,12 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import tiny_pipeline
-from pipeline.geometry import Boxes3D
-from pipeline.kitti import read_calib
+from kitti.geometry import Boxes3D
+from kitti.formats import read_calib
 from pipeline.runner import RunOptions
 from shape_prior.pca import ShapeBasis
 from shape_prior.surface import field_mesh
-from stages.dataset import dataset_root
-from stages.fit_shapes import load_instances
+from stages.common import kitti_root, load_instances, load_points
 from stages.render_pseudo_gt import STAGE
 
 RENDERED = ("ok", "mean_shape", "no_points")  # with render_mean_shapes = true (the tiny profile)
@@ -43,8 +42,8 @@ class Run:
         self.out = result.path
         self.manifest = json.loads((self.out / "manifest.json").read_text())
         v = self.pipe.resolve
-        self.root = dataset_root(self.pipe.store.version_dir("dataset", v("dataset").version))
-        self.fit_dir = self.pipe.store.version_dir("fit-shapes", v("fit-shapes").version)
+        self.root = kitti_root(self.pipe.artifact("dataset"))
+        self.fit_dir = self.pipe.artifact("fit-shapes")
         self.basis = ShapeBasis.load(self.pipe.store.version_dir("shape-basis", v("shape-basis").version)
                                      / "shape_basis.npz")
         self.frames = pq.read_table(self.out / "frames.parquet").to_pylist()
@@ -88,7 +87,6 @@ def test_shifted_shapes_sit_where_their_fit_put_them(runs: dict[str, Run]) -> No
     from scipy.interpolate import RegularGridInterpolator
 
     from shape_prior.tsdf import unsigned_distance
-    from stages.fit_shapes import load_points
 
     run = runs["shifted"]
     grid = run.basis.grid
@@ -238,8 +236,8 @@ def test_maps_masks_and_boxes_of_every_frame(runs: dict[str, Run], name: str) ->
 
 @pytest.mark.parametrize("name", ["vob", "scaled"])
 def test_depth_matches_a_brute_force_ray_cast(runs: dict[str, Run], name: str) -> None:
-    from pipeline.synthetic.render import ReferenceRayCaster
-    from pipeline.synthetic.scene import Scene
+    from synthetic.render import ReferenceRayCaster
+    from synthetic.scene import Scene
 
     run = runs[name]
     frame = max(run.frames, key=lambda f: (f["instances_rendered"], f["object_pixels"]))
@@ -315,9 +313,9 @@ def test_quality_table_against_the_exact_gt(runs: dict[str, Run]) -> None:
 def test_preview_writes_a_png(runs: dict[str, Run], tmp_path: Path) -> None:
     run = runs["vob"]
     png = tmp_path / "frame.png"
-    STAGE.preview(run.out, png)
+    STAGE.preview(run.pipe.artifact("render-pseudo-gt"), png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 1000
     item = run.frames[0]["image_id"]
     png2 = tmp_path / "item.png"
-    STAGE.preview(run.out, png2, item=item)
+    STAGE.preview(run.pipe.artifact("render-pseudo-gt"), png2, item=item)
     assert png2.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

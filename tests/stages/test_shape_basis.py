@@ -109,8 +109,8 @@ def test_preview_draws_the_modes(tiny_basis, tmp_path: Path) -> None:
 
     from stages.shape_basis import STAGE
 
-    _, out = tiny_basis
-    STAGE.preview(out, tmp_path / "basis.png")
+    pipe, _ = tiny_basis
+    STAGE.preview(pipe.artifact("shape-basis"), tmp_path / "basis.png")
     img = cv2.imread(str(tmp_path / "basis.png"))
     assert img is not None and img.shape[0] > 400 and (img < 250).any()
 

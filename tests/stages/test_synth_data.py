@@ -66,7 +66,7 @@ def rotation_y(ry: float) -> np.ndarray:
 
 def car_meshes(root: Path, image_id: str) -> dict[int, "object"]:
     """label line -> the car's mesh rebuilt from objects.parquet and placed in the rect frame."""
-    from shape_prior.cars import CarParams, build_car_mesh
+    from synthetic.cars import CarParams, build_car_mesh
 
     table = pq.read_table(root / "objects.parquet").to_pylist()
     out = {}
@@ -172,8 +172,8 @@ def test_frame_cars_have_kitti_dimensions_and_disjoint_footprints(root: Path) ->
 
 
 def test_frame_projected_3d_box_contains_2d_box(root: Path) -> None:
-    from pipeline.geometry import Boxes3D
-    from pipeline.kitti import read_calib, read_label
+    from kitti.geometry import Boxes3D
+    from kitti.formats import read_calib, read_label
 
     n_checked = 0
     for image_id in ids_of(root):
@@ -191,7 +191,7 @@ def test_frame_projected_3d_box_contains_2d_box(root: Path) -> None:
 
 
 def test_frame_gt_disparity_is_fB_over_depth_of_an_independent_ray_cast(root: Path) -> None:
-    from pipeline.kitti import read_calib, read_png_uint16
+    from kitti.formats import read_calib, read_png_uint16
 
     n_pixels = 0
     for image_id in ids_of(root):
@@ -218,7 +218,7 @@ def test_frame_gt_disparity_is_fB_over_depth_of_an_independent_ray_cast(root: Pa
 
 
 def test_gt_disparity_equals_fB_over_rendered_depth(tiny_run, tiny_synth_root: Path) -> None:
-    from pipeline.synthetic.world import generate_frame
+    from synthetic.world import generate_frame
 
     params = tiny_run.config["synth_data"]
     frame = generate_frame(params.world(), params.seed, 0)
@@ -234,7 +234,7 @@ def test_gt_disparity_equals_fB_over_rendered_depth(tiny_run, tiny_synth_root: P
 
 
 def test_frame_lidar_agrees_with_rendered_depth(root: Path) -> None:
-    from pipeline.kitti import read_calib, read_velodyne
+    from kitti.formats import read_calib, read_velodyne
 
     agree, total = 0, 0
     for image_id in ids_of(root):
@@ -259,8 +259,8 @@ def test_frame_lidar_agrees_with_rendered_depth(root: Path) -> None:
 
 
 def test_frame_lidar_points_in_a_labelled_box_lie_on_that_car_or_the_ground(root: Path) -> None:
-    from pipeline.geometry import Boxes3D
-    from pipeline.kitti import read_calib, read_label, read_velodyne
+    from kitti.geometry import Boxes3D
+    from kitti.formats import read_calib, read_label, read_velodyne
 
     n_on_car = 0
     for image_id in ids_of(root):
@@ -284,7 +284,7 @@ def test_frame_lidar_points_in_a_labelled_box_lie_on_that_car_or_the_ground(root
 
 
 def test_frame_instance_maps_name_label_lines(root: Path) -> None:
-    from pipeline.kitti import read_label, read_png_uint16
+    from kitti.formats import read_label, read_png_uint16
 
     for image_id in ids_of(root):
         labels = read_label(root / "training" / "label_2" / f"{image_id}.txt")
@@ -313,7 +313,7 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(tmp_path: Path) -> None:
     clean.run("synth-data", RunOptions(quiet=True))
     version = clean.resolve("synth-data").version
     killed_root = tmp_path / "killed"
-    cmd = [sys.executable, "-c", "from pipeline.cli import main; main()", "synth-data", "--profile", "tiny",
+    cmd = [sys.executable, "-c", "from disprcnn.cli import main; main()", "synth-data", "--profile", "tiny",
            "--artifacts", str(killed_root)] + [a for o in overrides for a in ("--set", o)]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     chunks = killed_root / "synth-data" / f".partial-{version}" / "_chunks"
@@ -335,7 +335,7 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(tmp_path: Path) -> None:
 def test_standalone_out_dir_equals_the_stage_output(tmp_path: Path, tiny_run, tiny_synth_root: Path) -> None:
     from click.testing import CliRunner
 
-    from pipeline.cli import main
+    from disprcnn.cli import main
 
     out = tmp_path / "standalone"
     result = CliRunner().invoke(main, ["synth-data", "--profile", "tiny", "--out", str(out), "--workers", "1",
@@ -346,8 +346,8 @@ def test_standalone_out_dir_equals_the_stage_output(tmp_path: Path, tiny_run, ti
 
 
 def test_sgbm_matches_background_well_and_cars_worse(tiny_synth_root: Path) -> None:
-    from pipeline.kitti import read_image, read_label, read_png_uint16
-    from pipeline.stereo import sgbm_disparity
+    from kitti.formats import read_image, read_label, read_png_uint16
+    from kitti.stereo import sgbm_disparity
 
     errs = {"background": [], "car": []}
     for image_id in ids_of(tiny_synth_root):
@@ -384,11 +384,11 @@ def test_shards_publish_a_union_identical_to_the_unsharded_run(tmp_path: Path, t
 
 
 def test_inspect_png_draws_the_frame_with_its_boxes(tiny_run, tmp_path: Path) -> None:
-    from pipeline.inspect import write_preview
-    from pipeline.kitti import read_image, read_label
+    from disprcnn.inspect import write_preview
+    from kitti.formats import read_image, read_label
 
     version = tiny_run.resolve("synth-data").version
-    png = write_preview(tiny_run.store, "synth-data", version, tmp_path / "frame.png", item="000001")
+    png = write_preview(tiny_run.artifact("synth-data"), tmp_path / "frame.png", item="000001")
     panel = read_image(png)
     root = tiny_run.store.version_dir("synth-data", version)
     image = read_image(root / "training" / "image_2" / "000001.png")
@@ -403,7 +403,7 @@ def test_inspect_png_draws_the_frame_with_its_boxes(tiny_run, tmp_path: Path) ->
 
 def test_two_concurrent_shard_processes_publish_the_unsharded_result(tmp_path: Path, tiny_synth_root: Path) -> None:
     art = tmp_path / "artifacts"
-    base = [sys.executable, "-c", "from pipeline.cli import main; main()", "synth-data", "--profile", "tiny",
+    base = [sys.executable, "-c", "from disprcnn.cli import main; main()", "synth-data", "--profile", "tiny",
             "--artifacts", str(art)]
     procs = [subprocess.Popen(base + ["--shard", f"{i}/2"], cwd=REPO, stdout=subprocess.PIPE,
                               stderr=subprocess.DEVNULL, text=True) for i in range(2)]

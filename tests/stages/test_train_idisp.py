@@ -18,11 +18,12 @@ import pytest
 import torch
 
 from conftest import tiny_pipeline
-from networks.instance_data import STATUSES, build_roi_set, load_pseudo_gt
-from pipeline.kitti import KittiLayout, read_calib, read_image
+from networks.instance_data import STATUSES, build_roi_set
+from kitti.formats import KittiLayout, read_calib, read_image
 from pipeline.runner import RunOptions
-from stages.dataset import dataset_root
-from stages.train_idisp import frames_of_split, load_network, pseudo_gt_instances
+from pipeline.catalog import Artifact
+from stages.common import (frames_of_split, kitti_root, load_disparity, load_network, load_pseudo_gt,
+                           pseudo_gt_instances)
 
 
 class Run:
@@ -34,7 +35,8 @@ class Run:
         self.dir = {name: self.pipe.store.version_dir(name, self.pipe.resolve(name).version)
                     for name in ("dataset", "render-pseudo-gt", "train-idisp", "predict-idisp", "train-fullframe",
                                  "predict-fullframe")}
-        self.root = dataset_root(self.dir["dataset"])
+        self.art = {name: self.pipe.artifact(name) for name in self.dir}
+        self.root = kitti_root(self.art["dataset"])
         self.layout = KittiLayout(self.root)
 
     def manifest(self, name: str) -> dict:
@@ -49,8 +51,8 @@ def run(store_copy: Path) -> Run:
 def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
     p = run.pipe.config["train_idisp"]
     rows = pq.read_table(run.dir["train-idisp"] / "rois.parquet").to_pylist()
-    by_frame = pseudo_gt_instances(run.dir["render-pseudo-gt"])
-    train_ids = {f["image_id"] for f in frames_of_split(run.dir["dataset"], "train")}
+    by_frame = pseudo_gt_instances(run.art["render-pseudo-gt"])
+    train_ids = {f["image_id"] for f in frames_of_split(run.art["dataset"], "train")}
     # One row per pseudo-GT instance of every train frame, each with a known status.
     assert sorted((r["image_id"], r["line"]) for r in rows if r["image_id"] in train_ids) == sorted(
         (i, r["line"]) for i in train_ids for r in by_frame.get(i, []))
@@ -67,16 +69,16 @@ def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
     assert all(np.isfinite(r["loss"]) for r in log)
     validated = [r["step"] for r in log if np.isfinite(r["val_pixel_epe"])]
     assert validated == list(range(p.val_every, p.steps + 1, p.val_every))
-    config, model = load_network(run.dir["train-idisp"])
+    config, model = load_network(run.art["train-idisp"])
     assert config.roi_size == 32 and not model.training
 
 
 def test_roi_samples_match_the_pseudo_gt(run: Run) -> None:
     """A sample's target, mapped back with its offset and width, is the pseudo-GT disparity at the
     image pixel each crop pixel's centre falls in."""
-    image_id = max(pseudo_gt_instances(run.dir["render-pseudo-gt"]).items(), key=lambda kv: len(kv[1]))[0]
-    disparity, instance = load_pseudo_gt(run.dir["render-pseudo-gt"], image_id)
-    rows = pseudo_gt_instances(run.dir["render-pseudo-gt"])[image_id]
+    image_id = max(pseudo_gt_instances(run.art["render-pseudo-gt"]).items(), key=lambda kv: len(kv[1]))[0]
+    disparity, instance = load_pseudo_gt(run.art["render-pseudo-gt"], image_id)
+    rows = pseudo_gt_instances(run.art["render-pseudo-gt"])[image_id]
     samples, status = build_roi_set(read_image(run.layout.image_2(image_id)), read_image(run.layout.image_3(image_id)),
                                     disparity, instance, rows, 32, (-1000, 1000))
     assert len(samples) == sum(1 for s in status if s["status"] == "ok") > 0
@@ -112,11 +114,11 @@ def test_prediction_chain_with_an_oracle_network_gives_back_the_pseudo_gt(run: R
     from networks.roi_align import crop_targets
     from stages.predict_idisp import predict_frame
 
-    config, _ = load_network(run.dir["train-idisp"])
-    by_frame = pseudo_gt_instances(run.dir["render-pseudo-gt"])
+    config, _ = load_network(run.art["train-idisp"])
+    by_frame = pseudo_gt_instances(run.art["render-pseudo-gt"])
     errors, n_frames = [], 0
     for image_id, rows in by_frame.items():
-        disparity, instance = load_pseudo_gt(run.dir["render-pseudo-gt"], image_id)
+        disparity, instance = load_pseudo_gt(run.art["render-pseudo-gt"], image_id)
         usable, _ = instance_rois(rows, *instance.shape)
         if not usable:
             continue
@@ -146,7 +148,7 @@ def test_prediction_chain_with_an_oracle_network_gives_back_the_pseudo_gt(run: R
 
 def test_predict_idisp_outputs(run: Run) -> None:
     frames = pq.read_table(run.dir["predict-idisp"] / "frames.parquet").to_pylist()
-    split_ids = {f["image_id"] for s in ("train", "val") for f in frames_of_split(run.dir["dataset"], s)}
+    split_ids = {f["image_id"] for s in ("train", "val") for f in frames_of_split(run.art["dataset"], s)}
     assert {f["image_id"] for f in frames} == split_ids
     instances = pq.read_table(run.dir["predict-idisp"] / "instances.parquet").to_pylist()
     for f in frames:
@@ -160,8 +162,8 @@ def test_predict_idisp_outputs(run: Run) -> None:
 def test_bad_instances_get_a_status_not_a_crash(run: Run) -> None:
     from stages.predict_idisp import predict_frame
 
-    image_id, rows = next(iter(pseudo_gt_instances(run.dir["render-pseudo-gt"]).items()))
-    disparity, instance = load_pseudo_gt(run.dir["render-pseudo-gt"], image_id)
+    image_id, rows = next(iter(pseudo_gt_instances(run.art["render-pseudo-gt"]).items()))
+    disparity, instance = load_pseudo_gt(run.art["render-pseudo-gt"], image_id)
     h, w = instance.shape
     good = rows[0]
     bad = [
@@ -179,7 +181,7 @@ def test_bad_instances_get_a_status_not_a_crash(run: Run) -> None:
     assert got[91][0] == "bad_box" and "zero or negative width" in got[91][1]
     assert got[92][0] == "bad_box" and "outside" in got[92][1] and "right" in got[92][1]
     assert got[93][0] == "empty_mask" and got[94][0] == "empty_mask"
-    config, model = load_network(run.dir["train-idisp"])
+    config, model = load_network(run.art["train-idisp"])
     pred, out_rows, points, _ = predict_frame(model, config, left, right, instance, bad,
                                               read_calib(run.layout.calib(image_id)), batch_size=4)
     assert {r["line"]: r["status"] for r in out_rows} == {90: "bad_box", 91: "bad_box", 92: "bad_box",
@@ -190,23 +192,22 @@ def test_bad_instances_get_a_status_not_a_crash(run: Run) -> None:
 def test_corrupt_checkpoint_is_a_clear_error(run: Run, tmp_path: Path) -> None:
     from networks.training import CheckpointError
 
-    copy = tmp_path / "train-idisp"
-    shutil.copytree(run.dir["train-idisp"], copy)
-    ckpt = next((copy / "checkpoints").glob("step_*.pt"))
+    copy = Artifact("train-idisp", run.art["train-idisp"].version, tmp_path, run.pipe.outputs_of)
+    shutil.copytree(run.dir["train-idisp"], copy.root)
+    ckpt = next((copy.root / "checkpoints").glob("step_*.pt"))
     ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
     with pytest.raises(CheckpointError, match=str(ckpt)):
         load_network(copy)
 
 
 def test_full_frame_baseline_targets_and_predictions(run: Run) -> None:
-    from pipeline.kitti import read_velodyne
-    from stages.evaluate import lidar_disparity
-    from stages.init_disparity import load_disparity
+    from kitti.formats import read_velodyne
+    from kitti.geometry import lidar_disparity
     from stages.train_fullframe import lidar_frames
 
     p = run.pipe.config["train_fullframe"]
-    frames = frames_of_split(run.dir["dataset"], "train")
-    data, rows = lidar_frames(run.dir["dataset"], frames, p.lidar_min_depth)
+    frames = frames_of_split(run.art["dataset"], "train")
+    data, rows = lidar_frames(run.art["dataset"], frames, p.lidar_min_depth)
     assert len(data) == len(frames) == sum(r["status"] == "ok" for r in rows)
     for k, f in enumerate(frames):
         calib = read_calib(run.layout.calib(f["image_id"]))
@@ -217,20 +218,20 @@ def test_full_frame_baseline_targets_and_predictions(run: Run) -> None:
     summary = run.manifest("train-fullframe")["summary"]
     assert summary["steps"] == p.steps and summary["train_frames"] == len(frames)
     predicted = pq.read_table(run.dir["predict-fullframe"] / "frames.parquet").to_pylist()
-    assert len(predicted) == len(frames_of_split(run.dir["dataset"], "all"))
+    assert len(predicted) == len(frames_of_split(run.art["dataset"], "all"))
     for r in predicted:
-        disp = load_disparity(run.dir["predict-fullframe"], r["image_id"])
+        disp = load_disparity(run.art["predict-fullframe"], r["image_id"])
         assert disp.shape == (r["height"], r["width"]) and np.all(disp >= 0)
     # The map is the trained network's output on the whole frame, to the PNG's 1/256 px.
     from networks.instance_data import image_tensor
     from networks.tasks import predict_full_frame
 
-    _, model = load_network(run.dir["train-fullframe"])
+    _, model = load_network(run.art["train-fullframe"])
     image_id = predicted[0]["image_id"]
     with torch.no_grad():
         expect = predict_full_frame(model, image_tensor(read_image(run.layout.image_2(image_id))).to(torch.uint8),
                                     image_tensor(read_image(run.layout.image_3(image_id))).to(torch.uint8), "cpu")[0]
-    np.testing.assert_allclose(load_disparity(run.dir["predict-fullframe"], image_id), expect.clamp(min=0).numpy(),
+    np.testing.assert_allclose(load_disparity(run.art["predict-fullframe"], image_id), expect.clamp(min=0).numpy(),
                                atol=0.5 / 256 + 1e-4)
 
 

@@ -1,0 +1,499 @@
+"""Benchmarks (``make bench``): speed and quality figures written as JSON artifacts, never timed tests."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from synthetic.exact_gt import instance_gt_path, read_disparity_gt
+
+
+def _synth_root(pipe) -> tuple[str, Path]:
+    """The profile's synth-data version and directory, generated first when missing."""
+    pipe.run("synth-data")
+    synth = pipe.artifact("synth-data")
+    return synth.version, synth.kitti_root()
+
+
+def synth_sgbm(pipe) -> dict:
+    """OpenCV SGBM on the synthetic val pairs against the exact GT: background vs car pixels."""
+    from kitti.formats import KittiLayout, read_image, read_label, read_png_uint16, read_split
+    from kitti.stereo import error_summary, sgbm_disparity
+
+    version, root = _synth_root(pipe)
+    layout = KittiLayout(root)
+    ids = read_split(layout.split_file("val"))
+    acc: dict[str, list] = {"background": [], "car": []}
+    seconds = []
+    for image_id in ids:
+        left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
+        gt = read_disparity_gt(root, image_id)
+        inst = read_png_uint16(instance_gt_path(root, image_id))
+        labels = read_label(layout.label_2(image_id))
+        car_lines = np.array([0] + [1 if lab.type == "Car" else 0 for lab in labels], bool)
+        t0 = time.perf_counter()
+        pred = sgbm_disparity(left, right)
+        seconds.append(time.perf_counter() - t0)
+        for name, mask in (("background", inst == 0), ("car", car_lines[inst])):
+            region = mask & (gt > 0)
+            valid = region & (pred > 0)
+            acc[name].append((np.abs(pred[valid] - gt[valid]), gt[valid], int(region.sum())))
+    out: dict = {"synth_data_version": version, "frames": len(ids), "sgbm_seconds_per_frame": float(np.median(seconds))}
+    for name, parts in acc.items():  # pooled over all pixels of the split, not averaged per frame
+        err = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0)
+        gt = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0)
+        out[name] = error_summary(err, gt, sum(p[2] for p in parts))
+    return out
+
+
+def synth_speed(pipe, n_frames: int = 6) -> dict:
+    """Seconds per synthetic frame by phase (one process), on the profile's world settings."""
+    from synthetic import world as W
+    from synthetic.lidar import LidarSpec, scan
+    from synthetic.render import RayCaster, render_view
+
+    params = pipe.config["synth_data"]
+    spec = params.world()
+    phases: dict[str, list[float]] = {k: [] for k in ("layout_and_meshes", "render_two_views", "lidar", "labels", "total")}
+    for i in range(n_frames):
+        t0 = time.perf_counter()
+        rng = W.frame_rng(params.seed + 1000, i)
+        calib = spec.calibration()
+        layout = W.sample_layout(spec, rng)
+        scene, cars = W.build_scene(layout, spec)
+        caster = RayCaster(scene)
+        t1 = time.perf_counter()
+        left = render_view(scene, caster, calib.P2, spec.width, spec.height, rng=rng, view_name="left")
+        render_view(scene, caster, calib.P3, spec.width, spec.height, rng=rng, view_name="right")
+        t2 = time.perf_counter()
+        scan(scene, caster, W.velo_to_rect_matrix(calib), LidarSpec(), rng)
+        t3 = time.perf_counter()
+        W.make_labels(layout, scene, cars, left.object_id, calib, spec)
+        t4 = time.perf_counter()
+        for k, v in zip(phases, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
+            phases[k].append(v)
+    return {"frames": n_frames, "width": spec.width, "height": spec.height,
+            "median_seconds": {k: float(np.median(v)) for k, v in phases.items()}}
+
+
+def _library_meshes(pipe) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:
+    from stages.common import load_mesh, load_models
+
+    cad = pipe.artifact(pipe.run("cad-library")[-1].stage)
+    return cad.version, [load_mesh(cad, row) for row in load_models(cad) if row["status"] == "ok"]
+
+
+def _sdf_of(args: tuple) -> float:
+    from shape_prior.tsdf import mesh_sdf
+
+    vertices, faces, grid = args
+    t0 = time.perf_counter()
+    mesh_sdf(vertices, faces, grid)
+    return time.perf_counter() - t0
+
+
+def tsdf(pipe, workers: int = 2) -> dict:
+    """Meshes -> signed-distance volumes on the profile's grid: per phase in one process, then the
+    whole library with a pool of ``workers`` processes (how the shape-basis stage runs it)."""
+    import multiprocessing as mp
+
+    from shape_prior.tsdf import inside_mask, mesh_sdf, unsigned_distance
+
+    grid = pipe.config["shape_basis"].grid()
+    version, meshes = _library_meshes(pipe)
+    v0, f0 = meshes[0]
+    t0 = time.perf_counter()
+    mesh_sdf(v0, f0, grid)  # JIT compile (or load from numba's cache)
+    warmup = time.perf_counter() - t0
+    dist, sign = [], []
+    points = grid.points()
+    for v, f in meshes[: min(10, len(meshes))]:
+        t0 = time.perf_counter()
+        ud = unsigned_distance(points, v, f)
+        t1 = time.perf_counter()
+        inside_mask(v, f, grid, ud.reshape(grid.shape))
+        t2 = time.perf_counter()
+        dist.append(t1 - t0)
+        sign.append(t2 - t1)
+    ctx = mp.get_context("spawn")
+    t0 = time.perf_counter()
+    with ctx.Pool(workers) as pool:
+        pool.map(_sdf_of, [(v, f, grid) for v, f in meshes[:workers]])  # warm the workers' JIT
+        t1 = time.perf_counter()
+        pool.map(_sdf_of, [(v, f, grid) for v, f in meshes], chunksize=4)
+        t2 = time.perf_counter()
+    return {
+        "cad_library_version": version, "meshes": len(meshes), "grid_shape": list(grid.shape),
+        "mean_faces": float(np.mean([len(f) for _, f in meshes])),
+        "first_call_seconds": round(warmup, 3),
+        "one_process": {"distance_seconds": round(float(np.median(dist)), 4),
+                        "sign_seconds": round(float(np.median(sign)), 4),
+                        "per_mesh_seconds": round(float(np.median(np.add(dist, sign))), 4)},
+        "pool": {"workers": workers, "worker_start_seconds": round(t1 - t0, 2),
+                 "library_seconds": round(t2 - t1, 2), "meshes_per_second": round(len(meshes) / (t2 - t1), 2)},
+    }
+
+
+def field_sampling(pipe, batch: int = 256, points: int = 1024, k: int = 5, repeats: int = 5) -> dict:
+    """Batched trilinear sampling of K-component fields (the shape solver's inner loop), against
+    the per-instance reference, on the profile's grid with random components."""
+    from shape_prior.field import basis_at_points, reference_sample_field, sample_field, trilinear_stencil
+
+    grid = pipe.config["shape_basis"].grid()
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=grid.size).astype(np.float32)
+    comps = rng.normal(size=(k, grid.size)).astype(np.float32)
+    lo, hi = np.asarray(grid.lower), np.asarray(grid.upper)
+    pts = lo + (hi - lo) * rng.random((batch, points, 3))
+    z = rng.normal(size=(batch, k))
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    out: dict = {"instances": batch, "points_per_instance": points, "k": k, "grid_shape": list(grid.shape)}
+    for name, dtype in (("float64", np.float64), ("float32", np.float32)):
+        stencil = trilinear_stencil(grid, pts, dtype=dtype)
+        out[name] = {
+            "stencil_seconds": round(best(lambda: trilinear_stencil(grid, pts, dtype=dtype)), 4),
+            "basis_at_points_seconds": round(best(lambda: basis_at_points(mean, comps, grid, pts, stencil=stencil, dtype=dtype)), 4),
+            "sample_field_with_gradient_seconds": round(best(lambda: sample_field(mean, comps, z, grid, pts, dtype=dtype)), 4),
+        }
+    small = (8, 128)
+    t_ref = best(lambda: reference_sample_field(mean, comps, z[: small[0]], grid, pts[: small[0], : small[1]]))
+    t_fast = out["float64"]["sample_field_with_gradient_seconds"]
+    out["reference_us_per_point"] = round(1e6 * t_ref / (small[0] * small[1]), 2)
+    out["fast_us_per_point"] = round(1e6 * t_fast / (batch * points), 3)
+    out["speedup"] = round(out["reference_us_per_point"] / out["fast_us_per_point"], 1)
+    return out
+
+
+def _fit_problem(pipe):
+    """The profile's fitted instances (status ok) with the points they were fitted to, as one
+    ShapeFitProblem: the residuals every solver below is given."""
+    from shape_prior.fitting import in_basis_frame
+    from stages.common import load_basis, load_instances, load_points
+    from stages.fit_shapes import fit_problem, free_space_of
+
+    pipe.run("fit-shapes")
+    fit = pipe.artifact("fit-shapes")
+    p = pipe.config["fit_shapes"]
+    basis = load_basis(fit.input("shape-basis"))
+    rows = [r for r in load_instances(fit) if r["status"] == "ok"]
+    raw, cache = [], {}
+    for r in rows:
+        if r["image_id"] not in cache:
+            cache.clear()
+            cache[r["image_id"]] = load_points(fit, r["image_id"])
+        raw.append(cache[r["image_id"]][r["line"]])
+    points = [in_basis_frame(r, pts)[0] for r, pts in zip(rows, raw)]  # the solvers' view
+    free = free_space_of(pipe.context("fit-shapes"), rows)
+    t0 = time.perf_counter()
+    problem = fit_problem(basis, p, pipe.config["pseudo_gt"].variant, rows, raw, free)
+    return fit.version, problem, points, p, time.perf_counter() - t0
+
+
+def shape_solver(pipe, n_reference: int = 0) -> dict:
+    """The batched LM solver against Ceres (pyceres, DENSE_QR, one problem per instance) and
+    scipy's 'lm' on the profile's fitted instances: the same residuals and Jacobians, the same
+    start (the prior's mean, as fit-shapes), measured side by side. Ceres and scipy get every
+    residual row (points, hinge voxels, prior, free-space samples); ours the exactly equivalent
+    compressed rows.
+    ``n_reference`` limits the reference solvers to the first N instances (0 = all)."""
+    from shape_prior.solver import least_squares_batched, solve_ceres, solve_scipy
+
+    version, problem, points, p, setup = _fit_problem(pipe)
+    n = problem.n
+    idx = np.arange(n)
+    z0 = problem.start()
+    t0 = time.perf_counter()
+    res = least_squares_batched(lambda z, i: problem.compressed(z, idx[i]), z0,
+                                max_iterations=p.max_iterations, chunk_size=512)
+    ours_seconds = time.perf_counter() - t0
+    ours_cost = 0.5 * problem.terms(res.x)["total"]
+    m = n if n_reference <= 0 else min(n, n_reference)
+    # Built one at a time (each holds a dense hinge Jacobian block), outside the timed solves.
+    sample = [problem.full_residuals(b, points[b]) for b in range(min(m, 200))]
+    out: dict = {"fit_shapes_version": version, "instances": n, "k": p.k,
+                 "residual_rows_full_median": int(np.median([len(f(z0[b])[0]) for b, f in enumerate(sample)])),
+                 "problem_setup_seconds": round(setup, 3), "size_prior": problem.prior is not None,
+                 "w_free": problem.weights.w_free, "free_points_median": float(np.median(problem.n_free))}
+    solve_scipy(sample[0], z0[0])
+    solve_ceres(sample[0], z0[0], max_iterations=p.max_iterations)  # warm up imports
+    del sample
+    for name, solve in (("ceres", lambda f, x0: solve_ceres(f, x0, max_iterations=p.max_iterations)),
+                        ("scipy", lambda f, x0: solve_scipy(f, x0))):
+        costs, seconds = np.zeros(m), 0.0
+        for b in range(m):
+            f = problem.full_residuals(b, points[b])
+            t0 = time.perf_counter()
+            costs[b] = solve(f, z0[b])[1]
+            seconds += time.perf_counter() - t0
+        rel = (ours_cost[:m] - costs) / np.maximum(costs, 1e-300)
+        out[name] = {"instances": m, "seconds": round(seconds, 3),
+                     "instances_per_second": round(m / seconds, 1),
+                     "share_ours_equal_or_lower_1e-6": round(float(np.mean(rel <= 1e-6)), 5),
+                     "max_relative_excess": float(rel.max()), "median_relative_difference": float(np.median(rel))}
+    out["ours"] = {"instances": n, "seconds": round(ours_seconds, 3),
+                   "instances_per_second": round(n / ours_seconds, 1),
+                   "iterations_mean": round(float(res.iterations.mean()), 2),
+                   "terminations": {str(k): int(v) for k, v in zip(*np.unique(res.termination, return_counts=True))}}
+    out["speedup_vs_ceres"] = round(out["ours"]["instances_per_second"] / out["ceres"]["instances_per_second"], 1)
+    out["speedup_vs_scipy"] = round(out["ours"]["instances_per_second"] / out["scipy"]["instances_per_second"], 1)
+    return out
+
+
+def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
+    """vob pseudo-GT on real KITTI frames (``root``; else the profile's ``dataset.root`` when it
+    names one, else the shared fixtures, ``disprcnn.fixtures.kitti_fixtures``): for each
+    labelled car, the rendered depth against the LiDAR points that project into its rendered mask
+    (median absolute depth error). The profile's settings, except: dataset.root = ``root``,
+    pseudo_gt.variant = vob, and a procedural CAD library scaled to KITTI's car sizes
+    (cad.size_rule = dims, as the paper profile has it) unless the profile names a cad.dir.
+
+    Two point sets: every LiDAR point projecting into the mask, and those of them inside the car's
+    box (enlarged as fit-shapes enlarges it). The LiDAR sits 0.27 m behind and 0.08 m above camera
+    2, so it sees road and walls the car hides from the camera; those project into the mask too
+    and are not observations of the car."""
+    from kitti.formats import KittiLayout, read_calib, read_velodyne
+    import dataclasses
+
+    from pipeline.config import Config
+    from kitti.geometry import Boxes3D
+    from kitti.instance_points import in_box_mask
+    from disprcnn.fixtures import kitti_fixtures
+    from pipeline.runner import Pipeline, RunOptions
+    from stages import STAGES
+    from stages.common import load_instances, load_pseudo_gt
+
+    root = Path(root or pipe.config["dataset"].root or kitti_fixtures())
+    if not root.is_dir():
+        raise FileNotFoundError(f"no KITTI frames at {root}")
+    sections = dict(pipe.config.sections)
+    sections["dataset"] = dataclasses.replace(sections["dataset"], root=str(root))
+    sections["pseudo_gt"] = dataclasses.replace(sections["pseudo_gt"], variant="vob")
+    if not sections["cad"].dir:
+        sections["cad"] = dataclasses.replace(sections["cad"], size_rule="dims")
+    real = Pipeline(STAGES, Config(pipe.config.profile, sections), pipe.store)
+    real.run("render-pseudo-gt", RunOptions(quiet=True))
+    render, fit = real.artifact("render-pseudo-gt"), real.artifact("fit-shapes")
+    layout = KittiLayout(root)
+    cars = []
+    for r in load_instances(fit):
+        if r["type"] != "Car":
+            continue
+        calib = read_calib(layout.calib(r["image_id"]))
+        disp, inst = load_pseudo_gt(render, r["image_id"])
+        pts = calib.velo_to_rect(read_velodyne(layout.velodyne(r["image_id"]))[:, :3])
+        pts = pts[pts[:, 2] > 0.5]
+        uv, depth = calib.rect_to_img(pts, 2)
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = (u >= 0) & (v >= 0) & (u < inst.shape[1]) & (v < inst.shape[0])
+        u, v, depth = u[ok], v[ok], depth[ok]
+        pts = pts[ok]
+        hit = inst[v, u] == r["line"]
+        fp = real.config["fit_shapes"]
+        in_box = np.zeros(len(pts), bool)
+        if r["h"] > 0 and r["w"] > 0 and r["l"] > 0:
+            box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+            in_box = in_box_mask(pts, box, fp.box_enlarge, fp.ground_clearance)[0]
+        err = np.abs(calib.fu * calib.baseline / np.where(hit, disp[v, u], 1.0) - depth)
+        row = {"image_id": r["image_id"], "line": r["line"], "depth_m": round(r["loc_z"], 2),
+               "fit_status": r["status"], "points_fitted": r["n_points"],
+               "lidar_in_mask": int(hit.sum()), "lidar_in_mask_and_box": int((hit & in_box).sum())}
+        for key, sel in (("median_abs_depth_error_m", hit & in_box), ("median_abs_depth_error_all_in_mask_m", hit)):
+            row[key] = round(float(np.median(err[sel])), 4) if sel.any() else None
+        cars.append(row)
+    out: dict = {"root": str(root), "render_pseudo_gt_version": render.version, "cars": cars}
+    for key in ("median_abs_depth_error_m", "median_abs_depth_error_all_in_mask_m"):
+        errs = [c[key] for c in cars if c[key] is not None]
+        name = "car_points" if key == "median_abs_depth_error_m" else "all_in_mask"
+        out[f"{name}_median_of_car_medians_m"] = round(float(np.median(errs)), 4) if errs else None
+        out[f"{name}_cars_below_10cm"] = sum(e < 0.10 for e in errs)
+    out["cars"] = cars
+    return out
+
+
+def _process_chunk(args: tuple) -> tuple[int, float]:
+    """Worker: one stage's process() on a chunk of frames in a scratch directory."""
+    profile, sections, store_root, stage, ids, workdir = args
+    from pipeline.config import Config
+    from pipeline.runner import Pipeline
+    from pipeline.store import Store
+    from stages import STAGES
+
+    pipe = Pipeline(STAGES, Config(profile, sections), Store(Path(store_root)))
+    ctx = pipe.context(stage, Path(workdir))
+    Path(workdir).mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rows = pipe.stage(stage).process(ctx, ids)
+    n = sum(len(r.get("instances", [])) for r in rows)
+    return n, time.perf_counter() - t0
+
+
+def pseudo_gt_throughput(pipe, n_frames: int = 120, workers: int = 2, target: int = 28000) -> dict:
+    """fit-shapes then render-pseudo-gt on ``n_frames`` frames with a pool of ``workers`` processes
+    (how the stages run), timed per stage after the workers have warmed up, and the rate
+    extrapolated to ``target`` instances (KITTI's training-set cars)."""
+    import multiprocessing as mp
+    import tempfile
+
+    pipe.run("render-pseudo-gt")  # inputs of both stages exist
+    frames = pipe.artifact("dataset").rows("frames")
+    ids = [f["image_id"] for f in frames if f["status"] == "ok"][:n_frames]
+    chunks = [ids[i:i + 10] for i in range(0, len(ids), 10)]
+    import os
+
+    from pipeline.runner import WORKER_THREAD_VARS
+
+    out: dict = {"frames": len(ids), "workers": workers, "variant": pipe.config["pseudo_gt"].variant}
+    os.environ.update({k: "1" for k in WORKER_THREAD_VARS})  # as the runner's workers
+    with tempfile.TemporaryDirectory() as tmp, mp.get_context("spawn").Pool(workers) as pool:
+        common = (pipe.config.profile, dict(pipe.config.sections), str(pipe.store.root))
+        total = 0.0
+        for stage in ("fit-shapes", "render-pseudo-gt"):
+            warm = [(*common, stage, chunks[0][:1], f"{tmp}/{stage}-warm{w}") for w in range(workers)]
+            pool.map(_process_chunk, warm)
+            t0 = time.perf_counter()
+            res = pool.map(_process_chunk, [(*common, stage, c, f"{tmp}/{stage}") for c in chunks], chunksize=1)
+            wall = time.perf_counter() - t0
+            n = sum(r[0] for r in res)
+            total += wall
+            out[stage] = {"instances": n, "wall_seconds": round(wall, 2), "instances_per_second": round(n / wall, 1)}
+        n = out["fit-shapes"]["instances"]
+    out["combined_instances_per_second"] = round(n / total, 1)
+    out[f"minutes_for_{target}_instances"] = round(target / (n / total) / 60, 2)
+    return out
+
+
+def _random_label_folders(root: Path, n_frames: int, per_frame: int, seed: int) -> None:
+    """KITTI-format GT and prediction folders of random cars, pedestrians and cyclists with
+    noisy detections of them plus false positives (for timing the evaluation at KITTI's size)."""
+    from kitti.formats import LabelRecord, write_label
+
+    rng = np.random.default_rng(seed)
+    classes = ["Car"] * 6 + ["Pedestrian", "Cyclist", "Van", "DontCare"]
+    (root / "gt").mkdir(parents=True)
+    (root / "pred").mkdir()
+    for f in range(n_frames):
+        gts, preds = [], []
+        for _ in range(max(1, rng.poisson(per_frame / 2))):
+            cls = classes[rng.integers(len(classes))]
+            x1, y1 = rng.uniform(0, 1100), rng.uniform(100, 300)
+            w, h = rng.uniform(15, 200), rng.uniform(15, 120)
+            if cls == "DontCare":
+                gts.append(LabelRecord("DontCare", -1, -1, -10, (x1, y1, x1 + w, y1 + h), (-1, -1, -1),
+                                       (-1000, -1000, -1000), -10))
+                continue
+            loc = (rng.uniform(-15, 15), rng.uniform(1.4, 1.8), rng.uniform(5, 60))
+            dims = (rng.uniform(1.4, 1.7), rng.uniform(1.5, 1.8), rng.uniform(3.5, 4.5))
+            ry = rng.uniform(-np.pi, np.pi)
+            gts.append(LabelRecord(cls, float(rng.choice([0.0, 0.2, 0.4])), int(rng.integers(0, 3)), 0.0,
+                                   (x1, y1, x1 + w, y1 + h), dims, loc, ry))
+            if rng.random() < 0.85:
+                jitter = rng.normal(0, 0.3, 3)
+                preds.append(LabelRecord(cls, -1, -1, 0.1, (x1 + rng.normal(0, 3), y1, x1 + w, y1 + h), dims,
+                                         tuple(np.add(loc, jitter)), ry + rng.normal(0, 0.1),
+                                         score=float(rng.random())))
+        while len(preds) < per_frame:
+            x1, y1 = rng.uniform(0, 1100), rng.uniform(100, 300)
+            preds.append(LabelRecord("Car", -1, -1, 0.0, (x1, y1, x1 + 60, y1 + 40), (1.5, 1.6, 3.9),
+                                     (rng.uniform(-15, 15), 1.6, rng.uniform(5, 60)), 0.0, score=float(rng.random())))
+        write_label(root / "gt" / f"{f:06d}.txt", gts)
+        write_label(root / "pred" / f"{f:06d}.txt", preds)
+
+
+def kitti_eval(pipe, n_frames: int = 3769, per_frame: int = 15) -> dict:
+    """The KITTI evaluation (all classes, both overlap settings, R11 and R40, 2D/BEV/3D/AOS) on
+    KITTI's val size: 3,769 frames with about 15 predictions each, read from label folders."""
+    import tempfile
+
+    from kitti import evaluation as ke
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        _random_label_folders(root, n_frames, per_frame, seed=0)
+        t0 = time.perf_counter()
+        gt, pred, _ = ke.load_folders(root / "gt", root / "pred", None)
+        t1 = time.perf_counter()
+        result = ke.evaluate_with_curves(gt, pred)
+        t2 = time.perf_counter()
+    n_pred = sum(len(v) for v in pred.values())
+    return {"frames": len(gt), "predictions": n_pred, "read_seconds": round(t1 - t0, 2),
+            "evaluate_seconds": round(t2 - t1, 2), "total_seconds": round(t2 - t0, 2),
+            "car_0.7_R40_3d": [round(v, 2) for v in result.ap["Car"]["0.7"]["R40"]["3d"]]}
+
+
+def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
+    """Per frame: iDispNet on all of a frame's car RoIs (crop-and-align, the network, the map back
+    to the image) against the full-frame network on the whole padded frame, both with the
+    profile's width and depth (train_idisp.network; train_fullframe.network and max_disp), on the
+    synthetic val frames with the most cars. The RoIs are the labelled cars' 3D boxes projected
+    into both cameras (the crops have one size whatever the boxes, so the cost is the same). Runtime does not depend on the weights, so both networks are freshly built."""
+    import torch
+
+    from networks.idispnet import IDispNet
+    from networks.instance_data import frame_rois, image_tensor, normalise
+    from networks.roi_align import crop_pair, to_full_frame
+    from networks.tasks import network_config, predict_full_frame
+    from kitti.geometry import Boxes3D
+    from kitti.formats import KittiLayout, read_calib, read_image, read_label, read_split
+    from shape_prior.render import project_box
+
+    torch.set_num_threads(threads)
+    _, root = _synth_root(pipe)
+    layout = KittiLayout(root)
+    cfg_roi = network_config(pipe.config["train_idisp"].network)
+    ff = pipe.config["train_fullframe"]
+    cfg_full = network_config(ff.network, min_disp=0, max_disp=ff.max_disp)
+    roi_net, full_net = IDispNet.from_config(cfg_roi).eval(), IDispNet.from_config(cfg_full).eval()
+
+    def cars(image_id: str) -> list:
+        return [r for r in read_label(layout.label_2(image_id)) if r.type == "Car"]
+
+    ids = sorted(read_split(layout.split_file("val")), key=lambda i: -len(cars(i)))[:n_frames]
+    roi_s, full_s, n_rois = [], [], []
+    with torch.no_grad():
+        for image_id in ids:
+            calib = read_calib(layout.calib(image_id))
+            left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
+            h, w = left.shape[:2]
+            usable = []
+            for rec in cars(image_id):
+                corners = Boxes3D([[*rec.location, *rec.dimensions, rec.rotation_y]]).corners()[0]
+                lb, rb = project_box(corners, calib.P2, w, h, 0.5), project_box(corners, calib.P3, w, h, 0.5)
+                if lb and rb and lb[2] > lb[0] and rb[2] > rb[0] and lb[3] > lb[1]:
+                    usable.append({"left_box": list(lb), "right_box": list(rb)})
+            lt_img, rt_img = image_tensor(left), image_tensor(right)
+            t0 = time.perf_counter()
+            if usable:
+                rois = frame_rois(usable, h, w)
+                lc, rc = crop_pair(lt_img, rt_img, rois, (cfg_roi.roi_size, cfg_roi.roi_size))
+                pred = roi_net(normalise(lc.round()), normalise(rc.round())).disparity
+                to_full_frame(pred, rois)
+            t1 = time.perf_counter()
+            predict_full_frame(full_net, lt_img.to(torch.uint8), rt_img.to(torch.uint8), "cpu")
+            t2 = time.perf_counter()
+            roi_s.append(t1 - t0)
+            full_s.append(t2 - t1)
+            n_rois.append(len(usable))
+    roi_mean, full_mean = float(np.mean(roi_s)), float(np.mean(full_s))
+    return {"frames": len(ids), "image_size": [int(h), int(w)], "threads": threads,
+            "rois_per_frame": round(float(np.mean(n_rois)), 2),
+            "idispnet": {"network": pipe.config["train_idisp"].network, "roi_size": cfg_roi.roi_size,
+                         "disparities": cfg_roi.num_disparities, "seconds_per_frame": round(roi_mean, 4)},
+            "full_frame": {"network": ff.network, "disparities": cfg_full.num_disparities,
+                           "seconds_per_frame": round(full_mean, 4)},
+            "speedup": round(full_mean / roi_mean, 2) if roi_mean else None}
+
+
+BENCHMARKS: dict[str, Callable] = {"idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
+                                   "field-sampling": field_sampling, "shape-solver": shape_solver,
+                                   "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,
+                                   "kitti-eval": kitti_eval}

@@ -1,0 +1,1 @@
+"""Deterministic, atomic file writing (the bottom layer: imports nothing of the project)."""

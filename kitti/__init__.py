@@ -1,0 +1,1 @@
+"""The KITTI data contract and its maths: file formats and layout, calibration and box geometry, 3D IoU, the official evaluation, disparity metrics, instance points, SGBM stereo. Imports only fileio."""

@@ -1,0 +1,185 @@
+"""The console script: stage commands, config errors, artifacts / inspect / diff, and the Makefile."""
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from disprcnn.cli import main
+from testutil import REPO
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(main, list(args))
+
+
+def test_help_lists_every_stage_and_tool() -> None:
+    from stages import STAGES
+
+    out = invoke("--help").output
+    for name in [st.name for st in STAGES] + ["artifacts", "inspect", "diff", "dag", "run"]:
+        assert name in out
+
+
+def test_unknown_key_and_wrong_type_are_clear_errors(tmp_path: Path) -> None:
+    res = invoke("dataset", "--profile", "tiny", "--artifacts", str(tmp_path), "--set", "dataset.rot=1")
+    assert res.exit_code == 2
+    assert "unknown key dataset.rot; valid keys of [dataset]: root, chunk_size" in res.output
+    res = invoke("synth-data", "--profile", "tiny", "--artifacts", str(tmp_path), "--set", "synth_data.n_train=abc")
+    assert res.exit_code == 2 and "synth_data.n_train: expected an integer, got 'abc'" in res.output
+
+
+def test_artifacts_inspect_diff_on_a_real_root(kitti_fixtures: Path, tmp_path: Path) -> None:
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti_fixtures, root)
+    for p in root.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    art = str(tmp_path / "artifacts")
+    base = ("dataset", "--profile", "tiny", "--artifacts", art, "--set", f"dataset.root={root}")
+    first = invoke(*base)
+    assert first.exit_code == 0, first.output
+    assert re.search(r"dataset@[0-9a-f]{12}: published in [0-9.]+ s; 6 ok", first.output)
+    again = invoke(*base)
+    assert again.exit_code == 0 and "up to date" in again.output
+    # chunk_size schedules the work but does not change it: same version, nothing rerun
+    rechunked = invoke(*base, "--set", "dataset.chunk_size=2")
+    assert rechunked.exit_code == 0 and "up to date" in rechunked.output
+    label = root / "training" / "label_2" / "000001.txt"
+    label.write_text(label.read_text().replace("Car", "Van", 1))  # the external input changed
+    second = invoke(*base)
+    assert second.exit_code == 0, second.output
+    v1 = re.search(r"dataset@([0-9a-f]{12})", first.output).group(1)
+    v2 = re.search(r"dataset@([0-9a-f]{12})", second.output).group(1)
+    assert v1 != v2
+    listing = invoke("artifacts", "--artifacts", art).output
+    assert v1 in listing and f"* {v2}" in listing  # latest is marked
+    shown = invoke("inspect", f"dataset@{v1}", "--artifacts", art).output
+    assert "table frames.parquet: 6 rows" in shown and "n_lidar_points" in shown and "chunk_size = 4" in shown
+    diff = invoke("diff", f"dataset@{v1}", f"dataset@{v2[:6]}", "--artifacts", art).output
+    assert "fingerprint" in diff and "cars: 11 -> 10   (delta -1)" in diff
+    bad = invoke("inspect", "dataset@zzzz", "--artifacts", art)
+    assert bad.exit_code == 2 and "no version 'zzzz'" in bad.output
+
+
+def test_dag_lists_stages_with_versions(tmp_path: Path) -> None:
+    out = invoke("dag", "--profile", "tiny", "--artifacts", str(tmp_path)).output
+    assert re.search(r"synth-data\s+[0-9a-f]{12}\s+missing", out)
+    assert re.search(r"dataset\s+[0-9a-f]{12}\s+missing\s+<- synth-data", out)
+
+
+def test_makefile_has_a_target_per_stage_calling_that_stage() -> None:
+    from stages import STAGES
+
+    text = (REPO / "Makefile").read_text()
+    for st in STAGES:
+        recipe = re.search(rf"^{re.escape(st.name)}:.*\n\t(.*)$", text, re.M)
+        assert recipe, f"no Make target for stage {st.name}"
+        assert f"$(DISPRCNN) {st.name} $(STAGE_ARGS)" in recipe.group(1)
+    # `make all` (the README's first command) runs every sink of the DAG, hence all of it.
+    from pipeline.config import load_config
+    from stages import SCHEMA
+
+    config = load_config("demo", [], SCHEMA)
+    upstream = {u for st in STAGES for u in st.upstream_for(config)}
+    sinks = {st.name for st in STAGES} - upstream
+    all_line = re.search(r"^all:(.*)$", text, re.M)
+    assert all_line and set(all_line.group(1).split()) == sinks
+    assert "pip install --quiet torch==2.14.1 torchvision==0.29.1" in text
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="make not installed")
+def test_make_passes_profile_and_set_through() -> None:
+    out = subprocess.run(["make", "-n", "synth-data", "PROFILE=tiny", "SET=synth_data.seed=7 dataset.root=/x"],
+                         cwd=REPO, capture_output=True, text=True).stdout
+    assert "synth-data --profile tiny --set 'synth_data.seed=7' --set 'dataset.root=/x' --workers 2" in out
+
+
+def test_bad_command_line_values_are_clear_errors(tmp_path: Path) -> None:
+    res = invoke("synth-data", "--out", str(tmp_path / "o"), "--n-frames", "0")
+    assert res.exit_code == 2 and "--n-frames" in res.output and "at least 1" in res.output
+    res = invoke("synth-data", "--out", str(tmp_path / "o"), "--set", "synth_data.max_cars=-1")
+    assert res.exit_code == 2 and "need 0 < min_cars <= max_cars" in res.output
+    res = invoke("synth-data", "--profile", "tiny", "--artifacts", str(tmp_path), "--shard", "2/2")
+    assert res.exit_code == 2 and "--shard '2/2': need 0 <= I < N" in res.output
+    res = invoke("dataset", "--profile", "nope", "--artifacts", str(tmp_path))
+    assert res.exit_code == 2 and "nope.toml does not exist" in res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_unknown_stage_and_bad_preview_path_are_clear_errors(tmp_path: Path) -> None:
+    res = invoke("run", "nosuch", "--profile", "tiny", "--artifacts", str(tmp_path))
+    assert res.exit_code == 2 and "unknown stage 'nosuch'; stages: synth-data, dataset" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_shards_never_build_upstream_stages(tmp_path: Path) -> None:
+    res = invoke("dataset", "--profile", "tiny", "--artifacts", str(tmp_path), "--shard", "0/2")
+    assert res.exit_code == 2
+    assert "upstream synth-data@" in res.output and "run `disprcnn synth-data`" in res.output
+    assert not (tmp_path / "synth-data").exists()
+
+
+def test_out_dir_is_never_mixed(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "something.txt").write_text("mine")
+    res = invoke("synth-data", "--profile", "tiny", "--out", str(out), "--n-frames", "1")
+    assert res.exit_code == 2 and "is not empty" in res.output
+    # An interrupted run with other parameters is refused rather than resumed with the new ones.
+    stale = tmp_path / "stale"
+    (stale / "_chunks").mkdir(parents=True)
+    (stale / "_chunks" / "VERSION").write_text("0123456789ab\n")
+    (stale / "_chunks" / "00000.json").write_text("{}")
+    res = invoke("synth-data", "--profile", "tiny", "--out", str(stale), "--n-frames", "1")
+    assert res.exit_code == 2 and "interrupted run with other parameters (synth-data@0123456789ab)" in res.output
+    res = invoke("synth-data", "--profile", "tiny", "--out", str(out), "--shard", "0/2")
+    assert res.exit_code == 2 and "not to --out" in res.output
+
+
+def test_bench_results_with_overrides_get_their_own_file(tmp_path: Path) -> None:
+    import json
+
+    from disprcnn.cli import bench_file_name
+
+    assert bench_file_name("shape-solver", "demo") == "shape-solver-demo.json"
+    assert (bench_file_name("real-pseudo-gt", "paper", ("fit_shapes.box_normalise=true", "cad.dir=/a b"))
+            == "real-pseudo-gt-paper-fit_shapes.box_normalise=true-cad.dir=_a_b.json")
+    runner = CliRunner()
+    for args in ((), ("--set", "shape_basis.voxel_size=0.1")):
+        result = runner.invoke(main, ["bench", "field-sampling", "--profile", "tiny", "--artifacts", str(tmp_path), *args])
+        assert result.exit_code == 0, result.output
+    plain = json.loads((tmp_path / "bench" / "field-sampling-tiny.json").read_text())
+    other = json.loads((tmp_path / "bench" / "field-sampling-tiny-shape_basis.voxel_size=0.1.json").read_text())
+    assert "overrides" not in plain and other["overrides"] == ["shape_basis.voxel_size=0.1"]
+
+
+def test_bad_run_options_read_as_user_errors(tmp_path: Path) -> None:
+    for args, message in ((("--workers", "0"), "error: --workers 0: give a number of processes >= 1"),
+                          (("--workers", "-3"), "error: --workers -3: give a number of processes >= 1"),
+                          (("--shard", "3/2"), "error: --shard '3/2': shard I of N needs 0 <= I < N")):
+        res = invoke("dataset", "--profile", "tiny", "--artifacts", str(tmp_path), *args)
+        assert res.exit_code == 2 and message in res.output, res.output
+        assert "raised at" not in res.output  # not worded as an internal error
+
+
+def test_verify_names_each_damaged_file(tiny_run, tmp_path: Path) -> None:
+    store = tmp_path / "artifacts"
+    shutil.copytree(tiny_run.store.root, store, symlinks=True)
+    version = tiny_run.resolve("dataset").version
+    ok = invoke("verify", "dataset", "synth-data", "--artifacts", str(store))
+    assert ok.exit_code == 0 and f"dataset@{version}: intact (3 files)" in ok.output, ok.output
+    frames = store / "dataset" / version / "frames.parquet"
+    data = bytearray(frames.read_bytes())
+    data[100] ^= 0x20
+    frames.write_bytes(bytes(data))
+    bad = invoke("verify", f"dataset@{version[:6]}", "--artifacts", str(store))
+    assert bad.exit_code == 1
+    assert f"dataset@{version}: 1 of 3 files differ from the manifest" in bad.output
+    assert f"{frames}: content differs from the manifest's sha256" in bad.output
+    # A downstream stage refuses the damaged input, naming the file.
+    res = invoke("init-disparity", "--profile", "tiny", "--artifacts", str(store))
+    assert res.exit_code == 2 and "is damaged, refusing to run on it" in res.output and str(frames) in res.output

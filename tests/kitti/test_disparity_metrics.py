@@ -1,0 +1,112 @@
+"""Disparity and mask metrics on small arrays whose answers are worked out by hand."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from kitti.disparity_metrics import DisparityAccumulator, disparity_errors, mask_iou, mean_mask_iou
+
+# Three cars: 1 (gt 10 px), 2 (gt 80 px, one pixel without GT), 3 (no valid prediction at all).
+INSTANCES = np.array([
+    [0, 1, 1, 0, 2],
+    [0, 1, 1, 0, 2],
+    [0, 0, 0, 0, 2],
+    [3, 3, 0, 0, 0],
+])
+GT = np.array([
+    [10, 10, 10, 10, 80],
+    [10, 10, 10, 10, 80],
+    [10, 10, 10, 10, 0],
+    [10, 10, 10, 10, 10],
+], dtype=np.float32)
+# Background and GT-less pixels carry large errors that must not count.
+PRED = np.array([
+    [50, 11, 10, 50, 84],  # car 1: errors 1, 0;        car 2: 4 = exactly 5 % of 80 (not D1)
+    [50, 13, 0, 50, 85],   # car 1: error 3 (exactly 3 px, not D1), one invalid; car 2: 5 (D1)
+    [50, 50, 50, 50, 99],  # car 2's pixel without GT
+    [0, 0, 50, 50, 50],    # car 3: both invalid
+], dtype=np.float32)
+FB = 240.0
+
+
+def test_one_frame_by_hand() -> None:
+    out = disparity_errors(PRED, GT, INSTANCES, focal_baseline=FB)
+    assert out["pixels"] == 8 and out["valid_pixels"] == 5
+    assert out["density"] == 5 / 8
+    assert out["pixel_epe"] == pytest.approx((1 + 0 + 3 + 4 + 5) / 5)
+    assert out["object_epe"] == pytest.approx(((1 + 0 + 3) / 3 + (4 + 5) / 2) / 2)  # car 3 has no error
+    assert out["instances"] == 3 and out["instances_unmatched"] == 1
+    assert out["d1"] == pytest.approx(1 / 5)  # only the 5 px error on an 80 px disparity
+    dz = [FB / 11 - 24, 0.0, FB / 13 - 24, FB / 84 - 3, FB / 85 - 3]
+    assert out["depth_rmse"] == pytest.approx(math.sqrt(np.mean(np.square(dz))))
+
+
+def test_valid_mask_and_missing_depth() -> None:
+    keep = np.ones_like(PRED, bool)
+    keep[1, 4] = False  # drop car 2's outlier
+    out = disparity_errors(PRED, GT, INSTANCES, valid_pred=keep)
+    assert out["valid_pixels"] == 4 and out["d1"] == 0.0
+    assert out["object_epe"] == pytest.approx((4 / 3 + 4) / 2)
+    assert math.isnan(out["depth_rmse"])  # no f*B given
+    empty = disparity_errors(np.zeros_like(PRED), GT, INSTANCES, FB)
+    assert empty["density"] == 0 and math.isnan(empty["pixel_epe"]) and math.isnan(empty["object_epe"])
+    assert empty["instances_unmatched"] == 3
+    with pytest.raises(ValueError, match="must be equal"):
+        disparity_errors(PRED[:, :4], GT, INSTANCES)
+
+
+def _random_frame(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    h, w = 12, 17
+    inst = rng.integers(0, 4, size=(h, w))
+    gt = rng.uniform(1, 90, size=(h, w)).astype(np.float32) * (rng.random((h, w)) > 0.1)
+    pred = (gt + rng.normal(0, 3, size=(h, w))).astype(np.float32) * (rng.random((h, w)) > 0.2)
+    return pred, gt, inst
+
+
+def test_accumulator_pools_frames_like_their_concatenation() -> None:
+    rng = np.random.default_rng(3)
+    frames = [_random_frame(rng) for _ in range(3)]
+    acc = DisparityAccumulator()
+    for pred, gt, inst in frames:
+        acc.add(pred, gt, inst, FB)
+    # Side by side in one image, with ids made distinct: the instances of different frames differ.
+    pred = np.concatenate([f[0] for f in frames], axis=1)
+    gt = np.concatenate([f[1] for f in frames], axis=1)
+    inst = np.concatenate([np.where(f[2] > 0, f[2] + 10 * k, 0) for k, f in enumerate(frames)], axis=1)
+    whole = disparity_errors(pred, gt, inst, FB)
+    pooled = acc.summary()
+    assert pooled.keys() == whole.keys()
+    for key, value in whole.items():
+        assert pooled[key] == pytest.approx(value, rel=1e-12), key
+    assert pooled["instances"] == 9
+    # Pooling is not averaging the frames' own figures.
+    per_frame = [disparity_errors(*f, FB)["pixel_epe"] for f in frames]
+    assert pooled["pixel_epe"] != pytest.approx(np.mean(per_frame), rel=1e-9)
+
+
+def test_mask_iou_by_overlap_and_by_id() -> None:
+    gt = np.array([
+        [1, 1, 1, 0, 0],
+        [1, 1, 1, 0, 2],
+        [0, 0, 0, 0, 2],
+        [0, 0, 0, 0, 2],
+    ])
+    pred = np.array([
+        [7, 7, 5, 0, 0],
+        [7, 7, 5, 0, 9],
+        [7, 7, 0, 0, 9],
+        [0, 0, 0, 0, 0],
+    ])
+    ious = mask_iou(pred, gt)
+    assert ious == {1: pytest.approx(4 / (6 + 6 - 4)), 2: pytest.approx(2 / 3)}  # 7 beats 5 (4 vs 2 pixels)
+    assert mask_iou(pred, gt, match="id") == {1: 0.0, 2: 0.0}  # no predicted id 1 or 2
+    same = np.where(pred == 7, 1, np.where(pred == 9, 2, np.where(pred == 5, 2, 0)))
+    assert mask_iou(same, gt, match="id") == {1: pytest.approx(4 / 8), 2: pytest.approx(2 / (3 + 4 - 2))}
+    tie = np.array([[4, 4, 3, 0, 0], [0, 0, 3, 0, 0]] + [[0] * 5] * 2)  # 2 pixels of car 1 each
+    assert mask_iou(tie, gt) == {1: pytest.approx(2 / (6 + 2 - 2)), 2: 0.0}  # tie: the lower id, 3
+    assert mask_iou(np.zeros_like(gt), np.zeros_like(gt)) == {}
+    pooled = mean_mask_iou([ious, {1: 1.0}])
+    assert pooled == {"instances": 3, "mean_iou": pytest.approx((0.5 + 2 / 3 + 1.0) / 3)}
+    assert math.isnan(mean_mask_iou([])["mean_iou"])

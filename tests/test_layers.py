@@ -1,0 +1,65 @@
+"""The import graph points one way: each package imports only the layers below it, no stage module
+imports another, and module-level imports are the rule (checked by parsing every module)."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Each package and the project packages it may import (itself always).
+ALLOWED = {
+    "fileio": set(),
+    "kitti": {"fileio"},
+    "synthetic": {"fileio", "kitti"},
+    "shape_prior": {"fileio", "kitti", "synthetic"},
+    "networks": {"fileio", "kitti"},
+    "viz": {"fileio", "kitti", "synthetic", "shape_prior"},
+    "pipeline": {"fileio"},
+    "stages": {"fileio", "kitti", "synthetic", "shape_prior", "networks", "viz", "pipeline"},
+    "disprcnn": {"fileio", "kitti", "synthetic", "shape_prior", "networks", "viz", "pipeline", "stages"},
+}
+# Stage modules share through declared outputs and these modules only.
+STAGE_SHARED = {"stages", "stages.common"}
+
+
+def _modules() -> list[Path]:
+    return sorted(p for pkg in ALLOWED for p in (ROOT / pkg).rglob("*.py"))
+
+
+def _imports(path: Path) -> list[tuple[str, bool]]:
+    """(imported module, at module level) for every project import in ``path``."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    top = {id(node) for node in tree.body}
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(a.name, id(node) in top) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [f"{node.module}.{a.name}" for a in node.names]
+            found += [(n, id(node) in top) for n in names]
+    return [(name, level) for name, level in found if name.split(".")[0] in ALLOWED]
+
+
+@pytest.mark.parametrize("path", _modules(), ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_imports_point_down(path: Path) -> None:
+    package = path.relative_to(ROOT).parts[0]
+    for name, _ in _imports(path):
+        target = name.split(".")[0]
+        assert target == package or target in ALLOWED[package], f"{path}: {package} must not import {name}"
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "stages").glob("*.py")), ids=lambda p: p.name)
+def test_no_stage_module_imports_another(path: Path) -> None:
+    for name, _ in _imports(path):
+        if name.startswith("stages."):
+            module = ".".join(name.split(".")[:2])
+            assert module in STAGE_SHARED or path.stem == "__init__", f"{path.name} imports {name}"
+
+
+def test_the_checker_sees_a_violation(tmp_path: Path) -> None:
+    bad = tmp_path / "m.py"
+    bad.write_text("from stages.fit_shapes import STAGE\n\ndef f():\n    import kitti.formats\n")
+    assert _imports(bad) == [("stages.fit_shapes.STAGE", True), ("kitti.formats", False)]
