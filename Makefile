@@ -6,6 +6,7 @@
 #   make test                        the test suite (the README's second command)
 #   make synth-data PROFILE=tiny SET='synth_data.seed=7 synth_data.n_train=10'
 #   make bench                       benchmarks, results in artifacts/bench/
+#   make report                      the profile's measured results -> docs/results.md
 
 PROFILE ?= demo
 SET ?=
@@ -17,15 +18,18 @@ DISPRCNN := $(VENV)/bin/disprcnn
 STAMP := $(VENV)/.installed
 # VARIANT=vob|pob is a shorthand for SET='pseudo_gt.variant=...' (make pseudo-gt VARIANT=vob).
 VARIANT ?=
-# NPROC=N trains both networks with N processes under torchrun (make train-idisp NPROC=2).
+# NPROC=N trains both networks with N processes under torchrun (make train-idisp NPROC=2), each with
+# an equal share of the machine's cores as its torch threads.
 NPROC ?=
+THREADS_PER_PROC = $(shell n=$$(nproc); t=$$((n / $(NPROC))); [ $$t -ge 1 ] && echo $$t || echo 1)
 PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIANT), --set 'pseudo_gt.variant=$(VARIANT)')$(if \
-	$(NPROC), --set 'train_idisp.nproc=$(NPROC)' --set 'train_fullframe.nproc=$(NPROC)')
+	$(NPROC), --set 'train_idisp.nproc=$(NPROC)' --set 'train_fullframe.nproc=$(NPROC)' \
+	--set 'train_idisp.threads=$(THREADS_PER_PROC)' --set 'train_fullframe.threads=$(THREADS_PER_PROC)')
 STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
 	fit-shapes render-pseudo-gt pseudo-gt train-idisp predict-idisp train-fullframe predict-fullframe evaluate \
-	dag artifacts clean-artifacts
+	dag artifacts report clean-artifacts
 
 # Every sink of the DAG (the runner builds what each needs).
 all: evaluate
@@ -93,6 +97,10 @@ dag: $(STAMP)
 
 artifacts: $(STAMP)
 	$(DISPRCNN) artifacts
+
+# The measured results of the profile, from the manifests (and make bench's results): docs/results.md.
+report: $(STAMP)
+	$(DISPRCNN) report $(PROFILE_ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -177,8 +177,7 @@ def field_sampling(pipe, batch: int = 256, points: int = 1024, k: int = 5, repea
 def _fit_problem(pipe):
     """The profile's fitted instances (status ok) with the points they were fitted to, as one
     ShapeFitProblem: the residuals every solver below is given."""
-    from shape_prior.fitting import in_basis_frame
-    from stages.common import load_basis, load_instances, load_points
+    from stages.common import in_basis_frame, load_basis, load_instances, load_points
     from stages.fit_shapes import fit_problem, free_space_of
 
     pipe.run("fit-shapes")

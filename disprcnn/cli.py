@@ -211,6 +211,21 @@ def inspect_cmd(ref: str, artifacts: Path | None, png: Path | None, item: str | 
         _fail(err)
 
 
+@main.command("report")
+@profile_options
+@click.option("--out", type=click.Path(path_type=Path), default=Path("docs") / "results.md", show_default=True,
+              help="Markdown file to write.")
+def report_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None, out: Path) -> None:
+    """Write the profile's measured results (every stage's summary, the evaluation, benchmarks) from the manifests."""
+    from disprcnn.report import write_report
+
+    try:
+        pipe = make_pipeline(profile, overrides, artifacts or default_artifacts())
+        click.echo(f"report written to {write_report(pipe, out)}")
+    except (*USER_ERRORS, ValueError, OSError) as err:
+        _fail(err)
+
+
 @main.command("verify")
 @click.argument("refs", metavar="STAGE[@VERSION]...", nargs=-1, required=True)
 @click.option("--artifacts", type=click.Path(path_type=Path), default=None)

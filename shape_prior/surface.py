@@ -94,3 +94,30 @@ def box_field(grid: VoxelGrid, lower: np.ndarray, upper: np.ndarray) -> np.ndarr
     qx, qy, qz = q[0][:, None, None], q[1][None, :, None], q[2][None, None, :]
     outside = np.sqrt(np.maximum(qx, 0) ** 2 + np.maximum(qy, 0) ** 2 + np.maximum(qz, 0) ** 2)
     return outside + np.minimum(np.maximum(np.maximum(qx, qy), qz), 0)
+
+
+def fitted_mesh(basis, z: np.ndarray, dims_hwl, scale, shift, clip_margin: float | None) -> tuple[
+        np.ndarray, np.ndarray, np.ndarray]:
+    """A fitted car's mesh in its object frame (vertices, faces), and the vertices of the shape
+    before the box cut (the L_dim ablation measures those).
+
+    The field of code ``z`` (a fit, or the prior's mean for a car left without one) is meshed by
+    marching cubes; with ``clip_margin`` (metres) it is first cut to the car's box (h, w, l)
+    enlarged by that margin, as the shape sees the box (scaled per axis by ``scale``, moved by
+    ``-shift``); the vertices are then divided by ``scale`` and moved by ``shift`` (x, y, z, metres)
+    back into the object frame."""
+    s = np.asarray(scale, float)
+    shift = np.asarray(shift, float)
+    field = basis.field(np.asarray(z, float))
+    v, f = field_mesh(field, basis.grid)
+    uncut = v
+    if clip_margin is not None:
+        # The box in the basis frame: x along l, y down from the bottom (y = 0), z along w.
+        h, w, l = float(dims_hwl[0]) * s[1], float(dims_hwl[1]) * s[2], float(dims_hwl[2]) * s[0]
+        m = clip_margin * s
+        upper = np.array([l / 2, 0.0, w / 2]) + m - shift * s
+        lower = np.array([-l / 2, -h, -w / 2]) - m - shift * s
+        box = box_field(basis.grid, lower, upper)
+        if np.any(box > field):  # else the cut changes nothing: the same mesh
+            v, f = field_mesh(np.maximum(field, box), basis.grid)
+    return v / s + shift, f, uncut / s + shift

@@ -18,6 +18,7 @@ from networks.training import TrainSchedule, latest_checkpoint_in, load_model_we
 from pipeline.catalog import Artifact, ArtifactError, MissingArtifactError, Output
 from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
 from viz.previews import colorize, loss_curves, pseudo_gt_frame
+from shape_prior.fitting import to_basis_frame
 from shape_prior.meshes import MeshReadError, read_mesh
 from shape_prior.pca import ShapeBasis
 
@@ -125,6 +126,11 @@ def load_instances(fit: Artifact, image_ids: list[str] | None = None) -> list[di
     """fit-shapes' instance rows, all or those of ``image_ids``."""
     filters = None if image_ids is None else [("image_id", "in", list(image_ids))]
     return fit.rows("instances", filters=filters)
+
+
+def in_basis_frame(row: dict, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A fit-shapes instance row's points (object frame) and box (h, w, l) as its fit saw them."""
+    return to_basis_frame(points, (row["h"], row["w"], row["l"]), row["shape_scale"])
 
 
 def load_points(fit: Artifact, image_id: str) -> dict[int, np.ndarray]:

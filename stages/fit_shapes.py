@@ -58,7 +58,6 @@ regenerates them.
 """
 from __future__ import annotations
 
-import time
 import zlib
 from collections import Counter
 from dataclasses import dataclass
@@ -73,21 +72,14 @@ from kitti.instance_points import FramePoints, FrameRays, disparity_points, poin
 from kitti.formats import KittiFormatError, KittiLayout, read_calib, read_label, read_velodyne_finite
 from viz.previews import fit_views
 from pipeline.stage import Stage, StageContext
-from shape_prior.fitting import in_basis_frame, shape_scale
-from shape_prior.objective import FitWeights, ShapeFitProblem
-from shape_prior.solver import TERMINATION, least_squares_batched
+from shape_prior.fitting import TERM_KEYS, FitSettings, build_problem, fit_batch, shape_scale
+from shape_prior.objective import FitWeights
+from shape_prior.solver import TERMINATION
 from stages.common import (frames, kitti_root, load_basis, load_disparity, load_instances, load_points,
                            point_source_upstream)
 
 CODE_VERSION = 10
 
-BEYOND_REACH_VOXELS = 0.5
-"""A fit whose shape is more than this far (voxels) inside at a voxel beyond the basis's reach is
-``diverged``: L_dim does not see those voxels."""
-
-SHIFT_SETTLED_VOXELS = 0.1
-"""A shift step shorter than this (in voxels) settles a car without solving z again: its points
-would be sampled a tenth of a voxel from where they were."""
 
 
 @dataclass(frozen=True)
@@ -200,22 +192,25 @@ def _row(image_id: str, line: int, rec, k: int) -> dict:
             "iterations": 0, "termination": "", "fit_seconds": 0.0}
 
 
+def fit_settings(params: FitShapesParams, variant: str) -> FitSettings:
+    """The profile's fit settings for a point source (``pseudo_gt.variant``)."""
+    return FitSettings(params.k, FitWeights(params.w_pc, params.w_dim, params.w_z, params.w_free(variant)),
+                       params.reach_sigmas, params.max_iterations,
+                       (params.box_noise, params.box_margin) if params.size_prior else None,
+                       params.shift_sigma_xyz, params.shift_rounds, params.shift_settled)
+
+
 def fit_problem(basis, params: FitShapesParams, variant: str, rows: list[dict], points: list[np.ndarray],
                 free: list[np.ndarray] | None = None, shifts: np.ndarray | None = None):
     """The ``ShapeFitProblem`` fit-shapes solves for instance rows, their object-frame points and
-    free-space samples (``instance_inputs``): all in the basis frame (``in_basis_frame``), the
-    profile's weights (L_free's for the ``variant``), reach and priors, and each shape's
-    ``shifts`` (B, 3) in its box (the rows' ``shift`` by default; metres in the object frame,
-    which is the basis frame, as shifts and ``box_normalise`` exclude each other). The solver benchmark and the
-    tests rebuild the stage's problem with it."""
-    frames = [in_basis_frame(r, pts) for r, pts in zip(rows, points)]
-    free = None if free is None else [in_basis_frame(r, q)[0] for r, q in zip(rows, free)]
-    prior = basis.size_prior(params.k, params.box_noise, params.box_margin) if params.size_prior else None
+    free-space samples (``instance_inputs``), and each shape's ``shifts`` (B, 3) in its box (the
+    rows' ``shift`` by default). The solver benchmark and the tests rebuild the stage's problem
+    with it."""
     if shifts is None:
         shifts = np.array([r["shift"] for r in rows], float).reshape(-1, 3)
-    return ShapeFitProblem(basis, params.k, [f[0] for f in frames], np.array([f[1] for f in frames]).reshape(-1, 3),
-                           FitWeights(params.w_pc, params.w_dim, params.w_z, params.w_free(variant)),
-                           params.reach_sigmas, prior, free, shifts, params.shift_sigma_xyz)
+    dims = np.array([[r["h"], r["w"], r["l"]] for r in rows], float).reshape(-1, 3)
+    scales = np.array([r["shape_scale"] for r in rows], float).reshape(-1, 3)
+    return build_problem(basis, fit_settings(params, variant), points, dims, scales, free, shifts)
 
 
 def free_space_of(ctx: StageContext, rows: list[dict]) -> list[np.ndarray]:
@@ -327,8 +322,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 def _loss_columns(terms: dict[str, np.ndarray], i: int) -> dict[str, float]:
     """Instance i's row columns of ``ShapeFitProblem.terms``: each term and ``loss`` (the total)."""
-    columns = {key: float(terms[key][i]) for key in ("l_pc", "l_dim", "l_z", "l_free", "l_shift")}
-    return columns | {"loss": float(terms["total"][i])}
+    return {key: float(terms[key][i]) for key in TERM_KEYS} | {"loss": float(terms["total"][i])}
 
 
 def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.ndarray],
@@ -336,93 +330,24 @@ def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.
     """Fill in the rows of ``boxed`` instances: the terms at the prior's mean (where every fit
     starts, and the shape of those left without a fit), then one batched solve of those with
     enough points (``points_of`` and their free-space samples ``free_of``, keyed by row id)."""
-    p = ctx.params
     if not boxed:
         return
     none = np.zeros((0, 3))
-    problem = fit_problem(basis, p, ctx.extra["pseudo_gt"].variant, boxed, [points_of.get(id(r), none) for r in boxed],
+    variant = ctx.extra["pseudo_gt"].variant
+    problem = fit_problem(basis, ctx.params, variant, boxed, [points_of.get(id(r), none) for r in boxed],
                           [free_of.get(id(r), none) for r in boxed])
-    z0 = problem.start()
-    start = problem.terms(z0)
+    fits = fit_batch(problem, np.array([id(r) in points_of for r in boxed]), fit_settings(ctx.params, variant))
     for i, r in enumerate(boxed):
-        initial = _loss_columns(start, i)
-        r.update(initial, z=[float(v) for v in z0[i]], **{f"{key}_initial": v for key, v in initial.items()})
-    sel = np.flatnonzero([id(r) in points_of for r in boxed])
-    if not len(sel):
-        return
-    t0 = time.perf_counter()
-    res = least_squares_batched(lambda z, idx: problem.compressed(z, sel[idx]), z0[sel],
-                                max_iterations=p.max_iterations, chunk_size=512)
-    z_all = z0.copy()
-    z_all[sel] = res.x
-    fit = _Fit(res, problem.terms(res.x, sel), np.zeros((len(sel), 3)), problem.outside_reach_violation(z_all)[sel])
-    if p.shift_rounds:
-        _shift_rounds(ctx, problem, fit, sel)
-    seconds = (time.perf_counter() - t0) / len(sel)
-    for j, i in enumerate(sel):
+        initial = _loss_columns(fits.start_terms, i)
+        r.update(initial, z=[float(v) for v in fits.z0[i]], **{f"{key}_initial": v for key, v in initial.items()})
+    for j, i in enumerate(fits.fitted):
         r = boxed[i]
-        r.update(_loss_columns(fit.terms, j), z=[float(v) for v in fit.x[j]], shift=[float(v) for v in fit.shifts[j]],
-                 iterations=int(fit.iterations[j]), termination=TERMINATION[int(fit.termination[j])],
-                 fit_seconds=seconds)
-        if not fit.usable[j] or not np.isfinite(fit.terms["total"][j]):
-            r.update(status="diverged", reason=fit.messages[j])
-        elif fit.beyond[j] < -BEYOND_REACH_VOXELS:
-            r.update(status="diverged",
-                     reason=f"the shape is {-fit.beyond[j]:.2f} voxels inside at a voxel beyond the basis's reach "
-                            f"({p.reach_sigmas} sigma): raise fit_shapes.reach_sigmas")
-
-
-class _Fit:
-    """The fitted instances' state: solution, terms, shifts, iterations spent and how the
-    accepted solve ended, updated where a shift round improves on it."""
-
-    def __init__(self, res, terms: dict[str, np.ndarray], shifts: np.ndarray, beyond: np.ndarray) -> None:
-        self.x, self.terms, self.shifts, self.beyond = res.x.copy(), terms, shifts, beyond
-        self.iterations, self.termination = res.iterations.copy(), res.termination.copy()
-        self.usable = res.usable.copy()
-        self.messages = [res.message(j) for j in range(len(res.x))]
-
-    def take(self, which: np.ndarray, res, terms: dict[str, np.ndarray], shifts: np.ndarray,
-             beyond: np.ndarray, better: np.ndarray) -> None:
-        """A round solved the instances ``which``; those where ``better`` keep its results."""
-        self.iterations[which] += res.iterations  # every round's LM steps count
-        won = which[better]
-        for j in np.flatnonzero(better):
-            self.messages[which[j]] = res.message(j)
-        self.x[won], self.shifts[won], self.beyond[won] = res.x[better], shifts[better], beyond[better]
-        self.termination[won], self.usable[won] = res.termination[better], res.usable[better]
-        for key, v in self.terms.items():
-            v[won] = terms[key][better]
-
-
-def _shift_rounds(ctx: StageContext, problem, fit: _Fit, sel: np.ndarray) -> None:
-    """Move each fitted shape within its box (``shift_sigma``): per round, the shift that fits its
-    points at its current z (``ShapeFitProblem.shift_fit``), then z solved again at that shift;
-    an instance keeps the round's (shift, z) only if its whole L, L_dim and L_shift included,
-    went down, so no round makes a fit worse. A car stops when its shift step is shorter than
-    SHIFT_SETTLED_VOXELS or its round gained less than ``shift_settled`` of its objective.
-    ``sel``: where the fitted cars are in ``problem``."""
-    p = ctx.params
-    active, current, idx = np.arange(len(sel)), problem, sel  # current holds the active cars at idx
-    step_min = SHIFT_SETTLED_VOXELS * problem.basis.grid.voxel_size
-    for _ in range(p.shift_rounds):
-        shifts, step = current.shift_fit(fit.x[active], idx, start=fit.shifts[active])
-        far = (step.usable & np.isfinite(shifts).all(axis=1)
-               & (np.abs(shifts - fit.shifts[active]).max(axis=1) >= step_min))
-        active, idx, shifts = active[far], idx[far], shifts[far]
-        if not len(active):
-            break
-        trial = current.moved(idx, shifts)
-        res = least_squares_batched(trial.compressed, fit.x[active], max_iterations=p.max_iterations, chunk_size=512)
-        terms, beyond = trial.terms(res.x), trial.outside_reach_violation(res.x)
-        before = fit.terms["total"][active]
-        # Lower, and not by a shape that pokes out where L_dim does not look (which would be diverged).
-        better = res.usable & (terms["total"] < before) & (beyond >= -BEYOND_REACH_VOXELS)
-        fit.take(active, res, terms, shifts, beyond, better)
-        going = better & (terms["total"] < (1 - p.shift_settled) * before)
-        active, current, idx = active[going], trial, np.flatnonzero(going)
-        if not len(active):
-            break
+        r.update(_loss_columns(fits.terms, j), z=[float(v) for v in fits.x[j]],
+                 shift=[float(v) for v in fits.shifts[j]], iterations=int(fits.iterations[j]),
+                 termination=TERMINATION[int(fits.termination[j])], fit_seconds=fits.seconds)
+        why = fits.diverged(j, ctx.params.reach_sigmas)
+        if why is not None:
+            r.update(status="diverged", reason=why)
 
 
 def _finalize(ctx: StageContext, frames: list[dict]) -> dict:

@@ -43,9 +43,8 @@ from kitti.geometry import Boxes3D
 from kitti.formats import KittiLayout, read_calib
 from pipeline.stage import Stage, StageContext
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
-from shape_prior.fitting import in_basis_frame
 from shape_prior.render import in_view, mask_boxes, project_box, render_instances
-from shape_prior.surface import box_field, field_mesh
+from shape_prior.surface import fitted_mesh
 from stages.common import (frames, kitti_root, load_basis, load_disparity, load_instances, point_source_upstream,
                            pseudo_gt_preview)
 
@@ -91,28 +90,10 @@ def _renders(row: dict, params: RenderPseudoGtParams) -> bool:
 
 
 def instance_mesh(basis, row: dict, params: RenderPseudoGtParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """An instance's rendered mesh in its object frame (vertices, faces) and the vertices of its
-    fitted shape before the box cut (the L_dim ablation measures those): the field of its z (the
-    fitted code, or the prior's mean for an instance left without a fit), cut to its box when
-    ``clip_to_box``, divided by its fit's ``shape_scale`` and moved by its ``shift`` in the box."""
-    s = np.asarray(row["shape_scale"], float)  # basis frame -> this car's box (fit-shapes)
-    # The shape's offset in its box (object frame, metres; fit-shapes allows no shift with a
-    # shape_scale other than 1, so it is the basis frame's too).
-    shift = np.asarray(row["shift"], float)
-    field = basis.field(np.asarray(row["z"], float))
-    v, f = field_mesh(field, basis.grid)
-    uncut = v
-    if params.clip_to_box:
-        # The box in the basis frame (as the shape sees it, moved by -shift): x along l, y down
-        # from the bottom (y = 0), z along w.
-        _, (h, w, l) = in_basis_frame(row, np.zeros((0, 3)))
-        m = params.clip_margin * s
-        upper = np.array([l / 2, 0.0, w / 2]) + m - shift * s
-        lower = np.array([-l / 2, -h, -w / 2]) - m - shift * s
-        box = box_field(basis.grid, lower, upper)
-        if np.any(box > field):  # else the cut changes nothing: the same mesh
-            v, f = field_mesh(np.maximum(field, box), basis.grid)
-    return v / s + shift, f, uncut / s + shift
+    """An instance row's rendered mesh in its object frame (vertices, faces) and the vertices of
+    its fitted shape before the box cut (``shape_prior.surface.fitted_mesh``)."""
+    return fitted_mesh(basis, np.asarray(row["z"], float), (row["h"], row["w"], row["l"]), row["shape_scale"],
+                       row["shift"], params.clip_margin if params.clip_to_box else None)
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:

@@ -1,14 +1,15 @@
-"""Shared fixtures: one tiny-profile run of the data stages for the whole session."""
+"""Shared fixtures: one tiny-profile run of the data stages and one of the whole DAG, for the session."""
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
 
 from disprcnn.fixtures import FIXTURES_ENV, kitti_fixtures
 from pipeline.config import load_config
-from pipeline.runner import Pipeline
+from pipeline.runner import Pipeline, RunOptions
 from pipeline.store import Store
 
 FIXTURES = kitti_fixtures()
@@ -31,8 +32,6 @@ def tiny_pipeline(artifacts: Path, overrides: tuple[str, ...] = ()) -> Pipeline:
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Pipeline:
     """The tiny profile's synth-data and dataset stages, run once (2 workers, as `make` does)."""
-    from pipeline.runner import RunOptions
-
     pipe = tiny_pipeline(tmp_path_factory.mktemp("artifacts"))
     results = pipe.run("dataset", RunOptions(workers=2, quiet=True))
     assert [r.status for r in results] == ["published", "published"]
@@ -51,12 +50,30 @@ def kitti_fixtures() -> Path:
     return FIXTURES
 
 
-@pytest.fixture(scope="module")
-def store_copy(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest) -> Path:
-    """A private copy of the session's store (synth-data + dataset), so a test module's versions stay
-    in it."""
-    import shutil
-
-    root = tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1]) / "artifacts"
+@pytest.fixture(scope="session")
+def tiny_dag(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Pipeline:
+    """The whole tiny DAG (synth-data to evaluate, the profile's pob variant), run once for the
+    session on a copy of ``tiny_run``'s store. Tests read it; a test that adds or changes versions
+    works on a copy (``store_copy``, ``dag_copy``)."""
+    root = tmp_path_factory.mktemp("dag") / "artifacts"
     shutil.copytree(tiny_run.store.root, root, symlinks=True)
+    pipe = tiny_pipeline(root)
+    results = pipe.run("evaluate", RunOptions(workers=2, quiet=True))
+    assert all(r.status in ("published", "up to date") for r in results), [r.message for r in results]
+    return pipe
+
+
+@pytest.fixture(scope="module")
+def store_copy(tiny_dag: Pipeline, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest) -> Path:
+    """A private copy of the session's tiny DAG store, so a test module's new versions stay in it."""
+    root = tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1]) / "artifacts"
+    shutil.copytree(tiny_dag.store.root, root, symlinks=True)
+    return root
+
+
+@pytest.fixture()
+def dag_copy(tiny_dag: Pipeline, tmp_path: Path) -> Path:
+    """A copy of the session's tiny DAG store for one test."""
+    root = tmp_path / "artifacts"
+    shutil.copytree(tiny_dag.store.root, root, symlinks=True)
     return root

@@ -210,6 +210,7 @@ def test_training_converges_and_logs_a_stable_schema(tmp_path: Path) -> None:
     assert [r["step"] for r in rerun.log] == logged
 
 
+@pytest.mark.slow
 def test_kill_9_and_resume_matches_an_uninterrupted_run(tmp_path: Path) -> None:
     killed, reference = tmp_path / "killed", tmp_path / "reference"
     proc = subprocess.Popen([sys.executable, str(FIXTURE), str(killed), "--steps", "40", "--checkpoint-every", "5"],
@@ -316,6 +317,7 @@ def test_non_finite_loss_stops_before_update_and_checkpoint(tmp_path: Path) -> N
 # ---- torchrun ------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_match_one_process(tmp_path: Path) -> None:
     ddp, single = tmp_path / "ddp", tmp_path / "single"
     proc = subprocess.run(

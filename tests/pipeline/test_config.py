@@ -115,7 +115,21 @@ def test_unknown_section_and_missing_key(configs: Path, tmp_path: Path) -> None:
 def test_shipped_profiles_load() -> None:
     from stages import SCHEMA as REAL
 
-    for profile in ("tiny", "demo", "paper"):
+    for profile in ("tiny", "demo", "paper", "kitti"):
         cfg = load_config(profile, [], REAL)
         assert set(cfg.sections) == set(REAL)
     assert load_config("tiny", [], REAL)["synth_data"].n_train < load_config("demo", [], REAL)["synth_data"].n_train
+
+
+def test_the_paper_profile_is_the_papers_fit_and_kitti_our_recipe() -> None:
+    """paper = Disp R-CNN §3.3 (K = 5, w = 10/3, 1, 1, the plain prior, no extra terms); kitti
+    extends it with the project's real-data fit."""
+    from stages import SCHEMA as REAL
+
+    paper = load_config("paper", [], REAL)["fit_shapes"]
+    assert (paper.k, paper.w_pc, paper.w_dim, paper.w_z, paper.min_points) == (5, 10 / 3, 1.0, 1.0, 10)
+    assert not paper.size_prior and paper.shift_rounds == 0 and paper.w_free_lidar == paper.w_free_stereo == 0
+    assert not load_config("paper", [], REAL)["render_pseudo_gt"].clip_to_box
+    kitti = load_config("kitti", [], REAL)
+    assert kitti["fit_shapes"].k == 20 and kitti["fit_shapes"].size_prior and kitti["fit_shapes"].shift_rounds > 0
+    assert kitti["train_idisp"] == load_config("paper", [], REAL)["train_idisp"]  # the paper's networks

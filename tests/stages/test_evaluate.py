@@ -14,10 +14,8 @@ from stages.common import kitti_root, load_disparity, load_pseudo_gt
 
 
 @pytest.fixture(scope="module")
-def evaluated(tmp_path_factory: pytest.TempPathFactory):
-    pipe = tiny_pipeline(tmp_path_factory.mktemp("artifacts"))
-    pipe.run("evaluate", RunOptions(quiet=True))
-    return pipe, pipe.store.version_dir("evaluate", pipe.resolve("evaluate").version)
+def evaluated(tiny_dag):
+    return tiny_dag, tiny_dag.artifact("evaluate").root
 
 
 def test_lidar_projection_keeps_the_nearest_return() -> None:
@@ -178,7 +176,7 @@ def test_inspect_prints_the_tables(evaluated) -> None:
     assert "| method | reference |" in text and "## Runtime" in text
 
 
-def test_an_empty_split_is_a_clear_error(tmp_path: Path) -> None:
-    pipe = tiny_pipeline(tmp_path, ("evaluate.split=test",))
+def test_an_empty_split_is_a_clear_error(dag_copy: Path) -> None:
+    pipe = tiny_pipeline(dag_copy, ("evaluate.split=test",))
     with pytest.raises(ValueError, match="no usable frame in split 'test'"):
         pipe.run("evaluate", RunOptions(quiet=True))

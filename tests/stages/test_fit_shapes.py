@@ -344,6 +344,7 @@ def _comparable(out) -> list[dict]:
     return [{k: v for k, v in r.items() if k != "fit_seconds"} for r in load_instances(out)]
 
 
+@pytest.mark.slow
 def test_kill_9_then_resume_equals_an_uninterrupted_run(runs, store_copy: Path, tmp_path: Path) -> None:
     overrides = ("pseudo_gt.variant=vob", "fit_shapes.chunk_size=1")
     clean_root, killed_root = tmp_path / "clean", tmp_path / "killed"
@@ -402,7 +403,7 @@ def test_preview_draws_an_instance_and_refuses_an_unknown_one(runs, tmp_path: Pa
 
 def test_box_normalise_scales_each_car_onto_the_reference_box(runs, store_copy: Path) -> None:
     from shape_prior.pca import ShapeBasis
-    from shape_prior.fitting import in_basis_frame
+    from stages.common import in_basis_frame
 
     assert all(r["shape_scale"] == [1.0, 1.0, 1.0] for r in load_instances(runs["vob"][1]))  # the default
     pipe, out = run_fit(store_copy, "pseudo_gt.variant=vob", "fit_shapes.box_normalise=true")

@@ -307,6 +307,7 @@ def test_resolution_of_versions_follows_the_seed(tmp_path: Path) -> None:
     assert a.resolve("dataset").version != b.resolve("dataset").version
 
 
+@pytest.mark.slow
 def test_kill_9_then_resume_equals_an_uninterrupted_run(tmp_path: Path) -> None:
     overrides = ("synth_data.chunk_size=1", "synth_data.n_train=4", "synth_data.n_val=1")
     clean = tiny_pipeline(tmp_path / "clean", overrides)
@@ -401,6 +402,7 @@ def test_inspect_png_draws_the_frame_with_its_boxes(tiny_run, tmp_path: Path) ->
         assert drawn[y1:y2 + 1, x1].mean() > 0.5
 
 
+@pytest.mark.slow
 def test_two_concurrent_shard_processes_publish_the_unsharded_result(tmp_path: Path, tiny_synth_root: Path) -> None:
     art = tmp_path / "artifacts"
     base = [sys.executable, "-c", "from disprcnn.cli import main; main()", "synth-data", "--profile", "tiny",

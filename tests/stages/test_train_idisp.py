@@ -45,7 +45,7 @@ class Run:
 
 @pytest.fixture(scope="module")
 def run(store_copy: Path) -> Run:
-    return Run(store_copy)
+    return Run(store_copy)  # the session's tiny DAG: every stage here is up to date
 
 
 def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
@@ -239,6 +239,7 @@ def _checkpoints(store: Path) -> list[Path]:
     return sorted(store.glob("train-idisp/.partial-*/checkpoints/step_*.pt"))
 
 
+@pytest.mark.slow
 def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, run: Run, tmp_path: Path) -> None:
     store = tmp_path / "artifacts"
     shutil.copytree(store_copy, store, symlinks=True)
@@ -266,10 +267,11 @@ def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, r
     assert [r["step"] for r in log] == list(range(20, 401, 20))
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_trains_the_tiny_profile(store_copy: Path, run: Run, tmp_path: Path) -> None:
     store = tmp_path / "artifacts"
     shutil.copytree(store_copy, store, symlinks=True)
-    pipe = tiny_pipeline(store, ("train_idisp.nproc=2",))
+    pipe = tiny_pipeline(store, ("train_idisp.nproc=2", "train_idisp.threads=1"))
     result = pipe.run("train-idisp", RunOptions(quiet=True))[-1]
     assert result.status == "published", result.message
     steps = pipe.config["train_idisp"].steps
