@@ -23,8 +23,7 @@ VARIANT ?=
 NPROC ?=
 THREADS_PER_PROC = $(shell n=$$(nproc); t=$$((n / $(NPROC))); [ $$t -ge 1 ] && echo $$t || echo 1)
 PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIANT), --set 'pseudo_gt.variant=$(VARIANT)')$(if \
-	$(NPROC), --set 'train_idisp.nproc=$(NPROC)' --set 'train_fullframe.nproc=$(NPROC)' \
-	--set 'train_idisp.threads=$(THREADS_PER_PROC)' --set 'train_fullframe.threads=$(THREADS_PER_PROC)')
+	$(NPROC), --set 'training.nproc=$(NPROC)' --set 'training.threads=$(THREADS_PER_PROC)')
 STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \

@@ -432,7 +432,7 @@ def kitti_eval(pipe, n_frames: int = 3769, per_frame: int = 15) -> dict:
 def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
     """Per frame: iDispNet on all of a frame's car RoIs (crop-and-align, the network, the map back
     to the image) against the full-frame network on the whole padded frame, both with the
-    profile's width and depth (train_idisp.network; train_fullframe.network and max_disp), on the
+    profile's width and depth ([idispnet]; the full-frame network with train_fullframe.max_disp), on the
     synthetic val frames with the most cars. The RoIs are the labelled cars' 3D boxes projected
     into both cameras (the crops have one size whatever the boxes, so the cost is the same). Runtime does not depend on the weights, so both networks are freshly built."""
     import torch
@@ -440,7 +440,8 @@ def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
     from networks.idispnet import IDispNet
     from networks.instance_data import frame_rois, image_tensor, normalise
     from networks.roi_align import crop_pair, to_full_frame
-    from networks.tasks import network_config, predict_full_frame
+    from networks.tasks import predict_full_frame
+    from stages.common import full_frame_network
     from kitti.geometry import Boxes3D
     from kitti.formats import KittiLayout, read_calib, read_image, read_label, read_split
     from shape_prior.render import project_box
@@ -448,9 +449,8 @@ def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
     torch.set_num_threads(threads)
     _, root = _synth_root(pipe)
     layout = KittiLayout(root)
-    cfg_roi = network_config(pipe.config["train_idisp"].network)
-    ff = pipe.config["train_fullframe"]
-    cfg_full = network_config(ff.network, min_disp=0, max_disp=ff.max_disp)
+    cfg_roi = pipe.config["idispnet"]
+    cfg_full = full_frame_network(cfg_roi, pipe.config["train_fullframe"].max_disp)
     roi_net, full_net = IDispNet.from_config(cfg_roi).eval(), IDispNet.from_config(cfg_full).eval()
 
     def cars(image_id: str) -> list:
@@ -485,9 +485,9 @@ def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
     roi_mean, full_mean = float(np.mean(roi_s)), float(np.mean(full_s))
     return {"frames": len(ids), "image_size": [int(h), int(w)], "threads": threads,
             "rois_per_frame": round(float(np.mean(n_rois)), 2),
-            "idispnet": {"network": pipe.config["train_idisp"].network, "roi_size": cfg_roi.roi_size,
+            "idispnet": {"base_channels": cfg_roi.base_channels, "roi_size": cfg_roi.roi_size,
                          "disparities": cfg_roi.num_disparities, "seconds_per_frame": round(roi_mean, 4)},
-            "full_frame": {"network": ff.network, "disparities": cfg_full.num_disparities,
+            "full_frame": {"base_channels": cfg_full.base_channels, "disparities": cfg_full.num_disparities,
                            "seconds_per_frame": round(full_mean, 4)},
             "speedup": round(full_mean / roi_mean, 2) if roi_mean else None}
 

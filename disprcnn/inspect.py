@@ -104,7 +104,7 @@ def inspect_version(artifact: Artifact) -> str:
     for sec, values in (m.get("reads") or {}).items():
         lines += [f"    ({sec}) {k} = {_fmt(v)}" for k, v in values.items()]
     if m.get("items"):
-        lines.append(f"  items: {m['items']['total']} ({_fmt(m['items']['by_status'])})")
+        lines.append(f"  items: {m['items']['total']} ({_fmt(m['items']['by_status'])}), chunk size: {m.get('chunk_size')}")
     if m.get("summary"):
         lines.append("  summary:")
         lines += [f"    {k}: {_fmt(v)}" for k, v in m["summary"].items()]

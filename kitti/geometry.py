@@ -386,11 +386,7 @@ class Boxes3D:
         p = _points(points, "points")
         out = np.zeros((p.shape[0], len(self)), dtype=bool)
         for n in range(len(self)):  # per box keeps memory at O(M), boxes per frame are few
-            x, y, z = self.rect_to_object(p, n).T
-            h, w, l = self._a[n, 3:6]
-            out[:, n] = (np.abs(x) <= l / 2 + enlarge) & (np.abs(z) <= w / 2 + enlarge) & (y >= -h - enlarge) & (
-                y <= enlarge
-            )
+            out[:, n] = in_object_box(self.rect_to_object(p, n), self._a[n, 3:6], enlarge)
         return out
 
     def project(
@@ -551,3 +547,27 @@ def lidar_disparity(points_rect: np.ndarray, calib, height: int, width: int, min
     disp = np.zeros((height, width))
     disp[v[order], u[order]] = calib.fu * calib.baseline / z[order]
     return disp
+
+
+def hwl_to_xyz(dims_hwl) -> np.ndarray:
+    """A box's KITTI dimensions (h, w, l) as its extents along the object frame's axes: x along the
+    length, y (down) along the height, z across (the width)."""
+    h, w, l = np.asarray(dims_hwl, float)
+    return np.array([l, h, w])
+
+
+def xyz_to_hwl(extents_xyz) -> np.ndarray:
+    """The inverse of ``hwl_to_xyz``: object-frame extents (x, y, z) as KITTI's (h, w, l)."""
+    x, y, z = np.asarray(extents_xyz, float)
+    return np.array([y, z, x])
+
+
+def in_object_box(points_obj: np.ndarray, dims_hwl, enlarge: float = 0.0, floor: float | None = None) -> np.ndarray:
+    """(N,) bool: object-frame points (origin at the box's bottom centre, y down) inside a box of
+    (h, w, l), boundaries included, every half-extent and the top enlarged by ``enlarge`` metres.
+    ``floor``: the largest y kept (the bottom face; default ``enlarge``, below it)."""
+    p = np.asarray(points_obj, float).reshape(-1, 3)
+    h, w, l = (float(v) for v in dims_hwl)
+    floor = enlarge if floor is None else floor
+    return ((np.abs(p[:, 0]) <= l / 2 + enlarge) & (np.abs(p[:, 2]) <= w / 2 + enlarge)
+            & (p[:, 1] >= -h - enlarge) & (p[:, 1] <= floor))

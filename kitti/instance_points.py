@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kitti.geometry import Boxes3D, Calibration
+from kitti.geometry import Boxes3D, Calibration, in_object_box
 
 
 def in_box_mask(rect_points: np.ndarray, box: Boxes3D, enlarge: float, ground_clearance: float
@@ -20,10 +20,7 @@ def in_box_mask(rect_points: np.ndarray, box: Boxes3D, enlarge: float, ground_cl
     p = np.asarray(rect_points, np.float64).reshape(-1, 3)
     with np.errstate(invalid="ignore"):
         obj = box.rect_to_object(np.where(np.isfinite(p), p, 0.0), 0)
-        h, w, l = box.dimensions[0]
-        keep = (np.all(np.isfinite(p), axis=1) & (np.abs(obj[:, 0]) <= l / 2 + enlarge)
-                & (np.abs(obj[:, 2]) <= w / 2 + enlarge) & (obj[:, 1] >= -h - enlarge)
-                & (obj[:, 1] <= -ground_clearance))
+        keep = np.all(np.isfinite(p), axis=1) & in_object_box(obj, box.dimensions[0], enlarge, -ground_clearance)
     return keep, obj
 
 

@@ -33,14 +33,6 @@ PAYLOAD = "payload.pt"
 SPEC = "spec.json"
 
 
-def network_config(preset: str, **overrides) -> IDispNetConfig:
-    """``IDispNetConfig.<preset>()`` (tiny, demo or paper) with some fields replaced."""
-    if preset not in ("tiny", "demo", "paper"):
-        raise ValueError(f"network preset must be tiny, demo or paper, got {preset!r}")
-    base = getattr(IDispNetConfig, preset)()
-    return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
-
-
 class RoITask:
     """iDispNet on RoI samples; validation reports EPE in image pixels (crop EPE times w / S)."""
 

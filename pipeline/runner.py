@@ -24,9 +24,13 @@ from tqdm import tqdm
 from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, ArtifactError
 from pipeline.config import Config, params_to_dict
-from pipeline.stage import Stage, StageContext, check_dag
+from pipeline.stage import Stage, StageContext, check_dag, unversioned_removed
 from pipeline.store import (CHUNKS_DIR, MANIFEST_SCHEMA, LockedError, Store, atomic_write_json, file_lock, now_iso,
                             remove_temp_files, version_id)
+
+
+# The profile section that holds each per-item stage's chunk size (by the stage's section name).
+CHUNK_SIZE_SECTION = "chunk_size"
 
 
 class OptionError(ValueError):
@@ -126,8 +130,7 @@ class Pipeline:
         inputs = {up: self.resolve(up).version for up in st.upstream_for(self.config)}
         reads = {sec: self._versioned_section(sec) for sec in st.reads}
         fingerprint = st.fingerprint(params) if st.fingerprint else None
-        keyed = {k: v for k, v in params_to_dict(params).items() if k not in st.unversioned}
-        version = version_id(st.name, keyed, inputs, fingerprint, st.code_version, reads)
+        version = version_id(st.name, st.versioned_keys(params), inputs, fingerprint, st.code_version, reads)
         res = Resolved(st, version, params, inputs, reads, fingerprint)
         self._resolved[name] = res
         return res
@@ -135,8 +138,13 @@ class Pipeline:
     def _versioned_section(self, section: str) -> dict:
         """A section as another stage reading it sees it: without its owner's unversioned keys."""
         owners = [st for st in self.stages.values() if st.section == section]
-        skip = set(owners[0].unversioned) if owners else set()
-        return {k: v for k, v in params_to_dict(self.config[section]).items() if k not in skip}
+        return unversioned_removed(self.config[section], owners[0].unversioned if owners else ())
+
+    def chunk_size(self, st: Stage) -> int:
+        """Items per chunk of a per-item stage: the profile's ``[chunk_size]`` entry for its section
+        (scheduling only, in no version id), else the stage's declared default."""
+        sizes = self.config.sections.get(CHUNK_SIZE_SECTION)
+        return int(getattr(sizes, st.section, st.chunk_size) if sizes is not None else st.chunk_size)
 
     def ancestors(self, name: str) -> list[str]:
         """``name`` and everything upstream of it, in run order."""
@@ -256,7 +264,7 @@ class Pipeline:
         items = st.items(ctx)
         if len(set(items)) != len(items):
             raise RuntimeError(f"stage {st.name}: items() returned duplicate ids")
-        size = st.chunk_size_for(ctx.params)
+        size = self.chunk_size(st)
         return [items[i : i + size] for i in range(0, len(items), size)]
 
     def _done_chunks(self, ctx: StageContext, chunks: list[list[str]]) -> set[int]:
@@ -385,6 +393,7 @@ class Pipeline:
             "wall_seconds": round(wall, 3),
             "work_seconds": round(work, 3),
             "items": items,
+            "chunk_size": self.chunk_size(res.stage) if res.stage.per_item else None,
             "summary": summary,
             "status": "complete",
             "outputs": {o.name: {"pattern": o.pattern, "kind": o.kind} for o in res.stage.outputs},

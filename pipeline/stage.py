@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from pipeline.catalog import Artifact, Output, check_outputs
+from pipeline.config import params_to_dict
 
 
 @dataclass(frozen=True)
@@ -80,10 +81,12 @@ class Stage:
     finalize: Callable[[StageContext, list[dict]], dict] | None = None
     fingerprint: Callable[[Any], str | None] | None = None
     preview: Callable[..., None] | None = None  # preview(artifact, png_path, item=, instance=)
-    chunk_size: Callable[[Any], int] | int = 8
+    # Items per chunk when the profile's [chunk_size] section names none for this stage's section.
+    chunk_size: int = 8
     description: str = ""
-    # Params that change how the work is scheduled but never what it produces (e.g. chunk_size):
+    # Params that change how the work is reported but never what it produces (e.g. val_every):
     # recorded in the manifest, left out of the version id, so changing them reuses the output.
+    # A params class may list more in its ``UNVERSIONED`` class attribute.
     unversioned: Sequence[str] = ()
 
     def __post_init__(self) -> None:
@@ -97,6 +100,8 @@ class Stage:
         check_outputs(self.name, self.outputs)
         if not dataclasses.is_dataclass(self.params_cls):
             raise ValueError(f"stage {self.name}: params_cls must be a dataclass")
+        if self.chunk_size < 1:
+            raise ValueError(f"stage {self.name}: chunk size must be >= 1")
         unknown = set(self.unversioned) - {f.name for f in dataclasses.fields(self.params_cls)}
         if unknown:
             raise ValueError(f"stage {self.name}: unversioned names unknown params {sorted(unknown)}")
@@ -109,11 +114,15 @@ class Stage:
         up = self.upstream(config) if callable(self.upstream) else self.upstream
         return tuple(up)
 
-    def chunk_size_for(self, params: Any) -> int:
-        size = self.chunk_size(params) if callable(self.chunk_size) else self.chunk_size
-        if size < 1:
-            raise ValueError(f"stage {self.name}: chunk size must be >= 1")
-        return int(size)
+    def versioned_keys(self, params: Any) -> dict:
+        """The params that enter the version id: all but ``unversioned`` and the class's ``UNVERSIONED``."""
+        return unversioned_removed(params, self.unversioned)
+
+
+def unversioned_removed(params: Any, extra: Sequence[str] = ()) -> dict:
+    """A params dataclass as a dict without the keys that never change an output."""
+    skip = set(extra) | set(getattr(type(params), "UNVERSIONED", ()))
+    return {k: v for k, v in params_to_dict(params).items() if k not in skip}
 
 
 def check_dag(stages: Sequence[Stage], config: Any) -> list[str]:

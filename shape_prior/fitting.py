@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kitti.geometry import hwl_to_xyz, xyz_to_hwl
 from shape_prior.objective import FitWeights, ShapeFitProblem
 from shape_prior.solver import least_squares_batched
 
@@ -33,16 +34,13 @@ TERM_KEYS = ("l_pc", "l_dim", "l_z", "l_free", "l_shift")
 def shape_scale(dims_hwl: np.ndarray, reference_hwl: tuple[float, float, float]) -> np.ndarray:
     """(x, y, z) factors that take a box of ``dims_hwl`` (h, w, l) onto the reference box: the
     object frame (x along l, y along h, z along w) into the basis frame."""
-    h, w, l = np.asarray(dims_hwl, float)
-    rh, rw, rl = reference_hwl
-    return np.array([rl / l, rh / h, rw / w])
+    return hwl_to_xyz(reference_hwl) / hwl_to_xyz(dims_hwl)
 
 
 def to_basis_frame(points: np.ndarray, dims_hwl, scale) -> tuple[np.ndarray, np.ndarray]:
     """Object-frame points and a box (h, w, l) as a fit with per-axis ``scale`` (x, y, z) sees them."""
     s = np.asarray(scale, float)
-    h, w, l = (float(v) for v in dims_hwl)
-    return np.asarray(points, float) * s, np.array([h * s[1], w * s[2], l * s[0]])
+    return np.asarray(points, float) * s, xyz_to_hwl(hwl_to_xyz(dims_hwl) * s)
 
 
 @dataclass(frozen=True)

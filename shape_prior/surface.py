@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from kitti.geometry import hwl_to_xyz
 from shape_prior.grid import VoxelGrid
 
 
@@ -113,7 +114,7 @@ def fitted_mesh(basis, z: np.ndarray, dims_hwl, scale, shift, clip_margin: float
     uncut = v
     if clip_margin is not None:
         # The box in the basis frame: x along l, y down from the bottom (y = 0), z along w.
-        h, w, l = float(dims_hwl[0]) * s[1], float(dims_hwl[1]) * s[2], float(dims_hwl[2]) * s[0]
+        l, h, w = hwl_to_xyz(dims_hwl) * s
         m = clip_margin * s
         upper = np.array([l / 2, 0.0, w / 2]) + m - shift * s
         lower = np.array([-l / 2, -h, -w / 2]) - m - shift * s

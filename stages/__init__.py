@@ -3,13 +3,16 @@ from __future__ import annotations
 
 from stages import (cad_library, dataset, evaluate, fit_shapes, init_disparity, predict_fullframe, predict_idisp,
                     render_pseudo_gt, shape_basis, synth_data, train_fullframe, train_idisp)
-from stages.common import PseudoGtParams
+from networks.idispnet import IDispNetConfig
+from stages.common import ChunkSizes, PseudoGtParams, TrainingParams
 
 STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE, init_disparity.STAGE,
           fit_shapes.STAGE, render_pseudo_gt.STAGE, train_idisp.STAGE, predict_idisp.STAGE, train_fullframe.STAGE,
           predict_fullframe.STAGE, evaluate.STAGE)
 
-# Profile sections: one per stage, plus [pseudo_gt] (the point source), read by fit-shapes and
-# render-pseudo-gt.
-SCHEMA: dict[str, type] = {st.section: st.params_cls for st in STAGES} | {"pseudo_gt": PseudoGtParams}
+# Profile sections: one per stage, plus those several stages read: [pseudo_gt] (the point source, for
+# fit-shapes and render-pseudo-gt), [idispnet] (the network's architecture) and [training] (the
+# optimiser and its schedule) for both trainings; and [chunk_size], how per-item work is split.
+SCHEMA: dict[str, type] = {st.section: st.params_cls for st in STAGES} | {
+    "pseudo_gt": PseudoGtParams, "idispnet": IDispNetConfig, "training": TrainingParams, "chunk_size": ChunkSizes}
 

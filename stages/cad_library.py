@@ -62,7 +62,6 @@ class CadParams:
     height_mean: float
     height_std: float
     strict: bool
-    chunk_size: int
 
     def __post_init__(self) -> None:
         if self.n_models < 0 or (not self.dir and self.n_models < 2):
@@ -73,8 +72,6 @@ class CadParams:
             raise ValueError("unit_scale and the size means must be positive, the size stds >= 0")
         if max(2 * s / m for s, m in zip(stds, means)) >= 1:
             raise ValueError("a size std must be below half its mean (draws are clipped to 2 sigma)")
-        if self.chunk_size < 1:
-            raise ValueError("chunk_size must be >= 1")
         parse_axes(self.axes)  # a bad mapping fails when the profile loads
 
 
@@ -247,7 +244,6 @@ STAGE = Stage(
     finalize=_finalize,
     fingerprint=fingerprint_folder,
     preview=_preview,
-    chunk_size=lambda p: p.chunk_size,
-    unversioned=("chunk_size",),
+    chunk_size=10,
     description="CAD meshes in the object frame: procedural cars, or a user's folder (cad.dir).",
 )

@@ -6,16 +6,17 @@ rows, so a damaged file is reported with its path by the handle.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 
 from networks.idispnet import IDispNet, IDispNetConfig
-from networks.tasks import network_config
 from networks.training import TrainSchedule, latest_checkpoint_in, load_model_weights
 from pipeline.catalog import Artifact, ArtifactError, MissingArtifactError, Output
+from pipeline.config import ConfigError
 from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
 from viz.previews import colorize, loss_curves, pseudo_gt_frame
 from shape_prior.fitting import to_basis_frame
@@ -172,46 +173,72 @@ def pseudo_gt_instances(render: Artifact) -> dict[str, list[dict]]:
 
 @dataclass(frozen=True)
 class TrainingParams:
-    """The fields both network-training stages share."""
+    """``[training]``: what both network trainings share (train-idisp, train-fullframe)."""
 
-    network: str  # IDispNetConfig preset: tiny | demo | paper
-    # torch's intra-op threads per training process: the weights' bytes depend on it (versioned)
-    threads: int
-    steps: int
-    batch_size: int  # global: split across nproc processes
     lr: float
     warmup_steps: int
     weight_decay: float
     min_lr_ratio: float
     jitter: float  # photometric augmentation strength (brightness and contrast), 0 = off
-    nproc: int  # processes; > 1 runs under torchrun
     seed: int
+    nproc: int  # processes; > 1 runs under torchrun
+    # torch's intra-op threads per training process: the weights' bytes depend on it
+    threads: int
     checkpoint_every: int
     keep_checkpoints: int
     log_every: int
-    val_every: int
+
+    # Scheduling and reporting: recorded in the manifest, never part of a version id.
+    UNVERSIONED: ClassVar[tuple[str, ...]] = ("checkpoint_every", "keep_checkpoints", "log_every")
 
     def __post_init__(self) -> None:
-        network_config(self.network)
-        if self.threads < 1:
-            raise ValueError("threads must be >= 1")
-        if self.nproc < 1:
-            raise ValueError("nproc must be >= 1")
+        if self.nproc < 1 or self.threads < 1:
+            raise ValueError("nproc and threads must be >= 1")
         if not 0 <= self.jitter < 1:
             raise ValueError("jitter must be in [0, 1)")
-        if self.batch_size % self.nproc:
-            raise ValueError(f"batch_size {self.batch_size} must divide by nproc {self.nproc}")
-        self.schedule()  # validates the rest
+        self.schedule(steps=self.warmup_steps + 1, batch_size=self.nproc, val_every=0)  # validates the rest
 
-    def schedule(self) -> TrainSchedule:
-        return TrainSchedule(steps=self.steps, batch_size=self.batch_size, lr=self.lr, warmup_steps=self.warmup_steps,
+    def schedule(self, steps: int, batch_size: int, val_every: int) -> TrainSchedule:
+        """The training loop's schedule for a stage's ``steps``, global ``batch_size`` and ``val_every``
+        (a ConfigError when the two sections do not fit together)."""
+        if batch_size % self.nproc:
+            raise ConfigError(f"batch_size {batch_size} must divide by training.nproc {self.nproc}")
+        try:
+            return self._schedule(steps, batch_size, val_every)
+        except ValueError as err:
+            raise ConfigError(f"[training] with steps = {steps}: {err}") from None
+
+    def _schedule(self, steps: int, batch_size: int, val_every: int) -> TrainSchedule:
+        return TrainSchedule(steps=steps, batch_size=batch_size, lr=self.lr, warmup_steps=self.warmup_steps,
                              weight_decay=self.weight_decay, min_lr_ratio=self.min_lr_ratio,
                              checkpoint_every=self.checkpoint_every, log_every=self.log_every,
-                             val_every=self.val_every, keep_checkpoints=self.keep_checkpoints, seed=self.seed)
+                             val_every=val_every, keep_checkpoints=self.keep_checkpoints, seed=self.seed)
 
 
-# Scheduling and reporting only: the weights do not depend on them.
-TRAINING_UNVERSIONED = ("checkpoint_every", "keep_checkpoints", "log_every", "val_every")
+def full_frame_network(idispnet: IDispNetConfig, max_disp: int) -> IDispNetConfig:
+    """The full-frame baseline's network: iDispNet's architecture over the range [0, max_disp)."""
+    return dataclasses.replace(idispnet, min_disp=0, max_disp=max_disp)
+
+
+@dataclass(frozen=True)
+class ChunkSizes:
+    """``[chunk_size]``: items per chunk of each per-item stage (by its section). How the work is
+    split across workers and resumed after a kill, never what it produces: no version id holds it."""
+
+    synth_data: int
+    dataset: int
+    cad: int
+    shape_basis: int
+    init_disparity: int
+    fit_shapes: int
+    render_pseudo_gt: int
+    predict_idisp: int
+    predict_fullframe: int
+
+    def __post_init__(self) -> None:
+        bad = [f.name for f in dataclasses.fields(self) if getattr(self, f.name) < 1]
+        if bad:
+            raise ValueError(f"chunk sizes must be >= 1: {', '.join(bad)}")
 
 
 def training_preview(trained: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:

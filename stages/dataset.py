@@ -35,11 +35,6 @@ SPLIT_NAMES = ("train", "val", "trainval", "test")
 @dataclass(frozen=True)
 class DatasetParams:
     root: str
-    chunk_size: int
-
-    def __post_init__(self) -> None:
-        if self.chunk_size < 1:
-            raise ValueError("chunk_size must be >= 1")
 
 
 def _upstream(config) -> tuple[str, ...]:
@@ -206,7 +201,6 @@ STAGE = Stage(
     finalize=_finalize,
     fingerprint=fingerprint_root,
     preview=_preview,
-    chunk_size=lambda p: p.chunk_size,
-    unversioned=("chunk_size",),
+    chunk_size=50,
     description="Validate and index the KITTI root (synthetic, or dataset.root) for every later stage.",
 )

@@ -67,7 +67,7 @@ import numpy as np
 
 from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
-from kitti.geometry import Boxes3D
+from kitti.geometry import Boxes3D, hwl_to_xyz
 from kitti.instance_points import FramePoints, FrameRays, disparity_points, points_in_object_frame, subsample
 from kitti.formats import KittiFormatError, KittiLayout, read_calib, read_label, read_velodyne_finite
 from viz.previews import fit_views
@@ -116,15 +116,14 @@ class FitShapesParams:
     # A round that lowers a car's objective by less than this share ends its rounds (kept, settled).
     shift_settled: float
     seed: int
-    chunk_size: int
 
     def __post_init__(self) -> None:
         if self.k < 1 or self.min_points < 0 or self.max_points < max(1, self.min_points):
             raise ValueError("k >= 1 and 0 <= min_points <= max_points required")
         if min(self.w_pc, self.w_dim, self.w_z) < 0 or self.w_pc == 0:
             raise ValueError("weights must be >= 0 and w_pc > 0")
-        if self.box_enlarge < 0 or self.max_iterations < 1 or self.reach_sigmas <= 0 or self.chunk_size < 1:
-            raise ValueError("box_enlarge >= 0, max_iterations >= 1, reach_sigmas > 0, chunk_size >= 1 required")
+        if self.box_enlarge < 0 or self.max_iterations < 1 or self.reach_sigmas <= 0:
+            raise ValueError("box_enlarge >= 0, max_iterations >= 1, reach_sigmas > 0 required")
         if len(self.box_noise) != 3 or not all(np.isfinite(v) and v >= 0 for v in self.box_noise):
             raise ValueError("box_noise must be three standard deviations >= 0 in metres (h, w, l), "
                              f"got {self.box_noise}")
@@ -150,8 +149,7 @@ class FitShapesParams:
     @property
     def shift_sigma_xyz(self) -> tuple[float, float, float] | None:
         """``shift_sigma`` along the object frame's x (l), y (h), z (w); None when shifts are off."""
-        h, w, l = self.shift_sigma
-        return (l, h, w) if self.shift_rounds else None
+        return tuple(float(v) for v in hwl_to_xyz(self.shift_sigma)) if self.shift_rounds else None
 
     def w_free(self, variant: str) -> float:
         """L_free's weight for a point source (``pseudo_gt.variant``)."""
@@ -415,7 +413,6 @@ STAGE = Stage(
     process=_process,
     finalize=_finalize,
     preview=_preview,
-    chunk_size=lambda p: p.chunk_size,
-    unversioned=("chunk_size",),
+    chunk_size=25,
     description="Per-car shape codes fitted to LiDAR (vob) or stereo (pob) points with a batched LM solver.",
 )

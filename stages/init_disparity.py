@@ -59,7 +59,6 @@ class InitDisparityParams:
     p2_scale: int
     lr_check: bool
     lr_max_diff: float
-    chunk_size: int
 
     def __post_init__(self) -> None:
         # A multiple of 16 (OpenCV would round up silently) and <= 256 (KITTI's 16-bit PNG range).
@@ -73,8 +72,6 @@ class InitDisparityParams:
             raise ValueError("need 0 < p1_scale < p2_scale (SGBM requires P1 < P2)")
         if self.lr_max_diff < 0:
             raise ValueError("lr_max_diff must be >= 0 pixels")
-        if self.chunk_size < 1:
-            raise ValueError("chunk_size must be >= 1")
 
     def sgbm_kwargs(self) -> dict:
         return {"num_disparities": self.num_disparities, "block_size": self.block_size,
@@ -211,7 +208,6 @@ STAGE = Stage(
     finalize=_finalize,
     fingerprint=fingerprint_source,
     preview=disparity_preview,
-    chunk_size=lambda p: p.chunk_size,
-    unversioned=("chunk_size",),
+    chunk_size=10,
     description="Full-frame disparity for the LiDAR-free pseudo-GT: SGBM with a left-right check, or a folder of maps.",
 )

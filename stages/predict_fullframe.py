@@ -32,11 +32,10 @@ class PredictFullFrameParams:
     max_frames: int  # 0 = every frame of the split
     # torch's intra-op threads per worker process: the maps' bytes depend on it (versioned)
     threads: int
-    chunk_size: int
 
     def __post_init__(self) -> None:
-        if not self.split or self.max_frames < 0 or self.chunk_size < 1 or self.threads < 1:
-            raise ValueError("split must be named, max_frames >= 0, threads and chunk_size >= 1")
+        if not self.split or self.max_frames < 0 or self.threads < 1:
+            raise ValueError("split must be named, max_frames >= 0 and threads >= 1")
 
 
 def _items(ctx: StageContext) -> list[str]:
@@ -93,7 +92,6 @@ STAGE = Stage(
     process=_process,
     finalize=_finalize,
     preview=disparity_preview,
-    chunk_size=lambda p: p.chunk_size,
-    unversioned=("chunk_size",),
+    chunk_size=5,
     description="The full-frame baseline network's disparity over whole frames (Table 2's PSMNet row).",
 )

@@ -42,12 +42,11 @@ class PredictIDispParams:
     threads: int
     batch_size: int  # RoIs per forward pass
     resample: str  # crop grid -> image: "nearest" or "bilinear" (among valid crop pixels)
-    chunk_size: int
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "splits", tuple(self.splits))
-        if not self.splits or self.batch_size < 1 or self.chunk_size < 1 or self.threads < 1:
-            raise ValueError("splits must be named, threads, batch_size and chunk_size >= 1")
+        if not self.splits or self.batch_size < 1 or self.threads < 1:
+            raise ValueError("splits must be named, threads and batch_size >= 1")
         if self.resample not in ("nearest", "bilinear"):
             raise ValueError(f"resample must be nearest or bilinear, got {self.resample!r}")
 
@@ -168,7 +167,7 @@ STAGE = Stage(
     process=_process,
     finalize=_finalize,
     preview=_preview,
-    chunk_size=lambda p: p.chunk_size,
-    unversioned=("chunk_size", "batch_size"),
+    chunk_size=25,
+    unversioned=("batch_size",),
     description="iDispNet instance disparity -> full-frame disparity on masks -> instance point clouds.",
 )

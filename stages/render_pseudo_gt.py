@@ -39,7 +39,7 @@ import numpy as np
 from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
 from kitti.disparity_metrics import DisparityAccumulator, mask_iou, mean_mask_iou
-from kitti.geometry import Boxes3D
+from kitti.geometry import Boxes3D, in_object_box
 from kitti.formats import KittiLayout, read_calib
 from pipeline.stage import Stage, StageContext
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
@@ -60,11 +60,10 @@ class RenderPseudoGtParams:
     # Cut each shape to its GT box enlarged by clip_margin metres before meshing.
     clip_to_box: bool
     clip_margin: float
-    chunk_size: int
 
     def __post_init__(self) -> None:
-        if self.min_depth <= 0 or self.chunk_size < 1:
-            raise ValueError("min_depth > 0 and chunk_size >= 1 required")
+        if self.min_depth <= 0:
+            raise ValueError("min_depth > 0 required")
         if not (np.isfinite(self.clip_margin) and self.clip_margin >= 0):
             raise ValueError(f"clip_margin must be a finite number of metres >= 0, got {self.clip_margin}")
 
@@ -112,9 +111,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         for r in insts:
             v, f, uncut = instance_mesh(basis, r, p)
             box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
-            h, w, l = r["h"], r["w"], r["l"]
-            inside = ((np.abs(uncut[:, 0]) <= l / 2) & (np.abs(uncut[:, 2]) <= w / 2) & (uncut[:, 1] >= -h)
-                      & (uncut[:, 1] <= 0))
+            inside = in_object_box(uncut, (r["h"], r["w"], r["l"]))
             rect = box.object_to_rect(v, 0) if len(v) else v
             meshes.append((rect, f, r["line"]))
             records.append((r, rect, float(inside.mean()) if len(uncut) else 0.0))
@@ -240,7 +237,6 @@ STAGE = Stage(
     process=_process,
     finalize=_finalize,
     preview=_preview,
-    chunk_size=lambda p: p.chunk_size,
-    unversioned=("chunk_size",),
+    chunk_size=10,
     description="Instance disparity, masks and left/right boxes rendered from the fitted shapes.",
 )

@@ -57,7 +57,6 @@ class ShapeBasisParams:
     near_band: float
     chamfer_points: int
     seed: int
-    chunk_size: int
 
     def __post_init__(self) -> None:
         self.grid()  # validates the grid
@@ -65,8 +64,8 @@ class ShapeBasisParams:
             raise ValueError("truncation must be >= 0 (0 = no truncation)")
         if not 0 < self.holdout < 1:
             raise ValueError("holdout must be a fraction in (0, 1)")
-        if self.eval_k_max < 1 or self.chamfer_points < 100 or self.near_band <= 0 or self.chunk_size < 1:
-            raise ValueError("eval_k_max >= 1, chamfer_points >= 100, near_band > 0 and chunk_size >= 1 required")
+        if self.eval_k_max < 1 or self.chamfer_points < 100 or self.near_band <= 0:
+            raise ValueError("eval_k_max >= 1, chamfer_points >= 100, near_band > 0 required")
 
     def grid(self) -> VoxelGrid:
         return VoxelGrid(self.grid_shape, self.voxel_size, self.grid_lower)
@@ -216,7 +215,6 @@ STAGE = Stage(
     process=_process,
     finalize=_finalize,
     preview=_preview,
-    chunk_size=lambda p: p.chunk_size,
-    unversioned=("chunk_size",),
+    chunk_size=10,
     description="Signed-distance volumes of the CAD library and their PCA shape space, with held-out quality.",
 )

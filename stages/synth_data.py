@@ -40,7 +40,6 @@ class SynthDataParams(WorldSpec):
     seed: int
     n_train: int
     n_val: int
-    chunk_size: int
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -48,8 +47,6 @@ class SynthDataParams(WorldSpec):
             raise ValueError("n_train and n_val must be >= 0 and not both 0")
         if self.seed < 0:
             raise ValueError("seed must be >= 0")
-        if self.chunk_size < 1:
-            raise ValueError("chunk_size must be >= 1")
 
     def world(self) -> WorldSpec:
         names = {f.name for f in dataclasses.fields(WorldSpec)}
@@ -156,8 +153,7 @@ STAGE = Stage(
     process=_process,
     finalize=_finalize,
     preview=_preview,
-    chunk_size=lambda p: p.chunk_size,
-    unversioned=("chunk_size",),
+    chunk_size=6,
     description="Generate the synthetic KITTI stereo world (images, calib, labels, LiDAR, exact GT).",
 )
 

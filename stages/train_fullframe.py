@@ -20,30 +20,36 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from networks.tasks import FullFrameSet, FullFrameTask, launch, network_config
+from networks.tasks import FullFrameSet, FullFrameTask, launch
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, Output
 from kitti.geometry import lidar_disparity
 from kitti.formats import KittiLayout, read_calib, read_image, read_velodyne
 from pipeline.stage import Stage, StageContext
-from stages.common import (TRAINING_OUTPUTS, TRAINING_UNVERSIONED, TrainingParams, frames_of_split, kitti_root,
+from stages.common import (TRAINING_OUTPUTS, TrainingParams, frames_of_split, full_frame_network, kitti_root,
                            training_preview)
 
 CODE_VERSION = 1
 
 
 @dataclass(frozen=True)
-class TrainFullFrameParams(TrainingParams):
+class TrainFullFrameParams:
+    """``[train_fullframe]``; the architecture is ``[idispnet]`` with the range [0, max_disp), the
+    optimiser ``[training]``."""
+
     max_disp: int  # the candidate disparities [0, max_disp) at full resolution (PSMNet: 192)
     crop: tuple[int, int]  # training window (height, width), multiples of 16
+    steps: int
+    batch_size: int  # global: split across training.nproc processes
     val_frames: int
     lidar_min_depth: float  # metres: nearer LiDAR returns are not projected
+    val_every: int  # steps between validations (reporting only: not in the version id)
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         object.__setattr__(self, "crop", tuple(int(c) for c in self.crop))
-        network_config(self.network, min_disp=0, max_disp=self.max_disp)
+        if self.steps < 1 or self.batch_size < 1 or self.val_every < 0 or self.max_disp < 1:
+            raise ValueError("steps, batch_size and max_disp must be >= 1, val_every >= 0")
         if len(self.crop) != 2 or any(c < 16 or c % 16 for c in self.crop):
             raise ValueError(f"crop must be (height, width), multiples of 16, got {self.crop}")
         if self.val_frames < 0 or self.lidar_min_depth <= 0:
@@ -92,7 +98,9 @@ def lidar_frames(dataset: Artifact, frames: list[dict], min_depth: float, limit:
 def _run(ctx: StageContext) -> dict:
     t0 = time.perf_counter()
     p: TrainFullFrameParams = ctx.params
-    config = network_config(p.network, min_disp=0, max_disp=p.max_disp)
+    training: TrainingParams = ctx.extra["training"]
+    config = full_frame_network(ctx.extra["idispnet"], p.max_disp)
+    schedule = training.schedule(p.steps, p.batch_size, p.val_every)
     train_set, train_rows = lidar_frames(ctx.inputs["dataset"], frames_of_split(ctx.inputs["dataset"], "train"),
                                          p.lidar_min_depth)
     val_set, val_rows = lidar_frames(ctx.inputs["dataset"], frames_of_split(ctx.inputs["dataset"], "val"),
@@ -103,10 +111,9 @@ def _run(ctx: StageContext) -> dict:
         raise ValueError(f"train_fullframe.crop {p.crop} is larger than the frames "
                          f"({train_set.left.shape[-1]}x{train_set.left.shape[-2]})")
     prep = time.perf_counter() - t0
-    result = launch(FullFrameTask(config, train_set, val_set, p.crop, p.jitter), p.schedule(), ctx.workdir,
-                    p.nproc,
-                    description="train-fullframe", threads=p.threads)
-    return {"network": p.network, "max_disp": p.max_disp, "train_frames": len(train_set),
+    result = launch(FullFrameTask(config, train_set, val_set, p.crop, training.jitter), schedule, ctx.workdir,
+                    training.nproc, description="train-fullframe", threads=training.threads)
+    return {"base_channels": config.base_channels, "max_disp": p.max_disp, "train_frames": len(train_set),
             "val_frames": len(val_set), "prepare_seconds": round(prep, 2), **result}
 
 
@@ -119,8 +126,9 @@ STAGE = Stage(
     outputs=TRAINING_OUTPUTS + (
         Output("frames", "frames.parquet", "table", description="per frame: status, reason, LiDAR pixels"),
     ),
+    reads=("idispnet", "training"),
     run=_run,
     preview=training_preview,
-    unversioned=TRAINING_UNVERSIONED,
+    unversioned=("val_every",),
     description="The full-frame baseline: iDispNet's architecture on whole frames, trained on sparse LiDAR.",
 )

@@ -24,25 +24,32 @@ from collections import Counter
 from dataclasses import dataclass
 
 from networks.instance_data import RoISet, build_roi_set
-from networks.tasks import RoITask, launch, network_config
+from networks.idispnet import IDispNetConfig
+from networks.tasks import RoITask, launch
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, Output
 from kitti.formats import KittiLayout, read_image
 from pipeline.stage import Stage, StageContext
-from stages.common import (TRAINING_OUTPUTS, TRAINING_UNVERSIONED, TrainingParams, frames_of_split, kitti_root,
+from stages.common import (TRAINING_OUTPUTS, TrainingParams, frames_of_split, kitti_root,
                            load_pseudo_gt, pseudo_gt_instances, training_preview)
 
 CODE_VERSION = 2
 
 
 @dataclass(frozen=True)
-class TrainIDispParams(TrainingParams):
+class TrainIDispParams:
+    """``[train_idisp]``; the architecture is ``[idispnet]``, the optimiser ``[training]``."""
+
+    steps: int
+    batch_size: int  # global: split across training.nproc processes
     val_rois: int  # RoIs of the val split used for the validation EPE (the first ones, in frame order)
     max_out_of_range: float  # an instance with more of its mask outside the disparity range is left out
+    val_every: int  # steps between validations (reporting only: not in the version id)
 
     def __post_init__(self) -> None:
-        super().__post_init__()
+        if self.steps < 1 or self.batch_size < 1 or self.val_every < 0:
+            raise ValueError("steps and batch_size must be >= 1, val_every >= 0")
         if self.val_rois < 0 or not 0 <= self.max_out_of_range <= 1:
             raise ValueError("val_rois must be >= 0 and max_out_of_range in [0, 1]")
 
@@ -83,7 +90,9 @@ ROI_COLUMNS = ("image_id", "line", "split", "status", "reason", "offset", "roi_w
 def _run(ctx: StageContext) -> dict:
     t0 = time.perf_counter()
     p: TrainIDispParams = ctx.params
-    config = network_config(p.network)
+    training: TrainingParams = ctx.extra["training"]
+    config: IDispNetConfig = ctx.extra["idispnet"]
+    schedule = training.schedule(p.steps, p.batch_size, p.val_every)
     rng = (config.min_disp, config.max_disp)
     train_set, train_rows = roi_samples(ctx.inputs["dataset"], ctx.inputs["render-pseudo-gt"],
                                         frames_of_split(ctx.inputs["dataset"], "train"), config.roi_size, rng,
@@ -95,10 +104,10 @@ def _run(ctx: StageContext) -> dict:
     write_table(ctx.output("rois"), rows)
     atomic_write_text(ctx.output("network"), json.dumps(dataclasses.asdict(config), indent=1))
     prep = time.perf_counter() - t0
-    result = launch(RoITask(config, train_set, val_set, p.jitter), p.schedule(), ctx.workdir, p.nproc,
-                    description="train-idisp", threads=p.threads)
+    result = launch(RoITask(config, train_set, val_set, training.jitter), schedule, ctx.workdir, training.nproc,
+                    description="train-idisp", threads=training.threads)
     counts = Counter(r["status"] for r in train_rows)
-    return {"network": p.network, "train_rois": len(train_set), "val_rois": len(val_set),
+    return {"base_channels": config.base_channels, "roi_size": config.roi_size, "train_rois": len(train_set), "val_rois": len(val_set),
             "train_instances": dict(sorted(counts.items())), "prepare_seconds": round(prep, 2), **result}
 
 
@@ -114,9 +123,9 @@ STAGE = Stage(
     code_version=CODE_VERSION,
     upstream=("dataset", "render-pseudo-gt"),
     outputs=OUTPUTS,
-    reads=("pseudo_gt",),
+    reads=("idispnet", "training"),
     run=_run,
     preview=training_preview,
-    unversioned=TRAINING_UNVERSIONED,
+    unversioned=("val_every",),
     description="iDispNet trained on pseudo-GT instance disparity (checkpoints, resume, torchrun DDP).",
 )

@@ -28,7 +28,7 @@ def test_help_lists_every_stage_and_tool() -> None:
 def test_unknown_key_and_wrong_type_are_clear_errors(tmp_path: Path) -> None:
     res = invoke("dataset", "--profile", "tiny", "--artifacts", str(tmp_path), "--set", "dataset.rot=1")
     assert res.exit_code == 2
-    assert "unknown key dataset.rot; valid keys of [dataset]: root, chunk_size" in res.output
+    assert "unknown key dataset.rot; valid keys of [dataset]: root" in res.output
     res = invoke("synth-data", "--profile", "tiny", "--artifacts", str(tmp_path), "--set", "synth_data.n_train=abc")
     assert res.exit_code == 2 and "synth_data.n_train: expected an integer, got 'abc'" in res.output
 
@@ -45,8 +45,8 @@ def test_artifacts_inspect_diff_on_a_real_root(kitti_fixtures: Path, tmp_path: P
     assert re.search(r"dataset@[0-9a-f]{12}: published in [0-9.]+ s; 6 ok", first.output)
     again = invoke(*base)
     assert again.exit_code == 0 and "up to date" in again.output
-    # chunk_size schedules the work but does not change it: same version, nothing rerun
-    rechunked = invoke(*base, "--set", "dataset.chunk_size=2")
+    # chunk sizes schedule the work but do not change it: same version, nothing rerun
+    rechunked = invoke(*base, "--set", "chunk_size.dataset=2")
     assert rechunked.exit_code == 0 and "up to date" in rechunked.output
     label = root / "training" / "label_2" / "000001.txt"
     label.write_text(label.read_text().replace("Car", "Van", 1))  # the external input changed
@@ -58,7 +58,7 @@ def test_artifacts_inspect_diff_on_a_real_root(kitti_fixtures: Path, tmp_path: P
     listing = invoke("artifacts", "--artifacts", art).output
     assert v1 in listing and f"* {v2}" in listing  # latest is marked
     shown = invoke("inspect", f"dataset@{v1}", "--artifacts", art).output
-    assert "table frames.parquet: 6 rows" in shown and "n_lidar_points" in shown and "chunk_size = 4" in shown
+    assert "table frames.parquet: 6 rows" in shown and "n_lidar_points" in shown and "chunk size: 4" in shown
     diff = invoke("diff", f"dataset@{v1}", f"dataset@{v2[:6]}", "--artifacts", art).output
     assert "fingerprint" in diff and "cars: 11 -> 10   (delta -1)" in diff
     bad = invoke("inspect", "dataset@zzzz", "--artifacts", art)

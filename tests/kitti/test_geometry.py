@@ -290,3 +290,19 @@ def test_boxes2d_validation() -> None:
         Boxes2D([[10, 0, 5, 5]])
     with pytest.raises(ValueError, match="finite"):
         Boxes2D([[0, 0, np.nan, 5]])
+
+
+def test_axis_shuffle_and_object_box_test() -> None:
+    from kitti.geometry import hwl_to_xyz, in_object_box, xyz_to_hwl
+
+    assert hwl_to_xyz((1.5, 1.6, 3.9)).tolist() == [3.9, 1.5, 1.6]
+    assert xyz_to_hwl(hwl_to_xyz((1.5, 1.6, 3.9))).tolist() == [1.5, 1.6, 3.9]
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-3, 1, size=(2000, 3))
+    h, w, l = 1.5, 1.6, 3.9
+    # Brute force by the faces: x in [-l/2, l/2], y in [-h, 0] (y down), z in [-w/2, w/2].
+    expect = [(-l / 2 <= x <= l / 2) and (-h <= y <= 0) and (-w / 2 <= z <= w / 2) for x, y, z in pts]
+    assert in_object_box(pts, (h, w, l)).tolist() == expect
+    grown = [(-l / 2 - 0.2 <= x <= l / 2 + 0.2) and (-h - 0.2 <= y <= -0.1) and (-w / 2 - 0.2 <= z <= w / 2 + 0.2)
+             for x, y, z in pts]
+    assert in_object_box(pts, (h, w, l), 0.2, floor=-0.1).tolist() == grown

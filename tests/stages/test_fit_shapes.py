@@ -346,13 +346,13 @@ def _comparable(out) -> list[dict]:
 
 @pytest.mark.slow
 def test_kill_9_then_resume_equals_an_uninterrupted_run(runs, store_copy: Path, tmp_path: Path) -> None:
-    overrides = ("pseudo_gt.variant=vob", "fit_shapes.chunk_size=1")
+    overrides = ("pseudo_gt.variant=vob", "chunk_size.fit_shapes=1")
     clean_root, killed_root = tmp_path / "clean", tmp_path / "killed"
     for dst in (clean_root, killed_root):
         _store_with_upstream(store_copy, dst)
     clean, clean_out = run_fit(clean_root, *overrides)
     version = clean.resolve("fit-shapes").version
-    assert version == runs["vob"][0].resolve("fit-shapes").version  # chunk_size is unversioned
+    assert version == runs["vob"][0].resolve("fit-shapes").version  # chunk sizes are in no version
 
     cmd = [sys.executable, "-c", SLOW_CLI, "fit-shapes", "--profile", "tiny", "--artifacts", str(killed_root),
            "--no-upstream"] + [a for o in overrides for a in ("--set", o)]

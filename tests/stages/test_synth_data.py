@@ -309,7 +309,7 @@ def test_resolution_of_versions_follows_the_seed(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_kill_9_then_resume_equals_an_uninterrupted_run(tmp_path: Path) -> None:
-    overrides = ("synth_data.chunk_size=1", "synth_data.n_train=4", "synth_data.n_val=1")
+    overrides = ("chunk_size.synth_data=1", "synth_data.n_train=4", "synth_data.n_val=1")
     clean = tiny_pipeline(tmp_path / "clean", overrides)
     clean.run("synth-data", RunOptions(quiet=True))
     version = clean.resolve("synth-data").version

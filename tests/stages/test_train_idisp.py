@@ -243,8 +243,8 @@ def _checkpoints(store: Path) -> list[Path]:
 def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, run: Run, tmp_path: Path) -> None:
     store = tmp_path / "artifacts"
     shutil.copytree(store_copy, store, symlinks=True)
-    args = ["--set", "train_idisp.steps=400", "--set", "train_idisp.checkpoint_every=20",
-            "--set", "train_idisp.log_every=20", "--set", "train_idisp.val_every=0"]
+    args = ["--set", "train_idisp.steps=400", "--set", "training.checkpoint_every=20",
+            "--set", "training.log_every=20", "--set", "train_idisp.val_every=0"]
     cli = str(Path(sys.executable).parent / "disprcnn")
     cmd = [cli, "train-idisp", "--profile", "tiny", "--artifacts", str(store), *args]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -271,7 +271,7 @@ def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, r
 def test_torchrun_two_processes_trains_the_tiny_profile(store_copy: Path, run: Run, tmp_path: Path) -> None:
     store = tmp_path / "artifacts"
     shutil.copytree(store_copy, store, symlinks=True)
-    pipe = tiny_pipeline(store, ("train_idisp.nproc=2", "train_idisp.threads=1"))
+    pipe = tiny_pipeline(store, ("training.nproc=2", "training.threads=1"))
     result = pipe.run("train-idisp", RunOptions(quiet=True))[-1]
     assert result.status == "published", result.message
     steps = pipe.config["train_idisp"].steps
