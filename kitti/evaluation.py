@@ -62,11 +62,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
+import cv2
 import numba
 import numpy as np
 
-from kitti.box_iou import iou_2d, iou_3d, iou_bev
-from kitti.formats import KittiFormatError, LabelRecord, parse_label_line, read_split
+from kitti.box_iou import bev_overlap, iou_2d, iou_3d, iou_bev
+from kitti.formats import (
+    KittiFormatError,
+    LabelRecord,
+    parse_label_line,
+    read_split,
+    write_image,
+)
 
 __all__ = [
     "CLASSES",
@@ -242,8 +249,6 @@ def _dontcare_cover(det: np.ndarray, dc: np.ndarray) -> tuple[np.ndarray, np.nda
     """The devkit's ``overlap(det, dontcare, criterion=0)`` for BEV and 3D: the share of each
     detection's footprint (volume) inside each DontCare's 3D box. KITTI's DontCare lines carry
     size -1 at location -1000, so this is 0 for them; a DontCare with a real box counts."""
-    from kitti.box_iou import bev_overlap
-
     out_bev = np.zeros((len(det), len(dc)))
     out_3d = np.zeros((len(det), len(dc)))
     real = np.all(dc[:, 3:6] > 0, axis=1)
@@ -697,9 +702,6 @@ _COLOURS = {"easy": (0, 160, 0), "moderate": (0, 90, 230), "hard": (220, 30, 30)
 
 
 def _plot(curve: Curve, path: Path) -> None:
-    import cv2
-
-    from kitti.formats import write_image
 
     w, h = 640, 460
     left, right, top, bottom = 70, 20, 40, 60

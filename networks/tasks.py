@@ -23,11 +23,22 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from networks.idispnet import IDispNet, IDispNetConfig, masked_smooth_l1
-from networks.instance_data import RoISet, normalise, pad_to_multiple, random_crop_origin
-from networks.roi_align import photometric_jitter
-from networks.training import TrainResult, TrainSchedule, fixed_threads, train
 from fileio.atomic import atomic_write_text, atomic_write_with
+from networks.idispnet import INPUT_MULTIPLE, IDispNet, IDispNetConfig, masked_smooth_l1
+from networks.instance_data import (
+    RoISet,
+    normalise,
+    pad_to_multiple,
+    random_crop_origin,
+)
+from networks.roi_align import photometric_jitter
+from networks.training import (
+    TrainResult,
+    TrainSchedule,
+    distributed_env,
+    fixed_threads,
+    train,
+)
 
 PAYLOAD = "payload.pt"
 SPEC = "spec.json"
@@ -165,8 +176,6 @@ class FullFrameTask:
 
 def predict_full_frame(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: torch.device | str) -> torch.Tensor:
     """Disparity (B, H, W) of uint8 full frames (B, 3, H, W), padded to a multiple of 16 and cropped back."""
-    from networks.idispnet import INPUT_MULTIPLE
-
     lp, (h, w) = pad_to_multiple(normalise(left), INPUT_MULTIPLE)
     rp, _ = pad_to_multiple(normalise(right), INPUT_MULTIPLE)
     return model(lp.to(device), rp.to(device)).disparity[:, :h, :w].cpu()
@@ -239,8 +248,6 @@ def _result_summary(result: TrainResult) -> dict:
 
 
 def _main(spec_path: str) -> None:
-    from networks.training import distributed_env
-
     spec = json.loads(Path(spec_path).read_text())
     out_dir = Path(spec["out_dir"])
     payload = torch.load(out_dir / PAYLOAD, weights_only=True)

@@ -39,9 +39,13 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterator, Protocol
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
 
 from fileio.atomic import atomic_write_with
 
@@ -330,9 +334,6 @@ def _check_resumable(checkpoint: dict, schedule: TrainSchedule, path: Path) -> N
 
 
 def _write_log(out_dir: Path, rows: list[dict]) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     table = pa.Table.from_pylist(rows)
     atomic_write_with(Path(out_dir) / LOG_FILE, lambda handle: pq.write_table(table, handle), fsync=True)
 
@@ -426,12 +427,8 @@ def _train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, device: torc
 
     wrapped: nn.Module = model
     if distributed:
-        from torch.nn.parallel import DistributedDataParallel
-
         wrapped = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     model.train()
-
-    from tqdm import tqdm
 
     bar = tqdm(total=schedule.steps, initial=start, desc=description, file=sys.stderr, dynamic_ncols=True,
                disable=not (progress and rank == 0))

@@ -220,8 +220,7 @@ class Artifact:
         out = self.output(name)
         if not out.per_item:
             raise ValueError(f"output {name!r} of {self.stage} is not a file per item")
-        base = self.root / out.pattern.partition(ITEM)[0]
-        base = base if out.pattern.partition(ITEM)[0].endswith("/") else base.parent
+        base = self.root / out.pattern.partition(ITEM)[0].rpartition("/")[0]  # the folder the items are in
         rels = [(p.relative_to(self.root)).as_posix() for p in base.rglob("*") if p.is_file()] if base.is_dir() else []
         return sorted(i for i in (out.item_of(r) for r in rels) if i is not None)
 

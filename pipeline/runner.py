@@ -98,7 +98,8 @@ WORKER_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREAD
 
 
 def _worker_init() -> None:
-    # One process per core: keep each worker's BLAS/OpenCV single-threaded.
+    # One process per core: keep each worker's BLAS/OpenCV single-threaded. OpenCV is the stages'
+    # dependency, not the framework's: imported here, where it exists.
     try:
         import cv2
 

@@ -5,7 +5,12 @@ import numpy as np
 
 from shape_prior.grid import VoxelGrid
 from shape_prior.pca import fit_pca
-from shape_prior.surface import chamfer_distance, field_mesh, near_surface_mae, volumetric_iou
+from shape_prior.surface import (
+    chamfer_distance,
+    field_mesh,
+    near_surface_mae,
+    volumetric_iou,
+)
 
 
 def heldout_table(fields: np.ndarray, meshes: list[tuple[np.ndarray, np.ndarray]], ids: list[str],

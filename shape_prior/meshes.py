@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 MESH_SUFFIXES = (".obj", ".off", ".ply", ".glb", ".gltf", ".stl")
 
@@ -63,8 +64,6 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (V, 3) float64 and faces (F, 3) int64 of a mesh file; multi-part files (glTF
     scenes, OBJ groups) are concatenated with their transforms applied. Nothing is merged or
     repaired here, so that checking sees the file as it is."""
-    import trimesh
-
     path = Path(path)
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False, skip_materials=True)

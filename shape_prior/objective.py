@@ -51,8 +51,9 @@ from typing import Sequence
 
 import numpy as np
 
-from shape_prior.field import basis_at_points
+from shape_prior.field import basis_at_points, basis_table, sample_field
 from shape_prior.pca import ShapeBasis, SizePrior
+from shape_prior.solver import least_squares_batched_normal
 
 SCREEN_RADIUS = 0.3
 """The hinge's narrow screening ball, as a fraction of |sigma|: small enough that few voxels are
@@ -391,8 +392,6 @@ class ShapeFitProblem:
         has no gradient to follow; fit-shapes keeps a new shift only where the whole L, L_dim
         included, went down. ``tolerance`` is the solver's relative ftol and xtol: 1e-6 is far
         below a voxel, and z is solved again after the step."""
-        from shape_prior.solver import least_squares_batched_normal
-
         axes = self.shift_axes
         if not len(axes):
             raise ValueError("shift_fit needs a shift_sigma with an axis > 0")
@@ -429,8 +428,6 @@ class ShapeFitProblem:
         """Sum of squares (b,), J^T r (b, n) and J^T J (b, n, n) of the rows ``weight_b phi(q - s_b)``
         (``hinge``: only where phi < 0) over instance b's ``counts[b]`` rows of ``flat`` from
         ``first[b]``, as functions of s along ``axes``: d phi(q - s) / ds = -grad phi."""
-        from shape_prior.field import basis_table, sample_field
-
         b, n = len(counts), len(axes)
         if not counts.sum() or not np.any(weight > 0):
             return np.zeros(b), np.zeros((b, n)), np.zeros((b, n, n))

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fileio.arrays import save_npz
 from shape_prior.grid import VoxelGrid
 
 FORMAT = "disprcnn-shape-basis/1"
@@ -78,8 +79,6 @@ class ShapeBasis:
         return SizePrior.fit(self.model_coeffs[:, :k], self.model_dims, box_noise, box_margin)
 
     def save(self, path: Path) -> None:
-        from fileio.arrays import save_npz
-
         extra = {}
         if self.model_dims is not None and self.model_coeffs is not None:
             extra = {"model_dims": np.asarray(self.model_dims, np.float64),

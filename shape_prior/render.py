@@ -10,6 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
+
+from synthetic.render import RayCaster, camera_center
+from synthetic.scene import Scene
 
 
 @dataclass(frozen=True)
@@ -51,9 +55,6 @@ def in_view(vertices_rect: np.ndarray, P: np.ndarray, width: int, height: int, m
 def render_instances(meshes: list[tuple[np.ndarray, np.ndarray, int]], P: np.ndarray, width: int, height: int,
                      min_depth: float = 0.5) -> InstanceRender:
     """Render ``(vertices in the rect frame, faces, instance id >= 1)`` meshes with camera P."""
-    from synthetic.render import RayCaster, camera_center
-    from synthetic.scene import Scene
-
     depth = np.zeros((height, width))
     instance = np.zeros((height, width), np.uint16)
     parts = [(v, f, 0, int(i)) for v, f, i in meshes if len(f)]
@@ -85,8 +86,6 @@ def render_instances(meshes: list[tuple[np.ndarray, np.ndarray, int]], P: np.nda
 def mask_boxes(instance: np.ndarray) -> dict[int, tuple[float, float, float, float]]:
     """Instance id (> 0, present) -> the (x1, y1, x2, y2) box of its pixels, inclusive pixel
     indices as the synthetic labels' boxes, in one pass over the map."""
-    from scipy import ndimage
-
     out = {}
     for i, sl in enumerate(ndimage.find_objects(np.asarray(instance, np.int64)), start=1):
         if sl is not None:

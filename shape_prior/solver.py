@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from numbers import Integral, Real
 
 import numpy as np
+from scipy.optimize import least_squares
 
 BatchedFun = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 SingleFun = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -504,8 +505,6 @@ def solve_scipy(
     ``fun_single(x (n,)) -> (r (m,), J (m, n))``; other keywords go to least_squares. scipy's
     tolerances are MINPACK's, not Ceres's: the minimum agrees, the iteration counts do not.
     """
-    from scipy.optimize import least_squares
-
     last: dict[str, np.ndarray] = {}
 
     def evaluate(x: np.ndarray) -> None:
@@ -532,7 +531,7 @@ def solve_scipy(
 @functools.cache
 def _ceres_cost_class() -> type:
     try:
-        import pyceres
+        import pyceres  # optional (the test extra): imported only where Ceres is asked for
     except ImportError as e:
         raise ImportError("solve_ceres needs pyceres (pip install pyceres)") from e
 
@@ -578,7 +577,7 @@ def solve_ceres(
     comes third. Raises ImportError if pyceres is not installed.
     """
     cost_class = _ceres_cost_class()
-    import pyceres
+    import pyceres  # optional (the test extra): imported only where Ceres is asked for
 
     x = np.array(x0_single, dtype=np.float64).ravel()  # Ceres writes the solution into it
     r0, _ = fun_single(x.copy())

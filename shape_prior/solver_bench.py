@@ -18,7 +18,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shape_prior.solver import least_squares_batched, least_squares_batched_normal, solve_ceres, solve_scipy
+from shape_prior.solver import (
+    least_squares_batched,
+    least_squares_batched_normal,
+    solve_ceres,
+    solve_scipy,
+)
 
 
 @dataclass(frozen=True)

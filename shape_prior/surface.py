@@ -9,16 +9,16 @@ each), so no sampling floor hides in it.
 from __future__ import annotations
 
 import numpy as np
+from skimage.measure import marching_cubes
 
 from kitti.geometry import hwl_to_xyz
 from shape_prior.grid import VoxelGrid
+from shape_prior.tsdf import unsigned_distance
 
 
 def field_mesh(field: np.ndarray, grid: VoxelGrid, level: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Marching-cubes mesh (vertices in metres, faces) of ``field`` at ``level``, normals pointing
     out (towards positive values). Empty arrays when the level set does not cross the grid."""
-    from skimage.measure import marching_cubes
-
     f = np.asarray(field, dtype=np.float32).reshape(grid.shape)
     below = f < level
     if not below.any() or below.all():
@@ -56,8 +56,6 @@ def chamfer_distance(mesh_a: tuple[np.ndarray, np.ndarray], mesh_b: tuple[np.nda
     """Symmetric chamfer distance in metres: the mean of the two directed mean point-to-surface
     distances (points sampled on one mesh, exact distance to the other's triangles). inf when one
     mesh is empty."""
-    from shape_prior.tsdf import unsigned_distance
-
     (va, fa), (vb, fb) = mesh_a, mesh_b
     if len(fa) == 0 or len(fb) == 0:
         return float("inf")

@@ -5,10 +5,20 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow.parquet as pq
 
+from kitti.formats import (
+    KittiLayout,
+    read_calib,
+    read_image,
+    read_label,
+    read_png_uint16,
+)
 from kitti.geometry import BOX_EDGES, Boxes3D
-from kitti.formats import KittiLayout, read_calib, read_image, read_label, read_png_uint16
+from shape_prior.surface import field_mesh
 from synthetic.exact_gt import disparity_gt_path, instance_gt_path, read_disparity_gt
+from synthetic.render import RayCaster
+from synthetic.scene import Scene
 
 _FRONT_EDGES = {(0, 1), (4, 5), (0, 4), (1, 5)}
 
@@ -104,9 +114,6 @@ def shade_mesh(vertices: np.ndarray, faces: np.ndarray, size: tuple[int, int] = 
     ``extent`` is the half-width in metres the view spans (default: fit the mesh); pass the same
     value to compare several meshes at one scale.
     """
-    from synthetic.render import RayCaster
-    from synthetic.scene import Scene
-
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)
     v = np.asarray(vertices, float)
@@ -187,8 +194,6 @@ def _curve_panel(values: np.ndarray, size: tuple[int, int], title: str) -> np.nd
 def shape_basis_sheet(basis, png: Path, n_components: int = 3, size: tuple[int, int] = (300, 190)) -> None:
     """The mean shape, mean -/+ 2 sigma along the first components (marching cubes, shaded) and
     the cumulative explained variance, as one PNG."""
-    from shape_prior.surface import field_mesh
-
     k = min(n_components, basis.n_components)
     shapes = [("mean shape", np.zeros(k))]
     for c in range(k):
@@ -243,8 +248,6 @@ def fit_views(basis, z: np.ndarray, points: np.ndarray, dims: tuple[float, float
     """An instance's points (red) over its fitted shape (the basis-frame mesh divided by the fit's
     ``shape_scale``, moved by its ``shift`` in the box) and its GT box (green), from above and from
     the side, in the object frame."""
-    from shape_prior.surface import field_mesh
-
     v, f = field_mesh(basis.field(np.asarray(z, float)), basis.grid)
     v = v / np.asarray(shape_scale, float) + (0.0 if shift is None else np.asarray(shift, float))
     top = _ortho_panel(v, f, points, dims, (0, 2), 1, "from above (x forward, z left)")
@@ -317,8 +320,6 @@ def _series_panel(x: np.ndarray, y: np.ndarray, size: tuple[int, int], title: st
 def loss_curves(log_parquet: Path, png: Path, size: tuple[int, int] = (420, 240)) -> None:
     """A training log (``networks.training``): the loss (log scale), the learning rate and every
     ``val_*`` metric against the step, one panel each."""
-    import pyarrow.parquet as pq
-
     table = pq.read_table(log_parquet).to_pydict()
     if not table.get("step"):
         raise ValueError(f"{log_parquet}: the training log is empty")

@@ -104,7 +104,7 @@ def test_bad_command_line_values_are_clear_errors(tmp_path: Path) -> None:
     res = invoke("synth-data", "--out", str(tmp_path / "o"), "--set", "synth_data.max_cars=-1")
     assert res.exit_code == 2 and "need 0 < min_cars <= max_cars" in res.output
     res = invoke("synth-data", "--profile", "tiny", "--artifacts", str(tmp_path), "--shard", "2/2")
-    assert res.exit_code == 2 and "--shard '2/2': need 0 <= I < N" in res.output
+    assert res.exit_code == 2 and "--shard '2/2': shard I of N needs 0 <= I < N" in res.output
     res = invoke("dataset", "--profile", "nope", "--artifacts", str(tmp_path))
     assert res.exit_code == 2 and "nope.toml does not exist" in res.output
     assert not (tmp_path / "o").exists()
@@ -183,3 +183,17 @@ def test_verify_names_each_damaged_file(tiny_run, tmp_path: Path) -> None:
     # A downstream stage refuses the damaged input, naming the file.
     res = invoke("init-disparity", "--profile", "tiny", "--artifacts", str(store))
     assert res.exit_code == 2 and "is damaged, refusing to run on it" in res.output and str(frames) in res.output
+
+
+def test_a_truncated_synthetic_image_is_refused_downstream(tiny_run, tmp_path: Path) -> None:
+    """A damaged file of an upstream version never reaches a new version with the same id: the next
+    stage to run re-hashes its inputs (all the way up) and stops, naming the file."""
+    store = tmp_path / "artifacts"
+    shutil.copytree(tiny_run.store.root, store, symlinks=True)
+    png = store / "synth-data" / tiny_run.resolve("synth-data").version / "training" / "image_2" / "000001.png"
+    png.write_bytes(png.read_bytes()[:1000])
+    res = invoke("init-disparity", "--profile", "tiny", "--artifacts", str(store))
+    assert res.exit_code == 2, res.output
+    assert f"its input synth-data@{tiny_run.resolve('synth-data').version} is damaged" in res.output
+    assert f"{png}: 1000 bytes, the manifest recorded" in res.output
+    assert not list((store / "init-disparity").glob("[0-9a-f]*"))  # nothing published

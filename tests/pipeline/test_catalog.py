@@ -198,3 +198,18 @@ def test_run_options_are_user_errors() -> None:
         parse_shard("3/2")
     with pytest.raises(OptionError, match="expected I/N"):
         parse_shard("two")
+
+
+def test_items_of_per_item_outputs_at_any_depth(tmp_path: Path) -> None:
+    from pipeline.catalog import Artifact
+
+    outputs = {"s": (Output("top", "frame_{item}.txt", "text", required=False),
+                     Output("deep", "a/b/{item}.npz", "npz", required=False))}
+    art = Artifact("s", "v1", tmp_path, outputs)
+    (art.root / "a" / "b" / "c").mkdir(parents=True)
+    for name in ("frame_000001.txt", "frame_000003.txt", "other.txt", "a/b/x.npz", "a/b/y.npz", "a/b/c/z.npz"):
+        (art.root / name).write_text("")
+    assert art.items("top") == ["000001", "000003"]
+    assert art.items("deep") == ["x", "y"]
+    with pytest.raises(ValueError, match="not a file per item"):
+        Artifact("s", "v1", tmp_path, {"s": (Output("one", "one.txt", "text"),)}).items("one")

@@ -64,7 +64,8 @@ def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
     assert [c.name for c in ckpts] == [f"step_{p.steps:07d}.pt"]
     log = pq.read_table(run.dir["train-idisp"] / "log.parquet").to_pylist()
     # A row every log_every steps and at every validation.
-    logged = set(range(p.log_every, p.steps + 1, p.log_every)) | set(range(p.val_every, p.steps + 1, p.val_every))
+    log_every = run.pipe.config["training"].log_every
+    logged = set(range(log_every, p.steps + 1, log_every)) | set(range(p.val_every, p.steps + 1, p.val_every))
     assert [r["step"] for r in log] == sorted(logged)
     assert all(np.isfinite(r["loss"]) for r in log)
     validated = [r["step"] for r in log if np.isfinite(r["val_pixel_epe"])]
@@ -189,6 +190,25 @@ def test_bad_instances_get_a_status_not_a_crash(run: Run) -> None:
     assert not (pred > 0).any() and len(points) == 0
 
 
+def test_a_frame_without_a_right_image_is_skipped_with_a_status(run: Run) -> None:
+    """A frame the dataset indexed without image_3 (a real root may lack one) gives its instances
+    the status no_right_image; the other frames' samples are built as before."""
+    from stages.train_idisp import roi_samples
+
+    frames = frames_of_split(run.art["dataset"], "train")
+    config = run.pipe.config["idispnet"]
+    rng = (config.min_disp, config.max_disp)
+    args = (run.art["dataset"], run.art["render-pseudo-gt"])
+    full, full_rows = roi_samples(*args, frames, config.roi_size, rng, 0.5)
+    gone = frames[0]["image_id"]
+    cut = [dict(f, has_image_3=False) if f["image_id"] == gone else f for f in frames]
+    part, rows = roi_samples(*args, cut, config.roi_size, rng, 0.5)
+    lost = [r for r in rows if r["image_id"] == gone]
+    assert lost and all(r["status"] == "no_right_image" and "image_3" in r["reason"] for r in lost)
+    assert [r for r in rows if r["image_id"] != gone] == [r for r in full_rows if r["image_id"] != gone]
+    assert len(part) == len(full) - sum(1 for r in full_rows if r["image_id"] == gone and r["status"] == "ok")
+
+
 def test_corrupt_checkpoint_is_a_clear_error(run: Run, tmp_path: Path) -> None:
     from networks.training import CheckpointError
 
@@ -280,3 +300,30 @@ def test_torchrun_two_processes_trains_the_tiny_profile(store_copy: Path, run: R
     assert not (result.path / "payload.pt").exists()
     log = pq.read_table(result.path / "log.parquet").to_pylist()
     assert log[-1]["step"] == steps and np.isfinite(log[-1]["loss"])
+
+
+def test_weights_and_predictions_do_not_depend_on_the_thread_count_of_the_run(run: Run, dag_copy: Path) -> None:
+    """The bytes of a version do not depend on how it was scheduled: train-idisp trained again in a
+    process with one torch thread (the session ran it with torch's default) gives the same tensors,
+    and predict-idisp run in this process (not in 2 workers of one thread each) the same files."""
+    from networks.training import latest_checkpoint_in, load_checkpoint
+
+    before = torch.get_num_threads()
+    pipe = tiny_pipeline(dag_copy)
+    for stage in ("train-idisp", "predict-idisp"):
+        shutil.rmtree(dag_copy / stage)
+    try:
+        torch.set_num_threads(1)
+        assert [r.status for r in pipe.run("train-idisp", RunOptions(quiet=True))][-1] == "published"
+        torch.set_num_threads(2)
+        assert pipe.run("predict-idisp", RunOptions(workers=1, quiet=True))[-1].status == "published"
+    finally:
+        torch.set_num_threads(before)
+    assert pipe.resolve("train-idisp").version == run.art["train-idisp"].version
+    old = load_checkpoint(latest_checkpoint_in(run.art["train-idisp"].folder("checkpoints")))["model"]
+    new = load_checkpoint(latest_checkpoint_in(pipe.artifact("train-idisp").folder("checkpoints")))["model"]
+    assert old.keys() == new.keys() and all(torch.equal(old[k], new[k]) for k in old)
+    a, b = run.art["predict-idisp"], pipe.artifact("predict-idisp")
+    assert a.items("predictions") == b.items("predictions")
+    for image_id in a.items("predictions"):
+        assert a.path("predictions", image_id).read_bytes() == b.path("predictions", image_id).read_bytes()
