@@ -260,13 +260,13 @@ def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
     box (enlarged as fit-shapes enlarges it). The LiDAR sits 0.27 m behind and 0.08 m above camera
     2, so it sees road and walls the car hides from the camera; those project into the mask too
     and are not observations of the car."""
-    from kitti.formats import KittiLayout, read_calib, read_velodyne
     import dataclasses
 
-    from pipeline.config import Config
+    from disprcnn.fixtures import kitti_fixtures
+    from kitti.formats import KittiLayout, read_calib, read_velodyne
     from kitti.geometry import Boxes3D
     from kitti.instance_points import in_box_mask
-    from disprcnn.fixtures import kitti_fixtures
+    from pipeline.config import Config
     from pipeline.runner import Pipeline, RunOptions
     from stages import STAGES
     from stages.common import load_instances, load_pseudo_gt
@@ -437,14 +437,14 @@ def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
     into both cameras (the crops have one size whatever the boxes, so the cost is the same). Runtime does not depend on the weights, so both networks are freshly built."""
     import torch
 
+    from kitti.formats import KittiLayout, read_calib, read_image, read_label, read_split
+    from kitti.geometry import Boxes3D
     from networks.idispnet import IDispNet
     from networks.instance_data import frame_rois, image_tensor, normalise
     from networks.roi_align import crop_pair, to_full_frame
     from networks.tasks import predict_full_frame
-    from stages.common import full_frame_network
-    from kitti.geometry import Boxes3D
-    from kitti.formats import KittiLayout, read_calib, read_image, read_label, read_split
     from shape_prior.render import project_box
+    from stages.common import full_frame_network
 
     torch.set_num_threads(threads)
     _, root = _synth_root(pipe)

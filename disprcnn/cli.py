@@ -9,10 +9,10 @@ from typing import Any
 
 import click
 
+from kitti.formats import KittiFormatError
 from networks.training import CheckpointError
 from pipeline.catalog import ArtifactError
 from pipeline.config import ConfigError, load_config
-from kitti.formats import KittiFormatError
 from pipeline.runner import OptionError, Pipeline, RunOptions, parse_shard, run_standalone
 from pipeline.store import LockedError, Store
 

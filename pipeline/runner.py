@@ -25,9 +25,17 @@ from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, ArtifactError
 from pipeline.config import Config, params_to_dict
 from pipeline.stage import Stage, StageContext, check_dag, unversioned_removed
-from pipeline.store import (CHUNKS_DIR, MANIFEST_SCHEMA, LockedError, Store, atomic_write_json, file_lock, now_iso,
-                            remove_temp_files, version_id)
-
+from pipeline.store import (
+    CHUNKS_DIR,
+    MANIFEST_SCHEMA,
+    LockedError,
+    Store,
+    atomic_write_json,
+    file_lock,
+    now_iso,
+    remove_temp_files,
+    version_id,
+)
 
 # The profile section that holds each per-item stage's chunk size (by the stage's section name).
 CHUNK_SIZE_SECTION = "chunk_size"

@@ -1,9 +1,21 @@
 """The pipeline's stages, declared explicitly in run order (see pipeline/stage.py)."""
 from __future__ import annotations
 
-from stages import (cad_library, dataset, evaluate, fit_shapes, init_disparity, predict_fullframe, predict_idisp,
-                    render_pseudo_gt, shape_basis, synth_data, train_fullframe, train_idisp)
 from networks.idispnet import IDispNetConfig
+from stages import (
+                    cad_library,
+                    dataset,
+                    evaluate,
+                    fit_shapes,
+                    init_disparity,
+                    predict_fullframe,
+                    predict_idisp,
+                    render_pseudo_gt,
+                    shape_basis,
+                    synth_data,
+                    train_fullframe,
+                    train_idisp,
+)
 from stages.common import ChunkSizes, PseudoGtParams, TrainingParams
 
 STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE, init_disparity.STAGE,

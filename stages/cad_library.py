@@ -32,14 +32,21 @@ import trimesh
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_bytes
-from pipeline.config import ConfigError
 from pipeline.catalog import Artifact, Output
-from viz.previews import mesh_gallery
+from pipeline.config import ConfigError
 from pipeline.stage import Stage, StageContext
-from synthetic.cars import make_car
+from shape_prior.meshes import (
+    MeshReadError,
+    check_mesh,
+    find_mesh_files,
+    parse_axes,
+    read_mesh,
+    rescale,
+    to_object_frame,
+)
 from stages.common import load_mesh, load_models
-from shape_prior.meshes import (MeshReadError, check_mesh, find_mesh_files, parse_axes, read_mesh, rescale,
-                                to_object_frame)
+from synthetic.cars import make_car
+from viz.previews import mesh_gallery
 
 CODE_VERSION = 1
 # Scene cars draw their seeds from rng.integers(2**31 - 1); the library's never collide with them.

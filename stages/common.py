@@ -13,15 +13,15 @@ from typing import ClassVar, Literal
 
 import numpy as np
 
+from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
 from networks.idispnet import IDispNet, IDispNetConfig
 from networks.training import TrainSchedule, latest_checkpoint_in, load_model_weights
 from pipeline.catalog import Artifact, ArtifactError, MissingArtifactError, Output
 from pipeline.config import ConfigError
-from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
-from viz.previews import colorize, loss_curves, pseudo_gt_frame
 from shape_prior.fitting import to_basis_frame
 from shape_prior.meshes import MeshReadError, read_mesh
 from shape_prior.pca import ShapeBasis
+from viz.previews import colorize, loss_curves, pseudo_gt_frame
 
 # -- dataset ----------------------------------------------------------------------------------------
 

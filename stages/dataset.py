@@ -20,13 +20,12 @@ from pathlib import Path
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
+from kitti.formats import KittiFormatError, KittiLayout, difficulty, read_calib, read_image, read_label, read_split
 from pipeline.catalog import Artifact, Output
 from pipeline.config import ConfigError
-from kitti.formats import (KittiFormatError, KittiLayout, difficulty, read_calib, read_image, read_label,
-                            read_split)
-from viz.previews import draw_frame_boxes
 from pipeline.stage import Stage, StageContext
 from stages.common import kitti_root
+from viz.previews import draw_frame_boxes
 
 CODE_VERSION = 3  # 3: an empty velodyne scan is a frame error, not 0 points
 SPLIT_NAMES = ("train", "val", "trainval", "test")

@@ -30,14 +30,14 @@ import numpy as np
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
-from pipeline.catalog import Artifact, Output
 from kitti.disparity_metrics import DisparityAccumulator
-from kitti.geometry import lidar_disparity
 from kitti.formats import KittiLayout, read_calib, read_velodyne
+from kitti.geometry import lidar_disparity
+from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from synthetic.exact_gt import exact_car_truth, has_exact_gt
 from stages.common import frames as frames_of
 from stages.common import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
+from synthetic.exact_gt import exact_car_truth, has_exact_gt
 
 CODE_VERSION = 2
 

@@ -66,17 +66,24 @@ from pathlib import Path
 import numpy as np
 
 from fileio.arrays import save_npz, write_table
-from pipeline.catalog import Artifact, Output
+from kitti.formats import KittiFormatError, KittiLayout, read_calib, read_label, read_velodyne_finite
 from kitti.geometry import Boxes3D, hwl_to_xyz
 from kitti.instance_points import FramePoints, FrameRays, disparity_points, points_in_object_frame, subsample
-from kitti.formats import KittiFormatError, KittiLayout, read_calib, read_label, read_velodyne_finite
-from viz.previews import fit_views
+from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from shape_prior.fitting import TERM_KEYS, FitSettings, build_problem, fit_batch, shape_scale
 from shape_prior.objective import FitWeights
 from shape_prior.solver import TERMINATION
-from stages.common import (frames, kitti_root, load_basis, load_disparity, load_instances, load_points,
-                           point_source_upstream)
+from stages.common import (
+    frames,
+    kitti_root,
+    load_basis,
+    load_disparity,
+    load_instances,
+    load_points,
+    point_source_upstream,
+)
+from viz.previews import fit_views
 
 CODE_VERSION = 10
 

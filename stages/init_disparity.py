@@ -31,11 +31,11 @@ import numpy as np
 import pyarrow as pa
 
 from fileio.arrays import write_table
+from kitti.formats import KittiFormatError, KittiLayout, read_image, read_png_uint16, write_png_uint16
+from kitti.stereo import left_right_check, sgbm_disparity, sgbm_disparity_right
 from pipeline.catalog import Artifact, Output
 from pipeline.config import ConfigError
-from kitti.formats import KittiFormatError, KittiLayout, read_image, read_png_uint16, write_png_uint16
 from pipeline.stage import Stage, StageContext
-from kitti.stereo import left_right_check, sgbm_disparity, sgbm_disparity_right
 from stages.common import disparity_preview, kitti_root
 
 CODE_VERSION = 1

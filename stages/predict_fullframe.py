@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from fileio.arrays import write_table
+from kitti.formats import KittiLayout, read_image, write_png_uint16
 from networks.instance_data import image_tensor
 from networks.tasks import predict_full_frame
 from networks.training import fixed_threads
-from fileio.arrays import write_table
 from pipeline.catalog import Output
-from kitti.formats import KittiLayout, read_image, write_png_uint16
 from pipeline.stage import Stage, StageContext
 from stages.common import cached_network, disparity_preview, frames_of_split, kitti_root
 

@@ -22,15 +22,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fileio.arrays import save_npz, write_table
+from kitti.formats import KittiLayout, read_calib, read_image, write_image
 from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise
 from networks.roi_align import crop_pair, to_full_frame, to_points
 from networks.training import fixed_threads
-from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
-from kitti.formats import KittiLayout, read_calib, read_image, write_image
-from viz.previews import colorize
 from pipeline.stage import Stage, StageContext
 from stages.common import cached_network, frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances
+from viz.previews import colorize
 
 CODE_VERSION = 1
 

@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from fileio.arrays import save_npz, write_table
-from pipeline.catalog import Artifact, Output
 from kitti.formats import write_calib, write_image, write_label, write_png_uint16, write_split, write_velodyne
-from viz.previews import draw_frame_boxes
+from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from synthetic.spec import WorldSpec
 from synthetic.world import generate_frame
+from viz.previews import draw_frame_boxes
 
 CODE_VERSION = 5
 

@@ -20,15 +20,21 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from networks.tasks import FullFrameSet, FullFrameTask, launch
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
-from pipeline.catalog import Artifact, Output
-from kitti.geometry import lidar_disparity
 from kitti.formats import KittiLayout, read_calib, read_image, read_velodyne
+from kitti.geometry import lidar_disparity
+from networks.tasks import FullFrameSet, FullFrameTask, launch
+from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from stages.common import (TRAINING_OUTPUTS, TrainingParams, frames_of_split, full_frame_network, kitti_root,
-                           training_preview)
+from stages.common import (
+    TRAINING_OUTPUTS,
+    TrainingParams,
+    frames_of_split,
+    full_frame_network,
+    kitti_root,
+    training_preview,
+)
 
 CODE_VERSION = 1
 

@@ -23,16 +23,23 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-from networks.instance_data import RoISet, build_roi_set
-from networks.idispnet import IDispNetConfig
-from networks.tasks import RoITask, launch
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
-from pipeline.catalog import Artifact, Output
 from kitti.formats import KittiLayout, read_image
+from networks.idispnet import IDispNetConfig
+from networks.instance_data import RoISet, build_roi_set
+from networks.tasks import RoITask, launch
+from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from stages.common import (TRAINING_OUTPUTS, TrainingParams, frames_of_split, kitti_root,
-                           load_pseudo_gt, pseudo_gt_instances, training_preview)
+from stages.common import (
+    TRAINING_OUTPUTS,
+    TrainingParams,
+    frames_of_split,
+    kitti_root,
+    load_pseudo_gt,
+    pseudo_gt_instances,
+    training_preview,
+)
 
 CODE_VERSION = 2
 

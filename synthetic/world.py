@@ -23,14 +23,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from kitti.geometry import Boxes3D, Calibration, alpha_from_ry, rotation_y
 from kitti.formats import LabelRecord
+from kitti.geometry import Boxes3D, Calibration, alpha_from_ry, rotation_y
 from synthetic import materials as M
+from synthetic.cars import CarMesh, CarParams, build_car_mesh, sample_car_params
 from synthetic.lidar import LidarSpec, scan
 from synthetic.render import RayCaster, render_view
 from synthetic.scene import Scene, crease_corner_normals
 from synthetic.spec import WorldSpec
-from synthetic.cars import CarMesh, CarParams, build_car_mesh, sample_car_params
 
 CAR_CREASE_DEG = 35.0  # dihedral angle above which a car mesh edge is shaded as a sharp crease
 

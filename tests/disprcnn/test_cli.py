@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from testutil import REPO
 
 from disprcnn.cli import main
-from testutil import REPO
 
 
 def invoke(*args: str):

@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kitti.geometry import Calibration
 from kitti.formats import (
     KittiFormatError,
     KittiLayout,
@@ -31,6 +30,7 @@ from kitti.formats import (
     write_split,
     write_velodyne,
 )
+from kitti.geometry import Calibration
 
 CAR = "Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57"
 DONTCARE = "DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10"

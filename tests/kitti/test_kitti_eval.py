@@ -11,11 +11,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from kitti import evaluation as ke
-from kitti.box_iou import iou_bev, iou_3d
 from disprcnn.cli import main
+from kitti import evaluation as ke
+from kitti.box_iou import iou_3d, iou_bev
 from kitti.formats import LabelRecord, format_label_line, read_image, write_label, write_split
-
 
 # ---- helpers ------------------------------------------------------------------------------------
 

@@ -7,7 +7,6 @@ import cv2
 import numpy as np
 import pytest
 
-from kitti.geometry import Boxes2D, Boxes3D
 from kitti.formats import (
     KittiFormatError,
     KittiLayout,
@@ -17,7 +16,7 @@ from kitti.formats import (
     read_velodyne,
     write_calib,
 )
-
+from kitti.geometry import Boxes2D, Boxes3D
 
 # The README's table: id -> ((width, height), LiDAR points, baseline, [(label line, points in box, z)]).
 EXPECTED = {

@@ -15,7 +15,6 @@ from networks.idispnet import (
 )
 
 
-
 @pytest.fixture(autouse=True, scope="module")
 def one_thread():
     """The tests are tiny; one thread avoids oversubscribing a shared machine (restored after)."""

@@ -5,8 +5,15 @@ import numpy as np
 import pytest
 import torch
 
-from networks.instance_data import (box_problem, build_roi_set, frame_rois, instance_rois, normalise, pad_to_multiple,
-                                    random_crop_origin)
+from networks.instance_data import (
+    box_problem,
+    build_roi_set,
+    frame_rois,
+    instance_rois,
+    normalise,
+    pad_to_multiple,
+    random_crop_origin,
+)
 
 H, W = 60, 120
 

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from kitti.geometry import Boxes2D, Calibration
 from networks.roi_align import (
     StereoRoIs,
     crop_pair,
@@ -15,7 +16,6 @@ from networks.roi_align import (
     to_full_frame,
     to_points,
 )
-from kitti.geometry import Boxes2D, Calibration
 
 
 def _rng(seed: int = 0) -> np.random.Generator:

@@ -14,6 +14,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 import torch
+from train_task_fixture import NOISE, LrProbeTask, RegressionTask, fixture_schedule
 
 from networks.training import (
     CheckpointError,
@@ -26,7 +27,6 @@ from networks.training import (
     lr_at,
     train,
 )
-from train_task_fixture import NOISE, LrProbeTask, RegressionTask, fixture_schedule
 
 FIXTURE = Path(__file__).resolve().parent / "train_task_fixture.py"
 REPO = Path(__file__).resolve().parents[2]

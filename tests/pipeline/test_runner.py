@@ -4,7 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
+from testutil import tree_digest
 
 from disprcnn.inspect import diff_versions, inspect_version, list_artifacts
 from fileio.arrays import save_npz, write_table
@@ -13,9 +15,6 @@ from pipeline.config import Config
 from pipeline.runner import Pipeline, RunOptions
 from pipeline.stage import Stage, StageContext, check_dag
 from pipeline.store import LockedError, Store
-from testutil import tree_digest
-
-import numpy as np
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,16 @@ import numpy as np
 import pytest
 import trimesh
 
-from shape_prior.meshes import (AXES_PRESETS, MeshReadError, check_mesh, find_mesh_files, parse_axes, read_mesh,
-                                rescale, to_object_frame)
+from shape_prior.meshes import (
+    AXES_PRESETS,
+    MeshReadError,
+    check_mesh,
+    find_mesh_files,
+    parse_axes,
+    read_mesh,
+    rescale,
+    to_object_frame,
+)
 
 
 def box() -> tuple[np.ndarray, np.ndarray]:

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from synthetic.cars import make_car
 from shape_prior.grid import VoxelGrid
 from shape_prior.tsdf import (
     LATTICE_DIRECTIONS,
@@ -18,6 +17,7 @@ from shape_prior.tsdf import (
     unsigned_distance,
     unsigned_distance_bruteforce,
 )
+from synthetic.cars import make_car
 
 GRID = VoxelGrid.engelmann()
 # A smaller grid for the analytic shapes; its voxel centres sit at odd multiples of 0.05 m.

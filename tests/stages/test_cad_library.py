@@ -7,10 +7,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import trimesh
-
 from conftest import tiny_pipeline
-from pipeline.runner import RunOptions
 from testutil import tree_digest
+
+from pipeline.runner import RunOptions
 
 
 def run(tmp_path: Path, *overrides: str, workers: int = 1):

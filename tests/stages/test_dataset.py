@@ -5,8 +5,8 @@ import shutil
 from pathlib import Path
 
 import pytest
-
 from conftest import tiny_pipeline
+
 from pipeline.runner import RunOptions
 from pipeline.store import Store
 from stages.common import kitti_root

@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import tiny_pipeline
-from pipeline.runner import RunOptions
+
 from kitti.geometry import lidar_disparity
+from pipeline.runner import RunOptions
 from stages.common import kitti_root, load_disparity, load_pseudo_gt
 
 

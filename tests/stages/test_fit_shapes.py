@@ -12,17 +12,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import tiny_pipeline
-from kitti.geometry import Boxes3D
+from testutil import REPO, tree_digest
+
 from kitti.formats import read_calib, read_label, write_velodyne
-from pipeline.runner import Pipeline, RunOptions
+from kitti.geometry import Boxes3D
 from pipeline.catalog import Artifact
-from stages.common import kitti_root, load_disparity, load_instances, load_mesh, load_models, load_points
+from pipeline.runner import Pipeline, RunOptions
 from shape_prior.objective import FitWeights, ShapeFitProblem
 from shape_prior.pca import ShapeBasis
+from stages.common import kitti_root, load_disparity, load_instances, load_mesh, load_models, load_points
 from stages.fit_shapes import STAGE, fit_problem, free_space_of
-from testutil import REPO, tree_digest
 
 STATUSES = {"ok", "mean_shape", "no_points", "diverged", "bad_box", "unsupported_class"}
 WITH_POINTS = {"ok", "mean_shape", "no_points", "diverged"}  # rows whose points are stored
@@ -168,8 +168,8 @@ def test_stereo_free_space_runs_from_camera_2(store_copy: Path) -> None:
     """pob with w_free_stereo > 0 (off in the profiles): free-space samples for most cars, inside
     their boxes, each on camera 2's ray through a pixel centre whose stereo point lies at least the
     margin beyond it; the stored losses include L_free."""
-    from kitti.geometry import Boxes3D
     from kitti.formats import read_calib
+    from kitti.geometry import Boxes3D
 
     pipe, out = run_fit(store_copy, "pseudo_gt.variant=pob", "fit_shapes.w_free_stereo=0.5")
     params = pipe.config["fit_shapes"]
@@ -424,13 +424,13 @@ def test_a_car_smaller_than_the_library_fits_only_box_normalised(runs) -> None:
     """A library car shrunk to a 2.5 m city car (the size of KITTI's smallest): with its points and
     box scaled onto the reference box, the fitted surface passes through the points; fitted in its
     own metres (the default), the basis, built on full-size cars, cannot shrink to it."""
+    from shape_prior.fitting import shape_scale
     from shape_prior.meshes import rescale
     from shape_prior.objective import FitWeights, ShapeFitProblem
     from shape_prior.pca import ShapeBasis
     from shape_prior.solver import least_squares_batched
     from shape_prior.surface import field_mesh
     from shape_prior.tsdf import unsigned_distance
-    from shape_prior.fitting import shape_scale
 
     pipe, _ = runs["vob"]
     basis = ShapeBasis.load(pipe.store.version_dir("shape-basis", pipe.resolve("shape-basis").version)

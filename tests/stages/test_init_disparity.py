@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import tiny_pipeline
+
 from kitti.formats import read_image, read_png_uint16, write_disparity_png, write_png_uint16
 from pipeline.catalog import Artifact
 from pipeline.runner import Pipeline, RunOptions

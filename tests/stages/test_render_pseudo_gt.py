@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import tiny_pipeline
-from kitti.geometry import Boxes3D
+
 from kitti.formats import read_calib
+from kitti.geometry import Boxes3D
 from pipeline.runner import RunOptions
 from shape_prior.pca import ShapeBasis
 from shape_prior.surface import field_mesh

@@ -7,8 +7,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import trimesh
-
 from conftest import tiny_pipeline
+
 from pipeline.runner import RunOptions
 from shape_prior.pca import ShapeBasis
 

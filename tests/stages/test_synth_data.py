@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from conftest import tiny_pipeline
 from scipy.ndimage import binary_erosion, map_coordinates
 from scipy.spatial import cKDTree
+from testutil import REPO, tree_digest
 
 from pipeline.runner import RunOptions
-from conftest import tiny_pipeline
-from testutil import REPO, tree_digest
 
 
 def plain_label_lines(path: Path) -> list[list[str]]:
@@ -172,8 +172,8 @@ def test_frame_cars_have_kitti_dimensions_and_disjoint_footprints(root: Path) ->
 
 
 def test_frame_projected_3d_box_contains_2d_box(root: Path) -> None:
-    from kitti.geometry import Boxes3D
     from kitti.formats import read_calib, read_label
+    from kitti.geometry import Boxes3D
 
     n_checked = 0
     for image_id in ids_of(root):
@@ -259,8 +259,8 @@ def test_frame_lidar_agrees_with_rendered_depth(root: Path) -> None:
 
 
 def test_frame_lidar_points_in_a_labelled_box_lie_on_that_car_or_the_ground(root: Path) -> None:
-    from kitti.geometry import Boxes3D
     from kitti.formats import read_calib, read_label, read_velodyne
+    from kitti.geometry import Boxes3D
 
     n_on_car = 0
     for image_id in ids_of(root):

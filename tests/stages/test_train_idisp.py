@@ -16,14 +16,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-
 from conftest import tiny_pipeline
-from networks.instance_data import STATUSES, build_roi_set
+
 from kitti.formats import KittiLayout, read_calib, read_image
-from pipeline.runner import RunOptions
+from networks.instance_data import STATUSES, build_roi_set
 from pipeline.catalog import Artifact
-from stages.common import (frames_of_split, kitti_root, load_disparity, load_network, load_pseudo_gt,
-                           pseudo_gt_instances)
+from pipeline.runner import RunOptions
+from stages.common import frames_of_split, kitti_root, load_disparity, load_network, load_pseudo_gt, pseudo_gt_instances
 
 
 class Run:

@@ -10,7 +10,6 @@ import pyarrow.parquet as pq
 import pytest
 import trimesh
 
-from synthetic.materials import GLASS, LIGHT_FRONT, LIGHT_REAR, PAINT, TYRE
 from synthetic.cars import (
     CAR_CLASSES,
     HEIGHT_RANGE,
@@ -22,6 +21,7 @@ from synthetic.cars import (
     make_car,
     sample_car_params,
 )
+from synthetic.materials import GLASS, LIGHT_FRONT, LIGHT_REAR, PAINT, TYRE
 
 # 5 seeds of every class plus 30 seeds with the class drawn by the seed.
 CASES = [(s, c) for c in CAR_CLASSES for s in range(5)] + [(s, None) for s in range(100, 130)]
