@@ -199,15 +199,7 @@ def benchmark_solvers(
     out.update(batched_small_batch_instances_per_s=k / seconds)
 
     x0 = np.zeros(n)
-    solve_scipy(family.single(0), x0)  # warm-up: imports and first-call costs stay out of the timing
-    t = time.perf_counter()
-    scipy_cost = np.array([solve_scipy(family.single(i), x0)[1] for i in range(k)])
-    seconds = time.perf_counter() - t
-    out.update(
-        scipy_seconds=seconds,
-        scipy_instances_per_s=k / seconds,
-        scipy_max_rel_cost_diff=_relative(res.final_cost[:k], scipy_cost),
-    )
+    out.update(_timed_reference("scipy", solve_scipy, family, x0, k, res.final_cost))
 
     out.update(ceres_seconds=None, ceres_instances_per_s=None, ceres_max_rel_cost_diff=None)
     if with_ceres:
@@ -215,13 +207,16 @@ def benchmark_solvers(
             import pyceres  # noqa: F401
         except ImportError:
             return out
-        solve_ceres(family.single(0), x0)
-        t = time.perf_counter()
-        ceres_cost = np.array([solve_ceres(family.single(i), x0)[1] for i in range(k)])
-        seconds = time.perf_counter() - t
-        out.update(
-            ceres_seconds=seconds,
-            ceres_instances_per_s=k / seconds,
-            ceres_max_rel_cost_diff=_relative(res.final_cost[:k], ceres_cost),
-        )
+        out.update(_timed_reference("ceres", solve_ceres, family, x0, k, res.final_cost))
     return out
+
+
+def _timed_reference(name: str, solve, family, x0: np.ndarray, k: int, final_cost: np.ndarray) -> dict:
+    """A reference solver on the first ``k`` instances, one at a time: its seconds, rate and the
+    largest relative difference of its final costs from ours."""
+    solve(family.single(0), x0)  # warm-up: imports and first-call costs stay out of the timing
+    t = time.perf_counter()
+    cost = np.array([solve(family.single(i), x0)[1] for i in range(k)])
+    seconds = time.perf_counter() - t
+    return {f"{name}_seconds": seconds, f"{name}_instances_per_s": k / seconds,
+            f"{name}_max_rel_cost_diff": _relative(final_cost[:k], cost)}
