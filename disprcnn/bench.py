@@ -300,7 +300,7 @@ def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
         fp = real.config["fit_shapes"]
         in_box = np.zeros(len(pts), bool)
         if r["h"] > 0 and r["w"] > 0 and r["l"] > 0:
-            box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+            box = Boxes3D.from_rows([r])
             in_box = in_box_mask(pts, box, fp.box_enlarge, fp.ground_clearance)[0]
         err = np.abs(calib.fu * calib.baseline / np.where(hit, disp[v, u], 1.0) - depth)
         row = {"image_id": r["image_id"], "line": r["line"], "depth_m": round(r["loc_z"], 2),

@@ -6,7 +6,7 @@ structure holds is float64 and read-only, so a structure can be shared without d
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -311,6 +311,14 @@ class Boxes3D:
         if bad.size:
             raise ValueError(f"Boxes3D dimensions h, w, l must be > 0; box {int(bad[0])} has {a[bad[0], 3:6].tolist()}")
         self._a = _frozen(a)
+
+    # The columns of an instance table that hold a box (the stages' instance rows).
+    ROW_KEYS = ("loc_x", "loc_y", "loc_z", "h", "w", "l", "ry")
+
+    @classmethod
+    def from_rows(cls, rows: Sequence[Mapping[str, float]]) -> "Boxes3D":
+        """The boxes of instance-table rows (``loc_x, loc_y, loc_z, h, w, l, ry``), in row order."""
+        return cls(np.array([[r[k] for k in cls.ROW_KEYS] for r in rows], np.float64).reshape(-1, 7))
 
     @classmethod
     def from_labels(cls, records: Iterable[object]) -> "Boxes3D":

@@ -272,7 +272,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     p = ctx.params
     basis = _basis(ctx)
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
-    frames, rows, fit_rows, fit_points, free_of = [], [], [], [], {}
+    frames, rows, points_of, free_of = [], [], {}, {}
     for image_id in ids:
         frame = {"image_id": image_id, "status": "ok", "error": "", "lidar_nonfinite_dropped": 0, "instances": []}
         frames.append(frame)
@@ -311,18 +311,21 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             elif len(obj) < p.min_points:
                 row.update(status="mean_shape", reason=f"{len(obj)} points < min_points = {p.min_points}: the mean shape")
             else:
-                fit_rows.append(row)
-                fit_points.append(obj)
-                free_of[id(row)] = q
+                points_of[_key(row)] = obj
+                free_of[_key(row)] = q
                 row["n_free_points"] = len(q)
         save_npz(ctx.output("points", image_id),
                  points=np.concatenate(pts).astype(np.float32) if pts else np.zeros((0, 3), np.float32),
                  offsets=np.asarray(offsets, np.int64),
                  lines=np.asarray([ln for ln, _, _ in fittable], np.int64))
 
-    _solve(ctx, basis, [r for r in rows if r["status"] in ("ok", "mean_shape", "no_points")],
-           dict(zip(map(id, fit_rows), fit_points)), free_of)
+    _solve(ctx, basis, [r for r in rows if r["status"] in ("ok", "mean_shape", "no_points")], points_of, free_of)
     return frames
+
+
+def _key(row: dict) -> tuple[str, int]:
+    """An instance's identity: its frame and label line."""
+    return row["image_id"], row["line"]
 
 
 def _loss_columns(terms: dict[str, np.ndarray], i: int) -> dict[str, float]:
@@ -330,18 +333,18 @@ def _loss_columns(terms: dict[str, np.ndarray], i: int) -> dict[str, float]:
     return {key: float(terms[key][i]) for key in TERM_KEYS} | {"loss": float(terms["total"][i])}
 
 
-def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[int, np.ndarray],
-           free_of: dict[int, np.ndarray]) -> None:
+def _solve(ctx: StageContext, basis, boxed: list[dict], points_of: dict[tuple[str, int], np.ndarray],
+           free_of: dict[tuple[str, int], np.ndarray]) -> None:
     """Fill in the rows of ``boxed`` instances: the terms at the prior's mean (where every fit
     starts, and the shape of those left without a fit), then one batched solve of those with
-    enough points (``points_of`` and their free-space samples ``free_of``, keyed by row id)."""
+    enough points (``points_of`` and their free-space samples ``free_of``, keyed by ``_key``)."""
     if not boxed:
         return
     none = np.zeros((0, 3))
     variant = ctx.extra["pseudo_gt"].variant
-    problem = fit_problem(basis, ctx.params, variant, boxed, [points_of.get(id(r), none) for r in boxed],
-                          [free_of.get(id(r), none) for r in boxed])
-    fits = fit_batch(problem, np.array([id(r) in points_of for r in boxed]), fit_settings(ctx.params, variant))
+    problem = fit_problem(basis, ctx.params, variant, boxed, [points_of.get(_key(r), none) for r in boxed],
+                          [free_of.get(_key(r), none) for r in boxed])
+    fits = fit_batch(problem, np.array([_key(r) in points_of for r in boxed]), fit_settings(ctx.params, variant))
     for i, r in enumerate(boxed):
         initial = _loss_columns(fits.start_terms, i)
         r.update(initial, z=[float(v) for v in fits.z0[i]], **{f"{key}_initial": v for key, v in initial.items()})

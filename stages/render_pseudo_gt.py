@@ -117,7 +117,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         meshes, records = [], []
         for r in insts:
             v, f, uncut = instance_mesh(basis, r, p)
-            box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+            box = Boxes3D.from_rows([r])
             inside = in_object_box(uncut, (r["h"], r["w"], r["l"]))
             rect = box.object_to_rect(v, 0) if len(v) else v
             meshes.append((rect, f, r["line"]))

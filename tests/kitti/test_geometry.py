@@ -306,3 +306,11 @@ def test_axis_shuffle_and_object_box_test() -> None:
     grown = [(-l / 2 - 0.2 <= x <= l / 2 + 0.2) and (-h - 0.2 <= y <= -0.1) and (-w / 2 - 0.2 <= z <= w / 2 + 0.2)
              for x, y, z in pts]
     assert in_object_box(pts, (h, w, l), 0.2, floor=-0.1).tolist() == grown
+
+
+def test_boxes_from_instance_rows() -> None:
+    rows = [{"loc_x": 1.0, "loc_y": 1.6, "loc_z": 20.0, "h": 1.5, "w": 1.6, "l": 3.9, "ry": 0.3, "line": 2},
+            {"loc_x": -2.0, "loc_y": 1.7, "loc_z": 9.5, "h": 1.4, "w": 1.7, "l": 4.2, "ry": -1.2}]
+    boxes = Boxes3D.from_rows(rows)
+    assert np.array_equal(boxes.array, [[1.0, 1.6, 20.0, 1.5, 1.6, 3.9, 0.3], [-2.0, 1.7, 9.5, 1.4, 1.7, 4.2, -1.2]])
+    assert len(Boxes3D.from_rows([])) == 0

@@ -190,7 +190,7 @@ def test_stereo_free_space_runs_from_camera_2(store_copy: Path) -> None:
             continue
         centre = calib_of(r["image_id"]).camera_center(2)
         fb = calib_of(r["image_id"]).fu * calib_of(r["image_id"]).baseline
-        box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+        box = Boxes3D.from_rows([r])
         rect = box.object_to_rect(q, 0)
         assert np.all(rect[:, 2] - centre[2] > 0)
         assert np.all(np.abs(q[:, 0]) <= r["l"] / 2 + 1e-9) and np.all(np.abs(q[:, 2]) <= r["w"] / 2 + 1e-9)

@@ -75,7 +75,7 @@ class Run:
                 field = np.maximum(field, box_distance(self.basis.grid.centres(), lo, hi))
             v, f = field_mesh(field, self.basis.grid)
             v = v / s + shift  # the fit's basis frame back to the car's own box
-            box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+            box = Boxes3D.from_rows([r])
             out[r["line"]] = (box.object_to_rect(v, 0), f)
         return out
 
@@ -144,7 +144,7 @@ def test_shapes_are_cut_to_their_boxes_and_measured_uncut(runs: dict[str, Run], 
         assert np.all(np.abs(v[:, 0]) <= r["l"] / 2 + m + tol) and np.all(np.abs(v[:, 2]) <= r["w"] / 2 + m + tol)
         assert np.all(v[:, 1] >= -r["h"] - m - tol) and np.all(v[:, 1] <= m + tol)
         # ... and the rendered rect-frame mesh the maps tests check is that mesh.
-        box = Boxes3D([[r["loc_x"], r["loc_y"], r["loc_z"], r["h"], r["w"], r["l"], r["ry"]]])
+        box = Boxes3D.from_rows([r])
         np.testing.assert_allclose(box.object_to_rect(v, 0), run.meshes(r["image_id"])[r["line"]][0], atol=1e-9)
         u, _ = field_mesh(run.basis.field(np.asarray(r["z"], float)), run.basis.grid)
         u = u + np.asarray(r["shift"])  # the shape where the fit put it in its box
