@@ -226,6 +226,20 @@ def report_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None,
         _fail(err)
 
 
+@main.command("compare-stores")
+@click.argument("store_a", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.argument("store_b", type=click.Path(path_type=Path, exists=True, file_okay=False))
+def compare_stores_cmd(store_a: Path, store_b: Path) -> None:
+    """Compare two stores stage by stage (latest versions, every file's sha256; timing columns aside).
+    Exit 1 if a stage differs: the check that a refactor left every output as it was."""
+    from disprcnn.compare import compare_stores, format_comparison
+
+    results = compare_stores(Store(store_a.resolve()), Store(store_b.resolve()))
+    click.echo(format_comparison(results) or "no stage in both stores")
+    if not results or not all(r.equal for r in results):
+        sys.exit(1)
+
+
 @main.command("verify")
 @click.argument("refs", metavar="STAGE[@VERSION]...", nargs=-1, required=True)
 @click.option("--artifacts", type=click.Path(path_type=Path), default=None)

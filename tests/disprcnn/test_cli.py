@@ -197,3 +197,29 @@ def test_a_truncated_synthetic_image_is_refused_downstream(tiny_run, tmp_path: P
     assert f"its input synth-data@{tiny_run.resolve('synth-data').version} is damaged" in res.output
     assert f"{png}: 1000 bytes, the manifest recorded" in res.output
     assert not list((store / "init-disparity").glob("[0-9a-f]*"))  # nothing published
+
+
+def test_compare_stores_sees_through_timings_but_not_content(tiny_run, tmp_path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for dst in (a, b):
+        shutil.copytree(tiny_run.store.root, dst, symlinks=True)
+    same = invoke("compare-stores", str(a), str(b))
+    assert same.exit_code == 0, same.output
+    assert "synth-data (" in same.output and "same," in same.output and "DIFFERENT" not in same.output
+    # Another run's timings: still the same outputs.
+    version = tiny_run.resolve("synth-data").version
+    frames = b / "synth-data" / version / "frames.parquet"
+    table = pq.read_table(frames)
+    timed = table.append_column("seconds", pa.array([1.0] * table.num_rows))
+    pq.write_table(timed, frames)
+    pq.write_table(table.append_column("seconds", pa.array([2.0] * table.num_rows)), a / "synth-data" / version / "frames.parquet")
+    res = invoke("compare-stores", str(a), str(b))
+    assert res.exit_code == 0 and "frames.parquet: equal without seconds" in res.output, res.output
+    # A changed label is a difference.
+    label = b / "synth-data" / version / "training" / "label_2" / "000000.txt"
+    label.write_text(label.read_text().replace("Car", "Van", 1))
+    res = invoke("compare-stores", str(a), str(b))
+    assert res.exit_code == 1 and "training/label_2/000000.txt: differs" in res.output and "DIFFERENT" in res.output
