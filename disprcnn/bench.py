@@ -79,7 +79,7 @@ def synth_speed(pipe, n_frames: int = 6) -> dict:
 
 
 def _library_meshes(pipe) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:
-    from stages.common import load_mesh, load_models
+    from readers.outputs import load_mesh, load_models
 
     cad = pipe.artifact(pipe.run("cad-library")[-1].stage)
     return cad.version, [load_mesh(cad, row) for row in load_models(cad) if row["status"] == "ok"]
@@ -177,7 +177,7 @@ def field_sampling(pipe, batch: int = 256, points: int = 1024, k: int = 5, repea
 def _fit_problem(pipe):
     """The profile's fitted instances (status ok) with the points they were fitted to, as one
     ShapeFitProblem: the residuals every solver below is given."""
-    from stages.common import in_basis_frame, load_basis, load_instances, load_points
+    from readers.outputs import in_basis_frame, load_basis, load_instances, load_points
     from stages.fit_shapes import fit_problem, free_space_of
 
     pipe.run("fit-shapes")
@@ -268,8 +268,8 @@ def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
     from kitti.instance_points import in_box_mask
     from pipeline.config import Config
     from pipeline.runner import Pipeline, RunOptions
+    from readers.outputs import load_instances, load_pseudo_gt
     from stages import STAGES
-    from stages.common import load_instances, load_pseudo_gt
 
     root = Path(root or pipe.config["dataset"].root or kitti_fixtures())
     if not root.is_dir():
@@ -443,8 +443,8 @@ def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
     from networks.instance_data import frame_rois, image_tensor, normalise
     from networks.roi_align import crop_pair, to_full_frame
     from networks.tasks import predict_full_frame
+    from readers.sections import full_frame_network
     from shape_prior.render import project_box
-    from stages.common import full_frame_network
 
     torch.set_num_threads(threads)
     _, root = _synth_root(pipe)

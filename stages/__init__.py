@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from networks.idispnet import IDispNetConfig
+from readers.sections import ChunkSizes, PseudoGtParams, TrainingParams
 from stages import (
                     cad_library,
                     dataset,
@@ -16,7 +17,6 @@ from stages import (
                     train_fullframe,
                     train_idisp,
 )
-from stages.common import ChunkSizes, PseudoGtParams, TrainingParams
 
 STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE, init_disparity.STAGE,
           fit_shapes.STAGE, render_pseudo_gt.STAGE, train_idisp.STAGE, predict_idisp.STAGE, train_fullframe.STAGE,

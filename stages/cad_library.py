@@ -35,6 +35,7 @@ from fileio.atomic import atomic_write_bytes
 from pipeline.catalog import Artifact, Output
 from pipeline.config import ConfigError
 from pipeline.stage import Stage, StageContext
+from readers.outputs import load_mesh, load_models
 from shape_prior.meshes import (
     MeshReadError,
     check_mesh,
@@ -44,7 +45,6 @@ from shape_prior.meshes import (
     rescale,
     to_object_frame,
 )
-from stages.common import load_mesh, load_models
 from synthetic.cars import make_car
 from viz.previews import mesh_gallery
 

@@ -24,7 +24,7 @@ from kitti.formats import KittiFormatError, KittiLayout, difficulty, read_calib,
 from pipeline.catalog import Artifact, Output
 from pipeline.config import ConfigError
 from pipeline.stage import Stage, StageContext
-from stages.common import kitti_root
+from readers.outputs import kitti_root
 from viz.previews import draw_frame_boxes
 
 CODE_VERSION = 3  # 3: an empty velodyne scan is a frame error, not 0 points
@@ -75,7 +75,7 @@ def fingerprint_root(params: DatasetParams) -> str | None:
 
 
 OUTPUTS = (
-    Output("dataset", "dataset.json", "json", description="where the indexed KITTI root is (stages.common.kitti_root)"),
+    Output("dataset", "dataset.json", "json", description="where the indexed KITTI root is (readers.outputs.kitti_root)"),
     Output("frames", "frames.parquet", "table", description="per frame: status, error, size, LiDAR points"),
     Output("objects", "objects.parquet", "table", description="every label line with its KITTI difficulty"),
 )

@@ -35,8 +35,8 @@ from kitti.formats import KittiLayout, read_calib, read_velodyne
 from kitti.geometry import lidar_disparity
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from stages.common import frames as frames_of
-from stages.common import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
+from readers.outputs import frames as frames_of
+from readers.outputs import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
 
 CODE_VERSION = 2

@@ -71,18 +71,11 @@ from kitti.geometry import Boxes3D, hwl_to_xyz
 from kitti.instance_points import FramePoints, FrameRays, disparity_points, points_in_object_frame, subsample
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
+from readers.outputs import frames, kitti_root, load_basis, load_disparity, load_instances, load_points
+from readers.sections import point_source_upstream
 from shape_prior.fitting import TERM_KEYS, FitSettings, build_problem, fit_batch, shape_scale
 from shape_prior.objective import FitWeights
 from shape_prior.solver import TERMINATION
-from stages.common import (
-    frames,
-    kitti_root,
-    load_basis,
-    load_disparity,
-    load_instances,
-    load_points,
-    point_source_upstream,
-)
 from viz.previews import fit_views
 
 CODE_VERSION = 10
@@ -406,7 +399,7 @@ OUTPUTS = (
     Output("instances", "instances.parquet", "table",
            description="per non-DontCare label line: status, box, points, z, shift, loss terms"),
     Output("points", "points/{item}.npz", "npz", required=False,
-           description="the object-frame points each instance was fitted to (stages.common.load_points)"),
+           description="the object-frame points each instance was fitted to (readers.outputs.load_points)"),
     Output("frames", "frames.parquet", "table", description="per frame: status, non-finite LiDAR rows dropped"),
 )
 

@@ -36,7 +36,7 @@ from kitti.stereo import left_right_check, sgbm_disparity, sgbm_disparity_right
 from pipeline.catalog import Artifact, Output
 from pipeline.config import ConfigError
 from pipeline.stage import Stage, StageContext
-from stages.common import disparity_preview, kitti_root
+from readers.outputs import disparity_preview, kitti_root
 
 CODE_VERSION = 1
 
@@ -100,7 +100,7 @@ def fingerprint_source(params: InitDisparityParams) -> str | None:
 
 OUTPUTS = (
     Output("disparity", "disparity/{item}.png", "png", required=False,
-           description="KITTI 16-bit disparity of image_2 (value / 256 = px, 0 = invalid): stages.common.load_disparity"),
+           description="KITTI 16-bit disparity of image_2 (value / 256 = px, 0 = invalid): readers.outputs.load_disparity"),
     Output("frames", "frames.parquet", "table", description="per frame: status, density, left-right rejects, seconds"),
 )
 

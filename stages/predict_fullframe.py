@@ -21,7 +21,7 @@ from networks.tasks import predict_full_frame
 from networks.training import fixed_threads
 from pipeline.catalog import Output
 from pipeline.stage import Stage, StageContext
-from stages.common import cached_network, disparity_preview, frames_of_split, kitti_root
+from readers.outputs import cached_network, disparity_preview, frames_of_split, kitti_root
 
 CODE_VERSION = 1
 
@@ -76,7 +76,7 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
 
 OUTPUTS = (
     Output("disparity", "disparity/{item}.png", "png", required=False,
-           description="KITTI 16-bit disparity of image_2, as init-disparity's (stages.common.load_disparity)"),
+           description="KITTI 16-bit disparity of image_2, as init-disparity's (readers.outputs.load_disparity)"),
     Output("frames", "frames.parquet", "table", description="per frame: status, size, density, seconds"),
 )
 

@@ -29,7 +29,7 @@ from networks.roi_align import crop_pair, to_full_frame, to_points
 from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from stages.common import cached_network, frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances
+from readers.outputs import cached_network, frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances
 from viz.previews import colorize
 
 CODE_VERSION = 1

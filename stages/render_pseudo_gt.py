@@ -42,17 +42,10 @@ from kitti.formats import KittiLayout, read_calib
 from kitti.geometry import Boxes3D, in_object_box
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
+from readers.outputs import frames, kitti_root, load_basis, load_disparity, load_instances, pseudo_gt_preview
+from readers.sections import point_source_upstream
 from shape_prior.render import in_view, mask_boxes, project_box, render_instances
 from shape_prior.surface import fitted_mesh
-from stages.common import (
-    frames,
-    kitti_root,
-    load_basis,
-    load_disparity,
-    load_instances,
-    point_source_upstream,
-    pseudo_gt_preview,
-)
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
 
 CODE_VERSION = 9

@@ -32,12 +32,12 @@ import numpy as np
 from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
+from readers.outputs import load_basis, load_mesh, load_models
 from shape_prior.grid import VoxelGrid
 from shape_prior.heldout import heldout_table, summarise_heldout
 from shape_prior.meshes import rescale
 from shape_prior.pca import fit_pca
 from shape_prior.tsdf import mesh_sdf
-from stages.common import load_basis, load_mesh, load_models
 from viz.previews import shape_basis_sheet
 
 CODE_VERSION = 3

@@ -27,14 +27,8 @@ from kitti.geometry import lidar_disparity
 from networks.tasks import FullFrameSet, FullFrameTask, launch
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from stages.common import (
-    TRAINING_OUTPUTS,
-    TrainingParams,
-    frames_of_split,
-    full_frame_network,
-    kitti_root,
-    training_preview,
-)
+from readers.outputs import frames_of_split, kitti_root, training_preview
+from readers.sections import TRAINING_OUTPUTS, TrainingParams, full_frame_network
 
 CODE_VERSION = 1
 

@@ -31,15 +31,8 @@ from networks.instance_data import RoISet, build_roi_set
 from networks.tasks import RoITask, launch
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from stages.common import (
-    TRAINING_OUTPUTS,
-    TrainingParams,
-    frames_of_split,
-    kitti_root,
-    load_pseudo_gt,
-    pseudo_gt_instances,
-    training_preview,
-)
+from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances, training_preview
+from readers.sections import TRAINING_OUTPUTS, TrainingParams
 
 CODE_VERSION = 2
 

@@ -18,11 +18,12 @@ ALLOWED = {
     "networks": {"fileio", "kitti"},
     "viz": {"fileio", "kitti", "synthetic", "shape_prior"},
     "pipeline": {"fileio"},
-    "stages": {"fileio", "kitti", "synthetic", "shape_prior", "networks", "viz", "pipeline"},
-    "disprcnn": {"fileio", "kitti", "synthetic", "shape_prior", "networks", "viz", "pipeline", "stages"},
+    "readers": {"fileio", "kitti", "synthetic", "shape_prior", "networks", "viz", "pipeline"},
+    "stages": {"fileio", "kitti", "synthetic", "shape_prior", "networks", "viz", "pipeline", "readers"},
+    "disprcnn": {"fileio", "kitti", "synthetic", "shape_prior", "networks", "viz", "pipeline", "readers", "stages"},
 }
-# Stage modules share through declared outputs and these modules only.
-STAGE_SHARED = {"stages", "stages.common"}
+# Stage modules share through declared outputs and the readers package; only the registry
+# (stages/__init__.py) names stage modules.
 
 
 def _modules() -> list[Path]:
@@ -53,10 +54,10 @@ def test_imports_point_down(path: Path) -> None:
 
 @pytest.mark.parametrize("path", sorted((ROOT / "stages").glob("*.py")), ids=lambda p: p.name)
 def test_no_stage_module_imports_another(path: Path) -> None:
+    if path.stem == "__init__":
+        return
     for name, _ in _imports(path):
-        if name.startswith("stages."):
-            module = ".".join(name.split(".")[:2])
-            assert module in STAGE_SHARED or path.stem == "__init__", f"{path.name} imports {name}"
+        assert name.split(".")[0] != "stages", f"{path.name} imports {name}"
 
 
 def test_the_checker_sees_a_violation(tmp_path: Path) -> None:

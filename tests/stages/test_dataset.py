@@ -9,7 +9,7 @@ from conftest import tiny_pipeline
 
 from pipeline.runner import RunOptions
 from pipeline.store import Store
-from stages.common import kitti_root
+from readers.outputs import kitti_root
 
 
 @pytest.fixture()

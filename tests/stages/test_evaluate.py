@@ -10,7 +10,7 @@ from conftest import tiny_pipeline
 
 from kitti.geometry import lidar_disparity
 from pipeline.runner import RunOptions
-from stages.common import kitti_root, load_disparity, load_pseudo_gt
+from readers.outputs import kitti_root, load_disparity, load_pseudo_gt
 
 
 @pytest.fixture(scope="module")

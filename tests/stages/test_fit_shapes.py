@@ -19,9 +19,9 @@ from kitti.formats import read_calib, read_label, write_velodyne
 from kitti.geometry import Boxes3D
 from pipeline.catalog import Artifact
 from pipeline.runner import Pipeline, RunOptions
+from readers.outputs import kitti_root, load_disparity, load_instances, load_mesh, load_models, load_points
 from shape_prior.objective import FitWeights, ShapeFitProblem
 from shape_prior.pca import ShapeBasis
-from stages.common import kitti_root, load_disparity, load_instances, load_mesh, load_models, load_points
 from stages.fit_shapes import STAGE, fit_problem, free_space_of
 
 STATUSES = {"ok", "mean_shape", "no_points", "diverged", "bad_box", "unsupported_class"}
@@ -402,8 +402,8 @@ def test_preview_draws_an_instance_and_refuses_an_unknown_one(runs, tmp_path: Pa
 
 
 def test_box_normalise_scales_each_car_onto_the_reference_box(runs, store_copy: Path) -> None:
+    from readers.outputs import in_basis_frame
     from shape_prior.pca import ShapeBasis
-    from stages.common import in_basis_frame
 
     assert all(r["shape_scale"] == [1.0, 1.0, 1.0] for r in load_instances(runs["vob"][1]))  # the default
     pipe, out = run_fit(store_copy, "pseudo_gt.variant=vob", "fit_shapes.box_normalise=true")

@@ -12,7 +12,7 @@ from conftest import tiny_pipeline
 from kitti.formats import read_image, read_png_uint16, write_disparity_png, write_png_uint16
 from pipeline.catalog import Artifact
 from pipeline.runner import Pipeline, RunOptions
-from stages.common import kitti_root, load_disparity
+from readers.outputs import kitti_root, load_disparity
 
 
 def run_stage(store: Path, *overrides: str) -> tuple[Pipeline, Artifact]:

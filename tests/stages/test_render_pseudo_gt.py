@@ -14,9 +14,9 @@ from conftest import tiny_pipeline
 from kitti.formats import read_calib
 from kitti.geometry import Boxes3D
 from pipeline.runner import RunOptions
+from readers.outputs import kitti_root, load_instances, load_points
 from shape_prior.pca import ShapeBasis
 from shape_prior.surface import field_mesh
-from stages.common import kitti_root, load_instances, load_points
 from stages.render_pseudo_gt import STAGE
 
 RENDERED = ("ok", "mean_shape", "no_points")  # with render_mean_shapes = true (the tiny profile)

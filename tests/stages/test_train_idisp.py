@@ -22,7 +22,14 @@ from kitti.formats import KittiLayout, read_calib, read_image
 from networks.instance_data import STATUSES, build_roi_set
 from pipeline.catalog import Artifact
 from pipeline.runner import RunOptions
-from stages.common import frames_of_split, kitti_root, load_disparity, load_network, load_pseudo_gt, pseudo_gt_instances
+from readers.outputs import (
+    frames_of_split,
+    kitti_root,
+    load_disparity,
+    load_network,
+    load_pseudo_gt,
+    pseudo_gt_instances,
+)
 
 
 class Run:

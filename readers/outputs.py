@@ -1,29 +1,20 @@
-"""What several stages share: readers of declared outputs, and the params sections two stages use.
-
-No stage module imports another; they meet here and in the declared outputs. Every reader takes a
-read handle (``pipeline.catalog.Artifact``) on an upstream version and returns plain arrays and
-rows, so a damaged file is reported with its path by the handle.
-"""
+"""Readers of the declared outputs several stages read. Each takes a read handle
+(``pipeline.catalog.Artifact``) on an upstream version and returns plain arrays and rows, so a
+damaged file is reported with its path by the handle."""
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar, Literal
 
 import numpy as np
 
 from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
 from networks.idispnet import IDispNet, IDispNetConfig
-from networks.training import TrainSchedule, latest_checkpoint_in, load_model_weights
-from pipeline.catalog import Artifact, ArtifactError, MissingArtifactError, Output
-from pipeline.config import ConfigError
+from networks.training import latest_checkpoint_in, load_model_weights
+from pipeline.catalog import Artifact, ArtifactError, MissingArtifactError
 from shape_prior.fitting import to_basis_frame
 from shape_prior.meshes import MeshReadError, read_mesh
 from shape_prior.pca import ShapeBasis
 from viz.previews import colorize, loss_curves, pseudo_gt_frame
-
-# -- dataset ----------------------------------------------------------------------------------------
 
 
 def kitti_root(dataset: Artifact) -> Path:
@@ -49,9 +40,6 @@ def frames_of_split(dataset: Artifact, split: str) -> list[dict]:
     return rows if split == "all" else [f for f in rows if split in (f["split"] or "").split(",")]
 
 
-# -- cad-library ----------------------------------------------------------------------------------
-
-
 def load_models(cad: Artifact) -> list[dict]:
     """cad-library's model rows."""
     return cad.rows("models")
@@ -67,15 +55,9 @@ def load_mesh(cad: Artifact, row: dict) -> tuple[np.ndarray, np.ndarray]:
                             f"`disprcnn verify {cad.ref}` checks the version's files") from err
 
 
-# -- shape-basis ------------------------------------------------------------------------------------
-
-
 def load_basis(basis: Artifact) -> ShapeBasis:
     """The shape basis of a shape-basis version (cached per process: per-item stages load it per chunk)."""
     return basis.read("shape_basis", None, ShapeBasis.load_cached)
-
-
-# -- disparity maps (init-disparity, predict-fullframe) ----------------------------------------------
 
 
 def load_disparity(maps: Artifact, image_id: str) -> np.ndarray:
@@ -104,25 +86,6 @@ def disparity_preview(maps: Artifact, png: Path, item: str | None = None, instan
     write_image(png, np.concatenate([image, colorize(disp, invalid=disp <= 0)], axis=0))
 
 
-# -- the point source shared by fit-shapes and render-pseudo-gt ---------------------------------------
-
-
-@dataclass(frozen=True)
-class PseudoGtParams:
-    """Shared by fit-shapes and render-pseudo-gt: where the points come from."""
-
-    variant: Literal["pob", "vob"]
-
-
-def point_source_upstream(config) -> tuple[str, ...]:
-    """The stage the points come from, for every stage that reads them: init-disparity for the
-    stereo variant (pob), none for LiDAR (vob), which dataset already indexes."""
-    return ("init-disparity",) if config["pseudo_gt"].variant == "pob" else ()
-
-
-# -- fit-shapes ---------------------------------------------------------------------------------------
-
-
 def load_instances(fit: Artifact, image_ids: list[str] | None = None) -> list[dict]:
     """fit-shapes' instance rows, all or those of ``image_ids``."""
     filters = None if image_ids is None else [("image_id", "in", list(image_ids))]
@@ -139,9 +102,6 @@ def load_points(fit: Artifact, image_id: str) -> dict[int, np.ndarray]:
     z = fit.npz("points", image_id)
     pts, off, lines = z["points"], z["offsets"], z["lines"]
     return {int(ln): pts[off[i]:off[i + 1]] for i, ln in enumerate(lines)}
-
-
-# -- render-pseudo-gt ---------------------------------------------------------------------------------
 
 
 def load_pseudo_gt(render: Artifact, image_id: str) -> tuple[np.ndarray, np.ndarray]:
@@ -168,92 +128,9 @@ def pseudo_gt_instances(render: Artifact) -> dict[str, list[dict]]:
     return by_frame
 
 
-# -- the two trainings and their networks --------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TrainingParams:
-    """``[training]``: what both network trainings share (train-idisp, train-fullframe)."""
-
-    lr: float
-    warmup_steps: int
-    weight_decay: float
-    min_lr_ratio: float
-    jitter: float  # photometric augmentation strength (brightness and contrast), 0 = off
-    seed: int
-    nproc: int  # processes; > 1 runs under torchrun
-    # torch's intra-op threads per training process: the weights' bytes depend on it
-    threads: int
-    checkpoint_every: int
-    keep_checkpoints: int
-    log_every: int
-
-    # Scheduling and reporting: recorded in the manifest, never part of a version id.
-    UNVERSIONED: ClassVar[tuple[str, ...]] = ("checkpoint_every", "keep_checkpoints", "log_every")
-
-    def __post_init__(self) -> None:
-        if self.nproc < 1 or self.threads < 1:
-            raise ValueError("nproc and threads must be >= 1")
-        if not 0 <= self.jitter < 1:
-            raise ValueError("jitter must be in [0, 1)")
-        self.schedule(steps=self.warmup_steps + 1, batch_size=self.nproc, val_every=0)  # validates the rest
-
-    def schedule(self, steps: int, batch_size: int, val_every: int) -> TrainSchedule:
-        """The training loop's schedule for a stage's ``steps``, global ``batch_size`` and ``val_every``
-        (a ConfigError when the two sections do not fit together)."""
-        if batch_size % self.nproc:
-            raise ConfigError(f"batch_size {batch_size} must divide by training.nproc {self.nproc}")
-        try:
-            return self._schedule(steps, batch_size, val_every)
-        except ValueError as err:
-            raise ConfigError(f"[training] with steps = {steps}: {err}") from None
-
-    def _schedule(self, steps: int, batch_size: int, val_every: int) -> TrainSchedule:
-        return TrainSchedule(steps=steps, batch_size=batch_size, lr=self.lr, warmup_steps=self.warmup_steps,
-                             weight_decay=self.weight_decay, min_lr_ratio=self.min_lr_ratio,
-                             checkpoint_every=self.checkpoint_every, log_every=self.log_every,
-                             val_every=val_every, keep_checkpoints=self.keep_checkpoints, seed=self.seed)
-
-
-def full_frame_network(idispnet: IDispNetConfig, max_disp: int) -> IDispNetConfig:
-    """The full-frame baseline's network: iDispNet's architecture over the range [0, max_disp)."""
-    return dataclasses.replace(idispnet, min_disp=0, max_disp=max_disp)
-
-
-@dataclass(frozen=True)
-class ChunkSizes:
-    """``[chunk_size]``: items per chunk of each per-item stage (by its section). How the work is
-    split across workers and resumed after a kill, never what it produces: no version id holds it."""
-
-    synth_data: int
-    dataset: int
-    cad: int
-    shape_basis: int
-    init_disparity: int
-    fit_shapes: int
-    render_pseudo_gt: int
-    predict_idisp: int
-    predict_fullframe: int
-
-    def __post_init__(self) -> None:
-        bad = [f.name for f in dataclasses.fields(self) if getattr(self, f.name) < 1]
-        if bad:
-            raise ValueError(f"chunk sizes must be >= 1: {', '.join(bad)}")
-
-
 def training_preview(trained: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
     """The training log's curves."""
     trained.read("log", None, lambda path: loss_curves(path, png))
-
-
-TRAINING_OUTPUTS = (
-    Output("checkpoints", "checkpoints/", "checkpoints",
-           description="step_*.pt, the newest keep_checkpoints; the last is the model the predictions load"),
-    Output("network", "network.json", "json", description="the architecture (networks.idispnet.IDispNetConfig)"),
-    Output("log", "log.parquet", "table", description="losses, learning rates, validation EPE per logged step"),
-    Output("torchrun_spec", "spec.json", "json", required=False, description="the torchrun job (nproc > 1)"),
-    Output("torchrun_result", "result.json", "json", required=False, description="rank 0's summary (nproc > 1)"),
-)
 
 
 def load_network(trained: Artifact, device: str = "cpu") -> tuple[IDispNetConfig, IDispNet]:
