@@ -7,7 +7,6 @@ reported as such. Version ids may differ between the stores: the stages are matc
 """
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from pipeline.catalog import hash_files
 from pipeline.store import Store
 
 TIMING_COLUMNS = ("seconds", "fit_seconds", "wall_seconds", "seconds_per_item", "samples_per_second")
@@ -43,8 +43,7 @@ class StageComparison:
 
 
 def _digests(root: Path) -> dict[str, str]:
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and p.name != "manifest.json"}
+    return {rel: entry["sha256"] for rel, entry in hash_files(root).items()}
 
 
 def _tables_equal(ta: pa.Table, tb: pa.Table) -> bool:

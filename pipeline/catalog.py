@@ -129,10 +129,11 @@ def walk_files(root: Path, skip: Iterable[str] = ()) -> list[str]:
     return sorted(found)
 
 
-def hash_files(root: Path, skip: Iterable[str] = ()) -> dict[str, dict[str, Any]]:
-    """``{relpath: {"bytes": n, "sha256": hex}}`` for every file below ``root``."""
-    return {rel: {"bytes": (root / rel).stat().st_size, "sha256": sha256_file(root / rel)}
-            for rel in walk_files(root, skip)}
+def hash_files(root: Path, relpaths: Iterable[str] | None = None) -> dict[str, dict[str, Any]]:
+    """``{relpath: {"bytes": n, "sha256": hex}}`` for ``relpaths`` below ``root`` (default: every file
+    ``walk_files`` lists)."""
+    rels = walk_files(root) if relpaths is None else relpaths
+    return {rel: {"bytes": (root / rel).stat().st_size, "sha256": sha256_file(root / rel)} for rel in rels}
 
 
 def conformance_errors(outputs: Sequence[Output], relpaths: Iterable[str]) -> list[str]:

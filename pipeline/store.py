@@ -154,13 +154,14 @@ class Store:
         """
         partial = self.partial_dir(stage, version)
         remove_temp_files(partial)
-        errors = conformance_errors(outputs, walk_files(partial, skip=(CHUNKS_DIR,)))
+        relpaths = walk_files(partial, skip=(CHUNKS_DIR,))
+        errors = conformance_errors(outputs, relpaths)
         if errors:
             shown = "; ".join(errors[:8]) + (f"; ... {len(errors) - 8} more" if len(errors) > 8 else "")
             raise RuntimeError(f"{stage}@{version}: not published, its files do not match the stage's declared "
                                f"outputs: {shown} (in {partial})")
         manifest = dict(manifest)
-        entries = hash_files(partial, skip=(CHUNKS_DIR,))
+        entries = hash_files(partial, relpaths)
         manifest["files"] = {"total_bytes": sum(e["bytes"] for e in entries.values()), "entries": entries}
         atomic_write_json(partial / "manifest.json", manifest)
         final = self.version_dir(stage, version)

@@ -26,6 +26,7 @@ from fileio.arrays import save_npz, write_table
 from kitti.formats import write_calib, write_image, write_label, write_png_uint16, write_split, write_velodyne
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
+from synthetic.exact_gt import DISPARITY_GT, INSTANCE_GT
 from synthetic.spec import WorldSpec
 from synthetic.world import generate_frame
 from viz.previews import draw_frame_boxes
@@ -68,12 +69,12 @@ OUTPUTS = (
     Output("label_2", "training/label_2/{item}.txt", "kitti", required=False),
     Output("velodyne", "training/velodyne/{item}.bin", "kitti", required=False, description="float32 x, y, z, r"),
     Output("split", "ImageSets/{item}.txt", "kitti", required=False, description="train.txt, val.txt"),
-    Output("disparity_gt_2", "training/disparity_gt_2/{item}.npz", "npz", required=False,
+    Output("disparity_gt_2", DISPARITY_GT.format(camera=2) + "/{item}.npz", "npz", required=False,
            description="exact disparity of image_2 (evaluation only)"),
-    Output("disparity_gt_3", "training/disparity_gt_3/{item}.npz", "npz", required=False),
-    Output("instance_gt_2", "training/instance_gt_2/{item}.png", "png", required=False,
+    Output("disparity_gt_3", DISPARITY_GT.format(camera=3) + "/{item}.npz", "npz", required=False),
+    Output("instance_gt_2", INSTANCE_GT.format(camera=2) + "/{item}.png", "png", required=False,
            description="uint16, k = the object on line k of label_2 (evaluation only)"),
-    Output("instance_gt_3", "training/instance_gt_3/{item}.png", "png", required=False),
+    Output("instance_gt_3", INSTANCE_GT.format(camera=3) + "/{item}.png", "png", required=False),
     Output("frames", "frames.parquet", "table"),
     Output("objects", "objects.parquet", "table", required=False, description="per label line: pose, visibility, mesh"),
 )

@@ -14,21 +14,23 @@ import numpy as np
 
 from kitti.formats import KittiFormatError, KittiLayout, read_label, read_png_uint16
 
-DISPARITY_GT = "disparity_gt_{camera}"
-INSTANCE_GT = "instance_gt_{camera}"
+# Folders of the exact GT below a KITTI root, per camera (2 left, 3 right); the files are <id>.npz
+# and <id>.png. synth-data declares its outputs with these.
+DISPARITY_GT = "training/disparity_gt_{camera}"
+INSTANCE_GT = "training/instance_gt_{camera}"
 
 
 def disparity_gt_path(root: Path, image_id: str, camera: int = 2) -> Path:
-    return Path(root) / "training" / DISPARITY_GT.format(camera=camera) / f"{image_id}.npz"
+    return Path(root) / DISPARITY_GT.format(camera=camera) / f"{image_id}.npz"
 
 
 def instance_gt_path(root: Path, image_id: str, camera: int = 2) -> Path:
-    return Path(root) / "training" / INSTANCE_GT.format(camera=camera) / f"{image_id}.png"
+    return Path(root) / INSTANCE_GT.format(camera=camera) / f"{image_id}.png"
 
 
 def has_exact_gt(root: Path) -> bool:
     """Whether a KITTI root carries the synthetic world's exact GT."""
-    return disparity_gt_path(root, "x").parent.is_dir()
+    return (Path(root) / DISPARITY_GT.format(camera=2)).is_dir()
 
 
 def read_disparity_gt(root: Path, image_id: str, camera: int = 2) -> np.ndarray:
