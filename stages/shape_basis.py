@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Artifact, Output
@@ -57,6 +58,9 @@ class ShapeBasisParams:
     near_band: float
     chamfer_points: int
     seed: int
+    # BLAS threads for the PCA and the held-out table: LAPACK's results depend on them in the last
+    # bits, so they are part of the version (the per-model fields run one thread per worker anyway).
+    threads: int
 
     def __post_init__(self) -> None:
         self.grid()  # validates the grid
@@ -64,8 +68,8 @@ class ShapeBasisParams:
             raise ValueError("truncation must be >= 0 (0 = no truncation)")
         if not 0 < self.holdout < 1:
             raise ValueError("holdout must be a fraction in (0, 1)")
-        if self.eval_k_max < 1 or self.chamfer_points < 100 or self.near_band <= 0:
-            raise ValueError("eval_k_max >= 1, chamfer_points >= 100, near_band > 0 required")
+        if self.eval_k_max < 1 or self.chamfer_points < 100 or self.near_band <= 0 or self.threads < 1:
+            raise ValueError("eval_k_max >= 1, chamfer_points >= 100, near_band > 0 and threads >= 1 required")
 
     def grid(self) -> VoxelGrid:
         return VoxelGrid(self.grid_shape, self.voxel_size, self.grid_lower)
@@ -141,6 +145,11 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
+    with threadpool_limits(limits=ctx.params.threads, user_api="blas"):
+        return _basis_and_heldout(ctx, rows)
+
+
+def _basis_and_heldout(ctx: StageContext, rows: list[dict]) -> dict:
     p = ctx.params
     grid = p.grid()
     rows = sorted(rows, key=lambda r: r["model_id"])

@@ -147,3 +147,20 @@ def test_too_few_usable_models_is_a_clear_error(tmp_path: Path) -> None:
     pipe = tiny_pipeline(tmp_path / "art", (f"cad.dir={folder}", "cad.axes=identity"))
     with pytest.raises(ValueError, match="only 1 usable models"):
         pipe.run("shape-basis", RunOptions(quiet=True))
+
+
+def test_the_basis_does_not_depend_on_the_callers_blas_threads(tiny_dag, dag_copy: Path) -> None:
+    """LAPACK's last bits follow its thread count: shape-basis pins it (shape_basis.threads), so a
+    run under one BLAS thread writes the bytes the session's run (the default threads) wrote."""
+    import shutil
+
+    from threadpoolctl import threadpool_limits
+
+    shutil.rmtree(dag_copy / "shape-basis")
+    pipe = tiny_pipeline(dag_copy)
+    with threadpool_limits(limits=1, user_api="blas"):
+        assert pipe.run("shape-basis", RunOptions(quiet=True))[-1].status == "published"
+    old, new = tiny_dag.artifact("shape-basis"), pipe.artifact("shape-basis")
+    assert old.version == new.version
+    for name in ("shape_basis", "heldout"):
+        assert old.path(name).read_bytes() == new.path(name).read_bytes(), name
