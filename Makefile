@@ -27,11 +27,11 @@ PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIA
 STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
-	fit-shapes render-pseudo-gt pseudo-gt train-idisp predict-idisp train-fullframe predict-fullframe evaluate \
+	fit-shapes render-pseudo-gt pseudo-gt train-smrcnn predict-2d evaluate-2d train-idisp predict-idisp train-fullframe predict-fullframe evaluate \
 	dag artifacts report clean-artifacts
 
 # Every sink of the DAG (the runner builds what each needs).
-all: evaluate
+all: evaluate evaluate-2d
 
 # The virtual environment: torch pinned to the builds this machine ships; pyproject keeps loose
 # ranges so GPU machines keep their own.
@@ -72,6 +72,18 @@ render-pseudo-gt: $(STAMP)
 # The product's headline: data -> cad-library -> shape-basis -> (init-disparity) -> fit-shapes ->
 # render-pseudo-gt, LiDAR-free by default (VARIANT=vob fits to LiDAR instead).
 pseudo-gt: render-pseudo-gt
+
+# The stereo Mask R-CNN, from scratch, on label_2 left boxes and the pseudo-GT's right boxes and masks
+# (NPROC=2 trains under torchrun); a killed run resumes from its newest checkpoint.
+train-smrcnn: $(STAMP)
+	$(DISPRCNN) train-smrcnn $(STAGE_ARGS)
+
+# Its detections (image_2 and image_3 only) on val and train, and their scores on val.
+predict-2d: $(STAMP)
+	$(DISPRCNN) predict-2d $(STAGE_ARGS)
+
+evaluate-2d: $(STAMP)
+	$(DISPRCNN) evaluate-2d $(STAGE_ARGS)
 
 # iDispNet on the pseudo-GT (NPROC=2 trains under torchrun with DistributedDataParallel); a killed
 # run resumes from its newest checkpoint.
@@ -114,6 +126,7 @@ bench: $(STAMP)
 	$(DISPRCNN) bench real-pseudo-gt $(PROFILE_ARGS)
 	$(DISPRCNN) bench kitti-eval $(PROFILE_ARGS)
 	$(DISPRCNN) bench idisp-runtime $(PROFILE_ARGS)
+	$(DISPRCNN) bench smrcnn-speed $(PROFILE_ARGS)
 
 clean-artifacts:
 	rm -rf artifacts/*/ artifacts/bench

@@ -492,7 +492,63 @@ def idisp_runtime(pipe, n_frames: int = 8, threads: int = 2) -> dict:
             "speedup": round(full_mean / roi_mean, 2) if roi_mean else None}
 
 
-BENCHMARKS: dict[str, Callable] = {"idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
+def smrcnn_speed(pipe, train_steps: int = 6, n_frames: int = 10, threads: int = 2) -> dict:
+    """The stereo Mask R-CNN of the profile ([smrcnn], [train_smrcnn].batch_size), side by side in
+    one process: seconds per training step in fp32 and under bf16 autocast (the same batches, after
+    a warm-up step each), and inference seconds per frame with its parts (backbone, RPN, box head,
+    masks pasted at full resolution) in fp32 with the trained network (train-smrcnn, run first when
+    missing: how many detections a frame carries sets the cost of its masks), on the val frames with
+    the most cars."""
+    import torch
+
+    from kitti.formats import KittiLayout, read_image, read_label
+    from networks.tasks import StereoDetectionTask
+    from readers.outputs import frames_of_split, kitti_root, load_detector
+    from stages.predict_2d import Predict2DParams, detect_frame
+    from stages.train_smrcnn import training_frames
+
+    torch.set_num_threads(threads)
+    pipe.run("train-smrcnn")
+    dataset, render = pipe.artifact("dataset"), pipe.artifact("render-pseudo-gt")
+    config, batch = pipe.config["smrcnn"], pipe.config["train_smrcnn"].batch_size
+    train_set, _ = training_frames(dataset, render, frames_of_split(dataset, "train")[:batch * (train_steps + 1)],
+                                   config.image_scale)
+    result: dict = {"threads": threads, "batch_size": batch, "input_size": list(train_set.left.shape[-2:]),
+                    "backbone": config.backbone, "train_step_seconds": {}}
+    for name, bf16 in (("fp32", False), ("bf16", True)):
+        torch.manual_seed(0)
+        task = StereoDetectionTask(config, train_set, 0.0, bf16)
+        model = task.build_model().train()
+        optimiser = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        times = []
+        for step in range(train_steps + 1):
+            t0 = time.perf_counter()
+            loss = task.loss(model, torch.arange(step * batch, (step + 1) * batch) % len(train_set),
+                             torch.Generator().manual_seed(step))
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            times.append(time.perf_counter() - t0)
+        result["train_step_seconds"][name] = round(float(np.median(times[1:])), 4)
+    result["bf16_speedup"] = round(result["train_step_seconds"]["fp32"] / result["train_step_seconds"]["bf16"], 3)
+    layout = KittiLayout(kitti_root(dataset))
+    val = sorted((f["image_id"] for f in frames_of_split(dataset, "val")),
+                 key=lambda i: -sum(r.type == "Car" for r in read_label(layout.label_2(i))))[:n_frames]
+    _, model = load_detector(pipe.artifact("train-smrcnn"))
+    params = pipe.config["predict_2d"]
+    parts: dict[str, float] = {}
+    total = []
+    for image_id in val:
+        left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
+        t0 = time.perf_counter()
+        detect_frame(model, config, left, right, params, parts)
+        total.append(time.perf_counter() - t0)
+    result["inference"] = {"frames": len(val), "seconds_per_frame": round(float(np.mean(total)), 4),
+                           "parts_seconds_per_frame": {k: round(v / len(val), 4) for k, v in parts.items()}}
+    return result
+
+
+BENCHMARKS: dict[str, Callable] = {"smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
                                    "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,
                                    "kitti-eval": kitti_eval}

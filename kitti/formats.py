@@ -45,6 +45,8 @@ __all__ = [
     "write_split",
     "check_image_id",
     "KittiLayout",
+    "StereoPairError",
+    "read_stereo_pair",
 ]
 
 PathLike = str | os.PathLike
@@ -609,3 +611,27 @@ def read_velodyne_finite(path: PathLike) -> tuple[np.ndarray, int]:
     pts = np.fromfile(path, dtype="<f4").reshape(-1, 4)
     finite = np.all(np.isfinite(pts), axis=1)
     return pts[finite, :3], int(np.sum(~finite))
+
+
+class StereoPairError(ValueError):
+    """A frame whose stereo pair cannot be used: ``status`` (``no_right_image``, ``size_mismatch``,
+    ``unreadable``) for a stage's frames table, and a message naming the file."""
+
+    def __init__(self, status: str, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def read_stereo_pair(layout: KittiLayout, image_id: str) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's ``image_2`` and ``image_3`` (HxWx3 uint8 each, of one size), or StereoPairError."""
+    left_path, right_path = layout.image_2(image_id), layout.image_3(image_id)
+    if not right_path.exists():
+        raise StereoPairError("no_right_image", f"{right_path}: no right image")
+    try:
+        left, right = read_image(left_path), read_image(right_path)
+    except (KittiFormatError, OSError) as err:
+        raise StereoPairError("unreadable", str(err)) from err
+    if left.shape != right.shape:
+        raise StereoPairError("size_mismatch", f"{left_path} is {left.shape[1]}x{left.shape[0]}, "
+                                               f"{right_path} {right.shape[1]}x{right.shape[0]}")
+    return left, right

@@ -23,6 +23,7 @@ from typing import Iterable
 import numpy as np
 import torch
 
+from kitti.instances import box2d_columns
 from networks.roi_align import crop_pair, crop_targets, edge_boxes, make_rois
 
 #: Per-channel mean and std of the 0..1 images (KITTI-like; fixed so that a checkpoint is portable).
@@ -32,8 +33,8 @@ IMAGE_STD = (0.28, 0.28, 0.29)
 #: Instance statuses, in the order they are checked.
 STATUSES = ("ok", "empty_mask", "bad_box", "out_of_range")
 
-LEFT_BOX = ("roi_left_x1", "roi_left_y1", "roi_left_x2", "roi_left_y2")
-RIGHT_BOX = ("roi_right_x1", "roi_right_y1", "roi_right_x2", "roi_right_y2")
+LEFT_BOX = box2d_columns("roi_left")
+RIGHT_BOX = box2d_columns("roi_right")
 
 
 def normalise(images: torch.Tensor) -> torch.Tensor:

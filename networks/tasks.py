@@ -32,6 +32,8 @@ from networks.instance_data import (
     random_crop_origin,
 )
 from networks.roi_align import photometric_jitter
+from networks.smrcnn import LOSS_NAMES, StereoMaskRCNN, StereoMaskRCNNConfig
+from networks.smrcnn_data import StereoFrameSet, batch_inputs
 from networks.training import (
     TrainResult,
     TrainSchedule,
@@ -181,12 +183,62 @@ def predict_full_frame(model: nn.Module, left: torch.Tensor, right: torch.Tensor
     return model(lp.to(device), rp.to(device)).disparity[:, :h, :w].cpu()
 
 
+class StereoDetectionTask:
+    """The stereo Mask R-CNN on whole frames at network scale: the sum of its five losses (each
+    one logged as ``loss_<name>``), photometric jitter shared by both views (no flip: a flipped
+    pair swaps the views, and the pseudo-GT masks exist for the left view only), bf16 autocast
+    where ``bf16``."""
+
+    kind = "smrcnn"
+    # Every rank gets the step's rank-0 generator and takes its slice of the global batch's draws, so
+    # N processes train as one does with the same global batch (see ``loss``).
+    shares_step_generator = True
+
+    def __init__(self, config: StereoMaskRCNNConfig, train_set: StereoFrameSet, jitter: float, bf16: bool) -> None:
+        if not len(train_set):
+            raise ValueError("no training frame for the stereo Mask R-CNN")
+        self.config, self.train_set, self.jitter, self.bf16 = config, train_set, jitter, bf16
+        self.loss_terms: dict[str, float] = {}
+
+    def build_model(self) -> nn.Module:
+        return StereoMaskRCNN(self.config)
+
+    def num_samples(self) -> int:
+        return len(self.train_set)
+
+    def loss(self, model: nn.Module, indices: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        device = next(model.parameters()).device
+        s = self.train_set
+        rank, world, _ = distributed_env()
+        per = len(indices)
+        # One seed per sample of the global batch; this rank's samples are positions rank * per ...
+        seeds = torch.randint(0, 2**62, (per * world,), generator=generator)[rank * per:(rank + 1) * per]
+        gens = [torch.Generator().manual_seed(int(x)) for x in seeds]
+        left, right = s.left[indices].to(torch.float32), s.right[indices].to(torch.float32)
+        if self.jitter > 0:
+            pairs = [photometric_jitter(left[k:k + 1], right[k:k + 1], g, brightness=self.jitter, contrast=self.jitter,
+                                        value_range=(0.0, 255.0)) for k, g in enumerate(gens)]
+            left, right = torch.cat([a for a, _ in pairs]), torch.cat([b for _, b in pairs])
+        lp, rp = batch_inputs(left, right)
+        targets = [s.targets(int(k)) for k in indices]
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            losses = model(lp.to(device), rp.to(device), targets, gens)
+        self.loss_terms = {name: float(losses[name].detach()) for name in LOSS_NAMES}
+        return sum(losses[name].float() for name in LOSS_NAMES)
+
+    def validate(self, model: nn.Module) -> dict[str, float]:
+        return {}
+
+
 # ------------------------------------------------------------------------------------------------
 # One launcher, one or N processes
 # ------------------------------------------------------------------------------------------------
 
 
 def _task_from_payload(payload: dict):
+    if payload["kind"] == "smrcnn":
+        return StereoDetectionTask(StereoMaskRCNNConfig.from_dict(payload["config"]),
+                                   StereoFrameSet(**payload["train"]), payload["jitter"], payload["bf16"])
     config = IDispNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()})
     if payload["kind"] == "roi":
         return RoITask(config, RoISet(**payload["train"]), RoISet(**payload["val"]), payload["jitter"])
@@ -200,6 +252,9 @@ def _fields(data) -> dict:
 
 
 def _payload(task) -> dict:
+    if task.kind == "smrcnn":
+        return {"kind": task.kind, "config": task.config.to_dict(), "jitter": task.jitter, "bf16": task.bf16,
+                "train": _fields(task.train_set)}
     out = {"kind": task.kind, "config": dataclasses.asdict(task.config), "jitter": task.jitter,
            "train": _fields(task.train_set), "val": _fields(task.val_set)}
     if task.kind == "full_frame":

@@ -69,7 +69,7 @@ LOG_FILE = "log.parquet"
 _CHECKPOINT_RE = re.compile(r"^step_(\d{7,})\.pt$")
 _TEMP_GLOB = ".step_*.tmp"
 # Fields that change what the run computes: resuming across a change would splice two runs.
-_RESUME_FIELDS = ("steps", "batch_size", "lr", "warmup_steps", "weight_decay", "min_lr_ratio", "seed")
+_RESUME_FIELDS = ("steps", "batch_size", "lr", "warmup_steps", "weight_decay", "min_lr_ratio", "seed", "optimizer")
 _CHECKPOINT_KEYS = ("step", "model", "optimizer", "scheduler", "log", "schedule", "world_size", "seconds")
 _BASE_LOG_KEYS = ("step", "loss", "lr", "seconds", "samples_per_second")
 
@@ -96,6 +96,7 @@ class TrainSchedule:
     keep_checkpoints: int = 2
     grad_clip: float = 0.0
     seed: int = 0
+    optimizer: str = "adamw"  # "adamw", or "sgd" with momentum 0.9 (the detectors' papers)
 
     def __post_init__(self) -> None:
         def integer(name: str, minimum: int) -> int:
@@ -129,6 +130,8 @@ class TrainSchedule:
         integer("val_every", 0)
         integer("keep_checkpoints", 1)
         real("grad_clip", 0.0)
+        if self.optimizer not in ("adamw", "sgd"):
+            raise ValueError(f"TrainSchedule.optimizer must be 'adamw' or 'sgd', got {self.optimizer!r}")
         integer("seed", 0)
 
 
@@ -201,7 +204,10 @@ class TrainTask(Protocol):
         """The scalar mean loss over this rank's samples ``indices`` (int64, CPU).
 
         ``model`` is the DDP-wrapped model in a distributed run (call it, so DDP's hooks run);
-        ``generator`` is a CPU generator seeded from (seed, step, rank), for augmentation.
+        ``generator`` is a CPU generator seeded from (seed, step, rank), for augmentation (from
+        (seed, step) alone, the same on every rank, for a task whose ``shares_step_generator`` is
+        true). After the call, an optional ``loss_terms`` dict (name -> float) of the task is
+        logged as ``loss_<name>``, averaged over the log window (rank 0's values).
         """
         ...
 
@@ -323,8 +329,10 @@ def _check_resumable(checkpoint: dict, schedule: TrainSchedule, path: Path) -> N
     current = dataclasses.asdict(schedule)
     if not isinstance(saved, dict):
         raise CheckpointError(f"{path}: checkpoint schedule is not a dict")
-    differing = [f"{key}={saved.get(key)!r} in the checkpoint but {current[key]!r} now"
-                 for key in _RESUME_FIELDS if saved.get(key) != current[key]]
+    # A field added after a checkpoint was written has its default there.
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainSchedule)}
+    differing = [f"{key}={saved.get(key, defaults[key])!r} in the checkpoint but {current[key]!r} now"
+                 for key in _RESUME_FIELDS if saved.get(key, defaults[key]) != current[key]]
     if differing:
         raise CheckpointError(f"{path}: written by a different schedule ({'; '.join(differing)}); "
                               "train into a fresh out_dir or delete its checkpoints")
@@ -410,8 +418,11 @@ def _train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, device: torc
 
     torch.manual_seed(schedule.seed)
     model = task.build_model().to(device)
-    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=schedule.lr,
-                                  weight_decay=schedule.weight_decay)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    if schedule.optimizer == "sgd":
+        optimizer = torch.optim.SGD(trainable, lr=schedule.lr, momentum=0.9, weight_decay=schedule.weight_decay)
+    else:
+        optimizer = torch.optim.AdamW(trainable, lr=schedule.lr, weight_decay=schedule.weight_decay)
     # A plain function, not a callable object, so LambdaLR keeps it out of its state_dict.
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_at(schedule, s) / schedule.lr)
     if checkpoint:
@@ -434,12 +445,15 @@ def _train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, device: torc
                disable=not (progress and rank == 0))
     num_samples = task.num_samples()
     window_seconds, window_steps = 0.0, 0  # training time and steps since the last log row
+    window_terms: dict[str, float] = {}  # a task's loss terms (``task.loss_terms``), summed over the window
     last_path = resume_path
     try:
         for s in range(start, schedule.steps):
             step_started = time.perf_counter()
             indices = batch_indices(num_samples, schedule, s, rank, world_size)
-            generator = torch.Generator().manual_seed(_step_seed(schedule.seed, s, rank))
+            # A task that splits the global batch's draws itself gets the same generator on every rank.
+            shared = getattr(task, "shares_step_generator", False)
+            generator = torch.Generator().manual_seed(_step_seed(schedule.seed, s, 0 if shared else rank))
             loss = task.loss(wrapped, indices, generator)
             if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
                 raise TypeError(f"step {s + 1}: task.loss must return a scalar tensor, got {loss!r}")
@@ -461,6 +475,8 @@ def _train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, device: torc
             scheduler.step()
             window_seconds += time.perf_counter() - step_started
             window_steps += 1
+            for name, value in (getattr(task, "loss_terms", None) or {}).items():
+                window_terms[name] = window_terms.get(name, 0.0) + float(value)
 
             done = s + 1
             last = done == schedule.steps
@@ -472,9 +488,10 @@ def _train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, device: torc
                 row = {"step": done, "loss": loss_value, "lr": used_lr,
                        "seconds": prior_seconds + time.perf_counter() - started,
                        "samples_per_second": window_steps * schedule.batch_size / max(window_seconds, 1e-12)}
+                row.update({f"loss_{name}": value / window_steps for name, value in window_terms.items()})
                 row.update({f"val_{name}": value for name, value in metrics.items()})
                 _add_row(rows, row)
-                window_seconds, window_steps = 0.0, 0
+                window_seconds, window_steps, window_terms = 0.0, 0, {}
             if last or done % schedule.checkpoint_every == 0:
                 last_path = checkpoint_dir / f"step_{done:07d}.pt"
                 if rank == 0:

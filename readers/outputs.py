@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
+from kitti.instances import Instances
 from networks.idispnet import IDispNet, IDispNetConfig
+from networks.smrcnn import StereoMaskRCNN, StereoMaskRCNNConfig
 from networks.training import latest_checkpoint_in, load_model_weights
 from pipeline.catalog import Artifact, ArtifactError, MissingArtifactError
 from shape_prior.fitting import to_basis_frame
@@ -86,10 +88,10 @@ def disparity_preview(maps: Artifact, png: Path, item: str | None = None, instan
     write_image(png, np.concatenate([image, colorize(disp, invalid=disp <= 0)], axis=0))
 
 
-def load_instances(fit: Artifact, image_ids: list[str] | None = None) -> list[dict]:
-    """fit-shapes' instance rows, all or those of ``image_ids``."""
+def load_instances(fit: Artifact, image_ids: list[str] | None = None) -> Instances:
+    """fit-shapes' instance table, all of it or the rows of ``image_ids``."""
     filters = None if image_ids is None else [("image_id", "in", list(image_ids))]
-    return fit.rows("instances", filters=filters)
+    return Instances.from_table(fit.table("instances", filters=filters))
 
 
 def in_basis_frame(row: dict, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,12 +122,9 @@ def pseudo_gt_preview(render: Artifact, png: Path, item: str | None = None) -> N
     pseudo_gt_frame(root, item, disparity, instance, rows, png)
 
 
-def pseudo_gt_instances(render: Artifact) -> dict[str, list[dict]]:
-    """render-pseudo-gt's instance rows, grouped by frame."""
-    by_frame: dict[str, list[dict]] = {}
-    for r in render.rows("instances"):
-        by_frame.setdefault(r["image_id"], []).append(r)
-    return by_frame
+def pseudo_gt_instances(render: Artifact) -> dict[str, Instances]:
+    """render-pseudo-gt's instance table, split by frame."""
+    return Instances.from_table(render.table("instances")).by_frame()
 
 
 def training_preview(trained: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
@@ -145,12 +144,32 @@ def load_network(trained: Artifact, device: str = "cpu") -> tuple[IDispNetConfig
     return config, model.to(device).eval()
 
 
+def load_detector(trained: Artifact, device: str = "cpu") -> tuple[StereoMaskRCNNConfig, StereoMaskRCNN]:
+    """The stereo Mask R-CNN of a published train-smrcnn version, in eval mode."""
+    config = StereoMaskRCNNConfig.from_dict(trained.json("network"))
+    model = StereoMaskRCNN(config)
+    checkpoint = latest_checkpoint_in(trained.folder("checkpoints"))
+    if checkpoint is None:
+        raise MissingArtifactError(f"{trained.folder('checkpoints')}: no checkpoint ({trained.ref})")
+    load_model_weights(model, checkpoint)
+    return config, model.to(device).eval()
+
+
 _LOADED: dict[str, tuple] = {}
+
+
+def _cached(trained: Artifact, loader) -> tuple:
+    if trained.ref not in _LOADED:
+        _LOADED.clear()
+        _LOADED[trained.ref] = loader(trained)
+    return _LOADED[trained.ref]
 
 
 def cached_network(trained: Artifact) -> tuple[IDispNetConfig, IDispNet]:
     """:func:`load_network`, once per process (per-item stages call it for every chunk)."""
-    if trained.ref not in _LOADED:
-        _LOADED.clear()
-        _LOADED[trained.ref] = load_network(trained)
-    return _LOADED[trained.ref]
+    return _cached(trained, load_network)
+
+
+def cached_detector(trained: Artifact) -> tuple[StereoMaskRCNNConfig, StereoMaskRCNN]:
+    """:func:`load_detector`, once per process."""
+    return _cached(trained, load_detector)

@@ -87,6 +87,7 @@ class ChunkSizes:
     init_disparity: int
     fit_shapes: int
     render_pseudo_gt: int
+    predict_2d: int
     predict_idisp: int
     predict_fullframe: int
 

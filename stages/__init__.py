@@ -2,13 +2,16 @@
 from __future__ import annotations
 
 from networks.idispnet import IDispNetConfig
+from networks.smrcnn import StereoMaskRCNNConfig
 from readers.sections import ChunkSizes, PseudoGtParams, TrainingParams
 from stages import (
                     cad_library,
                     dataset,
                     evaluate,
+                    evaluate_2d,
                     fit_shapes,
                     init_disparity,
+                    predict_2d,
                     predict_fullframe,
                     predict_idisp,
                     render_pseudo_gt,
@@ -16,15 +19,19 @@ from stages import (
                     synth_data,
                     train_fullframe,
                     train_idisp,
+                    train_smrcnn,
 )
 
 STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE, init_disparity.STAGE,
-          fit_shapes.STAGE, render_pseudo_gt.STAGE, train_idisp.STAGE, predict_idisp.STAGE, train_fullframe.STAGE,
+          fit_shapes.STAGE, render_pseudo_gt.STAGE, train_smrcnn.STAGE, predict_2d.STAGE, evaluate_2d.STAGE,
+          train_idisp.STAGE, predict_idisp.STAGE, train_fullframe.STAGE,
           predict_fullframe.STAGE, evaluate.STAGE)
 
 # Profile sections: one per stage, plus those several stages read: [pseudo_gt] (the point source, for
-# fit-shapes and render-pseudo-gt), [idispnet] (the network's architecture) and [training] (the
-# optimiser and its schedule) for both trainings; and [chunk_size], how per-item work is split.
+# fit-shapes and render-pseudo-gt), [smrcnn] (the stereo detector's architecture, for train-smrcnn),
+# [idispnet] (iDispNet's, for both disparity trainings), [training] (the optimiser and its schedule,
+# for every training); and [chunk_size], how per-item work is split.
 SCHEMA: dict[str, type] = {st.section: st.params_cls for st in STAGES} | {
-    "pseudo_gt": PseudoGtParams, "idispnet": IDispNetConfig, "training": TrainingParams, "chunk_size": ChunkSizes}
+    "pseudo_gt": PseudoGtParams, "smrcnn": StereoMaskRCNNConfig, "idispnet": IDispNetConfig,
+    "training": TrainingParams, "chunk_size": ChunkSizes}
 

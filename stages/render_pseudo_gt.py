@@ -40,6 +40,7 @@ from fileio.arrays import save_npz, write_table
 from kitti.disparity_metrics import DisparityAccumulator, mask_iou, mean_mask_iou
 from kitti.formats import KittiLayout, read_calib
 from kitti.geometry import Boxes3D, in_object_box
+from kitti.instances import box2d_columns
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames, kitti_root, load_basis, load_disparity, load_instances, pseudo_gt_preview
@@ -73,13 +74,6 @@ def _upstream(config) -> tuple[str, ...]:
     return ("dataset", "shape-basis", "fit-shapes") + point_source_upstream(config)
 
 
-def _instances_by_frame(ctx: StageContext, image_ids: list[str]) -> dict[str, list[dict]]:
-    out: dict[str, list[dict]] = {}
-    for r in load_instances(ctx.inputs["fit-shapes"], image_ids):
-        out.setdefault(r["image_id"], []).append(r)
-    return out
-
-
 def _items(ctx: StageContext) -> list[str]:
     return [f["image_id"] for f in frames(ctx.inputs["dataset"], ok_only=True)]
 
@@ -99,7 +93,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     p = ctx.params
     basis = load_basis(ctx.inputs["shape-basis"])
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
-    by_frame = _instances_by_frame(ctx, ids)
+    by_frame = load_instances(ctx.inputs["fit-shapes"], ids).by_frame()
     sizes = {f["image_id"]: (f["height"], f["width"]) for f in frames(ctx.inputs["dataset"])}
     rows = []
     for image_id in ids:
@@ -136,10 +130,10 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             instances.append({
                 "image_id": image_id, "line": r["line"], "fit_status": r["status"],
                 "pixels": n_px,
-                **dict(zip(("left_x1", "left_y1", "left_x2", "left_y2"), left or nan4)),
-                **dict(zip(("right_x1", "right_y1", "right_x2", "right_y2"), right or nan4)),
-                **dict(zip(("roi_left_x1", "roi_left_y1", "roi_left_x2", "roi_left_y2"), roi_left or nan4)),
-                **dict(zip(("roi_right_x1", "roi_right_y1", "roi_right_x2", "roi_right_y2"), roi_right or nan4)),
+                **dict(zip(box2d_columns("left"), left or nan4)),
+                **dict(zip(box2d_columns("right"), right or nan4)),
+                **dict(zip(box2d_columns("roi_left"), roi_left or nan4)),
+                **dict(zip(box2d_columns("roi_right"), roi_right or nan4)),
                 "mean_disparity": float(sums[line] / n_px) if n_px else 0.0,
                 "vertices_inside_box": inside,
             })

@@ -52,14 +52,18 @@ def kitti_fixtures() -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_dag(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Pipeline:
-    """The whole tiny DAG (synth-data to evaluate, the profile's pob variant), run once for the
+    """The whole tiny DAG (synth-data to every sink, the profile's pob variant), run once for the
     session on a copy of ``tiny_run``'s store. Tests read it; a test that adds or changes versions
     works on a copy (``store_copy``, ``dag_copy``)."""
     root = tmp_path_factory.mktemp("dag") / "artifacts"
     shutil.copytree(tiny_run.store.root, root, symlinks=True)
     pipe = tiny_pipeline(root)
-    results = pipe.run("evaluate", RunOptions(workers=2, quiet=True))
-    assert all(r.status in ("published", "up to date") for r in results), [r.message for r in results]
+    from stages import STAGES
+
+    upstream = {u for st in STAGES for u in st.upstream_for(pipe.config)}
+    for sink in [st.name for st in STAGES if st.name not in upstream]:
+        results = pipe.run(sink, RunOptions(workers=2, quiet=True))
+        assert all(r.status in ("published", "up to date") for r in results), [r.message for r in results]
     return pipe
 
 

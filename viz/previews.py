@@ -288,6 +288,34 @@ def pseudo_gt_frame(root: Path, image_id: str, disparity: np.ndarray, instance: 
     cv2.imwrite(str(png), cv2.cvtColor(np.concatenate([left, right], axis=0), cv2.COLOR_RGB2BGR))
 
 
+def stereo_detections_frame(left: np.ndarray, right: np.ndarray, image_id: str, scores: np.ndarray,
+                            boxes_left: np.ndarray, boxes_right: np.ndarray, masks: np.ndarray, png: Path) -> None:
+    """Stereo detections: the left image with each detection's mask tinted and its left box and
+    score, above the right image with its right box; a line joins each pair's box centres."""
+    left, right = left.copy(), right.copy()
+    h = left.shape[0]
+    palette = colorize(np.arange(max(len(scores), 1), dtype=float)[None], vmax=max(len(scores) - 1, 1))[0]
+    for k in range(len(scores)):
+        m = masks == k + 1
+        left[m] = (0.45 * left[m] + 0.55 * palette[k]).astype(np.uint8)
+    canvas = np.concatenate([left, right], axis=0)
+    for k, (s, bl, br) in enumerate(zip(scores, boxes_left, boxes_right)):
+        colour = tuple(int(c) for c in palette[k])
+        x1, y1, x2, y2 = (int(round(v)) for v in bl)
+        u1, v1, u2, v2 = (int(round(v)) for v in br)
+        cv2.rectangle(canvas, (x1, y1), (x2, y2), colour, 1)
+        cv2.rectangle(canvas, (u1, v1 + h), (u2, v2 + h), colour, 1)
+        cv2.line(canvas, ((x1 + x2) // 2, (y1 + y2) // 2), ((u1 + u2) // 2, (v1 + v2) // 2 + h), colour, 1, cv2.LINE_AA)
+        cv2.putText(canvas, f"{s:.2f}", (x1 + 2, max(y1 - 3, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1,
+                    cv2.LINE_AA)
+    titles = ((16, f"{image_id} left: masks, left boxes, scores"),
+              (h + 16, "right: right boxes (lines join each pair)"))
+    for y, text in titles:
+        cv2.putText(canvas, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
+
+
 def _series_panel(x: np.ndarray, y: np.ndarray, size: tuple[int, int], title: str, log: bool) -> np.ndarray:
     """A line plot of y against x (log10 y with ``log``), axis ends labelled, as an RGB tile."""
     w, h = size
@@ -318,14 +346,16 @@ def _series_panel(x: np.ndarray, y: np.ndarray, size: tuple[int, int], title: st
 
 
 def loss_curves(log_parquet: Path, png: Path, size: tuple[int, int] = (420, 240)) -> None:
-    """A training log (``networks.training``): the loss (log scale), the learning rate and every
-    ``val_*`` metric against the step, one panel each."""
+    """A training log (``networks.training``): the loss (log scale), the learning rate, each loss
+    term ``loss_*`` a task logs (log scale) and every ``val_*`` metric against the step, one panel each."""
     table = pq.read_table(log_parquet).to_pydict()
     if not table.get("step"):
         raise ValueError(f"{log_parquet}: the training log is empty")
     step = np.asarray(table["step"], float)
     panels = [_series_panel(step, np.asarray(table["loss"], float), size, "training loss", True),
               _series_panel(step, np.asarray(table["lr"], float), size, "learning rate", False)]
+    for key in (k for k in table if k.startswith("loss_")):
+        panels.append(_series_panel(step, np.asarray(table[key], float), size, key[5:].replace("_", " "), True))
     for key in sorted(k for k in table if k.startswith("val_")):
         panels.append(_series_panel(step, np.asarray(table[key], float), size, f"{key} (px)", False))
     _write_tiles(panels, 2, png)

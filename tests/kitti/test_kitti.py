@@ -464,3 +464,27 @@ def test_writers_are_atomic(tmp_path: Path) -> None:
     with pytest.raises(ValueError):
         write_image(tmp_path / "bad.png", np.zeros((3, 3, 3), dtype=np.float32))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["000001.txt"]  # no temp files left
+
+
+def test_read_stereo_pair_names_what_is_wrong(tmp_path) -> None:
+    from kitti.formats import KittiLayout, StereoPairError, read_stereo_pair, write_image
+
+    layout = KittiLayout(tmp_path)
+    for folder in ("image_2", "image_3"):
+        layout.folder(folder).mkdir(parents=True)
+    image = np.full((20, 30, 3), 90, np.uint8)
+    write_image(layout.image_2("000000"), image)
+    with pytest.raises(StereoPairError, match="image_3/000000.png: no right image") as err:
+        read_stereo_pair(layout, "000000")
+    assert err.value.status == "no_right_image"
+    write_image(layout.image_3("000000"), image[:18])
+    with pytest.raises(StereoPairError, match="is 30x20") as err:
+        read_stereo_pair(layout, "000000")
+    assert err.value.status == "size_mismatch"
+    layout.image_3("000000").write_bytes(layout.image_2("000000").read_bytes()[:40])  # truncated PNG
+    with pytest.raises(StereoPairError) as err:
+        read_stereo_pair(layout, "000000")
+    assert err.value.status == "unreadable" and "image_3/000000.png" in str(err.value)
+    write_image(layout.image_3("000000"), image)
+    left, right = read_stereo_pair(layout, "000000")
+    assert left.shape == right.shape == (20, 30, 3)

@@ -169,7 +169,8 @@ def test_predict_idisp_outputs(run: Run) -> None:
 def test_bad_instances_get_a_status_not_a_crash(run: Run) -> None:
     from stages.predict_idisp import predict_frame
 
-    image_id, rows = next(iter(pseudo_gt_instances(run.art["render-pseudo-gt"]).items()))
+    image_id, table = next(iter(pseudo_gt_instances(run.art["render-pseudo-gt"]).items()))
+    rows = table.rows()
     disparity, instance = load_pseudo_gt(run.art["render-pseudo-gt"], image_id)
     h, w = instance.shape
     good = rows[0]

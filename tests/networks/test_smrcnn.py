@@ -1,0 +1,137 @@
+"""networks.smrcnn and networks.smrcnn_data: the box-pair coding, sampling, targets and the model's
+shapes, against closed forms and torchvision's own box IoU."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torchvision.models.detection import _utils as det_utils
+from torchvision.ops import box_iou
+
+from kitti.formats import LabelRecord
+from kitti.instances import Instances
+from networks.smrcnn import (
+    LOSS_NAMES,
+    StereoMaskRCNN,
+    StereoMaskRCNNConfig,
+    StereoTargets,
+    _balanced_sample,
+    _decode6,
+    _encode6,
+    stereo_iou,
+    union_boxes,
+)
+from networks.smrcnn_data import StereoFrameSet, box_scale, frame_targets, network_size
+
+SMALL = StereoMaskRCNNConfig(fpn_channels=16, norm_groups=4, mask_convs=1, mask_channels=16, representation=32,
+                             anchor_sizes=(8, 16, 32, 64, 128), rpn_batch=64, rpn_pre_nms=200,
+                             rpn_post_nms_train=64, rpn_post_nms_test=32, roi_batch=32)
+
+
+def _car(bbox, line_type="Car") -> LabelRecord:
+    return LabelRecord(line_type, 0.0, 0, 0.0, bbox, (1.5, 1.6, 3.9), (0.0, 1.6, 10.0), 0.0, None)
+
+
+def test_union_and_stereo_iou_against_torchvision() -> None:
+    g = torch.Generator().manual_seed(0)
+    xy = torch.rand(6, 2, generator=g) * 100
+    left = torch.cat([xy, xy + 10 + torch.rand(6, 2, generator=g) * 40], 1)
+    right = left - torch.tensor([15.0, 0, 12.0, 0])
+    u = union_boxes(left, right)
+    assert torch.all(u[:, :2] <= torch.minimum(left[:, :2], right[:, :2]))
+    assert torch.equal(u[:, 2], torch.maximum(left[:, 2], right[:, 2]))
+    s = stereo_iou(left, right, left[:3], right[:3])
+    expected = torch.minimum(box_iou(left, left[:3]), box_iou(right, right[:3]))
+    torch.testing.assert_close(s, expected)
+    only_left = stereo_iou(left, right, left[:3], right[:3] + 500, torch.tensor([False, True, False]))
+    torch.testing.assert_close(only_left[:, 0], box_iou(left, left[:1])[:, 0])  # unknown right box: left IoU
+    assert torch.all(only_left[:, 1] == 0)  # a right box far away: no stereo overlap
+
+
+def test_six_offsets_decode_back_to_the_pair() -> None:
+    coder = det_utils.BoxCoder((10.0, 10.0, 5.0, 5.0))
+    ref = torch.tensor([[10.0, 20, 60, 50], [100, 40, 140, 90]])
+    left = torch.tensor([[12.0, 18, 70, 55], [95, 42, 150, 88]])
+    right = torch.tensor([[2.0, 18, 55, 55], [80, 42, 131, 88]])  # same rows as the left box
+    d6 = _encode6(coder, left, right, ref)
+    assert d6.shape == (2, 6)
+    got_l, got_r = _decode6(coder, d6, ref)
+    torch.testing.assert_close(got_l, left, atol=1e-4, rtol=0)
+    torch.testing.assert_close(got_r, right, atol=1e-4, rtol=0)
+
+
+def test_balanced_sample_respects_counts_fraction_and_ignores() -> None:
+    labels = torch.tensor([1] * 10 + [0] * 100 + [-1] * 50)
+    a = _balanced_sample(labels, 32, 0.25, torch.Generator().manual_seed(3))
+    b = _balanced_sample(labels, 32, 0.25, torch.Generator().manual_seed(3))
+    assert torch.equal(a, b) and len(a) == 32
+    assert int((labels[a] == 1).sum()) == 8 and int((labels[a] == 0).sum()) == 24
+    assert not torch.any(labels[a] == -1) and len(torch.unique(a)) == 32
+    few = _balanced_sample(torch.tensor([1, 0, -1]), 32, 0.5, None)
+    assert few.tolist() == [0, 1]
+
+
+def test_frame_targets_shift_the_label_box_by_the_roi_pair() -> None:
+    labels = [_car((100.0, 50.0, 200.0, 120.0)), _car((-1.0, -1.0, -1.0, -1.0), "DontCare"),
+              _car((300.0, 60.0, 340.0, 90.0)), _car((10.0, 10.0, 30.0, 30.0), "Pedestrian"),
+              _car((400.0, 60.0, 440.0, 90.0))]
+    pgt = Instances({"image_id": ["a", "a"], "line": [1, 3], "pixels": [500, 0]})
+    pgt.with_box2d("roi_left", np.array([[101.0, 51, 199, 119], [300, 60, 340, 90]]))
+    pgt.with_box2d("roi_right", np.array([[81.0, 51, 183, 119], [np.nan] * 4]))
+    t = frame_targets(labels, pgt)
+    assert t.lines.tolist() == [1, 3, 5]  # DontCare and Pedestrian left out
+    np.testing.assert_allclose(t.left[0], [100, 50, 200, 120])
+    # x1 moves by 101 - 81 = 20, x2 by 199 - 183 = 16; rows stay
+    np.testing.assert_allclose(t.right[0], [80, 50, 184, 120])
+    assert t.right_valid.tolist() == [True, False, False]  # NaN RoI, no pseudo-GT row
+    assert t.mask_valid.tolist() == [True, False, False]  # no rendered pixel, no row
+    empty = frame_targets([], None)
+    assert empty.left.shape == (0, 4) and empty.lines.shape == (0,)
+
+
+def test_frame_set_scales_boxes_with_the_images() -> None:
+    left = np.zeros((100, 300, 3), np.uint8)
+    inst = np.zeros((100, 300), np.uint16)
+    inst[20:60, 40:120] = 1
+    t = frame_targets([_car((40.0, 20.0, 119.0, 59.0))], None)
+    fs = StereoFrameSet.build([(left, left, inst, t)], 0.5)
+    assert network_size(100, 300, 0.5) == (50, 150) and fs.left.shape == (1, 3, 50, 150)
+    np.testing.assert_allclose(box_scale((100, 300), (50, 150)), [0.5, 0.5, 0.5, 0.5])
+    np.testing.assert_allclose(fs.boxes_left[0].numpy(), [20, 10, 59.5, 29.5])
+    m = fs.targets(0).masks[0]
+    assert m.shape == (50, 150) and int(m.sum()) == 20 * 40  # the mask resized with its image
+
+
+def test_model_losses_and_detections_have_their_shapes() -> None:
+    torch.manual_seed(0)
+    model = StereoMaskRCNN(SMALL)
+    h, w = 96, 320
+    left, right = torch.randn(2, 3, h, w), torch.randn(2, 3, h, w)
+    masks = torch.zeros(1, h, w, dtype=torch.uint8)
+    masks[0, 30:60, 50:120] = 1
+    t = StereoTargets(torch.tensor([[50.0, 30, 120, 60]]), torch.tensor([[40.0, 30, 108, 60]]),
+                      torch.tensor([True]), masks, torch.tensor([True]))
+    none = StereoTargets(torch.zeros(0, 4), torch.zeros(0, 4), torch.zeros(0, dtype=torch.bool),
+                         torch.zeros(0, h, w, dtype=torch.uint8), torch.zeros(0, dtype=torch.bool))
+    losses = model(left, right, [t, none])  # an image without a car is a negative, not an error
+    assert set(losses) == set(LOSS_NAMES) and all(torch.isfinite(v) and v.ndim == 0 for v in losses.values())
+    sum(losses.values()).backward()
+    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
+    model.eval()
+    timings: dict[str, float] = {}
+    dets = model.detect(left, right, image_size=(90, 300), score_floor=0.0, max_detections=7, timings=timings)
+    assert len(dets) == 2 and set(timings) == {"backbone", "rpn", "heads", "masks"}
+    for d in dets:
+        assert len(d.scores) <= 7 and torch.all(d.scores[:-1] >= d.scores[1:])
+        assert torch.all(d.left[:, 2] <= 300) and torch.all(d.left[:, 3] <= 90)
+        assert d.mask_logits.shape == (len(d.scores), 28, 28)
+        probs = d.mask_probabilities(180, 600, (2.0, 2.0, 2.0, 2.0))
+        assert probs.shape == (len(d.scores), 180, 600) and float(probs.min()) >= 0 and float(probs.max()) <= 1
+    assert not model.detect(left, right, score_floor=0.9999)[0].scores.numel() > len(dets[0].scores)
+
+
+@pytest.mark.parametrize("field,value", [("backbone", "vgg"), ("anchor_sizes", (8, 16)), ("fpn_channels", 30),
+                                         ("image_scale", 0.0), ("rpn_bg_iou", 0.9)])
+def test_bad_configs_name_the_field(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=f"smrcnn.{field}|smrcnn IoU"):
+        StereoMaskRCNNConfig(**{field: value})
