@@ -43,6 +43,7 @@ from readers.outputs import cached_detector, frames_of_split, kitti_root
 from viz.previews import stereo_detections_frame
 
 CODE_VERSION = 1
+PREVIEW_MIN_SCORE = 0.5
 PART_NAMES = ("backbone", "rpn", "heads", "masks")
 DETECTION_COLUMNS = ("image_id", "rank", "score", *box2d_columns("left"), *box2d_columns("right"), "mask_pixels")
 
@@ -163,7 +164,12 @@ def _preview(predicted: Artifact, png: Path, item: str | None = None, instance: 
     layout = KittiLayout(kitti_root(predicted.input("dataset")))
     dets = Instances.from_table(predicted.table("detections", filters=[("image_id", "=", item)]))
     masks = predicted.read("masks", item, read_png_uint16)
-    stereo_detections_frame(read_image(layout.image_2(item)), read_image(layout.image_3(item)), item,
+    # The confident detections only: the score floor keeps many weak ones for the AP's curve.
+    shown = np.asarray(dets["score"], float) >= PREVIEW_MIN_SCORE if len(dets) else np.zeros(0, bool)
+    masks = np.where(np.isin(masks, np.flatnonzero(shown) + 1), masks, 0)
+    dets = dets.select(shown)
+    stereo_detections_frame(read_image(layout.image_2(item)), read_image(layout.image_3(item)),
+                            f"{item} (score >= {PREVIEW_MIN_SCORE}: {int(shown.sum())} of {len(shown)})",
                             np.asarray(dets["score"], float), dets.box2d("left"), dets.box2d("right"), masks, png)
 
 
