@@ -112,6 +112,25 @@ def test_optimiser_uses_scheduled_lr_weight_decay_and_clipping(tmp_path: Path, g
     assert [row["lr"] for row in result.log] == pytest.approx([lr_at(s, k) for k in range(s.steps)], rel=1e-12)
 
 
+def test_sgd_with_momentum_follows_its_closed_form(tmp_path: Path) -> None:
+    """SGD (momentum 0.9, L2 weight decay) on the weight of gradient 1: the gradient step is
+    g_k = 1 + wd p_k, the buffer b_k = 0.9 b_(k-1) + g_k (b_0 = g_0), p_(k+1) = p_k - lr_k b_k."""
+    s = schedule(steps=10, lr=0.05, warmup_steps=2, weight_decay=0.01, min_lr_ratio=0.2, optimizer="sgd")
+    task = LrProbeTask()
+    train(task, s, tmp_path, progress=False)
+    weights = task.weights + [float(final_weights(tmp_path)["weight"])]
+    buffer = None
+    for k in range(s.steps):
+        g = 1.0 + s.weight_decay * weights[k]
+        buffer = g if buffer is None else 0.9 * buffer + g
+        assert weights[k + 1] == pytest.approx(weights[k] - lr_at(s, k) * buffer, rel=1e-12, abs=1e-12), k
+    with pytest.raises(ValueError, match="optimizer must be 'adamw' or 'sgd'"):
+        schedule(optimizer="lion")
+    # the SGD run's checkpoints are not resumed by an AdamW run
+    with pytest.raises(CheckpointError, match="optimizer='sgd' in the checkpoint but 'adamw' now"):
+        train(LrProbeTask(), dataclasses.replace(s, optimizer="adamw"), tmp_path, progress=False)
+
+
 # ---- sampling ------------------------------------------------------------------------------------
 
 
