@@ -73,7 +73,8 @@ def _equal(x: Any, y: Any) -> bool:
 def _why(a: Path, b: Path, rel: str) -> str:
     if rel.endswith(".parquet"):
         ta, tb = pq.read_table(a), pq.read_table(b)
-        skip = [c for c in ta.column_names if c in TIMING_COLUMNS + ID_COLUMNS]
+        # (and any *_seconds column: predict-2d times each part of its network)
+        skip = [c for c in ta.column_names if c in TIMING_COLUMNS + ID_COLUMNS or c.endswith("_seconds")]
         if _tables_equal(ta.drop(skip), tb.drop(skip) if set(skip) <= set(tb.column_names) else tb):
             return f"equal without {', '.join(skip)}" if skip else "equal (NaN = NaN)"
         return "differs"

@@ -524,6 +524,17 @@ def _validate(task: TrainTask, model: nn.Module, rank: int, distributed: bool) -
     return metrics
 
 
+# Fields added to TrainSchedule after checkpoints were first written: saved only when they differ
+# from their default, so an AdamW run writes the bytes it wrote before they existed (one version
+# id, one content) and a resume reads a missing one as its default.
+_LATER_FIELDS = ("optimizer",)
+
+
+def _saved_schedule(schedule: TrainSchedule) -> dict:
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainSchedule)}
+    return {k: v for k, v in dataclasses.asdict(schedule).items() if k not in _LATER_FIELDS or v != defaults[k]}
+
+
 def _save_checkpoint(path: Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer, scheduler: Any,
                      rows: list[dict], schedule: TrainSchedule, world_size: int, seconds: float) -> None:
     state = {
@@ -533,7 +544,7 @@ def _save_checkpoint(path: Path, step: int, model: nn.Module, optimizer: torch.o
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
         "log": [dict(row) for row in rows],
-        "schedule": dataclasses.asdict(schedule),
+        "schedule": _saved_schedule(schedule),
         "world_size": world_size,
         "seconds": seconds,
     }

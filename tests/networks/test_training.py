@@ -110,6 +110,9 @@ def test_optimiser_uses_scheduled_lr_weight_decay_and_clipping(tmp_path: Path, g
         expected = weights[k] * (1 - lr * s.weight_decay) - lr * grad / (grad + 1e-8)
         assert weights[k + 1] == pytest.approx(expected, rel=1e-9, abs=1e-12), k
     assert [row["lr"] for row in result.log] == pytest.approx([lr_at(s, k) for k in range(s.steps)], rel=1e-12)
+    # AdamW, the default, is not written into the checkpoint: the bytes stay those of the runs
+    # made before the optimiser could be chosen
+    assert "optimizer" not in load_checkpoint(latest_checkpoint(tmp_path))["schedule"]
 
 
 def test_sgd_with_momentum_follows_its_closed_form(tmp_path: Path) -> None:
@@ -124,6 +127,7 @@ def test_sgd_with_momentum_follows_its_closed_form(tmp_path: Path) -> None:
         g = 1.0 + s.weight_decay * weights[k]
         buffer = g if buffer is None else 0.9 * buffer + g
         assert weights[k + 1] == pytest.approx(weights[k] - lr_at(s, k) * buffer, rel=1e-12, abs=1e-12), k
+    assert load_checkpoint(latest_checkpoint(tmp_path))["schedule"]["optimizer"] == "sgd"
     with pytest.raises(ValueError, match="optimizer must be 'adamw' or 'sgd'"):
         schedule(optimizer="lion")
     # the SGD run's checkpoints are not resumed by an AdamW run
