@@ -2,7 +2,7 @@
 
 * **Right-view ground truth.** KITTI labels image_2 only; where a right-view instance map exists (the
   synthetic world's ``instance_gt_3``) each labelled object's right box is the box of its pixels
-  there, and :func:`right_view_labels` swaps it into the label records, so that the official
+  there (``shape_prior.render.mask_boxes``), and :func:`right_view_labels` swaps it into the label records, so that the official
   evaluation (``kitti.evaluation``) scores right boxes by the same rules and difficulties.
 * **Stereo AP.** A detection counts only if both of its boxes reach the overlap with one GT pair:
   :func:`stereo_misses` finds the detections whose left box matches a GT (the GT it overlaps most)
@@ -22,20 +22,9 @@ import numpy as np
 from kitti.box_iou import iou_2d
 from kitti.formats import LabelRecord
 
-__all__ = ["instance_boxes", "right_view_labels", "stereo_misses", "move_out_of_view", "greedy_matches"]
+__all__ = ["right_view_labels", "stereo_misses", "move_out_of_view", "greedy_matches"]
 
 _FAR = 1.0e5  # pixels: a moved box lies this far right of any image
-
-
-def instance_boxes(instance: np.ndarray) -> dict[int, tuple[float, float, float, float]]:
-    """id -> (x1, y1, x2, y2) of its pixels (inclusive pixel indices, as KITTI's labels), ids > 0."""
-    ids = instance.ravel()
-    present = np.unique(ids[ids > 0])
-    out = {}
-    for k in present:
-        rows, cols = np.nonzero(instance == k)
-        out[int(k)] = (float(cols.min()), float(rows.min()), float(cols.max()), float(rows.max()))
-    return out
 
 
 def right_view_labels(labels: Sequence[LabelRecord], right_boxes: dict[int, tuple]) -> list[LabelRecord]:

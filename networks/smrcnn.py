@@ -286,11 +286,10 @@ class StereoMaskRCNN(nn.Module):
 
     def _rpn(self, left: torch.Tensor, fl: dict, fr: dict):
         h, w = left.shape[-2:]
-        images = ImageList(left, [(h, w)] * left.shape[0])
         levels = list(fl)
         logits, deltas, counts = self.rpn_head([fl[k] for k in levels], [fr[k] for k in levels])
-        anchors = self.anchors(images, [fl[k] for k in levels])
-        return images, logits, deltas, counts, anchors
+        anchors = self.anchors(ImageList(left, [(h, w)] * left.shape[0]), [fl[k] for k in levels])
+        return logits, deltas, counts, anchors
 
     def _proposals(self, logits, deltas, counts, anchors, size, training: bool):
         c = self.config
@@ -325,7 +324,7 @@ class StereoMaskRCNN(nn.Module):
         size = tuple(left.shape[-2:])
         gens = generators if generators is not None else [None] * len(targets)
         fl, fr = self._features(left, right)
-        images, logits, deltas, counts, anchors = self._rpn(left, fl, fr)
+        logits, deltas, counts, anchors = self._rpn(left, fl, fr)
         per_image: dict[str, list[torch.Tensor]] = {name: [] for name in LOSS_NAMES}
         for i, (anc, t) in enumerate(zip(anchors, targets)):
             obj, box = self._rpn_loss(logits[i].float(), deltas[i].float(), anc, t, gens[i])
@@ -422,7 +421,7 @@ class StereoMaskRCNN(nn.Module):
         clock = _Clock(timings)
         fl, fr = self._features(left, right)
         clock("backbone")
-        images, logits, deltas, counts, anchors = self._rpn(left, fl, fr)
+        logits, deltas, counts, anchors = self._rpn(left, fl, fr)
         proposals = self._proposals(logits, deltas, counts, anchors, size, training=False)
         clock("rpn")
         shapes = [tuple(left.shape[-2:])] * left.shape[0]

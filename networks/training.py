@@ -135,6 +135,9 @@ class TrainSchedule:
         integer("seed", 0)
 
 
+_SCHEDULE_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainSchedule)}
+
+
 def lr_at(schedule: TrainSchedule, step: int) -> float:
     """The learning rate of optimiser step ``step`` (0-based); steps past the end keep the final rate."""
     if step < 0:
@@ -330,9 +333,8 @@ def _check_resumable(checkpoint: dict, schedule: TrainSchedule, path: Path) -> N
     if not isinstance(saved, dict):
         raise CheckpointError(f"{path}: checkpoint schedule is not a dict")
     # A field added after a checkpoint was written has its default there.
-    defaults = {f.name: f.default for f in dataclasses.fields(TrainSchedule)}
-    differing = [f"{key}={saved.get(key, defaults[key])!r} in the checkpoint but {current[key]!r} now"
-                 for key in _RESUME_FIELDS if saved.get(key, defaults[key]) != current[key]]
+    differing = [f"{key}={saved.get(key, _SCHEDULE_DEFAULTS[key])!r} in the checkpoint but {current[key]!r} now"
+                 for key in _RESUME_FIELDS if saved.get(key, _SCHEDULE_DEFAULTS[key]) != current[key]]
     if differing:
         raise CheckpointError(f"{path}: written by a different schedule ({'; '.join(differing)}); "
                               "train into a fresh out_dir or delete its checkpoints")
@@ -531,8 +533,8 @@ _LATER_FIELDS = ("optimizer",)
 
 
 def _saved_schedule(schedule: TrainSchedule) -> dict:
-    defaults = {f.name: f.default for f in dataclasses.fields(TrainSchedule)}
-    return {k: v for k, v in dataclasses.asdict(schedule).items() if k not in _LATER_FIELDS or v != defaults[k]}
+    return {k: v for k, v in dataclasses.asdict(schedule).items()
+            if k not in _LATER_FIELDS or v != _SCHEDULE_DEFAULTS[k]}
 
 
 def _save_checkpoint(path: Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer, scheduler: Any,

@@ -4,6 +4,7 @@ damaged file is reported with its path by the handle."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -40,6 +41,11 @@ def frames_of_split(dataset: Artifact, split: str) -> list[dict]:
     ``"all"``: every frame)."""
     rows = frames(dataset, ok_only=True)
     return rows if split == "all" else [f for f in rows if split in (f["split"] or "").split(",")]
+
+
+def image_ids_of_splits(dataset: Artifact, splits: Sequence[str]) -> list[str]:
+    """The sorted ids of the dataset's ``ok`` frames in any of ``splits``."""
+    return sorted({f["image_id"] for split in splits for f in frames_of_split(dataset, split)})
 
 
 def load_models(cad: Artifact) -> list[dict]:
@@ -136,23 +142,22 @@ def load_network(trained: Artifact, device: str = "cpu") -> tuple[IDispNetConfig
     """The trained network of a published train-idisp (or train-fullframe) version, in eval mode."""
     raw = trained.json("network")
     config = IDispNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
-    model = IDispNet.from_config(config)
+    return config, _trained(trained, IDispNet.from_config(config), device)
+
+
+def _trained(trained: Artifact, model, device: str):
+    """``model`` with the weights of the version's newest checkpoint, in eval mode."""
     checkpoint = latest_checkpoint_in(trained.folder("checkpoints"))
     if checkpoint is None:
         raise MissingArtifactError(f"{trained.folder('checkpoints')}: no checkpoint ({trained.ref})")
     load_model_weights(model, checkpoint)  # a CheckpointError names the file
-    return config, model.to(device).eval()
+    return model.to(device).eval()
 
 
 def load_detector(trained: Artifact, device: str = "cpu") -> tuple[StereoMaskRCNNConfig, StereoMaskRCNN]:
     """The stereo Mask R-CNN of a published train-smrcnn version, in eval mode."""
     config = StereoMaskRCNNConfig.from_dict(trained.json("network"))
-    model = StereoMaskRCNN(config)
-    checkpoint = latest_checkpoint_in(trained.folder("checkpoints"))
-    if checkpoint is None:
-        raise MissingArtifactError(f"{trained.folder('checkpoints')}: no checkpoint ({trained.ref})")
-    load_model_weights(model, checkpoint)
-    return config, model.to(device).eval()
+    return config, _trained(trained, StereoMaskRCNN(config), device)
 
 
 _LOADED: dict[str, tuple] = {}

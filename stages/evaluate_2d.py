@@ -29,11 +29,12 @@ from kitti import evaluation as kitti_eval
 from kitti.box_iou import iou_2d
 from kitti.formats import KittiLayout, read_label, read_png_uint16
 from kitti.instances import Instances
-from kitti.stereo_detection import greedy_matches, instance_boxes, move_out_of_view, right_view_labels, stereo_misses
+from kitti.stereo_detection import greedy_matches, move_out_of_view, right_view_labels, stereo_misses
 from networks.smrcnn_data import frame_targets
 from pipeline.catalog import Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances
+from shape_prior.render import mask_boxes
 from synthetic.exact_gt import has_exact_gt, instance_gt_path
 
 CODE_VERSION = 1
@@ -94,7 +95,7 @@ def _run(ctx: StageContext) -> dict:
         scores = np.asarray(table["score"], float) if table is not None else np.zeros(0)
         inst_l = read_png_uint16(instance_gt_path(root, image_id, 2))
         inst_r = read_png_uint16(instance_gt_path(root, image_id, 3))
-        right_boxes = instance_boxes(inst_r)
+        right_boxes = mask_boxes(inst_r)
         gt_r[image_id] = right_view_labels(labels, right_boxes)
         pred_r[image_id] = [dataclasses.replace(d, bbox=tuple(b)) for d, b in zip(dets, det_right)]
         cars = [(line, rec) for line, rec in enumerate(labels, start=1) if rec.type == "Car"]

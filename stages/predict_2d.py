@@ -39,7 +39,7 @@ from networks.smrcnn_data import batch_inputs, box_scale, network_size, resize_i
 from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from readers.outputs import cached_detector, frames_of_split, kitti_root
+from readers.outputs import cached_detector, image_ids_of_splits, kitti_root
 from viz.previews import stereo_detections_frame
 
 CODE_VERSION = 1
@@ -66,10 +66,7 @@ class Predict2DParams:
 
 
 def _items(ctx: StageContext) -> list[str]:
-    ids: set[str] = set()
-    for split in ctx.params.splits:
-        ids.update(f["image_id"] for f in frames_of_split(ctx.inputs["dataset"], split))
-    return sorted(ids)
+    return image_ids_of_splits(ctx.inputs["dataset"], ctx.params.splits)
 
 
 def detect_frame(model, config, left: np.ndarray, right: np.ndarray, params: Predict2DParams,

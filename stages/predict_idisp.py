@@ -29,7 +29,7 @@ from networks.roi_align import crop_pair, to_full_frame, to_points
 from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from readers.outputs import cached_network, frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances
+from readers.outputs import cached_network, image_ids_of_splits, kitti_root, load_pseudo_gt, pseudo_gt_instances
 from viz.previews import colorize
 
 CODE_VERSION = 1
@@ -52,10 +52,7 @@ class PredictIDispParams:
 
 
 def _items(ctx: StageContext) -> list[str]:
-    ids: list[str] = []
-    for split in ctx.params.splits:
-        ids += [f["image_id"] for f in frames_of_split(ctx.inputs["dataset"], split) if f["image_id"] not in ids]
-    return sorted(ids)
+    return image_ids_of_splits(ctx.inputs["dataset"], ctx.params.splits)
 
 
 def predict_frame(model, config, left: np.ndarray, right: np.ndarray, instance_map: np.ndarray,

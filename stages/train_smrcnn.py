@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,10 +108,7 @@ def _run(ctx: StageContext) -> dict:
     result = launch(StereoDetectionTask(config, train_set, training.jitter, p.bf16), schedule, ctx.workdir,
                     training.nproc, description="train-smrcnn", threads=training.threads)
     ok = [r for r in rows if r["status"] == "ok"]
-    statuses: dict[str, int] = {}
-    for r in rows:
-        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
-    return {"frames": dict(sorted(statuses.items())), "cars": sum(r["cars"] for r in ok),
+    return {"frames": dict(sorted(Counter(r["status"] for r in rows).items())), "cars": sum(r["cars"] for r in ok),
             "cars_without_right_box": sum(r["no_right_box"] for r in ok),
             "cars_without_mask": sum(r["no_mask"] for r in ok),
             "input_size": list(train_set.left.shape[-2:]), "prepare_seconds": round(prep, 2),

@@ -9,7 +9,7 @@ import numpy as np
 from kitti import evaluation as kitti_eval
 from kitti.box_iou import iou_2d
 from kitti.formats import LabelRecord
-from kitti.stereo_detection import greedy_matches, instance_boxes, move_out_of_view, right_view_labels, stereo_misses
+from kitti.stereo_detection import greedy_matches, move_out_of_view, right_view_labels, stereo_misses
 
 
 def _gt(bbox, kind="Car") -> LabelRecord:
@@ -21,13 +21,6 @@ def _gt(bbox, kind="Car") -> LabelRecord:
 
 def _det(bbox, score) -> LabelRecord:
     return LabelRecord("Car", -1.0, -1, -10.0, bbox, (-1.0, -1.0, -1.0), (-1000.0, -1000.0, -1000.0), -10.0, score)
-
-
-def test_instance_boxes_are_the_pixel_extents() -> None:
-    inst = np.zeros((20, 30), np.uint16)
-    inst[2:5, 3:9] = 1
-    inst[10, 20] = 4
-    assert instance_boxes(inst) == {1: (3.0, 2.0, 8.0, 4.0), 4: (20.0, 10.0, 20.0, 10.0)}
 
 
 def test_right_view_labels_swap_boxes_and_drop_unseen_cars() -> None:

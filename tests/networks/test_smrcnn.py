@@ -127,11 +127,15 @@ def test_model_losses_and_detections_have_their_shapes() -> None:
         assert d.mask_logits.shape == (len(d.scores), 28, 28)
         probs = d.mask_probabilities(180, 600, (2.0, 2.0, 2.0, 2.0))
         assert probs.shape == (len(d.scores), 180, 600) and float(probs.min()) >= 0 and float(probs.max()) <= 1
-    assert not model.detect(left, right, score_floor=0.9999)[0].scores.numel() > len(dets[0].scores)
+    floor = float(dets[0].scores.median()) if len(dets[0].scores) else 0.5
+    high = model.detect(left, right, image_size=(90, 300), score_floor=floor, max_detections=7)[0]
+    assert torch.all(high.scores > floor) and len(high.scores) <= len(dets[0].scores)
 
 
-@pytest.mark.parametrize("field,value", [("backbone", "vgg"), ("anchor_sizes", (8, 16)), ("fpn_channels", 30),
-                                         ("image_scale", 0.0), ("rpn_bg_iou", 0.9)])
-def test_bad_configs_name_the_field(field: str, value: object) -> None:
-    with pytest.raises(ValueError, match=f"smrcnn.{field}|smrcnn IoU"):
+@pytest.mark.parametrize("field,value,message", [
+    ("backbone", "vgg", "smrcnn.backbone must be one of"), ("anchor_sizes", (8, 16), "smrcnn.anchor_sizes needs 5"),
+    ("fpn_channels", 30, "smrcnn.fpn_channels = 30 is not a multiple"), ("image_scale", 0.0, "smrcnn.image_scale"),
+    ("rpn_bg_iou", 0.9, "rpn_bg_iou <= rpn_fg_iou")])
+def test_bad_configs_name_the_field(field: str, value: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
         StereoMaskRCNNConfig(**{field: value})

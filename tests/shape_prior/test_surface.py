@@ -71,3 +71,14 @@ def test_box_field_is_the_signed_distance_to_the_box_and_cuts_a_shape() -> None:
     assert np.ptp(v[:, 0]) > 1.5  # it still spans the box (cut, not shrunk)
     with pytest.raises(ValueError, match="lower < upper"):
         box_field(grid, hi, lo)
+
+
+def test_mask_boxes_are_the_pixel_extents() -> None:
+    import numpy as np
+
+    from shape_prior.render import mask_boxes
+
+    inst = np.zeros((20, 30), np.uint16)
+    inst[2:5, 3:9] = 1
+    inst[10, 20] = 4
+    assert mask_boxes(inst) == {1: (3.0, 2.0, 8.0, 4.0), 4: (20.0, 10.0, 20.0, 10.0)}

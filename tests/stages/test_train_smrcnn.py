@@ -19,8 +19,8 @@ from conftest import tiny_pipeline
 
 from disprcnn.inspect import write_preview
 from kitti import evaluation as kitti_eval
-from kitti.formats import KittiLayout, read_image, read_png_uint16, write_image
 from kitti.box_iou import iou_2d
+from kitti.formats import KittiLayout, read_image, read_png_uint16, write_image
 from kitti.instances import Instances
 from kitti.stereo_detection import greedy_matches
 from networks.smrcnn import LOSS_NAMES, StereoMaskRCNNConfig
@@ -28,8 +28,9 @@ from networks.smrcnn_data import batch_inputs
 from networks.tasks import StereoDetectionTask
 from networks.training import TrainSchedule, latest_checkpoint_in, load_checkpoint, train
 from pipeline.runner import RunOptions
-from readers.outputs import frames_of_split, kitti_root
+from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt
 from stages.train_smrcnn import training_frames
+from synthetic.exact_gt import instance_gt_path
 
 STAGES = ("train-smrcnn", "predict-2d", "evaluate-2d")
 
@@ -114,6 +115,26 @@ def test_evaluate_2d_tables(pipe) -> None:
     pgt = [m["pseudo_gt_mask_iou"] for m in matches if np.isfinite(m["pseudo_gt_mask_iou"])]
     assert art.summary["pseudo_gt_mask_iou_mean"] == pytest.approx(np.mean(pgt), abs=1e-4)
     assert 0.5 < art.summary["pseudo_gt_mask_iou_mean"] <= 1.0
+    # each car's figures again, from the files themselves: the exact instance maps, the pseudo-GT
+    # masks, the predicted masks and boxes
+    root = kitti_root(pipe.artifact("dataset"))
+    predicted = pipe.artifact("predict-2d")
+    dets = Instances.from_table(predicted.table("detections")).by_frame()
+    for m in matches:
+        exact = read_png_uint16(instance_gt_path(root, m["image_id"], 2)) == m["line"]
+        right = read_png_uint16(instance_gt_path(root, m["image_id"], 3)) == m["line"]
+        pseudo = load_pseudo_gt(pipe.artifact("render-pseudo-gt"), m["image_id"])[1] == m["line"]
+        assert m["pseudo_gt_mask_iou"] == pytest.approx((pseudo & exact).sum() / (pseudo | exact).sum())
+        if m["detection"] < 0:
+            continue
+        d = m["detection"]
+        mine = read_png_uint16(predicted.path("masks", m["image_id"])) == d + 1
+        assert m["mask_iou"] == pytest.approx((mine & exact).sum() / max((mine | exact).sum(), 1))
+        rows, cols = np.nonzero(right)
+        gt_right = np.array([[cols.min(), rows.min(), cols.max(), rows.max()]], float)
+        det = dets[m["image_id"]]
+        assert m["right_iou"] == pytest.approx(iou_2d(det.box2d("right")[d:d + 1], gt_right)[0, 0])
+        assert m["score"] == pytest.approx(float(det["score"][d]))
 
 
 def test_overfits_two_frames_and_every_loss_decreases(pipe, tmp_path: Path) -> None:
@@ -156,7 +177,8 @@ def test_overfits_two_frames_and_every_loss_decreases(pipe, tmp_path: Path) -> N
 
 def test_prediction_never_reads_labels_lidar_or_gt(pipe, dag_copy: Path) -> None:
     """predict-2d rebuilt after the labels, LiDAR scans, exact GT and synth-data's object table are
-    deleted (the upstream versions verified before, in this process) gives the same files."""
+    deleted (the upstream versions verified before, in this process) gives the same files, and of
+    the KITTI root it opens image_2 and image_3 files only (Python's audit hook sees every open)."""
     p = tiny_pipeline(dag_copy)
     p.verify_upstream("predict-2d")
     before = {f.relative_to(p.artifact("predict-2d").root): f.read_bytes()
@@ -170,7 +192,19 @@ def test_prediction_never_reads_labels_lidar_or_gt(pipe, dag_copy: Path) -> None
     for f in root.rglob("objects.parquet"):
         f.unlink()
     shutil.rmtree(dag_copy / "predict-2d")
-    _run(p, "predict-2d", workers=1)
+    opened: list[str] = []
+    recording = [True]
+
+    def audit(event: str, args: tuple) -> None:
+        if recording[0] and event == "open" and isinstance(args[0], (str, Path)) and str(root) in str(args[0]):
+            opened.append(str(args[0]))
+
+    sys.addaudithook(audit)  # hooks cannot be removed: the flag turns it off
+    try:
+        _run(p, "predict-2d", workers=1)
+    finally:
+        recording[0] = False
+    assert opened and {Path(f).parent.name for f in opened} == {"image_2", "image_3"}, sorted(set(opened))[:5]
     out = p.artifact("predict-2d").root
     after = {f.relative_to(out): f.read_bytes() for f in out.rglob("*") if f.is_file() and f.name != "manifest.json"}
     timing_free = {k for k in before if k.name != "frames.parquet"}
