@@ -27,7 +27,8 @@ PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIA
 STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
-	fit-shapes render-pseudo-gt pseudo-gt train-smrcnn predict-2d evaluate-2d train-idisp predict-idisp train-fullframe predict-fullframe evaluate \
+	fit-shapes render-pseudo-gt pseudo-gt train-smrcnn predict-2d evaluate-2d train-idisp predict-idisp train-box3d \
+	predict-box3d detect train-fullframe predict-fullframe evaluate \
 	dag artifacts report clean-artifacts
 
 # Every sink of the DAG (the runner builds what each needs).
@@ -92,6 +93,16 @@ train-idisp: $(STAMP)
 
 predict-idisp: $(STAMP)
 	$(DISPRCNN) predict-idisp $(STAGE_ARGS)
+
+# The 3D detector on instance clouds (today iDispNet's clouds of the pseudo-GT RoIs) and its KITTI
+# label files; `make detect` is the whole chain up to 3D boxes.
+train-box3d: $(STAMP)
+	$(DISPRCNN) train-box3d $(STAGE_ARGS)
+
+predict-box3d: $(STAMP)
+	$(DISPRCNN) predict-box3d $(STAGE_ARGS)
+
+detect: predict-box3d
 
 # The full-frame baseline of Table 2 (same architecture, LiDAR targets).
 train-fullframe: $(STAMP)

@@ -23,7 +23,7 @@ import numpy as np
 
 from kitti.geometry import Boxes2D, Boxes3D
 
-__all__ = ["iou_2d", "bev_overlap", "iou_bev", "iou_3d"]
+__all__ = ["iou_2d", "bev_overlap", "iou_bev", "iou_3d", "greedy_assign"]
 
 
 def _as_array(boxes: object, width: int, name: str) -> np.ndarray:
@@ -194,3 +194,22 @@ def iou_3d(a: Boxes3D | np.ndarray, b: Boxes3D | np.ndarray) -> np.ndarray:
     vol_a = (A[:, 3] * A[:, 4] * A[:, 5])[:, None]
     vol_b = (B[:, 3] * B[:, 4] * B[:, 5])[None, :]
     return _safe_div(inter, vol_a + vol_b - inter)
+
+
+def greedy_assign(iou: np.ndarray, scores: np.ndarray, min_iou: float) -> np.ndarray:
+    """(D,) index of the GT each detection takes, or -1, from a (D, G) overlap matrix: detections
+    best score first (ties in input order), each taking the free GT it overlaps most if that
+    reaches ``min_iou``."""
+    iou = np.asarray(iou, np.float64)
+    d = iou.shape[0]
+    out = np.full(d, -1, np.int64)
+    if d == 0 or iou.shape[1] == 0:
+        return out
+    free = np.ones(iou.shape[1], bool)
+    for k in np.argsort(-np.asarray(scores, float), kind="stable"):
+        cand = np.where(free, iou[k], -1.0)
+        g = int(cand.argmax())
+        if cand[g] >= min_iou:
+            out[k] = g
+            free[g] = False
+    return out

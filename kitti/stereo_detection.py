@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from kitti.box_iou import iou_2d
+from kitti.box_iou import greedy_assign, iou_2d
 from kitti.formats import LabelRecord
 
 __all__ = ["right_view_labels", "stereo_misses", "move_out_of_view", "greedy_matches"]
@@ -72,17 +72,7 @@ def move_out_of_view(records: Sequence[LabelRecord], which: np.ndarray) -> list[
 
 def greedy_matches(gt_boxes: np.ndarray, det_boxes: np.ndarray, scores: np.ndarray, min_iou: float) -> np.ndarray:
     """(D,) index of the GT each detection takes, or -1: detections best score first, each taking
-    the free GT it overlaps most if that reaches ``min_iou``."""
-    d = len(det_boxes)
-    out = np.full(d, -1, np.int64)
-    if d == 0 or len(gt_boxes) == 0:
-        return out
-    iou = iou_2d(np.asarray(det_boxes, float), np.asarray(gt_boxes, float))
-    free = np.ones(len(gt_boxes), bool)
-    for k in np.argsort(-np.asarray(scores, float), kind="stable"):
-        cand = np.where(free, iou[k], -1.0)
-        g = int(cand.argmax())
-        if cand[g] >= min_iou:
-            out[k] = g
-            free[g] = False
-    return out
+    the free GT its 2D box overlaps most if that reaches ``min_iou`` (``box_iou.greedy_assign``)."""
+    if len(det_boxes) == 0 or len(gt_boxes) == 0:
+        return np.full(len(det_boxes), -1, np.int64)
+    return greedy_assign(iou_2d(np.asarray(det_boxes, float), np.asarray(gt_boxes, float)), scores, min_iou)

@@ -1,9 +1,11 @@
-"""What the two disparity networks train on, as ``networks.training.TrainTask`` objects, and the one
-launcher that runs them in this process or under ``torchrun``.
+"""What the networks train on, as ``networks.training.TrainTask`` objects, and the one launcher
+that runs them in this process or under ``torchrun``.
 
 * :class:`RoITask`: iDispNet on stereo RoI crops of the pseudo-GT (instance disparity on mask pixels).
 * :class:`FullFrameTask`: the same architecture on random full-frame crops with sparse LiDAR targets
   (the paper's full-frame PSMNet row).
+* :class:`StereoDetectionTask`: the stereo Mask R-CNN on whole frames.
+* :class:`Box3DTask`: the 3D detector on instance point clouds.
 
 :func:`launch` trains a task in this process (``nproc = 1``) or writes its payload and spec into the
 work directory and starts ``python -m torch.distributed.run --standalone --nproc_per_node N -m
@@ -14,16 +16,20 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
 from fileio.atomic import atomic_write_text, atomic_write_with
+from networks.box3d import BOX3D_LOSS_NAMES, Box3DConfig, Box3DNet, box3d_losses
+from networks.cloud_data import CloudSet, canonical_iou, sample_points
 from networks.idispnet import INPUT_MULTIPLE, IDispNet, IDispNetConfig, masked_smooth_l1
 from networks.instance_data import (
     RoISet,
@@ -230,12 +236,74 @@ class StereoDetectionTask:
         return {}
 
 
+class Box3DTask:
+    """The 3D detector on instance clouds: ``num_points`` drawn per instance and step, a mirror
+    about the centroid ray's vertical plane with probability 1/2 where ``flip`` (x -> -x, the
+    canonical heading ``ry -> pi - ry``: the mirrored scene is as valid as the real one), the sum
+    of the losses of ``networks.box3d`` (each logged). The confidence's target is the 3D IoU of the
+    refined box with its GT, computed by the devkit's overlap on the detached boxes. Validation:
+    the mean 3D IoU of the val instances with a GT box and the share of them at >= 0.7."""
+
+    kind = "box3d"
+
+    def __init__(self, config: Box3DConfig, train_set: CloudSet, val_set: CloudSet, flip: bool) -> None:
+        if not len(train_set):
+            raise ValueError("no training instance for the 3D detector")
+        self.config, self.train_set, self.val_set, self.flip = config, train_set, val_set, flip
+        self.loss_terms: dict[str, float] = {}
+
+    def build_model(self) -> nn.Module:
+        return Box3DNet(self.config)
+
+    def num_samples(self) -> int:
+        return len(self.train_set)
+
+    def loss(self, model: nn.Module, indices: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        device = next(model.parameters()).device
+        s = self.train_set
+        points = sample_points(s, indices, self.config.num_points, generator)
+        target = s.target[indices].clone()
+        if self.flip:
+            mirror = torch.rand(len(indices), generator=generator) < 0.5
+            points[mirror, :, 0] *= -1
+            target[mirror, 0] *= -1
+            target[mirror, 6] = torch.remainder(math.pi - target[mirror, 6] + math.pi, 2 * math.pi) - math.pi
+        target, has = target.to(device), s.has_target[indices].to(device)
+        out = model(points.to(device), s.depth[indices].to(device))
+        iou = None
+        if out.iou_logit is not None:
+            iou = torch.from_numpy(canonical_iou(out.boxes.detach().cpu().numpy(), target.cpu().numpy()))
+            iou = torch.where(has.cpu(), iou, torch.zeros_like(iou)).to(device)
+        unwrapped = model.module if hasattr(model, "module") else model
+        losses = box3d_losses(unwrapped, out, target, has, iou)
+        self.loss_terms = {name: float(losses[name].detach()) for name in BOX3D_LOSS_NAMES}
+        return sum(losses[name] for name in BOX3D_LOSS_NAMES)
+
+    def validate(self, model: nn.Module) -> dict[str, float]:
+        s = self.val_set
+        keep = torch.nonzero(s.has_target).flatten() if len(s) else torch.zeros(0, dtype=torch.int64)
+        if not len(keep):
+            return {}
+        device = next(model.parameters()).device
+        generator = torch.Generator().manual_seed(0)
+        ious = []
+        for start in range(0, len(keep), 256):
+            idx = keep[start:start + 256]
+            out = model(sample_points(s, idx, self.config.num_points, generator).to(device), s.depth[idx].to(device))
+            ious.append(canonical_iou(out.boxes.cpu().numpy(), s.target[idx].numpy()))
+        iou = np.concatenate(ious)
+        return {"iou_3d": float(iou.mean()), "share_iou_0_7": float((iou >= 0.7).mean())}
+
+
 # ------------------------------------------------------------------------------------------------
 # One launcher, one or N processes
 # ------------------------------------------------------------------------------------------------
 
 
 def _task_from_payload(payload: dict):
+    if payload["kind"] == "box3d":
+        return Box3DTask(Box3DConfig(**payload["config"]), CloudSet(**payload["train"]), CloudSet(**payload["val"]),
+                         payload["flip"])
     if payload["kind"] == "smrcnn":
         return StereoDetectionTask(StereoMaskRCNNConfig.from_dict(payload["config"]),
                                    StereoFrameSet(**payload["train"]), payload["jitter"], payload["bf16"])
@@ -252,6 +320,9 @@ def _fields(data) -> dict:
 
 
 def _payload(task) -> dict:
+    if task.kind == "box3d":
+        return {"kind": task.kind, "config": dataclasses.asdict(task.config), "flip": task.flip,
+                "train": _fields(task.train_set), "val": _fields(task.val_set)}
     if task.kind == "smrcnn":
         return {"kind": task.kind, "config": task.config.to_dict(), "jitter": task.jitter, "bf16": task.bf16,
                 "train": _fields(task.train_set)}

@@ -10,6 +10,7 @@ import numpy as np
 
 from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
 from kitti.instances import Instances
+from networks.box3d import Box3DConfig, Box3DNet
 from networks.idispnet import IDispNet, IDispNetConfig
 from networks.smrcnn import StereoMaskRCNN, StereoMaskRCNNConfig
 from networks.training import latest_checkpoint_in, load_model_weights
@@ -160,6 +161,22 @@ def load_detector(trained: Artifact, device: str = "cpu") -> tuple[StereoMaskRCN
     return config, _trained(trained, StereoMaskRCNN(config), device)
 
 
+def load_box3d(trained: Artifact, device: str = "cpu") -> tuple[Box3DConfig, Box3DNet]:
+    """The 3D detector of a published train-box3d version, in eval mode."""
+    config = Box3DConfig(**trained.json("network"))
+    return config, _trained(trained, Box3DNet(config), device)
+
+
+def instance_clouds(predictions: Artifact, image_id: str) -> dict[int, np.ndarray]:
+    """Label line -> the instance's points (M, 3) rect, float64, of one frame of predict-idisp."""
+    z = predictions.npz("predictions", image_id)
+    points, lines = z["points"].astype(np.float64), z["point_line"]
+    order = np.argsort(lines, kind="stable")
+    uniq, start = np.unique(lines[order], return_index=True)
+    parts = np.split(points[order], start[1:]) if len(uniq) else []
+    return {int(line): part for line, part in zip(uniq, parts)}
+
+
 _LOADED: dict[str, tuple] = {}
 
 
@@ -178,3 +195,8 @@ def cached_network(trained: Artifact) -> tuple[IDispNetConfig, IDispNet]:
 def cached_detector(trained: Artifact) -> tuple[StereoMaskRCNNConfig, StereoMaskRCNN]:
     """:func:`load_detector`, once per process."""
     return _cached(trained, load_detector)
+
+
+def cached_box3d(trained: Artifact) -> tuple[Box3DConfig, Box3DNet]:
+    """:func:`load_box3d`, once per process."""
+    return _cached(trained, load_box3d)

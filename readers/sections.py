@@ -90,6 +90,7 @@ class ChunkSizes:
     predict_2d: int
     predict_idisp: int
     predict_fullframe: int
+    predict_box3d: int
 
     def __post_init__(self) -> None:
         bad = [f.name for f in dataclasses.fields(self) if getattr(self, f.name) < 1]

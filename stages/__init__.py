@@ -1,6 +1,7 @@
 """The pipeline's stages, declared explicitly in run order (see pipeline/stage.py)."""
 from __future__ import annotations
 
+from networks.box3d import Box3DConfig
 from networks.idispnet import IDispNetConfig
 from networks.smrcnn import StereoMaskRCNNConfig
 from readers.sections import ChunkSizes, PseudoGtParams, TrainingParams
@@ -12,11 +13,13 @@ from stages import (
                     fit_shapes,
                     init_disparity,
                     predict_2d,
+                    predict_box3d,
                     predict_fullframe,
                     predict_idisp,
                     render_pseudo_gt,
                     shape_basis,
                     synth_data,
+                    train_box3d,
                     train_fullframe,
                     train_idisp,
                     train_smrcnn,
@@ -24,14 +27,15 @@ from stages import (
 
 STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE, init_disparity.STAGE,
           fit_shapes.STAGE, render_pseudo_gt.STAGE, train_smrcnn.STAGE, predict_2d.STAGE, evaluate_2d.STAGE,
-          train_idisp.STAGE, predict_idisp.STAGE, train_fullframe.STAGE,
+          train_idisp.STAGE, predict_idisp.STAGE, train_box3d.STAGE, predict_box3d.STAGE, train_fullframe.STAGE,
           predict_fullframe.STAGE, evaluate.STAGE)
 
 # Profile sections: one per stage, plus those several stages read: [pseudo_gt] (the point source, for
 # fit-shapes and render-pseudo-gt), [smrcnn] (the stereo detector's architecture, for train-smrcnn),
-# [idispnet] (iDispNet's, for both disparity trainings), [training] (the optimiser and its schedule,
+# [idispnet] (iDispNet's, for both disparity trainings), [box3d] (the 3D detector's, for train-box3d),
+# [training] (the optimiser and its schedule,
 # for every training); and [chunk_size], how per-item work is split.
 SCHEMA: dict[str, type] = {st.section: st.params_cls for st in STAGES} | {
-    "pseudo_gt": PseudoGtParams, "smrcnn": StereoMaskRCNNConfig, "idispnet": IDispNetConfig,
+    "pseudo_gt": PseudoGtParams, "smrcnn": StereoMaskRCNNConfig, "idispnet": IDispNetConfig, "box3d": Box3DConfig,
     "training": TrainingParams, "chunk_size": ChunkSizes}
 

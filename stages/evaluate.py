@@ -11,10 +11,15 @@
   of k agree) and ``idisp_pixels`` (every method on the pixels where iDispNet predicted the
   reference car: the same pixels for all, paper Table 2). The frames are the split's frames that
   predict-fullframe covers.
-- **KITTI AP** (``kitti.evaluation``, the devkit's rules) once a stage writes 3D detections.
+- **Table 1, 3D detection** (``kitti.evaluation``, the devkit's rules): Car AP_bev and AP_3d at IoU
+  0.7 and 0.5, R11 (the paper's val table) and R40, of every row that writes 3D detections (today
+  predict-box3d, the 3D detector on iDispNet's clouds of the pseudo-GT RoIs: the oracle-2D row);
+  beside each, the share of GT cars a detection matches at 3D IoU >= 0.7 (``kitti.detection3d``,
+  greedy by score; the devkit barely charges the last missed cars), and the median centre (along
+  the viewing ray and across it), heading and size errors of the detections matched at >= 0.25.
 - **Runtime**: each upstream stage's wall time per frame (or per model), from the manifests.
 
-Output: ``disparity.parquet``, ``runtime.parquet``, ``report.md`` and a self-contained
+Output: ``disparity.parquet``, ``detection.parquet``, ``runtime.parquet``, ``report.md`` and a self-contained
 ``report.html`` (tables and the PNG previews inlined). ``disprcnn inspect evaluate`` prints them.
 """
 from __future__ import annotations
@@ -30,8 +35,10 @@ import numpy as np
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
+from kitti import evaluation as kitti_eval
+from kitti.detection3d import box_errors, match_3d
 from kitti.disparity_metrics import DisparityAccumulator
-from kitti.formats import KittiLayout, read_calib, read_velodyne
+from kitti.formats import KittiLayout, read_calib, read_label, read_velodyne
 from kitti.geometry import lidar_disparity
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
@@ -39,7 +46,7 @@ from readers.outputs import frames as frames_of
 from readers.outputs import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
 
-CODE_VERSION = 2
+CODE_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -54,7 +61,14 @@ class EvaluateParams:
 
 def _upstream(config) -> tuple[str, ...]:
     # init-disparity is Table 2's SGBM row, whichever point source the pseudo-GT used.
-    return ("dataset", "render-pseudo-gt", "init-disparity", "predict-idisp", "predict-fullframe")
+    return ("dataset", "render-pseudo-gt", "init-disparity", "predict-idisp", "predict-fullframe",
+            *(stage for stage, _ in DETECTION_ROWS))
+
+
+# Table 1's rows: (the stage whose label_2 files are scored, the row's name).
+DETECTION_ROWS = (("predict-box3d", "Ours, oracle 2D (iDispNet on pseudo-GT boxes and masks)"),)
+MATCH_IOU_SHARE = 0.7  # a GT car counts as found at this 3D IoU
+MATCH_IOU_ERRORS = 0.25  # the box errors are measured over the matches at this 3D IoU
 
 
 def _frames(ctx: StageContext) -> list[dict]:
@@ -116,6 +130,73 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
     return rows
 
 
+def _car_boxes(records) -> np.ndarray:
+    cars = [r for r in records if r.type == "Car"]
+    return np.array([[*r.location, *r.dimensions, r.rotation_y] for r in cars], float).reshape(-1, 7)
+
+
+def _detection_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
+    """Per Table 1 row: the devkit's Car APs (long format, one row per definition / metric /
+    setting) and, in each row, the share of GT cars found and the median box errors."""
+    layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
+    ids = [f["image_id"] for f in frames]
+    gt = {i: read_label(layout.label_2(i)) if layout.label_2(i).exists() else [] for i in ids}
+    rows = []
+    for stage, name in DETECTION_ROWS:
+        art = ctx.inputs[stage]
+        pred = {i: art.read("label_2", i, kitti_eval.read_predictions) if art.path("label_2", i).exists() else []
+                for i in ids}
+        cars, found, errors = 0, 0, []
+        for i in ids:
+            g, d = _car_boxes(gt[i]), _car_boxes(pred[i])
+            scores = np.array([r.score for r in pred[i] if r.type == "Car"], float)
+            cars += len(g)
+            found += int((match_3d(g, d, scores, MATCH_IOU_SHARE) >= 0).sum())
+            m = match_3d(g, d, scores, MATCH_IOU_ERRORS)
+            if (m >= 0).any():
+                errors.append(box_errors(g[m[m >= 0]], d[m >= 0]))
+        err = {k: np.concatenate([e[k] for e in errors]) if errors else np.zeros(0)
+               for k in ("depth", "lateral", "heading", "size")}
+        extra = {"cars": cars, "found_share_0_7": found / cars if cars else float("nan"),
+                 "matched_0_25": int(len(err["depth"])),
+                 **{f"median_{k}_error": float(np.median(v)) if len(v) else float("nan") for k, v in err.items()}}
+        extra["median_heading_error"] = float(np.degrees(extra["median_heading_error"]))
+        ap = kitti_eval.evaluate(gt, pred, ["Car"]).get("Car", {})
+        for setting, per in ap.items():
+            for definition, metrics in per.items():
+                for metric in ("bev", "3d"):
+                    if metric in metrics:
+                        e, m_, h = metrics[metric]
+                        rows.append({"method": name, "stage": stage, "definition": definition, "metric": metric,
+                                     "iou": float(setting), "easy": e, "moderate": m_, "hard": h, **extra})
+    return rows
+
+
+def _table1_markdown(rows: list[dict], definition: str) -> str:
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    head = ["method"] + [f"AP_{m} @{iou} {d}" for iou in (0.7, 0.5) for m in ("bev", "3d") for d in ("E", "M", "H")]
+    head += ["found @0.7"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    for method in methods:
+        cells = [method]
+        mine = {(r["metric"], r["iou"]): r for r in rows if r["method"] == method and r["definition"] == definition}
+        for iou in (0.7, 0.5):
+            for metric in ("bev", "3d"):
+                r = mine.get((metric, iou))
+                cells += [f"{r[k]:.2f}" if r else "" for k in ("easy", "moderate", "hard")]
+        any_row = next(iter(mine.values()), None)
+        cells.append(f"{any_row['found_share_0_7']:.1%}" if any_row else "")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+BOX_ERROR_COLUMNS = [("method", "method", ""), ("matched_0_25", "matched (3D IoU >= 0.25)", "d"),
+                     ("median_depth_error", "depth error (m)", ".3f"),
+                     ("median_lateral_error", "lateral error (m)", ".3f"),
+                     ("median_heading_error", "heading error (deg)", ".2f"),
+                     ("median_size_error", "size error (m)", ".3f")]
+
+
 def _runtime_table(ctx: StageContext) -> list[dict]:
     """Wall seconds per item of every stage this evaluation depends on, from their manifests, in
     the order the stages first ran."""
@@ -162,11 +243,22 @@ def _run(ctx: StageContext) -> dict:
     t0 = time.perf_counter()
     frames = _frames(ctx)
     disparity = _disparity_table(ctx, frames)
+    detection = _detection_table(ctx, frames)
     runtime = _runtime_table(ctx)
     write_table(ctx.output("disparity"), disparity)
+    write_table(ctx.output("detection"), detection)
     write_table(ctx.output("runtime"), runtime)
     table2 = table2_rows(disparity)
+    errors = list({r["method"]: r for r in detection}.values())
     md = [f"# Evaluation ({ctx.params.split}: {len(frames)} frames)", "",
+          "## Table 1: 3D detection, Car (R11, the paper's val table)", "",
+          "The devkit's AP_bev and AP_3d (easy / moderate / hard) at IoU 0.7 and 0.5; `found @0.7`: the "
+          "share of GT cars a detection matches at 3D IoU >= 0.7.", "",
+          _table1_markdown(detection, "R11"), "", "The same with 40 recall positions (R40):", "",
+          _table1_markdown(detection, "R40"), "",
+          "Box errors: medians over the detections matched at 3D IoU >= 0.25 (depth: along the car's "
+          "viewing ray in the ground plane; lateral: across it).", "",
+          _markdown_table(errors, BOX_ERROR_COLUMNS), "",
           "## Table 2: disparity on the same object pixels", "",
           "Every method on the pixels of each reference car where iDispNet predicted that car "
           "(`idisp_pixels`). References: the synthetic world's exact disparity, the pseudo-GT, LiDAR.", "",
@@ -187,6 +279,12 @@ def _run(ctx: StageContext) -> dict:
             summary["_".join(key) + "_object_epe"] = round(best[key]["object_epe"], 4)
     for r in table2:
         summary[f"table2_{r['method']}_{r['reference']}_object_epe"] = round(r["object_epe"], 4)
+    for r in detection:
+        if r["iou"] == 0.7:
+            key = f"table1_{r['stage']}_ap_{r['metric']}_{r['definition']}_0.7"
+            summary[key] = [r["easy"], r["moderate"], r["hard"]]
+    for r in errors:
+        summary[f"table1_{r['stage']}_found_share_0_7"] = round(r["found_share_0_7"], 4)
     for reference in ("exact", "pseudo_gt", "lidar"):
         gain = idisp_gain(table2, reference)
         if gain is not None:
@@ -238,6 +336,8 @@ def _preview(evaluation: Artifact, png: Path, item: str | None = None, instance:
 OUTPUTS = (
     Output("disparity", "disparity.parquet", "table",
            description="per (method, reference, region): pooled object-pixel metrics"),
+    Output("detection", "detection.parquet", "table",
+           description="per Table 1 row, AP definition, metric (bev, 3d) and IoU: Car APs, share found, box errors"),
     Output("runtime", "runtime.parquet", "table", description="per upstream stage: version, items, wall seconds"),
     Output("report_md", "report.md", "text", description="the tables as Markdown"),
     Output("report_html", "report.html", "text", description="the report as a self-contained page"),
