@@ -55,6 +55,7 @@ __all__ = [
     "TrainSchedule",
     "TrainTask",
     "batch_indices",
+    "cpu_has_native_bf16",
     "distributed_env",
     "latest_checkpoint",
     "load_checkpoint",
@@ -281,6 +282,17 @@ def fixed_threads(threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def cpu_has_native_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool | None:
+    """Whether the CPU computes bf16 matrix products natively (AMX or AVX512-BF16); None where the
+    flags cannot be read. Without them torch emulates bf16, and autocast is far slower than
+    float32 (a train-smrcnn step measured 9.5 s against 0.6 s on a CPU with AMX)."""
+    try:
+        flags = set(cpuinfo.read_text().split())
+    except OSError:
+        return None
+    return bool(flags & {"amx_bf16", "avx512_bf16"})
 
 
 def latest_checkpoint(out_dir: Path) -> Path | None:

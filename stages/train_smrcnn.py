@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from kitti.formats import KittiFormatError, KittiLayout, StereoPairError, read_l
 from networks.smrcnn import StereoMaskRCNNConfig
 from networks.smrcnn_data import StereoFrameSet, frame_targets
 from networks.tasks import StereoDetectionTask, launch
+from networks.training import cpu_has_native_bf16
 from pipeline.catalog import Artifact, ArtifactError, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances, training_preview
@@ -105,6 +107,10 @@ def _run(ctx: StageContext) -> dict:
         raise ValueError(f"no usable train frame ({len(rows)} in the split; see {ctx.output('frames')})")
     atomic_write_text(ctx.output("network"), json.dumps(config.to_dict(), indent=1))
     prep = time.perf_counter() - t0
+    if p.bf16 and cpu_has_native_bf16() is False:
+        print("train-smrcnn: bf16 is on but this CPU has neither AMX nor AVX512-BF16, so torch emulates it "
+              "(measured 15x slower than with AMX); --set train_smrcnn.bf16=false trains in float32 (a new version)",
+              file=sys.stderr)
     result = launch(StereoDetectionTask(config, train_set, training.jitter, p.bf16), schedule, ctx.workdir,
                     training.nproc, description="train-smrcnn", threads=training.threads)
     ok = [r for r in rows if r["status"] == "ok"]

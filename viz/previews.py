@@ -316,6 +316,63 @@ def stereo_detections_frame(left: np.ndarray, right: np.ndarray, image_id: str, 
     cv2.imwrite(str(png), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
 
 
+def _draw_3d_box(canvas: np.ndarray, box: np.ndarray, calib, colour: tuple[int, int, int], width: int) -> None:
+    corners = Boxes3D(box[None]).corners()[0]
+    if (corners[:, 2] < 0.1).any():
+        return  # partly behind the camera
+    uv, _ = calib.rect_to_img(corners)
+    for a, b in BOX_EDGES:
+        pa, pb = tuple(int(round(c)) for c in uv[a]), tuple(int(round(c)) for c in uv[b])
+        cv2.line(canvas, pa, pb, colour, width + int((int(a), int(b)) in _FRONT_EDGES), cv2.LINE_AA)
+
+
+def detections_3d_frame(image: np.ndarray, calib, image_id: str, gt_boxes: np.ndarray, pred_boxes: np.ndarray,
+                        scores: np.ndarray, points: np.ndarray, png: Path, bev_range: tuple[float, float] = (60.0, 45.0)
+                        ) -> None:
+    """3D detections of one frame: the left image with the GT boxes (green) and the predicted
+    boxes (orange, score beside them) projected, the front faces drawn thicker; below it a bird's-eye
+    view (camera at the bottom centre, ``bev_range`` = (depth, half width) metres) of the instance
+    points with both boxes' footprints and each predicted heading."""
+    top = image.copy()
+    for box in gt_boxes:
+        _draw_3d_box(top, box, calib, (60, 220, 60), 1)
+    for box, score in zip(pred_boxes, scores):
+        _draw_3d_box(top, box, calib, (255, 150, 0), 1)
+        uv, _ = calib.rect_to_img(box[None, :3])
+        cv2.putText(top, f"{score:.2f}", (int(uv[0, 0]) - 10, int(uv[0, 1]) + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (255, 150, 0), 1, cv2.LINE_AA)
+    depth, half = bev_range
+    w = image.shape[1]
+    scale = w / (2 * half)
+    bev = np.full((int(round(depth * scale)), w, 3), 24, np.uint8)
+
+    def to_px(x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        return np.stack([(x + half) * scale, (depth - z) * scale], axis=-1)
+
+    for z in range(10, int(depth), 10):  # range rings every 10 m
+        y = int(round((depth - z) * scale))
+        cv2.line(bev, (0, y), (w - 1, y), (60, 60, 60), 1)
+        cv2.putText(bev, f"{z} m", (4, y - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (120, 120, 120), 1, cv2.LINE_AA)
+    if len(points):
+        px = np.round(to_px(points[:, 0], points[:, 2])).astype(int)
+        keep = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < bev.shape[0])
+        bev[px[keep, 1], px[keep, 0]] = (200, 200, 200)
+    for boxes, colour in ((gt_boxes, (60, 220, 60)), (pred_boxes, (255, 150, 0))):
+        for box in boxes:
+            foot = Boxes3D(box[None]).corners()[0, :4]
+            poly = np.round(to_px(foot[:, 0], foot[:, 2])).astype(np.int32)
+            cv2.polylines(bev, [poly], True, colour, 1, cv2.LINE_AA)
+            front = np.round(to_px(foot[:2, 0], foot[:2, 2]).mean(axis=0)).astype(int)
+            centre = np.round(to_px(foot[:, 0], foot[:, 2]).mean(axis=0)).astype(int)
+            cv2.line(bev, tuple(map(int, centre)), tuple(map(int, front)), colour, 1, cv2.LINE_AA)
+    cv2.putText(top, f"{image_id}: GT boxes green, predicted orange (score)", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(bev, "bird's-eye view: instance points, footprints, predicted headings", (6, 16),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), cv2.cvtColor(np.concatenate([top, bev], axis=0), cv2.COLOR_RGB2BGR))
+
+
 def _series_panel(x: np.ndarray, y: np.ndarray, size: tuple[int, int], title: str, log: bool) -> np.ndarray:
     """A line plot of y against x (log10 y with ``log``), axis ends labelled, as an RGB tile."""
     w, h = size

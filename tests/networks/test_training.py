@@ -20,6 +20,7 @@ from networks.training import (
     CheckpointError,
     TrainSchedule,
     batch_indices,
+    cpu_has_native_bf16,
     distributed_env,
     latest_checkpoint,
     load_checkpoint,
@@ -381,3 +382,14 @@ def test_torchrun_two_processes_match_one_process(tmp_path: Path) -> None:
 def test_bad_schedule_names_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=rf"TrainSchedule\.{field} "):
         schedule(**{field: value})
+
+
+def test_cpu_bf16_flags_are_read_from_cpuinfo(tmp_path: Path) -> None:
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor : 0\nflags : fpu avx512f avx512bw\n")
+    assert cpu_has_native_bf16(info) is False
+    info.write_text("processor : 0\nflags : fpu avx512f amx_bf16 amx_tile\n")
+    assert cpu_has_native_bf16(info) is True
+    info.write_text("flags : avx512_bf16\n")
+    assert cpu_has_native_bf16(info) is True
+    assert cpu_has_native_bf16(tmp_path / "missing") is None

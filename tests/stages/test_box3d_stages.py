@@ -16,8 +16,9 @@ import pytest
 import torch
 from conftest import tiny_pipeline
 
+from disprcnn.inspect import write_preview
 from kitti import evaluation as kitti_eval
-from kitti.formats import KittiLayout, LabelRecord, read_label
+from kitti.formats import KittiLayout, LabelRecord, read_image, read_label
 from kitti.geometry import alpha_from_ry
 from networks.box3d import BOX3D_LOSS_NAMES, Box3DConfig
 from networks.training import latest_checkpoint_in, load_checkpoint
@@ -107,6 +108,19 @@ def test_too_few_points_and_frames_without_instances(pipe, dag_copy: Path) -> No
     assert {b["status"] for b in art.rows("boxes")} <= {"too_few_points", "not_predicted"}
     for image_id in image_ids_of_splits(few.artifact("dataset"), few.config["predict_box3d"].splits):
         assert art.path("label_2", image_id).read_text() == ""
+
+
+def test_previews(pipe, tmp_path: Path) -> None:
+    art = pipe.artifact("predict-box3d")
+    item = art.items("label_2")[0]
+    png = write_preview(art, tmp_path / "boxes.png", item=item)
+    left = read_image(KittiLayout(kitti_root(pipe.artifact("dataset"))).image_2(item))
+    image = read_image(png)
+    assert image.shape[1] == left.shape[1] and image.shape[0] > left.shape[0]
+    with pytest.raises(ValueError, match="no frame"):
+        write_preview(art, tmp_path / "x.png", item="nope")
+    png = write_preview(pipe.artifact("train-box3d"), tmp_path / "log.png")
+    assert read_image(png).shape[1] >= 800  # the loss, the rate and seven loss terms
 
 
 def _checkpoints(store: Path) -> list[Path]:
