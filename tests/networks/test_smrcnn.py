@@ -132,6 +132,32 @@ def test_model_losses_and_detections_have_their_shapes() -> None:
     assert torch.all(high.scores > floor) and len(high.scores) <= len(dets[0].scores)
 
 
+def test_bf16_autocast_losses_are_finite_and_near_float32() -> None:
+    """The demo trains under bf16 autocast (the tiny profile does not: CPUs without AMX emulate it
+    slowly), so one step of both on the same weights: every loss finite, within bf16's rounding of
+    float32's, and gradients in float32 for every parameter."""
+    torch.manual_seed(0)
+    model = StereoMaskRCNN(SMALL)
+    h, w = 64, 192
+    left, right = torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)
+    masks = torch.zeros(1, h, w, dtype=torch.uint8)
+    masks[0, 20:50, 40:110] = 1
+    t = StereoTargets(torch.tensor([[40.0, 20, 110, 50]]), torch.tensor([[30.0, 20, 98, 50]]),
+                      torch.tensor([True]), masks, torch.tensor([True]))
+
+    def losses(bf16: bool) -> dict[str, torch.Tensor]:
+        gens = [torch.Generator().manual_seed(1)]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            return model(left, right, [t], gens)
+
+    full, half = losses(False), losses(True)
+    for name in LOSS_NAMES:
+        assert torch.isfinite(half[name]), name
+        assert float(half[name].detach()) == pytest.approx(float(full[name].detach()), rel=0.1, abs=0.02), name
+    sum(v.float() for v in half.values()).backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in model.parameters() if p.requires_grad)
+
+
 @pytest.mark.parametrize("field,value,message", [
     ("backbone", "vgg", "smrcnn.backbone must be one of"), ("anchor_sizes", (8, 16), "smrcnn.anchor_sizes needs 5"),
     ("fpn_channels", 30, "smrcnn.fpn_channels = 30 is not a multiple"), ("image_scale", 0.0, "smrcnn.image_scale"),

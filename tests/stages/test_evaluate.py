@@ -101,7 +101,8 @@ def test_runtime_and_report(evaluated) -> None:
     from stages import STAGES
 
     per_item = {st.name for st in STAGES if st.per_item}
-    assert {"train-idisp", "train-fullframe", "predict-idisp", "predict-fullframe"} <= set(runtime)
+    assert {"train-idisp", "train-fullframe", "predict-idisp", "predict-fullframe", "train-box3d",
+            "predict-box3d"} <= set(runtime)
     assert all(r["wall_seconds"] >= 0 for r in runtime.values())
     # Per-item stages report seconds per item; training stages are one job.
     assert all((r["items"] > 0) == (name in per_item) for name, r in runtime.items())
@@ -113,11 +114,13 @@ def test_runtime_and_report(evaluated) -> None:
     # per table row, every row as wide as its header.
     tables = _html_tables(page)
     md_tables = _markdown_tables(md)
-    assert len(tables) == len(md_tables) == 3
+    # Table 1 (R11, R40, box errors), Table 2, every disparity reading, runtime
+    assert len(tables) == len(md_tables) == 6
     for html_rows, md_rows in zip(tables, md_tables):
         assert [len(r) for r in html_rows] == [len(r) for r in md_rows]
         assert html_rows == md_rows  # the same cells, in the same places
-    assert tables[2][0] == ["stage", "version", "items", "wall (s)", "s per item"]
+    assert tables[0][0][:4] == ["method", "AP_bev @0.7 E", "AP_bev @0.7 M", "AP_bev @0.7 H"]
+    assert tables[-1][0] == ["stage", "version", "items", "wall (s)", "s per item"]
 
 
 def _markdown_tables(md: str) -> list[list[list[str]]]:

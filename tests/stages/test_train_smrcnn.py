@@ -26,7 +26,7 @@ from kitti.stereo_detection import greedy_matches
 from networks.smrcnn import LOSS_NAMES, StereoMaskRCNNConfig
 from networks.smrcnn_data import batch_inputs
 from networks.tasks import StereoDetectionTask
-from networks.training import TrainSchedule, latest_checkpoint_in, load_checkpoint, train
+from networks.training import TrainSchedule, cpu_has_native_bf16, latest_checkpoint_in, load_checkpoint, train
 from pipeline.runner import RunOptions
 from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt
 from stages.train_smrcnn import training_frames
@@ -147,7 +147,8 @@ def test_overfits_two_frames_and_every_loss_decreases(pipe, tmp_path: Path) -> N
     config = dataclasses.replace(pipe.config["smrcnn"], image_scale=1.0)
     train_set, rows = training_frames(dataset, render, frames, 1.0)
     assert [r["status"] for r in rows] == ["ok", "ok"]
-    task = StereoDetectionTask(config, train_set, 0.0, bf16=True)
+    # bf16 where the CPU computes it natively (the demo's setting), float32 where torch would emulate it
+    task = StereoDetectionTask(config, train_set, 0.0, bf16=cpu_has_native_bf16() is True)
     schedule = TrainSchedule(steps=300, batch_size=2, lr=1e-3, warmup_steps=10, weight_decay=1e-4, min_lr_ratio=0.05,
                              checkpoint_every=300, log_every=30, val_every=0)
     result = train(task, schedule, tmp_path, progress=False)
