@@ -39,7 +39,7 @@ from kitti import evaluation as kitti_eval
 from kitti.detection3d import box_errors, match_3d
 from kitti.disparity_metrics import DisparityAccumulator
 from kitti.formats import KittiLayout, read_calib, read_label, read_velodyne
-from kitti.geometry import lidar_disparity
+from kitti.geometry import Boxes3D, lidar_disparity
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames as frames_of
@@ -131,8 +131,7 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
 
 
 def _car_boxes(records) -> np.ndarray:
-    cars = [r for r in records if r.type == "Car"]
-    return np.array([[*r.location, *r.dimensions, r.rotation_y] for r in cars], float).reshape(-1, 7)
+    return Boxes3D.from_labels([r for r in records if r.type == "Car"]).array
 
 
 def _detection_table(ctx: StageContext, frames: list[dict]) -> list[dict]:

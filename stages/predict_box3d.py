@@ -25,7 +25,7 @@ import numpy as np
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from kitti.formats import KittiLayout, LabelRecord, format_label_line, read_calib, read_image, read_label
-from kitti.geometry import alpha_from_ry
+from kitti.geometry import Boxes3D, alpha_from_ry
 from networks.cloud_data import predict_boxes
 from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
@@ -69,7 +69,9 @@ def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
     p: PredictBox3DParams = ctx.params
     _, net = cached_box3d(ctx.inputs["train-box3d"])
     predictions = ctx.inputs["predict-idisp"]
-    status_of = {(r["image_id"], int(r["line"])): r["status"] for r in predictions.rows("instances")}
+    lines_of: dict[str, set[int]] = {}
+    for r in predictions.rows("instances", filters=[("image_id", "in", list(ids))]):
+        lines_of.setdefault(r["image_id"], set()).add(int(r["line"]))
     pgt = pseudo_gt_instances(ctx.inputs["render-pseudo-gt"])
     rows = []
     for image_id in ids:
@@ -78,7 +80,7 @@ def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
         table = pgt.get(image_id)
         left_of = ({int(line): box for line, box in zip(table["line"], table.box2d("left"))}
                    if table is not None else {})
-        lines = sorted({line for (i, line) in status_of if i == image_id})
+        lines = sorted(lines_of.get(image_id, ()))
         inst_rows, usable = [], []
         for line in lines:
             cloud = clouds.get(line, np.zeros((0, 3)))
@@ -120,12 +122,12 @@ def _preview(predicted: Artifact, png: Path, item: str | None = None, instance: 
         raise ValueError(f"{predicted.ref}: no frame {item!r}")
     layout = KittiLayout(kitti_root(predicted.input("dataset")))
     labels = read_label(layout.label_2(item)) if layout.label_2(item).exists() else []
-    gt = np.array([[*r.location, *r.dimensions, r.rotation_y] for r in labels if r.type == "Car"], float)
+    gt = Boxes3D.from_labels([r for r in labels if r.type == "Car"]).array
     rows = [r for r in predicted.rows("boxes", filters=[("image_id", "=", item)]) if r["status"] == "ok"]
     pred = np.array([[r[k] for k in BOX_COLUMNS] for r in rows], float).reshape(-1, 7)
     clouds = instance_clouds(predicted.input("predict-idisp"), item)
     points = np.concatenate(list(clouds.values())) if clouds else np.zeros((0, 3))
-    detections_3d_frame(read_image(layout.image_2(item)), read_calib(layout.calib(item)), item, gt.reshape(-1, 7),
+    detections_3d_frame(read_image(layout.image_2(item)), read_calib(layout.calib(item)), item, gt,
                         pred, np.array([r["score"] for r in rows], float), points, png)
 
 

@@ -28,6 +28,7 @@ import numpy as np
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from kitti.formats import KittiLayout, read_label
+from kitti.geometry import Boxes3D
 from networks.box3d import Box3DConfig
 from networks.cloud_data import CloudSet, build_cloud_set
 from networks.tasks import Box3DTask, launch
@@ -66,11 +67,13 @@ def labelled_clouds(dataset: Artifact, predictions: Artifact, frames: list[dict]
                     split: str) -> tuple[CloudSet, list[dict]]:
     """The ``ok`` instances of ``frames`` as a CloudSet with their label boxes, and a row per instance."""
     layout = KittiLayout(kitti_root(dataset))
-    predicted = {(r["image_id"], int(r["line"])): r for r in predictions.rows("instances")}
+    lines_of: dict[str, list[int]] = {}
+    for r in predictions.rows("instances"):
+        lines_of.setdefault(r["image_id"], []).append(int(r["line"]))
     clouds, boxes, rows = [], [], []
     for f in frames:
         image_id = f["image_id"]
-        mine = sorted(line for (i, line) in predicted if i == image_id)
+        mine = sorted(lines_of.get(image_id, []))
         if not mine:
             continue
         labels = read_label(layout.label_2(image_id))
@@ -86,9 +89,8 @@ def labelled_clouds(dataset: Artifact, predictions: Artifact, frames: list[dict]
             elif line > len(labels) or labels[line - 1].type != "Car":
                 row["status"] = "not_a_car"
             else:
-                rec = labels[line - 1]
                 clouds.append(cloud)
-                boxes.append(np.array([*rec.location, *rec.dimensions, rec.rotation_y], np.float64))
+                boxes.append(Boxes3D.from_labels([labels[line - 1]]).array[0])
     return build_cloud_set(clouds, boxes), rows
 
 
