@@ -28,6 +28,8 @@ STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
 	fit-shapes render-pseudo-gt pseudo-gt train-smrcnn predict-2d evaluate-2d train-idisp predict-idisp train-box3d \
+	predict-idisp-detected clouds-sgbm clouds-exact train-box3d-detected predict-box3d-detected train-box3d-sgbm \
+	predict-box3d-sgbm train-box3d-exact predict-box3d-exact \
 	predict-box3d detect train-fullframe predict-fullframe evaluate \
 	dag artifacts report clean-artifacts
 
@@ -94,15 +96,26 @@ train-idisp: $(STAMP)
 predict-idisp: $(STAMP)
 	$(DISPRCNN) predict-idisp $(STAGE_ARGS)
 
-# The 3D detector on instance clouds (today iDispNet's clouds of the pseudo-GT RoIs) and its KITTI
-# label files; `make detect` is the whole chain up to 3D boxes.
-train-box3d: $(STAMP)
-	$(DISPRCNN) train-box3d $(STAGE_ARGS)
+# iDispNet on predict-2d's detected RoIs and masks, and the baselines' clouds in the same masks
+# (SGBM; the exact disparity, an oracle for scoring).
+predict-idisp-detected: $(STAMP)
+	$(DISPRCNN) predict-idisp-detected $(STAGE_ARGS)
 
-predict-box3d: $(STAMP)
-	$(DISPRCNN) predict-box3d $(STAGE_ARGS)
+clouds-sgbm: $(STAMP)
+	$(DISPRCNN) clouds-sgbm $(STAGE_ARGS)
 
-detect: predict-box3d
+clouds-exact: $(STAMP)
+	$(DISPRCNN) clouds-exact $(STAGE_ARGS)
+
+# The 3D detector on instance clouds and its KITTI label files: train-box3d / predict-box3d on the
+# oracle RoIs' clouds, and one detector per method on the detected RoIs' clouds (-detected: ours,
+# -sgbm, -exact). `make detect` is the whole chain from stereo images to our 3D boxes.
+BOX3D_ROWS := train-box3d predict-box3d train-box3d-detected predict-box3d-detected train-box3d-sgbm \
+	predict-box3d-sgbm train-box3d-exact predict-box3d-exact
+$(BOX3D_ROWS): $(STAMP)
+	$(DISPRCNN) $@ $(STAGE_ARGS)
+
+detect: predict-box3d-detected
 
 # The full-frame baseline of Table 2 (same architecture, LiDAR targets).
 train-fullframe: $(STAMP)
@@ -138,6 +151,7 @@ bench: $(STAMP)
 	$(DISPRCNN) bench kitti-eval $(PROFILE_ARGS)
 	$(DISPRCNN) bench idisp-runtime $(PROFILE_ARGS)
 	$(DISPRCNN) bench smrcnn-speed $(PROFILE_ARGS)
+	$(DISPRCNN) bench infer-runtime $(PROFILE_ARGS)
 
 clean-artifacts:
 	rm -rf artifacts/*/ artifacts/bench

@@ -548,7 +548,48 @@ def smrcnn_speed(pipe, train_steps: int = 6, n_frames: int = 10, threads: int = 
     return result
 
 
-BENCHMARKS: dict[str, Callable] = {"smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
+def infer_runtime(pipe, n_frames: int = 10, threads: int = 2) -> dict:
+    """``disprcnn infer`` (stereo Mask R-CNN -> crop-and-align and iDispNet on the detected RoIs
+    -> the 3D detector) in seconds per frame and per part, with the profile's trained networks
+    (``make detect`` first, else this runs it), on the val frames with the most cars; beside it the
+    full-frame network (train-fullframe's architecture; freshly built: runtime does not depend on
+    the weights) on the same frames, for iDispNet's speed-up over it."""
+    import torch
+
+    from disprcnn.infer import infer_frame, load_models
+    from kitti.formats import KittiLayout, read_calib, read_image, read_label
+    from networks.idispnet import IDispNet
+    from networks.instance_data import image_tensor
+    from networks.tasks import predict_full_frame
+    from readers.outputs import frames_of_split, kitti_root
+    from readers.sections import full_frame_network
+
+    pipe.run("predict-box3d-detected")
+    models = load_models(pipe, threads)
+    dataset = pipe.artifact("dataset")
+    layout = KittiLayout(kitti_root(dataset))
+    val = sorted((f["image_id"] for f in frames_of_split(dataset, "val")),
+                 key=lambda i: (-sum(r.type == "Car" for r in read_label(layout.label_2(i))), i))[:n_frames]
+    full_net = IDispNet.from_config(full_frame_network(pipe.config["idispnet"],
+                                                       pipe.config["train_fullframe"].max_disp)).eval()
+    full_s, boxes = [], 0
+    torch.set_num_threads(threads)
+    for image_id in val:
+        left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
+        rows, _ = infer_frame(models, image_id, left, right, read_calib(layout.calib(image_id)))
+        boxes += sum(r["status"] == "ok" for r in rows)
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            predict_full_frame(full_net, image_tensor(left).to(torch.uint8), image_tensor(right).to(torch.uint8), "cpu")
+            full_s.append(time.perf_counter() - t0)
+    mean = {k: round(float(np.mean(v)), 4) for k, v in models.timings.items()}
+    full = round(float(np.mean(full_s)), 4)
+    return {"frames": len(val), "threads": threads, "versions": models.versions, "boxes_per_frame": boxes / len(val),
+            "seconds_per_frame": mean, "full_frame_network_seconds_per_frame": full,
+            "idispnet_speedup_over_full_frame": round(full / mean["idispnet"], 2) if mean["idispnet"] else None}
+
+
+BENCHMARKS: dict[str, Callable] = {"infer-runtime": infer_runtime, "smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
                                    "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,
                                    "kitti-eval": kitti_eval}

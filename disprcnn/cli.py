@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from kitti.formats import KittiFormatError
 from networks.training import CheckpointError
@@ -174,10 +175,11 @@ def dag_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None) ->
     except USER_ERRORS as err:
         _fail(err)
         return
+    width = max(len(name) for name, _ in rows)
     for name, res in rows:
         done = "complete" if pipe.store.is_complete(name, res.version) else "missing"
         ups = ", ".join(res.inputs) or "-"
-        click.echo(f"{name:<20} {res.version}  {done:<8}  <- {ups}")
+        click.echo(f"{name:<{width}} {res.version}  {done:<8}  <- {ups}")
 
 
 @main.command("artifacts")
@@ -314,6 +316,70 @@ def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Pa
     out.write_text(json.dumps(result, indent=2) + "\n")
     click.echo(json.dumps(result, indent=2))
     click.echo(f"written to {out}")
+
+
+@main.command("infer")
+@profile_options
+@click.option("--left", type=click.Path(path_type=Path), default=None, help="Left image (KITTI image_2) of one pair.")
+@click.option("--right", type=click.Path(path_type=Path), default=None, help="Right image (image_3) of that pair.")
+@click.option("--calib", type=click.Path(path_type=Path), default=None, help="Its KITTI calib file.")
+@click.option("--root", type=click.Path(path_type=Path), default=None,
+              help="Or a KITTI object root: every frame of ROOT/<split>/image_2 (with image_3 and calib).")
+@click.option("--split", "split_dir", default="training", show_default=True, help="The folder below --root.")
+@click.option("--out", type=click.Path(path_type=Path), required=True,
+              help="Folder for <id>.txt (KITTI results) and infer.json (versions, statuses, seconds).")
+@click.option("--threads", type=int, default=None, help="torch threads (default: the profile's, as the DAG).")
+def infer_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None, left: Path | None,
+              right: Path | None, calib: Path | None, root: Path | None, split_dir: str, out: Path,
+              threads: int | None) -> None:
+    """Stereo pair(s) + calibration -> KITTI 3D car detections, with the profile's trained stereo
+    Mask R-CNN, iDispNet and 3D detector from the store (reads no label, LiDAR or GT)."""
+    from disprcnn.infer import InferenceError, infer_frame, load_models, read_pair
+    from fileio.atomic import atomic_write_text
+    from pipeline.store import atomic_write_json
+    from kitti.formats import KittiLayout
+
+    one = (left, right, calib)
+    if root is None and not all(one) or root is not None and any(one):
+        raise click.UsageError("give --left, --right and --calib for one pair, or --root for a KITTI folder")
+    if threads is not None and threads < 1:
+        raise click.BadParameter("must be at least 1", param_hint="--threads")
+    try:
+        models = load_models(make_pipeline(profile, overrides, artifacts or default_artifacts()), threads)
+    except (*USER_ERRORS, InferenceError) as err:
+        _fail(err)
+        return
+    if root is not None:
+        layout = KittiLayout(root, split_dir)
+        ids = layout.ids()
+        if not ids:
+            _fail(FileNotFoundError(f"{layout.folder('image_2')}: no <id>.png frame"))
+            return
+        pairs = [(i, layout.image_2(i), layout.image_3(i), layout.calib(i)) for i in ids]
+    else:
+        pairs = [(Path(left).stem, left, right, calib)]
+    out.mkdir(parents=True, exist_ok=True)
+    frames = {}
+    for image_id, lp, rp, cp in pairs:
+        try:
+            pair = read_pair(lp, rp, cp)
+        except InferenceError as err:
+            frames[image_id] = {"status": "unreadable", "reason": str(err)}
+            click.echo(f"{image_id}: {err}", err=True)
+            atomic_write_text(out / f"{image_id}.txt", "")
+            continue
+        rows, text = infer_frame(models, image_id, *pair)
+        atomic_write_text(out / f"{image_id}.txt", text)
+        frames[image_id] = {"status": "ok", "detections": len(rows), "boxes": sum(r["status"] == "ok" for r in rows),
+                            **{f"{k}_seconds": round(v[-1], 4) for k, v in models.timings.items()}}
+    done = [f for f in frames.values() if f["status"] == "ok"]
+    summary = {"versions": models.versions, "threads": models.threads, "frames": frames,
+               "seconds_per_frame": {k: round(float(np.mean(v)), 4) for k, v in models.timings.items() if v}}
+    atomic_write_json(out / "infer.json", summary)
+    click.echo(f"infer: {len(done)} of {len(frames)} frames, {sum(f['boxes'] for f in done)} boxes -> {out} "
+               f"({summary['seconds_per_frame'].get('total', 0.0):.2f} s per frame)")
+    if not done:
+        sys.exit(1)
 
 
 @main.command("evaluate-kitti")

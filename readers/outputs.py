@@ -7,9 +7,10 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import pyarrow as pa
 
 from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
-from kitti.instances import Instances
+from kitti.instances import Instances, box2d_columns
 from networks.box3d import Box3DConfig, Box3DNet
 from networks.idispnet import IDispNet, IDispNetConfig
 from networks.smrcnn import StereoMaskRCNN, StereoMaskRCNNConfig
@@ -175,6 +176,34 @@ def instance_clouds(predictions: Artifact, image_id: str) -> dict[int, np.ndarra
     uniq, start = np.unique(lines[order], return_index=True)
     parts = np.split(points[order], start[1:]) if len(uniq) else []
     return {int(line): part for line, part in zip(uniq, parts)}
+
+
+# The instance table of every detected-RoI cloud stage (predict-idisp-detected, clouds-*).
+DETECTED_INSTANCES_SCHEMA = pa.schema(
+    [("image_id", pa.string()), ("line", pa.int64()), ("status", pa.string()), ("reason", pa.string()),
+     ("points", pa.int64()), ("mean_disparity", pa.float64()), ("median_depth", pa.float64()),
+     ("score_2d", pa.float64())] + [(c, pa.float64()) for c in box2d_columns("left")])
+
+
+def detected_rois(predicted: Artifact, image_ids: Sequence[str], min_score: float) -> dict[str, list[dict]]:
+    """predict-2d's detections of ``image_ids`` scoring at least ``min_score``, per frame, best first,
+    as RoI rows: ``line`` = the detection's value in the frame's mask PNG (rank + 1), ``score_2d``,
+    the left and right boxes (as ``roi_left_*`` / ``roi_right_*``, the names crop-and-align reads)
+    and ``pixels`` (its mask's)."""
+    table = predicted.table("detections", filters=[("image_id", "in", list(image_ids))])
+    out: dict[str, list[dict]] = {}
+    for r in table.to_pylist():
+        if r["score"] < min_score:
+            continue
+        row = {"image_id": r["image_id"], "line": int(r["rank"]) + 1, "score_2d": float(r["score"]),
+               "pixels": int(r["mask_pixels"])}
+        for side in ("left", "right"):
+            for src, dst in zip(box2d_columns(side), box2d_columns(f"roi_{side}")):
+                row[dst] = float(r[src])
+        out.setdefault(r["image_id"], []).append(row)
+    for rows in out.values():
+        rows.sort(key=lambda r: r["line"])
+    return out
 
 
 _LOADED: dict[str, tuple] = {}

@@ -70,6 +70,21 @@ class TrainingParams:
                              val_every=val_every, keep_checkpoints=self.keep_checkpoints, seed=self.seed)
 
 
+@dataclass(frozen=True)
+class DetectedRoIParams:
+    """``[detected_rois]``: which of predict-2d's detections every detected-RoI cloud stage lifts to
+    points (the same ones for every method, so Table 1's rows differ only in their disparity), and
+    how the 3D detector's trainings on those clouds find their label targets."""
+
+    min_score: float  # detections scoring below this get no cloud (and no 3D box)
+    match_iou: float  # a train detection's target: the free label_2 Car its left box overlaps most, at >= this 2D IoU
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.min_score < 1 and 0 < self.match_iou <= 1):
+            raise ValueError(f"min_score must be in [0, 1) and match_iou in (0, 1], "
+                             f"got {self.min_score}, {self.match_iou}")
+
+
 def full_frame_network(idispnet: IDispNetConfig, max_disp: int) -> IDispNetConfig:
     """The full-frame baseline's network: iDispNet's architecture over the range [0, max_disp)."""
     return dataclasses.replace(idispnet, min_disp=0, max_disp=max_disp)
@@ -91,6 +106,7 @@ class ChunkSizes:
     predict_idisp: int
     predict_fullframe: int
     predict_box3d: int
+    mask_clouds: int = 25
 
     def __post_init__(self) -> None:
         bad = [f.name for f in dataclasses.fields(self) if getattr(self, f.name) < 1]

@@ -4,7 +4,7 @@ from __future__ import annotations
 from networks.box3d import Box3DConfig
 from networks.idispnet import IDispNetConfig
 from networks.smrcnn import StereoMaskRCNNConfig
-from readers.sections import ChunkSizes, PseudoGtParams, TrainingParams
+from readers.sections import ChunkSizes, DetectedRoIParams, PseudoGtParams, TrainingParams
 from stages import (
                     cad_library,
                     dataset,
@@ -12,6 +12,7 @@ from stages import (
                     evaluate_2d,
                     fit_shapes,
                     init_disparity,
+                    mask_clouds,
                     predict_2d,
                     predict_box3d,
                     predict_fullframe,
@@ -27,15 +28,20 @@ from stages import (
 
 STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE, init_disparity.STAGE,
           fit_shapes.STAGE, render_pseudo_gt.STAGE, train_smrcnn.STAGE, predict_2d.STAGE, evaluate_2d.STAGE,
-          train_idisp.STAGE, predict_idisp.STAGE, train_box3d.STAGE, predict_box3d.STAGE, train_fullframe.STAGE,
-          predict_fullframe.STAGE, evaluate.STAGE)
+          train_idisp.STAGE, predict_idisp.STAGE, predict_idisp.DETECTED_STAGE, mask_clouds.SGBM_STAGE,
+          mask_clouds.EXACT_STAGE, train_box3d.STAGE, train_box3d.DETECTED_STAGE, train_box3d.SGBM_STAGE,
+          train_box3d.EXACT_STAGE, *predict_box3d.STAGES, train_fullframe.STAGE, predict_fullframe.STAGE,
+          evaluate.STAGE)
 
-# Profile sections: one per stage, plus those several stages read: [pseudo_gt] (the point source, for
-# fit-shapes and render-pseudo-gt), [smrcnn] (the stereo detector's architecture, for train-smrcnn),
-# [idispnet] (iDispNet's, for both disparity trainings), [box3d] (the 3D detector's, for train-box3d),
-# [training] (the optimiser and its schedule,
-# for every training); and [chunk_size], how per-item work is split.
+# Profile sections: one per stage (stages of one family share theirs: predict-idisp and
+# predict-idisp-detected, clouds-*, train-box3d*, predict-box3d*), plus those several stages read:
+# [pseudo_gt] (the point source, for fit-shapes and render-pseudo-gt), [smrcnn] (the stereo
+# detector's architecture, for train-smrcnn), [idispnet] (iDispNet's, for both disparity trainings),
+# [box3d] (the 3D detector's, for train-box3d*), [detected_rois] (which detections every
+# detected-RoI cloud stage lifts, and how the detector's trainings on them find targets), [training]
+# (the optimiser and its schedule, for every training); and [chunk_size], how per-item work is split.
 SCHEMA: dict[str, type] = {st.section: st.params_cls for st in STAGES} | {
+    "detected_rois": DetectedRoIParams,
     "pseudo_gt": PseudoGtParams, "smrcnn": StereoMaskRCNNConfig, "idispnet": IDispNetConfig, "box3d": Box3DConfig,
     "training": TrainingParams, "chunk_size": ChunkSizes}
 

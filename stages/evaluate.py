@@ -12,8 +12,10 @@
   reference car: the same pixels for all, paper Table 2). The frames are the split's frames that
   predict-fullframe covers.
 - **Table 1, 3D detection** (``kitti.evaluation``, the devkit's rules): Car AP_bev and AP_3d at IoU
-  0.7 and 0.5, R11 (the paper's val table) and R40, of every row that writes 3D detections (today
-  predict-box3d, the 3D detector on iDispNet's clouds of the pseudo-GT RoIs: the oracle-2D row);
+  0.7 and 0.5, R11 (the paper's val table) and R40, of every row that writes 3D detections
+  (``detection_rows``: ours, Pseudo-LiDAR (SGBM) and the exact disparity, each on predict-2d's
+  detected masks with a detector trained on its own clouds, and the oracle-2D row on the pseudo-GT
+  RoIs);
   beside each, the share of GT cars a detection matches at 3D IoU >= 0.7 (``kitti.detection3d``,
   greedy by score; the devkit barely charges the last missed cars), and the median centre (along
   the viewing ray and across it), heading and size errors of the detections matched at >= 0.25.
@@ -46,7 +48,7 @@ from readers.outputs import frames as frames_of
 from readers.outputs import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
 
-CODE_VERSION = 3
+CODE_VERSION = 4
 
 
 @dataclass(frozen=True)
@@ -62,11 +64,16 @@ class EvaluateParams:
 def _upstream(config) -> tuple[str, ...]:
     # init-disparity is Table 2's SGBM row, whichever point source the pseudo-GT used.
     return ("dataset", "render-pseudo-gt", "init-disparity", "predict-idisp", "predict-fullframe",
-            *(stage for stage, _ in DETECTION_ROWS))
+            *(stage for stage, _ in detection_rows("pob")))
 
 
-# Table 1's rows: (the stage whose label_2 files are scored, the row's name).
-DETECTION_ROWS = (("predict-box3d", "Ours, oracle 2D (iDispNet on pseudo-GT boxes and masks)"),)
+def detection_rows(variant: str) -> tuple[tuple[str, str], ...]:
+    """Table 1's rows: (the stage whose label_2 files are scored, the row's name). Every row but
+    the last uses predict-2d's detections and masks and a 3D detector trained on its own clouds."""
+    return (("predict-box3d-detected", f"Ours ({variant}): iDispNet on detected RoIs"),
+            ("predict-box3d-sgbm", "Pseudo-LiDAR (SGBM) in the detected masks"),
+            ("predict-box3d-exact", "Oracle disparity (exact, in the detected masks)"),
+            ("predict-box3d", "Oracle 2D: iDispNet on pseudo-GT boxes and masks"))
 MATCH_IOU_SHARE = 0.7  # a GT car counts as found at this 3D IoU
 MATCH_IOU_ERRORS = 0.25  # the box errors are measured over the matches at this 3D IoU
 
@@ -141,7 +148,7 @@ def _detection_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
     ids = [f["image_id"] for f in frames]
     gt = {i: read_label(layout.label_2(i)) if layout.label_2(i).exists() else [] for i in ids}
     rows = []
-    for stage, name in DETECTION_ROWS:
+    for stage, name in detection_rows(ctx.extra["pseudo_gt"].variant):
         art = ctx.inputs[stage]
         pred = {i: art.read("label_2", i, kitti_eval.read_predictions) if art.path("label_2", i).exists() else []
                 for i in ids}
@@ -189,6 +196,27 @@ def _table1_markdown(rows: list[dict], definition: str) -> str:
     return "\n".join(lines)
 
 
+def claims(rows: list[dict]) -> list[dict]:
+    """The paper's claims on Table 1 (AP_3d at 0.7, moderate, R11), each with the figures compared
+    and whether it holds here: ours >= Pseudo-LiDAR (SGBM) + 15, and ours >= 70 % of the
+    exact-disparity ceiling on the same detections."""
+    ap = {r["stage"]: r["moderate"] for r in rows
+          if r["definition"] == "R11" and r["metric"] == "3d" and r["iou"] == 0.7}
+    out = []
+    ours, sgbm, exact = (ap.get(s) for s in ("predict-box3d-detected", "predict-box3d-sgbm", "predict-box3d-exact"))
+    if ours is not None and sgbm is not None:
+        out.append({"claim": "ours >= Pseudo-LiDAR (SGBM) + 15 (paper: 47.15 vs 27.4 on KITTI val)",
+                    "ours": ours, "reference": sgbm, "goal": sgbm + 15.0, "holds": bool(ours >= sgbm + 15.0)})
+    if ours is not None and exact is not None:
+        out.append({"claim": "ours >= 70 % of the oracle disparity", "ours": ours, "reference": exact,
+                    "goal": 0.7 * exact, "holds": bool(ours >= 0.7 * exact)})
+    return out
+
+
+CLAIM_COLUMNS = [("claim", "claim (AP_3d @0.7, moderate, R11)", ""), ("ours", "ours", ".2f"),
+                 ("reference", "reference", ".2f"), ("goal", "goal", ".2f"), ("holds", "holds", "")]
+
+
 BOX_ERROR_COLUMNS = [("method", "method", ""), ("matched_0_25", "matched (3D IoU >= 0.25)", "d"),
                      ("median_depth_error", "depth error (m)", ".3f"),
                      ("median_lateral_error", "lateral error (m)", ".3f"),
@@ -214,6 +242,32 @@ def _runtime_table(ctx: StageContext) -> list[dict]:
         todo += [art.input(up) for up in manifest.get("inputs", {})]
     rows.sort(key=lambda r: (r["_created"], r["stage"]))
     return [{k: v for k, v in r.items() if k != "_created"} for r in rows]
+
+
+def inference_runtime(box3d: Artifact) -> list[dict]:
+    """Seconds per frame of the inference chain behind ``box3d`` (predict-box3d-detected), from its
+    stages' manifests: 2D detection (and its parts), iDispNet on the detected RoIs, 3D detection,
+    and their sum; each stage's torch threads beside it."""
+    clouds = box3d.input("predict-idisp-detected")
+    detect = clouds.input("predict-2d")
+    rows = []
+    parts = detect.summary.get("seconds_per_frame_parts") or {}
+    rows.append({"part": "2D detection (stereo Mask R-CNN)", "stage": detect.stage,
+                 "seconds_per_frame": detect.summary.get("seconds_per_frame"),
+                 "threads": (detect.manifest.get("params") or {}).get("threads"),
+                 "detail": ", ".join(f"{k} {v:.3f}" for k, v in parts.items() if v is not None)})
+    for art, name in ((clouds, "iDispNet on the detected RoIs (crop, network, back-projection)"),
+                      (box3d, "3D detection")):
+        rows.append({"part": name, "stage": art.stage, "seconds_per_frame": art.summary.get("seconds_per_frame"),
+                     "threads": (art.manifest.get("params") or {}).get("threads"), "detail": ""})
+    known = [r["seconds_per_frame"] for r in rows if r["seconds_per_frame"] is not None]
+    rows.append({"part": "the whole chain", "stage": "", "seconds_per_frame": float(sum(known)), "threads": None,
+                 "detail": ""})
+    return rows
+
+
+INFERENCE_COLUMNS = [("part", "part", ""), ("stage", "stage", ""), ("seconds_per_frame", "s per frame", ".3f"),
+                     ("threads", "threads", "d"), ("detail", "parts (s)", "")]
 
 
 def _markdown_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
@@ -255,6 +309,7 @@ def _run(ctx: StageContext) -> dict:
           "share of GT cars a detection matches at 3D IoU >= 0.7.", "",
           _table1_markdown(detection, "R11"), "", "The same with 40 recall positions (R40):", "",
           _table1_markdown(detection, "R40"), "",
+          "The paper's claims on these rows:", "", _markdown_table(claims(detection), CLAIM_COLUMNS), "",
           "Box errors: medians over the detections matched at 3D IoU >= 0.25 (depth: along the car's "
           "viewing ray in the ground plane; lateral: across it).", "",
           _markdown_table(errors, BOX_ERROR_COLUMNS), "",
@@ -267,7 +322,11 @@ def _run(ctx: StageContext) -> dict:
           "and > 5 %. `instance`: a car's pseudo-GT where its mask agrees with the reference mask; "
           "`full_frame`: the map whatever instance it shows.", "",
           _markdown_table(disparity, DISPARITY_COLUMNS), "",
-          "## Runtime", "", _markdown_table(runtime, RUNTIME_COLUMNS), ""]
+          "## Table 4: inference runtime per frame", "",
+          "The chain `disprcnn infer` runs, as the DAG's stages timed it on this machine (CPU, the stages' "
+          "torch threads; the paper's figures are for a GPU and KITTI's frames).", "",
+          _markdown_table(inference_runtime(ctx.inputs["predict-box3d-detected"]), INFERENCE_COLUMNS), "",
+          "## Runtime of every stage", "", _markdown_table(runtime, RUNTIME_COLUMNS), ""]
     atomic_write_text(ctx.output("report_md"), "\n".join(md))
     _write_html(ctx, "\n".join(md))
     best = {(r["method"], r["reference"], r["region"]): r for r in disparity}
@@ -284,6 +343,8 @@ def _run(ctx: StageContext) -> dict:
             summary[key] = [r["easy"], r["moderate"], r["hard"]]
     for r in errors:
         summary[f"table1_{r['stage']}_found_share_0_7"] = round(r["found_share_0_7"], 4)
+    for c in claims(detection):
+        summary.setdefault("table1_claims", {})[c["claim"]] = c["holds"]
     for reference in ("exact", "pseudo_gt", "lidar"):
         gain = idisp_gain(table2, reference)
         if gain is not None:

@@ -8,6 +8,12 @@ is ``score_2d x predicted 3D IoU``; on these oracle RoIs (pseudo-GT boxes and ma
 1 and the 2D box is the pseudo-GT's left box. An instance with fewer points gets the status
 ``too_few_points`` and no box (the car counts as missed: a guessed box would hide the failure).
 
+The same stage on the detected RoIs' clouds (``predict-box3d-detected``, ``-sgbm``, ``-exact``, each
+with the train-box3d of its clouds): the instances are detections, the 2D score and box are
+predict-2d's (carried by the cloud stage's instance table), and a frame the cloud stage could not
+make (a missing right image, no disparity map) keeps its status in ``frames.parquet`` with an empty
+label file, so the devkit counts its cars as missed.
+
 Output: ``label_2/<image_id>.txt`` (KITTI's result format, ``alpha`` from the box, score last; an
 empty file for a frame without an instance), ``boxes.parquet`` (per instance: status, points, the
 box, the predicted IoU, the score) and ``frames.parquet``.
@@ -18,9 +24,11 @@ import time
 import zlib
 from collections import Counter
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
@@ -33,8 +41,11 @@ from pipeline.stage import Stage, StageContext
 from readers.outputs import cached_box3d, image_ids_of_splits, instance_clouds, kitti_root, pseudo_gt_instances
 from viz.previews import detections_3d_frame
 
-CODE_VERSION = 1
+CODE_VERSION = 2
 BOX_COLUMNS = ("x", "y", "z", "h", "w", "l", "ry")
+BOXES_SCHEMA = pa.schema([("image_id", pa.string()), ("line", pa.int64()), ("points", pa.int64()),
+                          ("status", pa.string()), ("score", pa.float64()), ("predicted_iou", pa.float64())]
+                         + [(k, pa.float64()) for k in BOX_COLUMNS])
 
 
 @dataclass(frozen=True)
@@ -60,52 +71,97 @@ def instance_seed(image_id: str, line: int) -> int:
     return zlib.crc32(f"{image_id}:{line}".encode())
 
 
-def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+def _process(ctx: StageContext, ids: list[str], clouds: str, trained: str) -> list[dict]:
     with fixed_threads(ctx.params.threads):
-        return _predict(ctx, ids)
+        return _predict(ctx, ids, clouds, trained)
 
 
-def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
-    p: PredictBox3DParams = ctx.params
-    _, net = cached_box3d(ctx.inputs["train-box3d"])
-    predictions = ctx.inputs["predict-idisp"]
-    lines_of: dict[str, set[int]] = {}
-    for r in predictions.rows("instances", filters=[("image_id", "in", list(ids))]):
-        lines_of.setdefault(r["image_id"], set()).add(int(r["line"]))
+def _oracle_detections(ctx: StageContext, ids: list[str]) -> tuple[dict, dict]:
+    """(frame -> {line: (2D score, left box)}, frame -> (status, reason)) of the oracle RoIs: a
+    2D score of 1 and the pseudo-GT's left box."""
+    lines_of: dict[str, dict] = {}
+    for r in ctx.inputs["predict-idisp"].rows("instances", filters=[("image_id", "in", list(ids))]):
+        lines_of.setdefault(r["image_id"], {})[int(r["line"])] = (1.0, None)
     pgt = pseudo_gt_instances(ctx.inputs["render-pseudo-gt"])
+    for image_id, lines in lines_of.items():
+        table = pgt.get(image_id)
+        if table is not None:
+            for line, box in zip(table["line"], table.box2d("left")):
+                if int(line) in lines:
+                    lines[int(line)] = (1.0, box)
+    return lines_of, {}
+
+
+def _detected(clouds: Artifact, ids: list[str]) -> tuple[dict, dict]:
+    """The same from a detected-RoI cloud stage's tables: predict-2d's scores and left boxes."""
+    lines_of: dict[str, dict] = {}
+    for r in clouds.rows("instances", filters=[("image_id", "in", list(ids))]):
+        box = [r[k] for k in ("left_x1", "left_y1", "left_x2", "left_y2")]
+        lines_of.setdefault(r["image_id"], {})[int(r["line"])] = (float(r["score_2d"]), box)
+    status = {r["image_id"]: (r["status"], r["reason"])
+              for r in clouds.rows("frames", filters=[("image_id", "in", list(ids))])}
+    return lines_of, status
+
+
+def frame_boxes(net, image_id: str, detections: dict[int, tuple], clouds: dict[int, np.ndarray], min_points: int,
+                batch_size: int) -> tuple[list[dict], list[LabelRecord]]:
+    """One frame's 3D boxes: ``detections`` maps line -> (2D score, left box or None), ``clouds``
+    line -> points (M, 3) rect. Returns a row per detection (status, points, box, predicted IoU,
+    score = 2D score x predicted IoU) and the KITTI records of those with a box, by line."""
+    rows, usable = [], []
+    for line in sorted(detections):
+        cloud = clouds.get(line, np.zeros((0, 3)))
+        row = {"image_id": image_id, "line": line, "points": len(cloud), "status": "ok", "score": np.nan,
+               "predicted_iou": np.nan, **{k: np.nan for k in BOX_COLUMNS}}
+        if not len(cloud):
+            row["status"] = "not_predicted"
+        elif len(cloud) < min_points:
+            row["status"] = "too_few_points"
+        else:
+            usable.append((row, cloud))
+        rows.append(row)
+    seeds = [instance_seed(image_id, r["line"]) for r, _ in usable]
+    boxes, ious = predict_boxes(net, [c for _, c in usable], seeds, batch_size)
+    records = []
+    for (row, _), box, iou in zip(usable, boxes, ious):
+        score_2d, bbox = detections[row["line"]]
+        score = score_2d * float(iou)
+        row.update(score=score, predicted_iou=float(iou), **dict(zip(BOX_COLUMNS, map(float, box))))
+        bbox = tuple(map(float, bbox)) if bbox is not None and np.all(np.isfinite(bbox)) else (-1.0,) * 4
+        alpha = float(alpha_from_ry(box[6], box[0], box[2]))
+        records.append(LabelRecord("Car", -1.0, -1, alpha, bbox, tuple(map(float, box[3:6])),
+                                   tuple(map(float, box[:3])), float(box[6]), score))
+    return rows, records
+
+
+def label_text(records: list[LabelRecord]) -> str:
+    """KITTI result lines, one per record (empty for none)."""
+    return "".join(format_label_line(r) + "\n" for r in records)
+
+
+def _predict(ctx: StageContext, ids: list[str], clouds: str, trained: str) -> list[dict]:
+    p: PredictBox3DParams = ctx.params
+    _, net = cached_box3d(ctx.inputs[trained])
+    predictions = ctx.inputs[clouds]
+    oracle = clouds == "predict-idisp"
+    detections, frame_status = _oracle_detections(ctx, ids) if oracle else _detected(predictions, ids)
     rows = []
     for image_id in ids:
         t0 = time.perf_counter()
-        clouds = instance_clouds(predictions, image_id)
-        table = pgt.get(image_id)
-        left_of = ({int(line): box for line, box in zip(table["line"], table.box2d("left"))}
-                   if table is not None else {})
-        lines = sorted(lines_of.get(image_id, ()))
-        inst_rows, usable = [], []
-        for line in lines:
-            cloud = clouds.get(line, np.zeros((0, 3)))
-            row = {"image_id": image_id, "line": line, "points": len(cloud), "status": "ok", "score": np.nan,
-                   "predicted_iou": np.nan, **{k: np.nan for k in BOX_COLUMNS}}
-            if not len(cloud):
-                row["status"] = "not_predicted"
-            elif len(cloud) < p.min_points:
-                row["status"] = "too_few_points"
-            else:
-                usable.append((row, cloud))
-            inst_rows.append(row)
-        seeds = [instance_seed(image_id, r["line"]) for r, _ in usable]
-        boxes, ious = predict_boxes(net, [c for _, c in usable], seeds, p.batch_size)
-        records = []
-        for (row, _), box, iou in zip(usable, boxes, ious):
-            score = 1.0 * float(iou)  # oracle RoIs: a 2D score of 1
-            row.update(score=score, predicted_iou=float(iou), **dict(zip(BOX_COLUMNS, map(float, box))))
-            bbox = left_of.get(row["line"])
-            bbox = tuple(map(float, bbox)) if bbox is not None and np.all(np.isfinite(bbox)) else (-1.0,) * 4
-            alpha = float(alpha_from_ry(box[6], box[0], box[2]))
-            records.append(LabelRecord("Car", -1.0, -1, alpha, bbox, tuple(map(float, box[3:6])),
-                                       tuple(map(float, box[:3])), float(box[6]), score))
-        atomic_write_text(ctx.output("label_2", image_id), "".join(format_label_line(r) + "\n" for r in records))
-        rows.append({"image_id": image_id, "instances": len(inst_rows), "boxes": len(records),
+        status, reason = frame_status.get(image_id, ("ok", ""))
+        if not oracle and image_id not in frame_status:
+            status, reason = "not_predicted", f"{predictions.ref} has no row for this frame"
+        if status != "ok":
+            atomic_write_text(ctx.output("label_2", image_id), "")
+            rows.append({"image_id": image_id, "status": status, "reason": reason, "instances": 0, "boxes": 0,
+                         "seconds": round(time.perf_counter() - t0, 4), "instance_rows": []})
+            continue
+        mine = detections.get(image_id, {})
+        clouds_of = instance_clouds(predictions, image_id) if mine else {}
+        inst_rows, records = frame_boxes(net, image_id, mine, clouds_of, p.min_points, p.batch_size)
+        atomic_write_text(ctx.output("label_2", image_id), label_text(records))
+        rows.append({"image_id": image_id, "status": "ok", "reason": "", "instances": len(inst_rows),
+                     "boxes": len(records),
                      "seconds": round(time.perf_counter() - t0, 4), "instance_rows": inst_rows})
     return rows
 
@@ -125,7 +181,7 @@ def _preview(predicted: Artifact, png: Path, item: str | None = None, instance: 
     gt = Boxes3D.from_labels([r for r in labels if r.type == "Car"]).array
     rows = [r for r in predicted.rows("boxes", filters=[("image_id", "=", item)]) if r["status"] == "ok"]
     pred = np.array([[r[k] for k in BOX_COLUMNS] for r in rows], float).reshape(-1, 7)
-    clouds = instance_clouds(predicted.input("predict-idisp"), item)
+    clouds = instance_clouds(predicted.input(CLOUDS_OF[predicted.stage]), item)
     points = np.concatenate(list(clouds.values())) if clouds else np.zeros((0, 3))
     detections_3d_frame(read_image(layout.image_2(item)), read_calib(layout.calib(item)), item, gt,
                         pred, np.array([r["score"] for r in rows], float), points, png)
@@ -134,10 +190,11 @@ def _preview(predicted: Artifact, png: Path, item: str | None = None, instance: 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     rows = sorted(rows, key=lambda r: r["image_id"])
     instances = [i for r in rows for i in r["instance_rows"]]
-    write_table(ctx.output("boxes"), instances)
+    write_table(ctx.output("boxes"), [{k: i[k] for k in BOXES_SCHEMA.names} for i in instances], schema=BOXES_SCHEMA)
     write_table(ctx.output("frames"), [{k: v for k, v in r.items() if k != "instance_rows"} for r in rows])
     seconds = sum(r["seconds"] for r in rows)
-    return {"frames": len(rows), "instances": dict(sorted(Counter(i["status"] for i in instances).items())),
+    return {"frames": dict(sorted(Counter(r["status"] for r in rows).items())),
+            "instances": dict(sorted(Counter(i["status"] for i in instances).items())),
             "seconds_per_frame": round(seconds / len(rows), 4) if rows else None, "threads": ctx.params.threads}
 
 
@@ -150,18 +207,32 @@ OUTPUTS = (
 )
 
 
-STAGE = Stage(
-    name="predict-box3d",
-    section="predict_box3d",
-    params_cls=PredictBox3DParams,
-    code_version=CODE_VERSION,
-    upstream=("dataset", "render-pseudo-gt", "predict-idisp", "train-box3d"),
-    outputs=OUTPUTS,
-    items=_items,
-    process=_process,
-    finalize=_finalize,
-    preview=_preview,
-    chunk_size=25,
-    unversioned=("batch_size",),
-    description="3D boxes from instance clouds: the 3D detector on predict-idisp's clouds, KITTI label files.",
-)
+def box3d_prediction(name: str, clouds: str, trained: str, description: str) -> Stage:
+    """The predict-box3d stage on the clouds of stage ``clouds`` with the detector of ``trained``."""
+    oracle = clouds == "predict-idisp"
+    return Stage(
+        name=name,
+        section="predict_box3d",
+        params_cls=PredictBox3DParams,
+        code_version=CODE_VERSION,
+        upstream=("dataset", "render-pseudo-gt", clouds, trained) if oracle else ("dataset", clouds, trained),
+        outputs=OUTPUTS,
+        items=_items,
+        process=partial(_process, clouds=clouds, trained=trained),
+        finalize=_finalize,
+        preview=_preview,
+        chunk_size=25,
+        unversioned=("batch_size",),
+        description=description,
+    )
+
+
+# Each prediction stage: (its clouds, its detector). Table 1's rows are these stages.
+CLOUDS_OF = {"predict-box3d": "predict-idisp", "predict-box3d-detected": "predict-idisp-detected",
+             "predict-box3d-sgbm": "clouds-sgbm", "predict-box3d-exact": "clouds-exact"}
+TRAINED_BY = {"predict-box3d": "train-box3d", "predict-box3d-detected": "train-box3d-detected",
+              "predict-box3d-sgbm": "train-box3d-sgbm", "predict-box3d-exact": "train-box3d-exact"}
+STAGES = tuple(box3d_prediction(name, CLOUDS_OF[name], TRAINED_BY[name],
+                                f"3D boxes from {CLOUDS_OF[name]}'s instance clouds (detector: {TRAINED_BY[name]}).")
+               for name in CLOUDS_OF)
+STAGE = STAGES[0]

@@ -8,6 +8,13 @@ box; the stereo detector of a later issue will supply boxes and masks at inferen
 with ``networks.roi_align.to_full_frame`` (``D_f = D'_i * w / W + b_l - b_r``), kept on the mask,
 and back-projected (``Z = f_u B / D_f``, X and Y from camera 2's intrinsics, in the rect frame).
 
+``predict-idisp-detected`` (the same module, the same ``[predict_idisp]`` section) does this on
+predict-2d's detections instead, what inference has: each detection scoring at least
+``[detected_rois] min_score`` gives the RoI (its predicted left and right boxes) and its predicted
+mask selects the pixels; ``line`` is then the detection's value in predict-2d's mask PNG (rank + 1)
+and the instance rows carry its 2D score and left box. A frame predict-2d could not detect on (a
+missing right image) keeps predict-2d's status and gets no file.
+
 Output: ``predictions/<image_id>.npz`` with ``disparity`` (H, W float32, 0 = none), ``instance``
 (uint16 label lines), ``points`` (M, 3 float32, rect frame) and ``point_line`` (M int32);
 ``frames.parquet`` and ``instances.parquet`` (per instance: status, points, mean disparity and depth).
@@ -23,13 +30,31 @@ import numpy as np
 import torch
 
 from fileio.arrays import save_npz, write_table
-from kitti.formats import KittiLayout, read_calib, read_image, write_image
+from kitti.formats import (
+    KittiLayout,
+    StereoPairError,
+    read_calib,
+    read_image,
+    read_png_uint16,
+    read_stereo_pair,
+    write_image,
+)
+from kitti.instances import box2d_columns
 from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise
 from networks.roi_align import crop_pair, to_full_frame, to_points
 from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from readers.outputs import cached_network, image_ids_of_splits, kitti_root, load_pseudo_gt, pseudo_gt_instances
+from readers.outputs import (
+    DETECTED_INSTANCES_SCHEMA,
+    cached_network,
+    detected_rois,
+    image_ids_of_splits,
+    kitti_root,
+    load_pseudo_gt,
+    pseudo_gt_instances,
+)
+from readers.sections import DetectedRoIParams
 from viz.previews import colorize
 
 CODE_VERSION = 1
@@ -119,23 +144,84 @@ def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
     return rows
 
 
+def _process_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
+    with fixed_threads(ctx.params.threads):
+        return _predict_detected(ctx, ids)
+
+
+def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
+    p: PredictIDispParams = ctx.params
+    rois: DetectedRoIParams = ctx.extra["detected_rois"]
+    config, model = cached_network(ctx.inputs["train-idisp"])
+    layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
+    detected = ctx.inputs["predict-2d"]
+    status = {r["image_id"]: r for r in detected.rows("frames", filters=[("image_id", "in", list(ids))])}
+    by_frame = detected_rois(detected, ids, rois.min_score)
+    rows = []
+    for image_id in ids:
+        t0 = time.perf_counter()
+        row = {"image_id": image_id, "status": "ok", "reason": "", "instances": 0, "rois": 0, "points": 0,
+               "seconds": 0.0, "instance_rows": []}
+        rows.append(row)
+        frame = status.get(image_id)
+        if frame is None or frame["status"] != "ok":
+            row.update(status=frame["status"] if frame else "not_detected",
+                       reason=frame["reason"] if frame else f"{detected.ref} has no row for this frame")
+            continue
+        try:
+            left, right = read_stereo_pair(layout, image_id)
+        except StereoPairError as err:
+            row.update(status=err.status, reason=str(err))
+            continue
+        mine = by_frame.get(image_id, [])
+        masks = detected.read("masks", image_id, read_png_uint16) if mine else np.zeros(left.shape[:2], np.uint16)
+        disparity, inst_rows, points, point_line = predict_frame(
+            model, config, left, right, masks, mine, read_calib(layout.calib(image_id)), p.batch_size, p.resample)
+        with_detection(inst_rows, mine)
+        instance = np.where(disparity > 0, masks, 0).astype(np.uint16)
+        save_npz(ctx.output("predictions", image_id), compress=1, disparity=disparity, instance=instance,
+                 points=points, point_line=point_line)
+        row.update(instances=len(inst_rows), rois=sum(1 for r in inst_rows if r["status"] == "ok"),
+                   points=len(points), seconds=round(time.perf_counter() - t0, 4), instance_rows=inst_rows)
+    return rows
+
+
+def with_detection(instance_rows: list[dict], detections: list[dict]) -> None:
+    """Give each instance row its detection's 2D score and left box (what predict-box3d reports)."""
+    by_line = {d["line"]: d for d in detections}
+    for r in instance_rows:
+        d = by_line[r["line"]]
+        r["score_2d"] = d["score_2d"]
+        for src, dst in zip(box2d_columns("roi_left"), box2d_columns("left")):
+            r[dst] = d[src]
+
+
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     rows = sorted(rows, key=lambda r: r["image_id"])
     instances = [dict(i, reason=i.get("reason", "")) for r in rows for i in r["instance_rows"]]
-    cols = ("image_id", "line", "status", "reason", "points", "mean_disparity", "median_depth")
-    write_table(ctx.output("instances"), [{k: i.get(k) for k in cols} for i in instances])
+    detected = ctx.stage == DETECTED_STAGE_NAME
+    if detected:
+        cols = DETECTED_INSTANCES_SCHEMA.names
+        write_table(ctx.output("instances"), [{k: i.get(k) for k in cols} for i in instances],
+                    schema=DETECTED_INSTANCES_SCHEMA)
+    else:
+        cols = ("image_id", "line", "status", "reason", "points", "mean_disparity", "median_depth")
+        write_table(ctx.output("instances"), [{k: i.get(k) for k in cols} for i in instances])
     write_table(ctx.output("frames"), [{k: v for k, v in r.items() if k != "instance_rows"} for r in rows])
     seconds = sum(r["seconds"] for r in rows)
     rois = sum(r["rois"] for r in rows)
-    return {"frames": len(rows), "instances": dict(sorted(Counter(i["status"] for i in instances).items())),
+    frames = dict(sorted(Counter(r["status"] for r in rows).items())) if detected else len(rows)
+    return {"frames": frames, "instances": dict(sorted(Counter(i["status"] for i in instances).items())),
             "points": int(sum(r["points"] for r in rows)),
             "seconds_per_frame": round(seconds / len(rows), 4) if rows else 0.0,
             "rois_per_second": round(rois / seconds, 2) if seconds else 0.0}
 
 
 def _preview(predictions: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    frames = predictions.rows("frames")
+    frames = [f for f in predictions.rows("frames") if f.get("status", "ok") == "ok"]
     if item is None:
+        if not frames:
+            raise ValueError(f"{predictions.ref}: no frame was predicted")
         item = max(frames, key=lambda r: r["rois"])["image_id"]
     elif item not in {r["image_id"] for r in frames}:
         raise ValueError(f"{predictions.ref}: no frame {item!r}")
@@ -167,4 +253,23 @@ STAGE = Stage(
     chunk_size=25,
     unversioned=("batch_size",),
     description="iDispNet instance disparity -> full-frame disparity on masks -> instance point clouds.",
+)
+
+DETECTED_STAGE_NAME = "predict-idisp-detected"
+
+DETECTED_STAGE = Stage(
+    name=DETECTED_STAGE_NAME,
+    section="predict_idisp",
+    params_cls=PredictIDispParams,
+    code_version=CODE_VERSION,
+    upstream=("dataset", "predict-2d", "train-idisp"),
+    outputs=OUTPUTS,
+    reads=("detected_rois",),
+    items=_items,
+    process=_process_detected,
+    finalize=_finalize,
+    preview=_preview,
+    chunk_size=25,
+    unversioned=("batch_size",),
+    description="iDispNet on predict-2d's detected RoIs and masks -> instance point clouds (what inference has).",
 )

@@ -23,8 +23,10 @@ import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+import torch
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
@@ -54,13 +56,26 @@ class TrainSMRCNNParams:
     warmup_steps: int
     weight_decay: float
     min_lr_ratio: float
-    bf16: bool  # bf16 autocast (fast on CPUs with matrix units, AMX; weights stay fp32)
+    # bf16 autocast (weights stay fp32): fast with matrix units (AMX, AVX512-BF16, recent GPUs),
+    # emulated and ~15x slower elsewhere; "auto" picks it where the hardware has it
+    bf16: bool | Literal["auto"]
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
         if self.optimizer not in ("adamw", "sgd"):
             raise ValueError(f"optimizer must be 'adamw' or 'sgd', got {self.optimizer!r}")
+
+
+def resolve_bf16(setting: bool | str) -> bool:
+    """The ``bf16`` setting as used: ``"auto"`` is bf16 where a GPU or the CPU computes it natively.
+    (The version hashes the setting, not this outcome: a model's bytes already differ between
+    machines, as float results do.)"""
+    if setting != "auto":
+        return bool(setting)
+    if torch.cuda.is_available():
+        return torch.cuda.is_bf16_supported()
+    return cpu_has_native_bf16() is True
 
 
 def training_frames(dataset: Artifact, render: Artifact, frames: list[dict], scale: float):
@@ -107,17 +122,18 @@ def _run(ctx: StageContext) -> dict:
         raise ValueError(f"no usable train frame ({len(rows)} in the split; see {ctx.output('frames')})")
     atomic_write_text(ctx.output("network"), json.dumps(config.to_dict(), indent=1))
     prep = time.perf_counter() - t0
-    if p.bf16 and cpu_has_native_bf16() is False:
+    bf16 = resolve_bf16(p.bf16)
+    if bf16 and cpu_has_native_bf16() is False and not torch.cuda.is_available():
         print("train-smrcnn: bf16 is on but this CPU has neither AMX nor AVX512-BF16, so torch emulates it "
-              "(measured 15x slower than with AMX); --set train_smrcnn.bf16=false trains in float32 (a new version)",
+              "(measured 15x slower than with AMX); --set train_smrcnn.bf16=auto picks float32 here",
               file=sys.stderr)
-    result = launch(StereoDetectionTask(config, train_set, training.jitter, p.bf16), schedule, ctx.workdir,
+    result = launch(StereoDetectionTask(config, train_set, training.jitter, bf16), schedule, ctx.workdir,
                     training.nproc, description="train-smrcnn", threads=training.threads)
     ok = [r for r in rows if r["status"] == "ok"]
     return {"frames": dict(sorted(Counter(r["status"] for r in rows).items())), "cars": sum(r["cars"] for r in ok),
             "cars_without_right_box": sum(r["no_right_box"] for r in ok),
             "cars_without_mask": sum(r["no_mask"] for r in ok),
-            "input_size": list(train_set.left.shape[-2:]), "prepare_seconds": round(prep, 2),
+            "input_size": list(train_set.left.shape[-2:]), "bf16": bf16, "prepare_seconds": round(prep, 2),
             "iterations_per_second": round(result["steps"] / max(result["seconds"], 1e-9), 4)
             if not result.get("resumed_from") else None, **result}
 

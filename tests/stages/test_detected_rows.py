@@ -1,0 +1,275 @@
+"""Table 1's detected-RoI rows on the tiny synthetic world: predict-idisp-detected and the
+baselines' clouds (clouds-sgbm, clouds-exact) on predict-2d's detections, their detectors'
+label targets, predict-box3d-detected's files, and ``disprcnn infer`` (the same bytes as the DAG,
+reading only image_2, image_3 and calib; one user pair; bad pairs)."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import tiny_pipeline
+
+from disprcnn.cli import main
+from kitti import evaluation as kitti_eval
+from kitti.box_iou import iou_2d
+from kitti.formats import KittiLayout, read_calib, read_label, read_png_uint16
+from kitti.geometry import Calibration
+from pipeline.runner import RunOptions
+from readers.outputs import image_ids_of_splits, instance_clouds, kitti_root, load_disparity
+from stages.evaluate import detection_rows
+from stages.mask_clouds import mask_points
+from synthetic.exact_gt import read_disparity_gt
+
+CLOUD_STAGES = ("predict-idisp-detected", "clouds-sgbm", "clouds-exact")
+
+
+def _run(pipe, target: str) -> None:
+    for r in pipe.run(target, RunOptions(quiet=True)):
+        assert r.status in ("published", "up to date"), r.message
+
+
+@pytest.fixture(scope="module")
+def pipe(store_copy: Path):
+    p = tiny_pipeline(store_copy)
+    _run(p, "evaluate")  # the session's tiny DAG has them: up to date
+    return p
+
+
+def _detections(pipe) -> dict[str, list[dict]]:
+    """predict-2d's detections at or above the profile's min_score, per frame."""
+    min_score = pipe.config["detected_rois"].min_score
+    out: dict[str, list[dict]] = {}
+    for r in pipe.artifact("predict-2d").rows("detections"):
+        if r["score"] >= min_score:
+            out.setdefault(r["image_id"], []).append(r)
+    return out
+
+
+@pytest.mark.parametrize("stage", CLOUD_STAGES)
+def test_every_cloud_stage_lifts_the_same_detections_on_their_masks(pipe, stage: str) -> None:
+    art = pipe.artifact(stage)
+    dets = _detections(pipe)
+    rows = art.rows("instances")
+    assert sorted((r["image_id"], r["line"]) for r in rows) == sorted(
+        (i, d["rank"] + 1) for i, ds in dets.items() for d in ds)
+    assert sum(r["status"] == "ok" for r in rows) > 0
+    layout = KittiLayout(kitti_root(pipe.artifact("dataset")))
+    by_key = {(d["image_id"], d["rank"] + 1): d for ds in dets.values() for d in ds}
+    for image_id in {r["image_id"] for r in rows}:
+        masks = pipe.artifact("predict-2d").read("masks", image_id, read_png_uint16)
+        calib = read_calib(layout.calib(image_id))
+        clouds = instance_clouds(art, image_id)
+        for r in (r for r in rows if r["image_id"] == image_id):
+            d = by_key[(image_id, r["line"])]
+            assert r["score_2d"] == d["score"] and r["left_x1"] == d["left_x1"] and r["left_y2"] == d["left_y2"]
+            pts = clouds.get(r["line"], np.zeros((0, 3)))
+            assert len(pts) == r["points"] and (r["status"] == "ok") == (len(pts) > 0)
+            if len(pts):  # every point projects back onto a pixel of its detection's mask
+                uv, depth = calib.rect_to_img(pts)
+                u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+                assert np.all(masks[v, u] == r["line"]) and np.all(depth > 0)
+                assert np.abs(uv - np.round(uv)).max() < 1e-3
+
+
+@pytest.mark.parametrize("stage", ("clouds-sgbm", "clouds-exact"))
+def test_baseline_clouds_are_their_maps_on_the_masks(pipe, stage: str) -> None:
+    """The points of every detection recomputed pixel by pixel from the map and the mask."""
+    art = pipe.artifact(stage)
+    root = kitti_root(pipe.artifact("dataset"))
+    layout = KittiLayout(root)
+    frames = [f for f in art.rows("frames") if f["status"] == "ok" and f["points"]]
+    assert frames
+    for f in frames[:3]:
+        image_id = f["image_id"]
+        disp = (load_disparity(pipe.artifact("init-disparity"), image_id) if stage == "clouds-sgbm"
+                else read_disparity_gt(root, image_id))
+        masks = pipe.artifact("predict-2d").read("masks", image_id, read_png_uint16)
+        calib = read_calib(layout.calib(image_id))
+        clouds = instance_clouds(art, image_id)
+        for line, pts in clouds.items():
+            expected = []
+            for v, u in zip(*np.nonzero(masks == line)):
+                if disp[v, u] > 0:
+                    z = calib.fu * calib.baseline / float(disp[v, u])
+                    expected.append(calib.img_to_rect([u], [v], [z])[0])
+            np.testing.assert_allclose(pts, np.array(expected), atol=1e-4)
+
+
+def test_mask_points_against_the_pinhole_model() -> None:
+    """Only mask pixels with a positive, finite disparity become points, at Z = f B / d and X, Y
+    of the pinhole model (P2 without a translation column, so the closed form is exact)."""
+    f, cu, cv, baseline = 721.5377, 609.5593, 172.854, 0.5327
+    p2 = np.array([[f, 0, cu, 0], [0, f, cv, 0], [0, 0, 1, 0]])
+    p3 = p2.copy()
+    p3[0, 3] = -f * baseline
+    calib = Calibration(P2=p2, P3=p3, R0_rect=np.eye(3), Tr_velo_to_cam=np.eye(3, 4))
+    disp = np.zeros((4, 5), np.float32)
+    disp[1, 2], disp[2, 3], disp[3, 4], disp[0, 0] = 10.0, 0.0, np.nan, 5.0
+    mask = np.zeros((4, 5), bool)
+    mask[1, 2] = mask[2, 3] = mask[3, 4] = True  # (0, 0) has a disparity but is off the mask
+    pts = mask_points(disp, mask, calib)
+    z = f * baseline / 10.0
+    np.testing.assert_allclose(pts, [[(2 - cu) * z / f, (1 - cv) * z / f, z]], atol=1e-9)
+    assert mask_points(disp, np.zeros_like(mask), calib).shape == (0, 3)
+
+
+def test_detected_targets_are_greedy_2d_matches(pipe) -> None:
+    """train-box3d-detected's statuses recomputed: best 2D score first, each detection takes the
+    free Car its left box overlaps most at >= match_iou."""
+    art = pipe.artifact("train-box3d-detected")
+    clouds = pipe.artifact("predict-idisp-detected")
+    p = pipe.config["train_box3d"]
+    match_iou = pipe.config["detected_rois"].match_iou
+    layout = KittiLayout(kitti_root(pipe.artifact("dataset")))
+    rows = {(r["image_id"], r["line"]): r for r in art.rows("instances")}
+    assert {k[0] for k in rows} <= set(image_ids_of_splits(pipe.artifact("dataset"), ("train", "val")))
+    by_frame: dict[str, list[dict]] = {}
+    for r in clouds.rows("instances"):
+        by_frame.setdefault(r["image_id"], []).append(r)
+    matched = 0
+    for image_id, dets in by_frame.items():
+        cars = [c for c in read_label(layout.label_2(image_id)) if c.type == "Car"]
+        free = [True] * len(cars)
+        for d in sorted(dets, key=lambda d: (-d["score_2d"], d["line"])):
+            box = np.array([[d["left_x1"], d["left_y1"], d["left_x2"], d["left_y2"]]])
+            ious = [iou_2d(box, np.array([c.bbox]))[0, 0] if free[g] else -1.0 for g, c in enumerate(cars)]
+            g = int(np.argmax(ious)) if cars else -1
+            hit = g >= 0 and ious[g] >= match_iou
+            if hit:
+                free[g] = False
+            row = rows[(image_id, d["line"])]
+            n = d["points"]
+            want = "not_predicted" if n == 0 else "too_few_points" if n < p.min_points else (
+                "ok" if hit else "unmatched")
+            assert row["status"] == want, (image_id, d["line"])
+            matched += want == "ok"
+    assert matched > 0
+    assert art.summary["steps"] == p.steps
+
+
+def test_predicted_files_carry_the_2d_detections(pipe) -> None:
+    art = pipe.artifact("predict-box3d-detected")
+    clouds = {(r["image_id"], r["line"]): r for r in pipe.artifact("predict-idisp-detected").rows("instances")}
+    boxes = art.rows("boxes")
+    assert any(b["status"] == "ok" for b in boxes)
+    for image_id in {b["image_id"] for b in boxes}:
+        records = art.read("label_2", image_id, kitti_eval.read_predictions)
+        mine = [b for b in boxes if b["image_id"] == image_id and b["status"] == "ok"]
+        assert len(records) == len(mine)
+        for rec, b in zip(records, mine):
+            c = clouds[(image_id, b["line"])]
+            assert rec.bbox == pytest.approx((c["left_x1"], c["left_y1"], c["left_x2"], c["left_y2"]), abs=0.006)
+            assert b["score"] == pytest.approx(c["score_2d"] * b["predicted_iou"], rel=1e-9)
+
+
+def test_table1_has_every_row(pipe) -> None:
+    art = pipe.artifact("evaluate")
+    methods = {r["method"] for r in art.rows("detection")}
+    assert methods == {name for _, name in detection_rows(pipe.config["pseudo_gt"].variant)}
+    md = art.path("report_md").read_text()
+    for _, name in detection_rows("pob"):
+        assert f"| {name} |" in md
+
+
+def test_exact_clouds_on_a_root_without_exact_gt(pipe, dag_copy: Path) -> None:
+    """Real KITTI ships no exact disparity: every frame of clouds-exact gets no_exact_gt, the stage
+    publishes, and the label files of its row are empty."""
+    p = tiny_pipeline(dag_copy)
+    root = kitti_root(p.artifact("dataset"))
+    shutil.rmtree(root / "training" / "disparity_gt_2")
+    shutil.rmtree(dag_copy / "clouds-exact")
+    _run(p, "clouds-exact")
+    frames = p.artifact("clouds-exact").rows("frames")
+    assert frames and {f["status"] for f in frames} == {"no_exact_gt"}
+    assert "exact disparity" in frames[0]["reason"]
+
+
+def test_a_missing_right_image_is_a_frame_status_everywhere(pipe, dag_copy: Path) -> None:
+    p = tiny_pipeline(dag_copy)
+    val = image_ids_of_splits(p.artifact("dataset"), ("val",))
+    layout = KittiLayout(kitti_root(p.artifact("dataset")))
+    layout.image_3(val[0]).unlink()
+    for stage in ("predict-2d", *CLOUD_STAGES, "predict-box3d-detected"):
+        shutil.rmtree(dag_copy / stage, ignore_errors=True)
+    for stage in CLOUD_STAGES[1:]:
+        _run(p, stage)
+    _run(p, "predict-box3d-detected")
+    for stage in (*CLOUD_STAGES, "predict-box3d-detected"):
+        status = {f["image_id"]: f["status"] for f in p.artifact(stage).rows("frames")}
+        assert status[val[0]] == "no_right_image", stage
+        assert sum(s == "ok" for s in status.values()) == len(status) - 1, stage
+    assert p.artifact("predict-box3d-detected").path("label_2", val[0]).read_text() == ""
+
+
+def _kitti_copy_without_gt(src: Path, dst: Path, ids: list[str]) -> Path:
+    """A KITTI root with image_2, image_3 and calib of ``ids`` only."""
+    for folder, ext in (("image_2", "png"), ("image_3", "png"), ("calib", "txt")):
+        (dst / "training" / folder).mkdir(parents=True)
+        for i in ids:
+            shutil.copyfile(src / "training" / folder / f"{i}.{ext}", dst / "training" / folder / f"{i}.{ext}")
+    return dst
+
+
+def test_infer_writes_the_dags_bytes_and_reads_only_images_and_calib(pipe, tmp_path: Path) -> None:
+    """``disprcnn infer --root`` on a root holding image_2, image_3 and calib only (no label, LiDAR
+    or GT) gives predict-box3d-detected's label files byte for byte, and of that root it opens
+    image_2, image_3 and calib files only (Python's audit hook in a child process)."""
+    art = pipe.artifact("predict-box3d-detected")
+    ids = [f["image_id"] for f in art.rows("frames") if f["status"] == "ok"][:3]
+    root = _kitti_copy_without_gt(kitti_root(pipe.artifact("dataset")), tmp_path / "kitti", ids)
+    out = tmp_path / "out"
+    script = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        f"root = {str(root)!r}\n"
+        "opened = []\n"
+        "sys.addaudithook(lambda e, a: opened.append(str(a[0])) if e == 'open' and isinstance(a[0], (str, Path))"
+        " and str(a[0]).startswith(root) else None)\n"
+        "from disprcnn.cli import main\n"
+        "try:\n"
+        f"    main(['infer', '--profile', 'tiny', '--artifacts', {str(pipe.store.root)!r}, '--root', root,"
+        f" '--out', {str(out)!r}])\n"
+        "except SystemExit as e:\n"
+        "    assert not e.code, e.code\n"
+        f"Path({str(tmp_path / 'opened.txt')!r}).write_text('\\n'.join(opened))\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    opened = (tmp_path / "opened.txt").read_text().split("\n")
+    assert opened and {Path(f).parent.name for f in opened if f} == {"image_2", "image_3", "calib"}
+    for image_id in ids:
+        assert (out / f"{image_id}.txt").read_bytes() == art.path("label_2", image_id).read_bytes(), image_id
+    summary = json.loads((out / "infer.json").read_text())
+    assert set(summary["frames"]) == set(ids) and summary["versions"]["train-box3d-detected"] == \
+        pipe.artifact("train-box3d-detected").version
+    assert set(summary["seconds_per_frame"]) == {"detection_2d", "idispnet", "box3d", "total"}
+
+
+def test_infer_one_pair_and_bad_inputs(pipe, tmp_path: Path) -> None:
+    art = pipe.artifact("predict-box3d-detected")
+    image_id = next(f["image_id"] for f in art.rows("frames") if f["status"] == "ok")
+    layout = KittiLayout(kitti_root(pipe.artifact("dataset")))
+    runner = CliRunner()
+    base = ["infer", "--profile", "tiny", "--artifacts", str(pipe.store.root)]
+    one = ["--left", str(layout.image_2(image_id)), "--right", str(layout.image_3(image_id)),
+           "--calib", str(layout.calib(image_id))]
+    result = runner.invoke(main, [*base, *one, "--out", str(tmp_path / "one")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "one" / f"{image_id}.txt").read_bytes() == art.path("label_2", image_id).read_bytes()
+    # a missing right image: the frame's status, an empty file, and the command fails (nothing done)
+    bad = [*one[:2], "--right", str(tmp_path / "nope.png"), *one[4:]]
+    result = runner.invoke(main, [*base, *bad, "--out", str(tmp_path / "bad")])
+    assert result.exit_code == 1 and "nope.png" in result.output
+    frames = json.loads((tmp_path / "bad" / "infer.json").read_text())["frames"]
+    assert frames[image_id]["status"] == "unreadable" and (tmp_path / "bad" / f"{image_id}.txt").read_text() == ""
+    # neither a pair nor a root; a store without the trained networks
+    result = runner.invoke(main, [*base, "--left", str(layout.image_2(image_id)), "--out", str(tmp_path / "x")])
+    assert result.exit_code == 2 and "--root" in result.output
+    empty = ["infer", "--profile", "tiny", "--artifacts", str(tmp_path / "empty"), *one, "--out", str(tmp_path / "x")]
+    result = runner.invoke(main, empty)
+    assert result.exit_code == 2 and "train-smrcnn" in result.output and "make detect" in result.output
