@@ -504,7 +504,7 @@ def smrcnn_speed(pipe, train_steps: int = 6, n_frames: int = 10, threads: int = 
     from kitti.formats import KittiLayout, read_image, read_label
     from networks.tasks import StereoDetectionTask
     from readers.outputs import frames_of_split, kitti_root, load_detector
-    from stages.predict_2d import Predict2DParams, detect_frame
+    from stages.predict_2d import detect_frame
     from stages.train_smrcnn import training_frames
 
     torch.set_num_threads(threads)

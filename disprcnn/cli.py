@@ -336,8 +336,8 @@ def infer_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None, 
     Mask R-CNN, iDispNet and 3D detector from the store (reads no label, LiDAR or GT)."""
     from disprcnn.infer import InferenceError, infer_frame, load_models, read_pair
     from fileio.atomic import atomic_write_text
-    from pipeline.store import atomic_write_json
     from kitti.formats import KittiLayout
+    from pipeline.store import atomic_write_json
 
     one = (left, right, calib)
     if root is None and not all(one) or root is not None and any(one):

@@ -90,7 +90,8 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
 
     with fixed_threads(models.threads):
         t0 = time.perf_counter()
-        scores, boxes_l, boxes_r, probabilities = detect_frame(*models.smrcnn, left, right, models.predict_2d)
+        scores, boxes_l, boxes_r, probabilities = detect_frame(models.smrcnn[1], models.smrcnn[0], left, right,
+                                                                models.predict_2d)
         masks = instance_png(probabilities)
         pixels = np.bincount(masks.ravel(), minlength=len(scores) + 1)[1:]
         rois = []
@@ -101,8 +102,8 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
             rois.append(row)
         t1 = time.perf_counter()
         p = models.predict_idisp
-        _, _, points, point_line = predict_frame(*models.idisp, left, right, masks, rois, calib, p.batch_size,
-                                                 p.resample)
+        _, _, points, point_line = predict_frame(models.idisp[1], models.idisp[0], left, right, masks, rois, calib,
+                                                 p.batch_size, p.resample)
         clouds = {line: points[point_line == line].astype(np.float64) for line in np.unique(point_line)}
         t2 = time.perf_counter()
         detections = {r["line"]: (r["score_2d"], [r[k] for k in box2d_columns("roi_left")]) for r in rois}

@@ -190,6 +190,8 @@ def with_detection(instance_rows: list[dict], detections: list[dict]) -> None:
     """Give each instance row its detection's 2D score and left box (what predict-box3d reports)."""
     by_line = {d["line"]: d for d in detections}
     for r in instance_rows:
+        for key in ("points", "mean_disparity", "median_depth"):  # a rejected RoI (bad_box, empty_mask)
+            r.setdefault(key, 0)
         d = by_line[r["line"]]
         r["score_2d"] = d["score_2d"]
         for src, dst in zip(box2d_columns("roi_left"), box2d_columns("left")):

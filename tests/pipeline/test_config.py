@@ -76,6 +76,30 @@ def test_literal_types_are_exact() -> None:
     assert coerce_value("pob", Literal["pob", "vob"], "k") == "pob"
 
 
+def test_a_bool_or_literal_union_keeps_each_type_and_names_both_in_its_error() -> None:
+    """train_smrcnn.bf16 is ``bool | Literal["auto"]``: true, false and "auto" pass as given; a
+    number or another word is refused with both options named."""
+    from typing import Literal
+
+    from pipeline.config import coerce_value
+
+    tp = bool | Literal["auto"]
+    assert coerce_value(True, tp, "k") is True and coerce_value("auto", tp, "k") == "auto"
+    for bad in (1, "yes"):
+        with pytest.raises(ConfigError, match=r"k: expected bool or 'auto', got"):
+            coerce_value(bad, tp, "k")
+
+
+def test_bf16_auto_follows_the_hardware(monkeypatch) -> None:
+    import stages.train_smrcnn as ts
+
+    monkeypatch.setattr(ts.torch.cuda, "is_available", lambda: False)
+    for native in (True, False, None):
+        monkeypatch.setattr(ts, "cpu_has_native_bf16", lambda native=native: native)
+        assert ts.resolve_bf16("auto") is (native is True)
+        assert ts.resolve_bf16(True) is True and ts.resolve_bf16(False) is False
+
+
 def test_fixed_length_tuples_check_each_element_against_its_type() -> None:
     from pipeline.config import coerce_value
 

@@ -181,6 +181,7 @@ def test_exact_clouds_on_a_root_without_exact_gt(pipe, dag_copy: Path) -> None:
     """Real KITTI ships no exact disparity: every frame of clouds-exact gets no_exact_gt, the stage
     publishes, and the label files of its row are empty."""
     p = tiny_pipeline(dag_copy)
+    p.verify_upstream("clouds-exact")  # before the edit: the runner trusts a version it verified
     root = kitti_root(p.artifact("dataset"))
     shutil.rmtree(root / "training" / "disparity_gt_2")
     shutil.rmtree(dag_copy / "clouds-exact")
@@ -192,6 +193,8 @@ def test_exact_clouds_on_a_root_without_exact_gt(pipe, dag_copy: Path) -> None:
 
 def test_a_missing_right_image_is_a_frame_status_everywhere(pipe, dag_copy: Path) -> None:
     p = tiny_pipeline(dag_copy)
+    for stage in ("predict-2d", *CLOUD_STAGES, "predict-box3d-detected"):
+        p.verify_upstream(stage)  # before the edit: the runner trusts a version it verified
     val = image_ids_of_splits(p.artifact("dataset"), ("val",))
     layout = KittiLayout(kitti_root(p.artifact("dataset")))
     layout.image_3(val[0]).unlink()

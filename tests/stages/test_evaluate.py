@@ -114,13 +114,27 @@ def test_runtime_and_report(evaluated) -> None:
     # per table row, every row as wide as its header.
     tables = _html_tables(page)
     md_tables = _markdown_tables(md)
-    # Table 1 (R11, R40, box errors), Table 2, every disparity reading, runtime
-    assert len(tables) == len(md_tables) == 6
+    # Table 1 (R11, R40, the claims, box errors), Table 2, every disparity reading, Table 4, runtime
+    assert len(tables) == len(md_tables) == 8
     for html_rows, md_rows in zip(tables, md_tables):
         assert [len(r) for r in html_rows] == [len(r) for r in md_rows]
         assert html_rows == md_rows  # the same cells, in the same places
     assert tables[0][0][:4] == ["method", "AP_bev @0.7 E", "AP_bev @0.7 M", "AP_bev @0.7 H"]
     assert tables[-1][0] == ["stage", "version", "items", "wall (s)", "s per item"]
+    # Table 4: each part's seconds per frame is its stage's own figure, and the whole is their sum
+    pipe = evaluated[0]
+    parts = {stage: pipe.artifact(stage) for stage in ("predict-2d", "predict-idisp-detected", "predict-box3d-detected")}
+    table4 = {row[1]: float(row[2]) for row in tables[-2][1:]}
+    for stage, art in parts.items():
+        assert table4[stage] == pytest.approx(art.summary["seconds_per_frame"], abs=6e-4)
+    assert table4[""] == pytest.approx(sum(a.summary["seconds_per_frame"] for a in parts.values()), abs=2e-3)
+    # the claims: ours against SGBM + 15 and 70 % of the exact disparity, from Table 1's own cells
+    ap = {r["stage"]: r["moderate"] for r in pq.read_table(out / "detection.parquet").to_pylist()
+          if r["definition"] == "R11" and r["metric"] == "3d" and r["iou"] == 0.7}
+    claims = {row[0]: row for row in tables[2][1:]}
+    sgbm = next(v for k, v in claims.items() if "SGBM" in k)
+    assert float(sgbm[3]) == pytest.approx(ap["predict-box3d-sgbm"] + 15, abs=0.006)
+    assert sgbm[4] == str(ap["predict-box3d-detected"] >= ap["predict-box3d-sgbm"] + 15)
 
 
 def _markdown_tables(md: str) -> list[list[list[str]]]:
