@@ -276,3 +276,17 @@ def test_infer_one_pair_and_bad_inputs(pipe, tmp_path: Path) -> None:
     empty = ["infer", "--profile", "tiny", "--artifacts", str(tmp_path / "empty"), *one, "--out", str(tmp_path / "x")]
     result = runner.invoke(main, empty)
     assert result.exit_code == 2 and "train-smrcnn" in result.output and "make detect" in result.output
+
+
+@pytest.mark.parametrize("stage", ("predict-idisp-detected", "clouds-sgbm", "predict-box3d-detected"))
+def test_previews(pipe, tmp_path: Path, stage: str) -> None:
+    from disprcnn.inspect import write_preview
+    from kitti.formats import read_image
+
+    art = pipe.artifact(stage)
+    png = write_preview(art, tmp_path / "p.png")
+    left = read_image(KittiLayout(kitti_root(pipe.artifact("dataset"))).image_2(art.rows("frames")[0]["image_id"]))
+    image = read_image(png)
+    assert image.shape[1] == left.shape[1] and image.shape[0] > left.shape[0]
+    with pytest.raises(ValueError, match="no frame"):
+        write_preview(art, tmp_path / "x.png", item="nope")
