@@ -110,10 +110,29 @@ clouds-exact: $(STAMP)
 # The 3D detector on instance clouds and its KITTI label files: train-box3d / predict-box3d on the
 # oracle RoIs' clouds, and one detector per method on the detected RoIs' clouds (-detected: ours,
 # -sgbm, -exact). `make detect` is the whole chain from stereo images to our 3D boxes.
-BOX3D_ROWS := train-box3d predict-box3d train-box3d-detected predict-box3d-detected train-box3d-sgbm \
-	predict-box3d-sgbm train-box3d-exact predict-box3d-exact
-$(BOX3D_ROWS): $(STAMP)
-	$(DISPRCNN) $@ $(STAGE_ARGS)
+train-box3d: $(STAMP)
+	$(DISPRCNN) train-box3d $(STAGE_ARGS)
+
+predict-box3d: $(STAMP)
+	$(DISPRCNN) predict-box3d $(STAGE_ARGS)
+
+train-box3d-detected: $(STAMP)
+	$(DISPRCNN) train-box3d-detected $(STAGE_ARGS)
+
+predict-box3d-detected: $(STAMP)
+	$(DISPRCNN) predict-box3d-detected $(STAGE_ARGS)
+
+train-box3d-sgbm: $(STAMP)
+	$(DISPRCNN) train-box3d-sgbm $(STAGE_ARGS)
+
+predict-box3d-sgbm: $(STAMP)
+	$(DISPRCNN) predict-box3d-sgbm $(STAGE_ARGS)
+
+train-box3d-exact: $(STAMP)
+	$(DISPRCNN) train-box3d-exact $(STAGE_ARGS)
+
+predict-box3d-exact: $(STAMP)
+	$(DISPRCNN) predict-box3d-exact $(STAGE_ARGS)
 
 detect: predict-box3d-detected
 
