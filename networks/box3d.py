@@ -110,7 +110,7 @@ def canonicalise(points: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
 def boxes_to_canonical(boxes: np.ndarray, angle: np.ndarray, centroid: np.ndarray) -> np.ndarray:
     """KITTI boxes (N, 7) ``(x, y, z, h, w, l, ry)`` (bottom centre) -> canonical boxes (N, 7) of
     the instances with these ``angle`` (N,) and rotated ``centroid`` (N, 3)."""
-    b = torch.as_tensor(np.asarray(boxes, np.float64)).reshape(-1, 7)
+    b = torch.as_tensor(np.array(boxes, np.float64)).reshape(-1, 7)
     a = torch.as_tensor(np.asarray(angle, np.float64)).reshape(-1)
     centre = b[:, :3].clone()
     centre[:, 1] -= b[:, 3] / 2

@@ -118,6 +118,35 @@ def _ids(r: dict) -> dict:
     return {"image_id": r["image_id"], "line": int(r["line"])}
 
 
+def jitter_roi_boxes(instances: list[dict], share: float, rng: np.random.Generator) -> list[dict]:
+    """Copies of pseudo-GT instance rows with their RoI pair moved the way a detector misplaces it.
+
+    Each of the left box's four edges and the right box's two vertical edges moves by its own
+    normal draw of std ``share`` x the box's width (x edges) or height (y edges); the right box
+    keeps the left box's rows, as the stereo box head predicts them. So the pair's offset
+    ``x1_l - x1_r`` moves by ``N(0, 2 share^2 w^2)``, and the network has to find the car's
+    disparity by matching instead of trusting a pair that is exact only on the pseudo-GT (the
+    targets are recomputed from the moved pair by ``crop_targets``). A move that would leave a box
+    under 2 px wide or high is shrunk to keep it that size.
+    """
+    out = []
+    for r in instances:
+        left = np.array([float(r[k]) for k in LEFT_BOX])
+        right = np.array([float(r[k]) for k in RIGHT_BOX])
+        w, h = left[2] - left[0], left[3] - left[1]
+        wr = right[2] - right[0]
+        moved_left = left + rng.normal(0.0, share, 4) * np.array([w, h, w, h])
+        moved_right = right + rng.normal(0.0, share, 4) * np.array([wr, 0.0, wr, 0.0])
+        for box in (moved_left, moved_right):
+            for lo, hi in ((0, 2), (1, 3)):
+                if box[hi] - box[lo] < 2.0:
+                    mid = 0.5 * (box[hi] + box[lo])
+                    box[lo], box[hi] = mid - 1.0, mid + 1.0
+        moved_right[1], moved_right[3] = moved_left[1], moved_left[3]
+        out.append({**r, **dict(zip(LEFT_BOX, moved_left.tolist())), **dict(zip(RIGHT_BOX, moved_right.tolist()))})
+    return out
+
+
 def frame_rois(usable: list[dict], height: int, width: int):
     """The ``StereoRoIs`` of a frame's usable instances (pixel-centre boxes -> edge boxes, unclipped)."""
     left = edge_boxes([r["left_box"] for r in usable], inclusive=False)

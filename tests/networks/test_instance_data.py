@@ -10,6 +10,7 @@ from networks.instance_data import (
     build_roi_set,
     frame_rois,
     instance_rois,
+    jitter_roi_boxes,
     normalise,
     pad_to_multiple,
     random_crop_origin,
@@ -103,3 +104,36 @@ def test_normalise_pad_and_crop_helpers() -> None:
     assert corners == {(t, l) for t in range(7) for l in range(8)}  # every window, none outside
     with pytest.raises(ValueError, match="larger than"):
         random_crop_origin(10, 12, (11, 5), g)
+
+
+def test_jittered_pairs_move_each_edge_by_the_stated_share_and_keep_the_rows_shared() -> None:
+    """Over many draws: each moved edge's std is share x the box's size, the pair's offset
+    x1_l - x1_r moves with std share x sqrt(w_l^2 + w_r^2), the right box keeps the left box's
+    rows, and the input rows are left as they were."""
+    share, n = 0.03, 20000
+    row = _row(1, [40.0, 10.0, 79.0, 49.0], [24.0, 11.0, 59.0, 50.0])
+    rows = [dict(row, line=k) for k in range(n)]
+    moved = jitter_roi_boxes(rows, share, np.random.default_rng(0))
+    assert rows[0] == dict(row, line=0)
+    get = lambda key: np.array([m[key] for m in moved])  # noqa: E731
+    w_l, h_l, w_r = 39.0, 39.0, 35.0
+    for key, base, size in (("roi_left_x1", 40.0, w_l), ("roi_left_y2", 49.0, h_l), ("roi_right_x2", 59.0, w_r)):
+        assert abs(get(key).mean() - base) < 4 * share * size / np.sqrt(n)
+        assert get(key).std() == pytest.approx(share * size, rel=0.03)
+    np.testing.assert_array_equal(get("roi_right_y1"), get("roi_left_y1"))
+    np.testing.assert_array_equal(get("roi_right_y2"), get("roi_left_y2"))
+    offset_move = (get("roi_left_x1") - get("roi_right_x1")) - 16.0
+    assert offset_move.std() == pytest.approx(share * np.hypot(w_l, w_r), rel=0.03)
+    assert jitter_roi_boxes(rows[:3], 0.0, np.random.default_rng(0))[1] == dict(rows[1], roi_right_y1=10.0,
+                                                                                 roi_right_y2=49.0)
+
+
+def test_a_jitter_never_leaves_a_box_under_two_pixels() -> None:
+    row = _row(1, [40.0, 10.0, 41.0, 11.0], [30.0, 10.0, 31.0, 11.0])
+    moved = jitter_roi_boxes([row] * 500, 0.45, np.random.default_rng(1))
+    for m in moved:
+        assert m["roi_left_x2"] - m["roi_left_x1"] >= 2.0 - 1e-9 and m["roi_left_y2"] - m["roi_left_y1"] >= 2.0 - 1e-9
+        assert m["roi_right_x2"] - m["roi_right_x1"] >= 2.0 - 1e-9
+        assert not box_problem([m[k] for k in ("roi_left_x1", "roi_left_y1", "roi_left_x2", "roi_left_y2")],
+                               [m[k] for k in ("roi_right_x1", "roi_right_y1", "roi_right_x2", "roi_right_y2")],
+                               H, W)

@@ -59,12 +59,21 @@ def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
     rows = pq.read_table(run.dir["train-idisp"] / "rois.parquet").to_pylist()
     by_frame = pseudo_gt_instances(run.art["render-pseudo-gt"])
     train_ids = {f["image_id"] for f in frames_of_split(run.art["dataset"], "train")}
-    # One row per pseudo-GT instance of every train frame, each with a known status.
-    assert sorted((r["image_id"], r["line"]) for r in rows if r["image_id"] in train_ids) == sorted(
-        (i, r["line"]) for i in train_ids for r in by_frame.get(i, []))
+    # One row per pseudo-GT instance and RoI copy (0: the exact pair) of every train frame, each
+    # with a known status; the val RoIs are never moved.
+    expected = sorted((i, r["line"]) for i in train_ids for r in by_frame.get(i, []))
+    assert p.jitter_copies > 0
+    for copy in range(p.jitter_copies + 1):
+        assert sorted((r["image_id"], r["line"]) for r in rows
+                      if r["image_id"] in train_ids and r["copy"] == copy) == expected
+    assert all(r["copy"] == 0 for r in rows if r["image_id"] not in train_ids)
+    moved = {(r["image_id"], r["line"], r["copy"]): r["offset"] for r in rows if r["status"] == "ok"}
+    assert any(abs(off - moved[(i, line, 0)]) > 1e-3 for (i, line, c), off in moved.items()
+               if c and (i, line, 0) in moved)
     assert {r["status"] for r in rows} <= set(STATUSES)
     summary = run.manifest("train-idisp")["summary"]
     assert summary["train_rois"] == sum(1 for r in rows if r["image_id"] in train_ids and r["status"] == "ok") > 0
+    assert summary["jittered_train_rois"] == sum(1 for r in rows if r["copy"] and r["status"] == "ok") > 0
     assert summary["steps"] == p.steps and summary["resumed_from"] == 0
     ckpts = sorted((run.dir["train-idisp"] / "checkpoints").glob("step_*.pt"))
     assert [c.name for c in ckpts] == [f"step_{p.steps:07d}.pt"]
@@ -80,12 +89,18 @@ def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
     assert config.roi_size == 32 and not model.training
 
 
-def test_roi_samples_match_the_pseudo_gt(run: Run) -> None:
+@pytest.mark.parametrize("jitter", [0.0, 0.05])
+def test_roi_samples_match_the_pseudo_gt(run: Run, jitter: float) -> None:
     """A sample's target, mapped back with its offset and width, is the pseudo-GT disparity at the
-    image pixel each crop pixel's centre falls in."""
+    image pixel each crop pixel's centre falls in; also for a moved (jittered) RoI pair, whose
+    targets follow the moved offset."""
+    from networks.instance_data import jitter_roi_boxes
+
     image_id = max(pseudo_gt_instances(run.art["render-pseudo-gt"]).items(), key=lambda kv: len(kv[1]))[0]
     disparity, instance = load_pseudo_gt(run.art["render-pseudo-gt"], image_id)
     rows = pseudo_gt_instances(run.art["render-pseudo-gt"])[image_id]
+    if jitter:
+        rows = jitter_roi_boxes(rows, jitter, np.random.default_rng(3))
     samples, status = build_roi_set(read_image(run.layout.image_2(image_id)), read_image(run.layout.image_3(image_id)),
                                     disparity, instance, rows, 32, (-1000, 1000))
     assert len(samples) == sum(1 for s in status if s["status"] == "ok") > 0
@@ -197,19 +212,22 @@ def test_bad_instances_get_a_status_not_a_crash(run: Run) -> None:
     assert not (pred > 0).any() and len(points) == 0
 
 
-def test_a_frame_without_a_right_image_is_skipped_with_a_status(run: Run) -> None:
+@pytest.mark.parametrize("copies", [0, 2])
+def test_a_frame_without_a_right_image_is_skipped_with_a_status(run: Run, copies: int) -> None:
     """A frame the dataset indexed without image_3 (a real root may lack one) gives its instances
-    the status no_right_image; the other frames' samples are built as before."""
+    the status no_right_image; the other frames' samples are built as before, moved copies
+    included (their draws depend on the frame, not on the frames read before it)."""
     from stages.train_idisp import roi_samples
 
     frames = frames_of_split(run.art["dataset"], "train")
     config = run.pipe.config["idispnet"]
     rng = (config.min_disp, config.max_disp)
     args = (run.art["dataset"], run.art["render-pseudo-gt"])
-    full, full_rows = roi_samples(*args, frames, config.roi_size, rng, 0.5)
+    jitter = dict(jitter=0.05, copies=copies) if copies else {}
+    full, full_rows = roi_samples(*args, frames, config.roi_size, rng, 0.5, **jitter)
     gone = frames[0]["image_id"]
     cut = [dict(f, has_image_3=False) if f["image_id"] == gone else f for f in frames]
-    part, rows = roi_samples(*args, cut, config.roi_size, rng, 0.5)
+    part, rows = roi_samples(*args, cut, config.roi_size, rng, 0.5, **jitter)
     lost = [r for r in rows if r["image_id"] == gone]
     assert lost and all(r["status"] == "no_right_image" and "image_3" in r["reason"] for r in lost)
     assert [r for r in rows if r["image_id"] != gone] == [r for r in full_rows if r["image_id"] != gone]
