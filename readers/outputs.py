@@ -4,12 +4,12 @@ damaged file is reported with its path by the handle."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
 
-from kitti.formats import KittiLayout, read_disparity_png, read_image, write_image
+from kitti.formats import KittiLayout, read_disparity_png, read_image, read_png_uint16, write_image
 from kitti.instances import Instances, box2d_columns
 from networks.box3d import Box3DConfig, Box3DNet
 from networks.idispnet import IDispNet, IDispNetConfig
@@ -204,6 +204,29 @@ def detected_rois(predicted: Artifact, image_ids: Sequence[str], min_score: floa
     for rows in out.values():
         rows.sort(key=lambda r: r["line"])
     return out
+
+
+def detected_frames(predicted: Artifact, image_ids: Sequence[str], min_score: float
+                    ) -> Iterator[tuple[str, tuple[str, str] | None, list[dict]]]:
+    """Per frame of ``image_ids``, in order: ``(image_id, problem, rois)``. ``problem`` is the
+    ``(status, reason)`` a detected-RoI stage gives a frame predict-2d did not detect (its own status,
+    or ``not_detected`` where it has no row), else None; ``rois`` are :func:`detected_rois`' rows."""
+    status = {r["image_id"]: r for r in predicted.rows("frames", filters=[("image_id", "in", list(image_ids))])}
+    by_frame = detected_rois(predicted, image_ids, min_score)
+    for image_id in image_ids:
+        frame = status.get(image_id)
+        if frame is None:
+            yield image_id, ("not_detected", f"{predicted.ref} has no row for this frame"), []
+        elif frame["status"] != "ok":
+            yield image_id, (frame["status"], frame["reason"]), []
+        else:
+            yield image_id, None, by_frame.get(image_id, [])
+
+
+def detected_masks(predicted: Artifact, image_id: str, rois: list[dict], shape: tuple[int, int]) -> np.ndarray:
+    """The frame's mask PNG (detection ``line`` = rank + 1), or zeros of ``shape`` where the frame has
+    no RoI to read it for."""
+    return predicted.read("masks", image_id, read_png_uint16) if rois else np.zeros(shape, np.uint16)
 
 
 _LOADED: dict[str, tuple] = {}

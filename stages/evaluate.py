@@ -247,7 +247,8 @@ def _runtime_table(ctx: StageContext) -> list[dict]:
 def inference_runtime(box3d: Artifact) -> list[dict]:
     """Seconds per frame of the inference chain behind ``box3d`` (predict-box3d-detected), from its
     stages' manifests: 2D detection (and its parts), iDispNet on the detected RoIs, 3D detection,
-    and their sum; each stage's torch threads beside it."""
+    and their sum (None, with the stages named, where a stage recorded no figure); each stage's
+    torch threads beside it."""
     clouds = box3d.input("predict-idisp-detected")
     detect = clouds.input("predict-2d")
     rows = []
@@ -260,9 +261,10 @@ def inference_runtime(box3d: Artifact) -> list[dict]:
                       (box3d, "3D detection")):
         rows.append({"part": name, "stage": art.stage, "seconds_per_frame": art.summary.get("seconds_per_frame"),
                      "threads": (art.manifest.get("params") or {}).get("threads"), "detail": ""})
-    known = [r["seconds_per_frame"] for r in rows if r["seconds_per_frame"] is not None]
-    rows.append({"part": "the whole chain", "stage": "", "seconds_per_frame": float(sum(known)), "threads": None,
-                 "detail": ""})
+    missing = [r["stage"] for r in rows if r["seconds_per_frame"] is None]
+    whole = None if missing else float(sum(r["seconds_per_frame"] for r in rows))
+    rows.append({"part": "the whole chain", "stage": "", "seconds_per_frame": whole, "threads": None,
+                 "detail": f"unknown: {', '.join(missing)} recorded no seconds_per_frame" if missing else ""})
     return rows
 
 

@@ -26,12 +26,19 @@ from typing import Callable
 import numpy as np
 
 from fileio.arrays import save_npz, write_table
-from kitti.formats import KittiFormatError, KittiLayout, read_calib, read_image, read_png_uint16, write_image
+from kitti.formats import KittiFormatError, KittiLayout, read_calib, read_image, write_image
 from kitti.geometry import Calibration
 from kitti.instances import box2d_columns
 from pipeline.catalog import Artifact, ArtifactError, Output
 from pipeline.stage import Stage, StageContext
-from readers.outputs import DETECTED_INSTANCES_SCHEMA, detected_rois, image_ids_of_splits, kitti_root, load_disparity
+from readers.outputs import (
+    DETECTED_INSTANCES_SCHEMA,
+    detected_frames,
+    detected_masks,
+    image_ids_of_splits,
+    kitti_root,
+    load_disparity,
+)
 from readers.sections import DetectedRoIParams
 from synthetic.exact_gt import has_exact_gt, read_disparity_gt
 from viz.previews import colorize
@@ -99,20 +106,15 @@ def _process(ctx: StageContext, ids: list[str], disparity_of: Callable) -> list[
     rois: DetectedRoIParams = ctx.extra["detected_rois"]
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     detected = ctx.inputs["predict-2d"]
-    status = {r["image_id"]: r for r in detected.rows("frames", filters=[("image_id", "in", list(ids))])}
-    by_frame = detected_rois(detected, ids, rois.min_score)
     rows = []
-    for image_id in ids:
+    for image_id, problem, mine in detected_frames(detected, ids, rois.min_score):
         t0 = time.perf_counter()
         row = {"image_id": image_id, "status": "ok", "reason": "", "instances": 0, "points": 0, "seconds": 0.0,
                "instance_rows": []}
         rows.append(row)
-        frame = status.get(image_id)
-        if frame is None or frame["status"] != "ok":
-            row.update(status=frame["status"] if frame else "not_detected",
-                       reason=frame["reason"] if frame else f"{detected.ref} has no row for this frame")
+        if problem:
+            row.update(status=problem[0], reason=problem[1])
             continue
-        mine = by_frame.get(image_id, [])
         try:
             disparity = disparity_of(ctx, layout, image_id)
         except LookupError as err:
@@ -124,7 +126,7 @@ def _process(ctx: StageContext, ids: list[str], disparity_of: Callable) -> list[
         except (KittiFormatError, ArtifactError) as err:
             row.update(status="unreadable", reason=str(err))
             continue
-        masks = detected.read("masks", image_id, read_png_uint16) if mine else np.zeros(disparity.shape, np.uint16)
+        masks = detected_masks(detected, image_id, mine, disparity.shape)
         inst_rows, points, point_line = frame_clouds(disparity, masks, mine, read_calib(layout.calib(image_id)))
         save_npz(ctx.output("predictions", image_id), compress=1, points=points, point_line=point_line)
         row.update(instances=len(inst_rows), points=len(points), seconds=round(time.perf_counter() - t0, 4),

@@ -34,6 +34,7 @@ from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from kitti.formats import KittiLayout, LabelRecord, format_label_line, read_calib, read_image, read_label
 from kitti.geometry import Boxes3D, alpha_from_ry
+from kitti.instances import box2d_columns
 from networks.cloud_data import predict_boxes
 from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
@@ -71,16 +72,16 @@ def instance_seed(image_id: str, line: int) -> int:
     return zlib.crc32(f"{image_id}:{line}".encode())
 
 
-def _process(ctx: StageContext, ids: list[str], clouds: str, trained: str) -> list[dict]:
+def _process(ctx: StageContext, ids: list[str], clouds: str, trained: str, oracle: bool) -> list[dict]:
     with fixed_threads(ctx.params.threads):
-        return _predict(ctx, ids, clouds, trained)
+        return _predict(ctx, ids, clouds, trained, oracle)
 
 
-def _oracle_detections(ctx: StageContext, ids: list[str]) -> tuple[dict, dict]:
+def _oracle_detections(ctx: StageContext, clouds: Artifact, ids: list[str]) -> tuple[dict, dict]:
     """(frame -> {line: (2D score, left box)}, frame -> (status, reason)) of the oracle RoIs: a
     2D score of 1 and the pseudo-GT's left box."""
     lines_of: dict[str, dict] = {}
-    for r in ctx.inputs["predict-idisp"].rows("instances", filters=[("image_id", "in", list(ids))]):
+    for r in clouds.rows("instances", filters=[("image_id", "in", list(ids))]):
         lines_of.setdefault(r["image_id"], {})[int(r["line"])] = (1.0, None)
     pgt = pseudo_gt_instances(ctx.inputs["render-pseudo-gt"])
     for image_id, lines in lines_of.items():
@@ -96,7 +97,7 @@ def _detected(clouds: Artifact, ids: list[str]) -> tuple[dict, dict]:
     """The same from a detected-RoI cloud stage's tables: predict-2d's scores and left boxes."""
     lines_of: dict[str, dict] = {}
     for r in clouds.rows("instances", filters=[("image_id", "in", list(ids))]):
-        box = [r[k] for k in ("left_x1", "left_y1", "left_x2", "left_y2")]
+        box = [r[k] for k in box2d_columns("left")]
         lines_of.setdefault(r["image_id"], {})[int(r["line"])] = (float(r["score_2d"]), box)
     status = {r["image_id"]: (r["status"], r["reason"])
               for r in clouds.rows("frames", filters=[("image_id", "in", list(ids))])}
@@ -139,12 +140,11 @@ def label_text(records: list[LabelRecord]) -> str:
     return "".join(format_label_line(r) + "\n" for r in records)
 
 
-def _predict(ctx: StageContext, ids: list[str], clouds: str, trained: str) -> list[dict]:
+def _predict(ctx: StageContext, ids: list[str], clouds: str, trained: str, oracle: bool) -> list[dict]:
     p: PredictBox3DParams = ctx.params
     _, net = cached_box3d(ctx.inputs[trained])
     predictions = ctx.inputs[clouds]
-    oracle = clouds == "predict-idisp"
-    detections, frame_status = _oracle_detections(ctx, ids) if oracle else _detected(predictions, ids)
+    detections, frame_status = _oracle_detections(ctx, predictions, ids) if oracle else _detected(predictions, ids)
     rows = []
     for image_id in ids:
         t0 = time.perf_counter()
@@ -207,9 +207,10 @@ OUTPUTS = (
 )
 
 
-def box3d_prediction(name: str, clouds: str, trained: str, description: str) -> Stage:
-    """The predict-box3d stage on the clouds of stage ``clouds`` with the detector of ``trained``."""
-    oracle = clouds == "predict-idisp"
+def box3d_prediction(name: str, clouds: str, trained: str, oracle: bool, description: str) -> Stage:
+    """The predict-box3d stage on the clouds of stage ``clouds`` with the detector of ``trained``;
+    ``oracle``: the clouds come from pseudo-GT RoIs (2D score 1, render-pseudo-gt's left box), not
+    from predict-2d's detections (their score and left box are in the clouds' instance table)."""
     return Stage(
         name=name,
         section="predict_box3d",
@@ -218,7 +219,7 @@ def box3d_prediction(name: str, clouds: str, trained: str, description: str) -> 
         upstream=("dataset", "render-pseudo-gt", clouds, trained) if oracle else ("dataset", clouds, trained),
         outputs=OUTPUTS,
         items=_items,
-        process=partial(_process, clouds=clouds, trained=trained),
+        process=partial(_process, clouds=clouds, trained=trained, oracle=oracle),
         finalize=_finalize,
         preview=_preview,
         chunk_size=25,
@@ -232,7 +233,7 @@ CLOUDS_OF = {"predict-box3d": "predict-idisp", "predict-box3d-detected": "predic
              "predict-box3d-sgbm": "clouds-sgbm", "predict-box3d-exact": "clouds-exact"}
 TRAINED_BY = {"predict-box3d": "train-box3d", "predict-box3d-detected": "train-box3d-detected",
               "predict-box3d-sgbm": "train-box3d-sgbm", "predict-box3d-exact": "train-box3d-exact"}
-STAGES = tuple(box3d_prediction(name, CLOUDS_OF[name], TRAINED_BY[name],
+STAGES = tuple(box3d_prediction(name, CLOUDS_OF[name], TRAINED_BY[name], name == "predict-box3d",
                                 f"3D boxes from {CLOUDS_OF[name]}'s instance clouds (detector: {TRAINED_BY[name]}).")
                for name in CLOUDS_OF)
 STAGE = STAGES[0]

@@ -35,7 +35,6 @@ from kitti.formats import (
     StereoPairError,
     read_calib,
     read_image,
-    read_png_uint16,
     read_stereo_pair,
     write_image,
 )
@@ -48,7 +47,8 @@ from pipeline.stage import Stage, StageContext
 from readers.outputs import (
     DETECTED_INSTANCES_SCHEMA,
     cached_network,
-    detected_rois,
+    detected_frames,
+    detected_masks,
     image_ids_of_splits,
     kitti_root,
     load_pseudo_gt,
@@ -155,26 +155,21 @@ def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
     config, model = cached_network(ctx.inputs["train-idisp"])
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     detected = ctx.inputs["predict-2d"]
-    status = {r["image_id"]: r for r in detected.rows("frames", filters=[("image_id", "in", list(ids))])}
-    by_frame = detected_rois(detected, ids, rois.min_score)
     rows = []
-    for image_id in ids:
+    for image_id, problem, mine in detected_frames(detected, ids, rois.min_score):
         t0 = time.perf_counter()
         row = {"image_id": image_id, "status": "ok", "reason": "", "instances": 0, "rois": 0, "points": 0,
                "seconds": 0.0, "instance_rows": []}
         rows.append(row)
-        frame = status.get(image_id)
-        if frame is None or frame["status"] != "ok":
-            row.update(status=frame["status"] if frame else "not_detected",
-                       reason=frame["reason"] if frame else f"{detected.ref} has no row for this frame")
+        if problem:
+            row.update(status=problem[0], reason=problem[1])
             continue
         try:
             left, right = read_stereo_pair(layout, image_id)
         except StereoPairError as err:
             row.update(status=err.status, reason=str(err))
             continue
-        mine = by_frame.get(image_id, [])
-        masks = detected.read("masks", image_id, read_png_uint16) if mine else np.zeros(left.shape[:2], np.uint16)
+        masks = detected_masks(detected, image_id, mine, left.shape[:2])
         disparity, inst_rows, points, point_line = predict_frame(
             model, config, left, right, masks, mine, read_calib(layout.calib(image_id)), p.batch_size, p.resample)
         with_detection(inst_rows, mine)

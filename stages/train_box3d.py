@@ -39,6 +39,7 @@ from fileio.atomic import atomic_write_text
 from kitti.box_iou import greedy_assign, iou_2d
 from kitti.formats import KittiLayout, read_label
 from kitti.geometry import Boxes3D
+from kitti.instances import box2d_columns
 from networks.box3d import Box3DConfig
 from networks.cloud_data import CloudSet, build_cloud_set
 from networks.tasks import Box3DTask, launch
@@ -120,7 +121,7 @@ def matched_clouds(dataset: Artifact, clouds: Artifact, frames: list[dict], min_
         if not dets:
             continue
         cars = [rec for rec in read_label(layout.label_2(image_id)) if rec.type == "Car"]
-        left = np.array([[d[k] for k in ("left_x1", "left_y1", "left_x2", "left_y2")] for d in dets], float)
+        left = np.array([[d[k] for k in box2d_columns("left")] for d in dets], float)
         target = greedy_assign(iou_2d(left, np.array([c.bbox for c in cars], float).reshape(-1, 4)),
                                np.array([d["score_2d"] for d in dets], float), match_iou)
         points = instance_clouds(clouds, image_id)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import tiny_pipeline
+from testutil import run_to
 
 from disprcnn.inspect import write_preview
 from kitti import evaluation as kitti_eval
@@ -22,19 +23,13 @@ from kitti.formats import KittiLayout, LabelRecord, read_image, read_label
 from kitti.geometry import alpha_from_ry
 from networks.box3d import BOX3D_LOSS_NAMES, Box3DConfig
 from networks.training import latest_checkpoint_in, load_checkpoint
-from pipeline.runner import RunOptions
 from readers.outputs import image_ids_of_splits, instance_clouds, kitti_root
-
-
-def _run(pipe, target: str = "predict-box3d") -> None:
-    for r in pipe.run(target, RunOptions(quiet=True)):
-        assert r.status in ("published", "up to date"), r.message
 
 
 @pytest.fixture(scope="module")
 def pipe(store_copy: Path):
     p = tiny_pipeline(store_copy)
-    _run(p, "evaluate")  # the session's tiny DAG has them: up to date
+    run_to(p, "evaluate")  # the session's tiny DAG has them: up to date
     return p
 
 
@@ -103,7 +98,7 @@ def test_table1_in_the_evaluation(pipe) -> None:
 
 def test_too_few_points_and_frames_without_instances(pipe, dag_copy: Path) -> None:
     few = tiny_pipeline(dag_copy, ("predict_box3d.min_points=1000000",))
-    _run(few)
+    run_to(few, "predict-box3d")
     art = few.artifact("predict-box3d")
     assert {b["status"] for b in art.rows("boxes")} <= {"too_few_points", "not_predicted"}
     for image_id in image_ids_of_splits(few.artifact("dataset"), few.config["predict_box3d"].splits):
@@ -152,7 +147,7 @@ def test_kill_9_during_training_resumes_to_the_same_weights(pipe, store_copy: Pa
     resumed = tiny_pipeline(killed, SLOW_ARGS)
     assert resumed.artifact("train-box3d").summary["resumed_from"] >= 10
     whole = tiny_pipeline(reference, SLOW_ARGS)
-    _run(whole, "train-box3d")
+    run_to(whole, "train-box3d")
 
     def weights(p) -> dict[str, torch.Tensor]:
         return load_checkpoint(latest_checkpoint_in(p.artifact("train-box3d").folder("checkpoints")))["model"]

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import tiny_pipeline
+from testutil import run_to
 
 from disprcnn.cli import main
 from kitti import evaluation as kitti_eval
-from kitti.box_iou import iou_2d
+from kitti.box_iou import iou_2d, iou_3d
 from kitti.formats import KittiLayout, read_calib, read_label, read_png_uint16
-from kitti.geometry import Calibration
-from pipeline.runner import RunOptions
+from kitti.geometry import Boxes3D, Calibration
 from readers.outputs import image_ids_of_splits, instance_clouds, kitti_root, load_disparity
 from stages.evaluate import detection_rows
 from stages.mask_clouds import mask_points
@@ -29,15 +29,12 @@ from synthetic.exact_gt import read_disparity_gt
 CLOUD_STAGES = ("predict-idisp-detected", "clouds-sgbm", "clouds-exact")
 
 
-def _run(pipe, target: str) -> None:
-    for r in pipe.run(target, RunOptions(quiet=True)):
-        assert r.status in ("published", "up to date"), r.message
 
 
 @pytest.fixture(scope="module")
 def pipe(store_copy: Path):
     p = tiny_pipeline(store_copy)
-    _run(p, "evaluate")  # the session's tiny DAG has them: up to date
+    run_to(p, "evaluate")  # the session's tiny DAG has them: up to date
     return p
 
 
@@ -168,13 +165,45 @@ def test_predicted_files_carry_the_2d_detections(pipe) -> None:
             assert b["score"] == pytest.approx(c["score_2d"] * b["predicted_iou"], rel=1e-9)
 
 
-def test_table1_has_every_row(pipe) -> None:
+def test_table1_rows_recomputed_from_each_rows_label_files(pipe) -> None:
+    """Every Table 1 row, again from its stage's label files on evaluate's frames (the val frames
+    predict-fullframe covers): the devkit's APs, the GT car count, and the share of cars found at
+    3D IoU 0.7 by a one-to-one assignment done here (best score first, each taking its
+    highest-IoU free car)."""
     art = pipe.artifact("evaluate")
-    methods = {r["method"] for r in art.rows("detection")}
-    assert methods == {name for _, name in detection_rows(pipe.config["pseudo_gt"].variant)}
+    rows = art.rows("detection")
+    assert {r["method"] for r in rows} == {name for _, name in detection_rows(pipe.config["pseudo_gt"].variant)}
     md = art.path("report_md").read_text()
-    for _, name in detection_rows("pob"):
+    layout = KittiLayout(kitti_root(pipe.artifact("dataset")))
+    covered = set(r["image_id"] for r in pipe.artifact("predict-fullframe").rows("frames"))
+    ids = [i for i in image_ids_of_splits(pipe.artifact("dataset"), ("val",)) if i in covered]
+    gt = {i: read_label(layout.label_2(i)) for i in ids}
+    for stage, name in detection_rows(pipe.config["pseudo_gt"].variant):
         assert f"| {name} |" in md
+        files = pipe.artifact(stage)
+        pred = {i: files.read("label_2", i, kitti_eval.read_predictions) for i in ids}
+        ap = kitti_eval.evaluate(gt, pred, ["Car"])["Car"]
+        mine = [r for r in rows if r["stage"] == stage]
+        assert len(mine) == 8  # (bev, 3d) x (R11, R40) x IoU (0.7, 0.5)
+        for r in mine:
+            expected = ap[f"{r['iou']:g}"][r["definition"]][r["metric"]]
+            np.testing.assert_allclose([r["easy"], r["moderate"], r["hard"]], expected, atol=1e-9)
+        cars = found = 0
+        for i in ids:
+            g = Boxes3D.from_labels([x for x in gt[i] if x.type == "Car"]).array
+            dets = sorted((x for x in pred[i] if x.type == "Car"), key=lambda x: -x.score)
+            cars += len(g)
+            if not len(g) or not dets:
+                continue
+            iou = iou_3d(Boxes3D.from_labels(dets).array, g)
+            free = np.ones(len(g), bool)
+            for k in range(len(dets)):
+                cand = np.where(free & (iou[k] >= 0.7), iou[k], -1.0)
+                if cand.max() >= 0.7:
+                    free[int(cand.argmax())] = False
+                    found += 1
+        assert all(r["cars"] == cars > 0 for r in mine)
+        assert mine[0]["found_share_0_7"] == pytest.approx(found / cars)
 
 
 def test_exact_clouds_on_a_root_without_exact_gt(pipe, dag_copy: Path) -> None:
@@ -185,7 +214,7 @@ def test_exact_clouds_on_a_root_without_exact_gt(pipe, dag_copy: Path) -> None:
     root = kitti_root(p.artifact("dataset"))
     shutil.rmtree(root / "training" / "disparity_gt_2")
     shutil.rmtree(dag_copy / "clouds-exact")
-    _run(p, "clouds-exact")
+    run_to(p, "clouds-exact")
     frames = p.artifact("clouds-exact").rows("frames")
     assert frames and {f["status"] for f in frames} == {"no_exact_gt"}
     assert "exact disparity" in frames[0]["reason"]
@@ -201,8 +230,8 @@ def test_a_missing_right_image_is_a_frame_status_everywhere(pipe, dag_copy: Path
     for stage in ("predict-2d", *CLOUD_STAGES, "predict-box3d-detected"):
         shutil.rmtree(dag_copy / stage, ignore_errors=True)
     for stage in CLOUD_STAGES[1:]:
-        _run(p, stage)
-    _run(p, "predict-box3d-detected")
+        run_to(p, stage)
+    run_to(p, "predict-box3d-detected")
     for stage in (*CLOUD_STAGES, "predict-box3d-detected"):
         status = {f["image_id"]: f["status"] for f in p.artifact(stage).rows("frames")}
         assert status[val[0]] == "no_right_image", stage

@@ -197,3 +197,24 @@ def test_an_empty_split_is_a_clear_error(dag_copy: Path) -> None:
     pipe = tiny_pipeline(dag_copy, ("evaluate.split=test",))
     with pytest.raises(ValueError, match="no usable frame in split 'test'"):
         pipe.run("evaluate", RunOptions(quiet=True))
+
+
+def test_table_4_has_no_whole_when_a_part_recorded_no_time() -> None:
+    """A stage published before it recorded seconds_per_frame leaves the whole chain unknown and
+    named, never a sum of the parts that happen to be known."""
+    from types import SimpleNamespace
+
+    from stages.evaluate import inference_runtime
+
+    def art(stage: str, seconds, inputs=None):
+        return SimpleNamespace(stage=stage, summary={} if seconds is None else {"seconds_per_frame": seconds},
+                               manifest={"params": {"threads": 1}}, input=lambda name: inputs[name])
+
+    detect = art("predict-2d", 0.5)
+    clouds = art("predict-idisp-detected", None, {"predict-2d": detect})
+    box3d = art("predict-box3d-detected", 0.1, {"predict-idisp-detected": clouds})
+    rows = inference_runtime(box3d)
+    assert [r["seconds_per_frame"] for r in rows] == [0.5, None, 0.1, None]
+    assert "predict-idisp-detected" in rows[-1]["detail"]
+    clouds.summary["seconds_per_frame"] = 0.25
+    assert inference_runtime(box3d)[-1]["seconds_per_frame"] == pytest.approx(0.85)

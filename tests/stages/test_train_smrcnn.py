@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import tiny_pipeline
+from testutil import run_to
 
 from disprcnn.inspect import write_preview
 from kitti import evaluation as kitti_eval
@@ -27,7 +28,6 @@ from networks.smrcnn import LOSS_NAMES, StereoMaskRCNNConfig
 from networks.smrcnn_data import batch_inputs
 from networks.tasks import StereoDetectionTask
 from networks.training import TrainSchedule, cpu_has_native_bf16, latest_checkpoint_in, load_checkpoint, train
-from pipeline.runner import RunOptions
 from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt
 from stages.train_smrcnn import training_frames
 from synthetic.exact_gt import instance_gt_path
@@ -35,9 +35,6 @@ from synthetic.exact_gt import instance_gt_path
 STAGES = ("train-smrcnn", "predict-2d", "evaluate-2d")
 
 
-def _run(pipe, target: str = "evaluate-2d", **options) -> None:
-    for r in pipe.run(target, RunOptions(quiet=True, **options)):
-        assert r.status in ("published", "up to date"), r.message
 
 
 def _weights(pipe) -> dict[str, torch.Tensor]:
@@ -47,7 +44,7 @@ def _weights(pipe) -> dict[str, torch.Tensor]:
 @pytest.fixture(scope="module")
 def pipe(store_copy: Path):
     p = tiny_pipeline(store_copy)
-    _run(p)  # the session's tiny DAG has them: up to date
+    run_to(p, "evaluate-2d")  # the session's tiny DAG has them: up to date
     return p
 
 
@@ -202,7 +199,7 @@ def test_prediction_never_reads_labels_lidar_or_gt(pipe, dag_copy: Path) -> None
 
     sys.addaudithook(audit)  # hooks cannot be removed: the flag turns it off
     try:
-        _run(p, "predict-2d", workers=1)
+        run_to(p, "predict-2d", workers=1)
     finally:
         recording[0] = False
     assert opened and {Path(f).parent.name for f in opened} == {"image_2", "image_3"}, sorted(set(opened))[:5]
@@ -224,7 +221,7 @@ def test_bad_frames_get_a_status_and_the_stages_go_on(pipe, dag_copy: Path) -> N
     layout.image_3(val_ids[0]).unlink()
     for stage in STAGES:
         shutil.rmtree(dag_copy / stage)
-    _run(p)
+    run_to(p, "evaluate-2d")
     status = {r["image_id"]: r for r in p.artifact("train-smrcnn").rows("frames")}
     assert status[train_ids[0]]["status"] == "no_right_image" and "image_3" in status[train_ids[0]]["reason"]
     assert status[train_ids[1]]["status"] == "size_mismatch" and "x" in status[train_ids[1]]["reason"]
@@ -237,7 +234,7 @@ def test_bad_frames_get_a_status_and_the_stages_go_on(pipe, dag_copy: Path) -> N
 
 def test_a_frame_without_detections_has_empty_files(pipe, dag_copy: Path) -> None:
     p = tiny_pipeline(dag_copy, ("predict_2d.score_floor=0.9999",))
-    _run(p)
+    run_to(p, "evaluate-2d")
     art = p.artifact("predict-2d")
     assert art.summary["detections"] == 0 and len(art.table("detections")) == 0
     assert art.table("detections").schema.field("score").type == "double"
@@ -285,7 +282,7 @@ def test_kill_9_during_training_resumes_to_the_same_weights(pipe, store_copy: Pa
     resumed = tiny_pipeline(killed, SLOW_ARGS)
     assert resumed.artifact("train-smrcnn").summary["resumed_from"] >= 10
     whole = tiny_pipeline(reference, SLOW_ARGS)
-    _run(whole, "train-smrcnn")
+    run_to(whole, "train-smrcnn")
     a, b = _weights(resumed), _weights(whole)
     assert a.keys() == b.keys()
     for k in a:
@@ -305,9 +302,9 @@ def test_torchrun_two_processes_equal_one_process(pipe, store_copy: Path, tmp_pa
     for store in (one, two):
         shutil.copytree(store_copy, store, symlinks=True)
     single = tiny_pipeline(one, args)
-    _run(single, "train-smrcnn")
+    run_to(single, "train-smrcnn")
     ranks = tiny_pipeline(two, args + ("training.nproc=2",))
-    _run(ranks, "train-smrcnn")
+    run_to(ranks, "train-smrcnn")
     assert not (ranks.artifact("train-smrcnn").root / "payload.pt").exists()
     a, b = _weights(single), _weights(ranks)
     for k in a:
