@@ -21,6 +21,7 @@ from kitti import evaluation as kitti_eval
 from kitti.box_iou import iou_2d, iou_3d
 from kitti.formats import KittiLayout, read_calib, read_label, read_png_uint16
 from kitti.geometry import Boxes3D, Calibration
+from readers.outputs import frames as dataset_frames
 from readers.outputs import image_ids_of_splits, instance_clouds, kitti_root, load_disparity
 from stages.evaluate import detection_rows
 from stages.mask_clouds import mask_points
@@ -166,8 +167,8 @@ def test_predicted_files_carry_the_2d_detections(pipe) -> None:
 
 
 def test_table1_rows_recomputed_from_each_rows_label_files(pipe) -> None:
-    """Every Table 1 row, again from its stage's label files on evaluate's frames (the val frames
-    predict-fullframe covers): the devkit's APs, the GT car count, and the share of cars found at
+    """Every Table 1 row, again from its stage's label files on evaluate's frames (those of its
+    split that predict-fullframe covers): the devkit's APs, the GT car count, and the share of cars found at
     3D IoU 0.7 by a one-to-one assignment done here (best score first, each taking its
     highest-IoU free car)."""
     art = pipe.artifact("evaluate")
@@ -176,7 +177,9 @@ def test_table1_rows_recomputed_from_each_rows_label_files(pipe) -> None:
     md = art.path("report_md").read_text()
     layout = KittiLayout(kitti_root(pipe.artifact("dataset")))
     covered = set(r["image_id"] for r in pipe.artifact("predict-fullframe").rows("frames"))
-    ids = [i for i in image_ids_of_splits(pipe.artifact("dataset"), ("val",)) if i in covered]
+    split = pipe.config["evaluate"].split
+    ids = [f["image_id"] for f in dataset_frames(pipe.artifact("dataset"), ok_only=True)
+           if f["image_id"] in covered and (split == "all" or split in f["split"].split(","))]
     gt = {i: read_label(layout.label_2(i)) for i in ids}
     for stage, name in detection_rows(pipe.config["pseudo_gt"].variant):
         assert f"| {name} |" in md
