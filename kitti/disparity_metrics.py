@@ -1,4 +1,4 @@
-"""Disparity and instance-mask quality on object pixels (Disp R-CNN's Table 2 definitions).
+"""Disparity and instance-mask quality on object pixels (Disp R-CNN's Table 3 definitions).
 
 The region is the ground-truth car pixels: ``gt > 0`` and ``instances > 0``; a prediction counts
 where it is valid (``pred > 0``, and ``valid_pred`` when given). On those pixels:
@@ -98,6 +98,29 @@ def disparity_errors(pred: np.ndarray, gt: np.ndarray, instances: np.ndarray, fo
     acc = DisparityAccumulator()
     acc.add(pred, gt, instances, focal_baseline, valid_pred)
     return acc.summary()
+
+
+def instance_bias(pred: np.ndarray, gt: np.ndarray, instances: np.ndarray,
+                  valid_pred: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Per GT instance with a valid pixel (the module's region and validity): its ``id``, signed
+    mean error ``bias`` = mean(pred - gt) in px (a car's depth error is mostly this shift: at 20 m,
+    0.1 px of disparity is about 0.1 m), ``gt_median`` (median GT disparity, the car's depth is
+    f*B / gt_median) and ``pixels``. Arrays sorted by id."""
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    instances = np.asarray(instances)
+    if not (pred.shape == gt.shape == instances.shape) or pred.ndim != 2:
+        raise ValueError(f"pred {pred.shape}, gt {gt.shape} and instances {instances.shape} must be equal HxW")
+    valid = (gt > 0) & (instances > 0) & (pred > 0)
+    if valid_pred is not None:
+        valid &= np.asarray(valid_pred, dtype=bool)
+    ids = instances[valid].astype(np.int64)
+    uniq, pos = np.unique(ids, return_inverse=True)
+    counts = np.bincount(pos, minlength=len(uniq))
+    bias = np.bincount(pos, weights=pred[valid] - gt[valid], minlength=len(uniq)) / np.maximum(counts, 1)
+    g = gt[valid]
+    medians = np.array([np.median(g[pos == k]) for k in range(len(uniq))], dtype=np.float64)
+    return {"id": uniq, "bias": bias, "gt_median": medians, "pixels": counts}
 
 
 def mask_iou(pred_instances: np.ndarray, gt_instances: np.ndarray, match: str = "overlap") -> dict[int, float]:

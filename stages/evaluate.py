@@ -1,6 +1,6 @@
 """``evaluate``: the numbers the project claims, in one artifact with a report.
 
-- **Disparity** on object pixels (paper Table 2 definitions, ``kitti.disparity_metrics``) of every
+- **Disparity** on object pixels (paper Table 3 definitions, ``kitti.disparity_metrics``) of every
   disparity the pipeline made -- the init-disparity SGBM maps, the pseudo-GT, iDispNet's
   (predict-idisp) and the full-frame network's (predict-fullframe) -- against every reference the
   dataset has: the synthetic world's exact disparity, LiDAR projected into image_2 (nearest return
@@ -9,7 +9,7 @@
   readings: ``full_frame`` (a method's map, whatever instance it shows, on every reference car
   pixel), ``instance`` (for the instance methods: car k's map where its mask and the reference mask
   of k agree) and ``idisp_pixels`` (every method on the pixels where iDispNet predicted the
-  reference car: the same pixels for all, paper Table 2). The frames are the split's frames that
+  reference car: the same pixels for all, paper Table 3). The frames are the split's frames that
   predict-fullframe covers.
 - **Table 1, 3D detection** (``kitti.evaluation``, the devkit's rules): Car AP_bev and AP_3d at IoU
   0.7 and 0.5, R11 (the paper's val table) and R40, of every row that writes 3D detections
@@ -34,12 +34,13 @@ from pathlib import Path
 
 import markdown
 import numpy as np
+import pyarrow as pa
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from kitti import evaluation as kitti_eval
 from kitti.detection3d import box_errors, match_3d
-from kitti.disparity_metrics import DisparityAccumulator
+from kitti.disparity_metrics import DisparityAccumulator, instance_bias
 from kitti.formats import KittiLayout, read_calib, read_label, read_velodyne
 from kitti.geometry import Boxes3D, lidar_disparity
 from pipeline.catalog import Artifact, Output
@@ -47,8 +48,9 @@ from pipeline.stage import Stage, StageContext
 from readers.outputs import frames as frames_of
 from readers.outputs import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
+from viz.previews import bias_vs_depth
 
-CODE_VERSION = 4
+CODE_VERSION = 5
 
 
 @dataclass(frozen=True)
@@ -62,9 +64,9 @@ class EvaluateParams:
 
 
 def _upstream(config) -> tuple[str, ...]:
-    # init-disparity is Table 2's SGBM row, whichever point source the pseudo-GT used.
-    return ("dataset", "render-pseudo-gt", "init-disparity", "predict-idisp", "predict-fullframe",
-            *(stage for stage, _ in detection_rows("pob")))
+    # init-disparity is Table 3's SGBM row, whichever point source the pseudo-GT used.
+    return ("dataset", "render-pseudo-gt", "init-disparity", "predict-idisp", "predict-idisp-detected",
+            "predict-fullframe", *(stage for stage, _ in detection_rows("pob")))
 
 
 def detection_rows(variant: str) -> tuple[tuple[str, str], ...]:
@@ -90,11 +92,18 @@ def _frames(ctx: StageContext) -> list[dict]:
     return frames
 
 
-def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
+#: The disparities whose per-car signed bias evaluate reports, against the best reference there is.
+BIAS_METHODS = ("idispnet", "idispnet_detected", "sgbm", "fullframe_net")
+
+
+def _disparity_table(ctx: StageContext, frames: list[dict]) -> tuple[list[dict], list[dict]]:
+    """(the pooled disparity rows, one row per reference car and ``BIAS_METHODS`` method with its
+    signed bias and depth)."""
     root = kitti_root(ctx.inputs["dataset"])
     layout = KittiLayout(root)
     synthetic = has_exact_gt(root)
     acc: dict[tuple[str, str, str], DisparityAccumulator] = {}
+    cars: list[dict] = []
 
     def add(method: str, reference: str, region: str, pred, ref, masks, fb, valid=None) -> None:
         acc.setdefault((method, reference, region), DisparityAccumulator()).add(pred, ref, masks, fb, valid)
@@ -118,6 +127,17 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
         methods = {"pseudo_gt": pgt, "sgbm": load_disparity(ctx.inputs["init-disparity"], image_id),
                    "idispnet": idisp["disparity"].astype(np.float64),
                    "fullframe_net": load_disparity(ctx.inputs["predict-fullframe"], image_id)}
+        detected = ctx.inputs["predict-idisp-detected"]
+        detected_map = (detected.npz("predictions", image_id)["disparity"].astype(np.float64)
+                        if detected.path("predictions", image_id).exists() else np.zeros_like(pgt))
+        bias_ref = "exact" if "exact" in refs else "lidar" if "lidar" in refs else None
+        if bias_ref:
+            for name in BIAS_METHODS:
+                pred = detected_map if name == "idispnet_detected" else methods[name]
+                b = instance_bias(pred, refs[bias_ref], masks if bias_ref == "exact" else pinst)
+                cars.extend({"image_id": image_id, "car": int(i), "method": name, "reference": bias_ref,
+                             "bias": float(v), "disparity": float(g), "depth": float(fb / g), "pixels": int(n)}
+                            for i, v, g, n in zip(b["id"], b["bias"], b["gt_median"], b["pixels"]))
         refs["pseudo_gt"] = pgt
         for ref_name, ref in refs.items():
             ref_masks = pinst if ref_name == "pseudo_gt" else masks
@@ -128,12 +148,39 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
                 if name in ("pseudo_gt", "idispnet"):
                     inst = pinst if name == "pseudo_gt" else idisp_inst
                     add(name, ref_name, "instance", pred, ref, ref_masks, fb, valid=(inst == ref_masks))
-                # Table 2: every method on the same pixels, those of each reference car where
+                # Table 3: every method on the same pixels, those of each reference car where
                 # iDispNet predicted that car.
                 add(name, ref_name, "idisp_pixels", pred, ref, ref_masks, fb, valid=(idisp_inst == ref_masks))
+            # iDispNet on predict-2d's RoIs and masks: its map on every reference car pixel it covers
+            # (its ids are detections, not label lines, so there is no instance reading).
+            add("idispnet_detected", ref_name, "full_frame", detected_map, ref, ref_masks, fb)
     rows = []
     for (method, reference, region), a in sorted(acc.items()):
         rows.append({"method": method, "reference": reference, "region": region, **a.summary()})
+    return rows, cars
+
+
+DEPTH_BINS = (0.0, 10.0, 20.0, 30.0, 40.0, float("inf"))
+
+
+def bias_by_depth(cars: list[dict]) -> list[dict]:
+    """Per method and depth bin: the cars, their median signed bias and median |bias| (px), and the
+    median depth error the bias alone makes (m: |Z - f*B / (d + b)| at the car's disparity d)."""
+    rows = []
+    for method in dict.fromkeys(c["method"] for c in cars):
+        mine = [c for c in cars if c["method"] == method]
+        for lo, hi in zip(DEPTH_BINS[:-1], DEPTH_BINS[1:]):
+            sel = [c for c in mine if lo <= c["depth"] < hi]
+            if not sel:
+                continue
+            bias = np.array([c["bias"] for c in sel])
+            depth = np.array([c["depth"] for c in sel])
+            d = np.array([c["disparity"] for c in sel])
+            shifted = np.maximum(d + bias, 1e-6)
+            rows.append({"method": method, "reference": sel[0]["reference"],
+                         "depth": f"{lo:g}-{hi:g} m" if np.isfinite(hi) else f">= {lo:g} m", "cars": len(sel),
+                         "median_bias": float(np.median(bias)), "median_abs_bias": float(np.median(np.abs(bias))),
+                         "median_depth_error": float(np.median(np.abs(depth - depth * d / shifted)))})
     return rows
 
 
@@ -289,7 +336,14 @@ DISPARITY_COLUMNS = [("method", "method", ""), ("reference", "reference", ""), (
                      ("object_epe", "object EPE (px)", ".3f"), ("pixel_epe", "pixel EPE (px)", ".3f"),
                      ("depth_rmse", "depth RMSE (m)", ".3f"), ("d1", "D1", ".2%"), ("density", "density", ".3f"),
                      ("instances", "instances", "d")]
-TABLE2_COLUMNS = [DISPARITY_COLUMNS[1], DISPARITY_COLUMNS[0], *DISPARITY_COLUMNS[3:]]
+TABLE3_COLUMNS = [DISPARITY_COLUMNS[1], DISPARITY_COLUMNS[0], *DISPARITY_COLUMNS[3:]]
+BIAS_COLUMNS = [("method", "method", ""), ("reference", "reference", ""), ("depth", "depth", ""),
+                ("cars", "cars", "d"), ("median_bias", "median bias (px)", "+.3f"),
+                ("median_abs_bias", "median abs bias (px)", ".3f"),
+                ("median_depth_error", "depth error (m)", ".3f")]
+CAR_BIAS_SCHEMA = pa.schema([("image_id", pa.string()), ("car", pa.int64()), ("method", pa.string()),
+                             ("reference", pa.string()), ("bias", pa.float64()), ("disparity", pa.float64()),
+                             ("depth", pa.float64()), ("pixels", pa.int64())])
 RUNTIME_COLUMNS = [("stage", "stage", ""), ("version", "version", ""), ("items", "items", "d"),
                    ("wall_seconds", "wall (s)", ".1f"), ("seconds_per_item", "s per item", ".3f")]
 
@@ -297,13 +351,15 @@ RUNTIME_COLUMNS = [("stage", "stage", ""), ("version", "version", ""), ("items",
 def _run(ctx: StageContext) -> dict:
     t0 = time.perf_counter()
     frames = _frames(ctx)
-    disparity = _disparity_table(ctx, frames)
+    disparity, cars = _disparity_table(ctx, frames)
     detection = _detection_table(ctx, frames)
     runtime = _runtime_table(ctx)
     write_table(ctx.output("disparity"), disparity)
+    write_table(ctx.output("car_bias"), cars, schema=CAR_BIAS_SCHEMA)
+    bias_vs_depth(cars, ctx.output("bias_png"))
     write_table(ctx.output("detection"), detection)
     write_table(ctx.output("runtime"), runtime)
-    table2 = table2_rows(disparity)
+    table3 = table3_rows(disparity)
     errors = list({r["method"]: r for r in detection}.values())
     md = [f"# Evaluation ({ctx.params.split}: {len(frames)} frames)", "",
           "## Table 1: 3D detection, Car (R11, the paper's val table)", "",
@@ -315,15 +371,23 @@ def _run(ctx: StageContext) -> dict:
           "Box errors: medians over the detections matched at 3D IoU >= 0.25 (depth: along the car's "
           "viewing ray in the ground plane; lateral: across it).", "",
           _markdown_table(errors, BOX_ERROR_COLUMNS), "",
-          "## Table 2: disparity on the same object pixels", "",
+          "## Table 3: disparity on the same object pixels", "",
+          "(The paper's numbering; reports before evaluate version 5 called it Table 2.)", "",
           "Every method on the pixels of each reference car where iDispNet predicted that car "
           "(`idisp_pixels`). References: the synthetic world's exact disparity, the pseudo-GT, LiDAR.", "",
-          _markdown_table(table2, TABLE2_COLUMNS), "",
+          _markdown_table(table3, TABLE3_COLUMNS), "",
           "## Disparity on object pixels, every reading", "",
           "Object EPE: mean error per car, then over cars; pixel EPE: over all pixels; D1: error > 3 px "
           "and > 5 %. `instance`: a car's pseudo-GT where its mask agrees with the reference mask; "
           "`full_frame`: the map whatever instance it shows.", "",
           _markdown_table(disparity, DISPARITY_COLUMNS), "",
+          "## Per-car disparity bias against depth", "",
+          "Each reference car's signed mean error (method - reference) over its pixels the method covers; "
+          "at AP_3d 0.7 a car's bias, not its per-pixel noise, decides the box (0.1 px is about 0.1 m at "
+          "20 m). `idispnet`: on the pseudo-GT RoIs; `idispnet_detected`: on predict-2d's RoIs and masks; "
+          "the full-frame maps on the same car pixels. Depth error: what the bias alone does to a car at "
+          "its disparity.", "",
+          _markdown_table(bias_by_depth(cars), BIAS_COLUMNS), "",
           "## Table 4: inference runtime per frame", "",
           "The chain `disprcnn infer` runs, as the DAG's stages timed it on this machine (CPU, the stages' "
           "torch threads; the paper's figures are for a GPU and KITTI's frames).", "",
@@ -337,37 +401,41 @@ def _run(ctx: StageContext) -> dict:
                 ("pseudo_gt", "lidar", "instance"), ("sgbm", "lidar", "full_frame")):
         if key in best:
             summary["_".join(key) + "_object_epe"] = round(best[key]["object_epe"], 4)
-    for r in table2:
-        summary[f"table2_{r['method']}_{r['reference']}_object_epe"] = round(r["object_epe"], 4)
+    for r in table3:
+        summary[f"table3_{r['method']}_{r['reference']}_object_epe"] = round(r["object_epe"], 4)
     for r in detection:
         if r["iou"] == 0.7:
             key = f"table1_{r['stage']}_ap_{r['metric']}_{r['definition']}_0.7"
             summary[key] = [r["easy"], r["moderate"], r["hard"]]
     for r in errors:
         summary[f"table1_{r['stage']}_found_share_0_7"] = round(r["found_share_0_7"], 4)
+    for method in BIAS_METHODS:
+        bias = [c["bias"] for c in cars if c["method"] == method]
+        if bias:
+            summary[f"car_bias_{method}_median_abs"] = round(float(np.median(np.abs(bias))), 4)
     for c in claims(detection):
         summary.setdefault("table1_claims", {})[c["claim"]] = c["holds"]
     for reference in ("exact", "pseudo_gt", "lidar"):
-        gain = idisp_gain(table2, reference)
+        gain = idisp_gain(table3, reference)
         if gain is not None:
-            summary[f"table2_idispnet_gain_vs_best_full_frame_{reference}"] = round(gain, 4)
+            summary[f"table3_idispnet_gain_vs_best_full_frame_{reference}"] = round(gain, 4)
     return summary
 
 
 FULL_FRAME_METHODS = ("sgbm", "fullframe_net")
 
 
-def table2_rows(disparity: list[dict]) -> list[dict]:
-    """The ``idisp_pixels`` rows, ordered by reference then method (paper Table 2's layout)."""
+def table3_rows(disparity: list[dict]) -> list[dict]:
+    """The ``idisp_pixels`` rows, ordered by reference then method (paper Table 3's layout)."""
     order = {m: i for i, m in enumerate(("idispnet", *FULL_FRAME_METHODS, "pseudo_gt"))}
     refs = {r: i for i, r in enumerate(("exact", "pseudo_gt", "lidar"))}
     rows = [r for r in disparity if r["region"] == "idisp_pixels"]
     return sorted(rows, key=lambda r: (refs.get(r["reference"], 9), order.get(r["method"], 9)))
 
 
-def idisp_gain(table2: list[dict], reference: str) -> float | None:
+def idisp_gain(table3: list[dict], reference: str) -> float | None:
     """1 - iDispNet's object EPE / the best full-frame method's, against one reference."""
-    by = {r["method"]: r["object_epe"] for r in table2 if r["reference"] == reference}
+    by = {r["method"]: r["object_epe"] for r in table3 if r["reference"] == reference}
     base = [by[m] for m in FULL_FRAME_METHODS if m in by and np.isfinite(by[m])]
     if "idispnet" not in by or not base:
         return None
@@ -376,18 +444,20 @@ def idisp_gain(table2: list[dict], reference: str) -> float | None:
 
 def _write_html(ctx: StageContext, markdown_text: str) -> None:
     """A self-contained page: the report rendered by the ``markdown`` package (its tables
-    extension) and a pseudo-GT preview inlined."""
+    extension), the bias plot and a pseudo-GT preview inlined."""
     png = ctx.output("preview")
     pseudo_gt_preview(ctx.inputs["render-pseudo-gt"], png)
     body = markdown.markdown(markdown_text, extensions=["tables"], output_format="html")
-    data = base64.b64encode(png.read_bytes()).decode()
+    images = ""
+    for title, path in (("Per-car disparity bias against depth", ctx.output("bias_png")), ("Pseudo-GT preview", png)):
+        data = base64.b64encode(path.read_bytes()).decode()
+        images += (f"<h2>{title}</h2>\n"
+                   f"<img style='max-width:100%' alt='{title.lower()}' src='data:image/png;base64,{data}'>\n")
     page = ("<!doctype html>\n<html><head><meta charset='utf-8'><title>Disp R-CNN evaluation</title>\n"
             "<style>body{font-family:sans-serif;max-width:1300px;margin:2em auto}"
             "table{border-collapse:collapse;margin:1em 0}"
             "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f3f3f3}</style>"
-            f"</head><body>\n{body}\n<h2>Pseudo-GT preview</h2>\n"
-            f"<img style='max-width:100%' alt='pseudo-GT preview' src='data:image/png;base64,{data}'>\n"
-            "</body></html>\n")
+            f"</head><body>\n{body}\n{images}</body></html>\n")
     atomic_write_text(ctx.output("report_html"), page)
 
 
@@ -404,6 +474,9 @@ OUTPUTS = (
     Output("report_md", "report.md", "text", description="the tables as Markdown"),
     Output("report_html", "report.html", "text", description="the report as a self-contained page"),
     Output("preview", "pseudo_gt_preview.png", "png", description="a pseudo-GT frame"),
+    Output("car_bias", "car_bias.parquet", "table",
+           description="per reference car and disparity method: signed mean bias (px), depth (m), pixels"),
+    Output("bias_png", "bias_vs_depth.png", "png", description="each car's disparity bias against its depth"),
 )
 
 

@@ -93,5 +93,5 @@ STAGE = Stage(
     finalize=_finalize,
     preview=disparity_preview,
     chunk_size=5,
-    description="The full-frame baseline network's disparity over whole frames (Table 2's PSMNet row).",
+    description="The full-frame baseline network's disparity over whole frames (Table 3's PSMNet row).",
 )

@@ -23,7 +23,7 @@ Output: ``pseudo_gt/<image_id>.npz`` (``disparity`` float32, 0 = no object; ``in
 fraction of mesh vertices inside the GT box) and ``frames.parquet``.
 
 On the synthetic world the finalize step also measures the pseudo-GT against the exact GT on the GT
-car pixels (paper Table 2 definitions, ``kitti.disparity_metrics``), and, for pob, the SGBM maps
+car pixels (paper Table 3 definitions, ``kitti.disparity_metrics``), and, for pob, the SGBM maps
 it was fitted to on the same pixels. That reads the synthetic-only GT after the pseudo-GT is made;
 nothing it produces depends on it.
 """

@@ -1,4 +1,4 @@
-"""``train-fullframe``: the full-frame baseline of paper Table 2 ("PSMNet"): iDispNet's architecture,
+"""``train-fullframe``: the full-frame baseline of paper Table 3 ("PSMNet"): iDispNet's architecture,
 width and depth, over the whole image with the disparity range ``[0, max_disp)``, trained on sparse
 LiDAR disparity (no pseudo-GT, no masks) with the same optimiser and schedule as train-idisp.
 

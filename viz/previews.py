@@ -416,3 +416,48 @@ def loss_curves(log_parquet: Path, png: Path, size: tuple[int, int] = (420, 240)
     for key in sorted(k for k in table if k.startswith("val_")):
         panels.append(_series_panel(step, np.asarray(table[key], float), size, f"{key} (px)", False))
     _write_tiles(panels, 2, png)
+
+
+def _scatter_panel(x: np.ndarray, y: np.ndarray, size: tuple[int, int], title: str, x_range: tuple[float, float],
+                   y_range: tuple[float, float], x_label: str, y_label: str) -> np.ndarray:
+    """Points (x, y) on fixed axes (so panels compare), a zero line, the axes' ends labelled."""
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    x0, x1, y0, y1 = 50, w - 12, h - 30, 26
+    cv2.putText(img, title, (x0, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+    (xa, xb), (ya, yb) = x_range, y_range
+    to_px = lambda v: x0 + (x1 - x0) * (np.clip(v, xa, xb) - xa) / (xb - xa)  # noqa: E731
+    to_py = lambda v: y0 + (y1 - y0) * (np.clip(v, ya, yb) - ya) / (yb - ya)  # noqa: E731
+    cv2.rectangle(img, (x0, y1), (x1, y0), (200, 200, 200), 1)
+    if ya < 0 < yb:
+        cv2.line(img, (x0, int(to_py(0.0))), (x1, int(to_py(0.0))), (160, 160, 160), 1)
+    for v, yy in ((ya, y0), (yb, y1)):
+        cv2.putText(img, f"{v:+.3g}", (2, int(yy) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
+    for v, xx in ((xa, x0), (xb, x1 - 24)):
+        cv2.putText(img, f"{v:.0f}", (int(xx), h - 16), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
+    cv2.putText(img, x_label, ((x0 + x1) // 2 - 30, h - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
+    cv2.putText(img, y_label, (x0 + 4, y1 + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
+    ok = np.isfinite(x) & np.isfinite(y)
+    clipped = (y[ok] < ya) | (y[ok] > yb)
+    for a, b, out in zip(to_px(x[ok]), to_py(y[ok]), clipped):
+        # a point beyond the axis is drawn hollow on its edge
+        cv2.circle(img, (int(round(a)), int(round(b))), 3 if out else 2, (200, 60, 30) if out else (30, 90, 200),
+                   1 if out else -1, cv2.LINE_AA)
+    return img
+
+
+def bias_vs_depth(cars: list[dict], png: Path, size: tuple[int, int] = (420, 260), limit: float = 3.0) -> None:
+    """One panel per method: each car's signed disparity bias (px; beyond +-``limit``: a hollow
+    point on the edge) against its depth (m), on the same axes."""
+    methods = list(dict.fromkeys(c["method"] for c in cars))
+    far = max((c["depth"] for c in cars), default=1.0)
+    panels = [] if methods else [_scatter_panel(np.zeros(0), np.zeros(0), size, "no reference car to measure",
+                                                (0.0, 1.0), (-limit, limit), "depth (m)", "bias (px)")]
+    for m in methods:
+        mine = [c for c in cars if c["method"] == m]
+        x = np.array([c["depth"] for c in mine], float)
+        y = np.array([c["bias"] for c in mine], float)
+        title = f"{m} vs {mine[0]['reference']}: {len(mine)} cars, median {np.median(y):+.2f} px"
+        panels.append(_scatter_panel(x, y, size, title, (0.0, max(far, 1.0)), (-limit, limit), "depth (m)",
+                                     "bias (px)"))
+    _write_tiles(panels, 2, png)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from kitti.disparity_metrics import DisparityAccumulator, disparity_errors, mask_iou, mean_mask_iou
+from kitti.disparity_metrics import DisparityAccumulator, disparity_errors, instance_bias, mask_iou, mean_mask_iou
 
 # Three cars: 1 (gt 10 px), 2 (gt 80 px, one pixel without GT), 3 (no valid prediction at all).
 INSTANCES = np.array([
@@ -110,3 +110,29 @@ def test_mask_iou_by_overlap_and_by_id() -> None:
     pooled = mean_mask_iou([ious, {1: 1.0}])
     assert pooled == {"instances": 3, "mean_iou": pytest.approx((0.5 + 2 / 3 + 1.0) / 3)}
     assert math.isnan(mean_mask_iou([])["mean_iou"])
+
+
+def test_instance_bias_against_a_loop_over_instances() -> None:
+    """Signed mean error, median GT disparity and pixel count per instance, against a per-id loop;
+    invalid predictions, invalid GT and pixels outside valid_pred are left out."""
+    rng = np.random.default_rng(4)
+    gt = rng.uniform(5, 40, (30, 40))
+    gt[rng.random(gt.shape) < 0.1] = 0
+    inst = rng.integers(0, 5, gt.shape)
+    pred = gt + rng.normal(0.3, 1.0, gt.shape)
+    pred[rng.random(gt.shape) < 0.2] = 0
+    keep = rng.random(gt.shape) < 0.8
+    out = instance_bias(pred, gt, inst, keep)
+    ids = []
+    for i in range(1, 5):
+        sel = (inst == i) & (gt > 0) & (pred > 0) & keep
+        if not sel.any():
+            continue
+        ids.append(i)
+        k = ids.index(i)
+        assert out["bias"][k] == pytest.approx(np.mean(pred[sel] - gt[sel]))
+        assert out["gt_median"][k] == pytest.approx(np.median(gt[sel]))
+        assert out["pixels"][k] == sel.sum()
+    np.testing.assert_array_equal(out["id"], ids)
+    empty = instance_bias(np.zeros_like(gt), gt, inst)
+    assert all(len(v) == 0 for v in empty.values())

@@ -59,8 +59,51 @@ def test_tables_match_an_independent_recomputation(evaluated) -> None:
     assert rows[("pseudo_gt", "exact", "instance")]["object_epe"] < rows[("sgbm", "exact", "full_frame")]["object_epe"]
 
 
-def test_table2_compares_every_method_on_idispnet_pixels(evaluated) -> None:
-    """Table 2's rows, and SGBM's and the full-frame network's object EPE recomputed by loops over
+def test_detected_roi_disparity_and_per_car_bias_recomputed_by_loops(evaluated) -> None:
+    """iDispNet on detected RoIs has its full-frame reading, and each car's signed bias (method -
+    exact over the car's pixels the method covers) is a plain loop's mean; the report tabulates it
+    by depth and the page inlines its plot."""
+    from kitti.formats import KittiLayout, read_calib, read_label, read_png_uint16
+
+    pipe, out = evaluated
+    rows = {(r["method"], r["reference"], r["region"]) for r in pq.read_table(out / "disparity.parquet").to_pylist()}
+    assert ("idispnet_detected", "exact", "full_frame") in rows
+    cars = pq.read_table(out / "car_bias.parquet").to_pylist()
+    assert {c["method"] for c in cars} == {"idispnet", "idispnet_detected", "sgbm", "fullframe_net"}
+    root = kitti_root(pipe.artifact("dataset"))
+    layout = KittiLayout(root)
+    detected = pipe.artifact("predict-idisp-detected")
+    checked = 0
+    for image_id in sorted({c["image_id"] for c in cars}):
+        gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+        inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
+        fb = read_calib(layout.calib(image_id)).fu * read_calib(layout.calib(image_id)).baseline
+        maps = {"idispnet_detected": detected.npz("predictions", image_id)["disparity"],
+                "sgbm": load_disparity(pipe.artifact("init-disparity"), image_id)}
+        mine = {(c["method"], c["car"]): c for c in cars if c["image_id"] == image_id}
+        for line, rec in enumerate(read_label(layout.label_2(image_id)), start=1):
+            for method, pred in maps.items():
+                sel = (inst == line) & (gt > 0) & (pred > 0)
+                if rec.type != "Car" or not sel.any():
+                    assert (method, line) not in mine
+                    continue
+                c = mine[(method, line)]
+                assert c["bias"] == pytest.approx(float(np.mean(pred[sel].astype(float) - gt[sel])), abs=1e-9)
+                assert c["depth"] == pytest.approx(fb / float(np.median(gt[sel])))
+                assert c["pixels"] == int(sel.sum())
+                checked += 1
+    assert checked > 0
+    md = (out / "report.md").read_text()
+    assert "## Per-car disparity bias against depth" in md and "| idispnet_detected | exact |" in md
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 2
+    summary = pipe.artifact("evaluate").summary
+    detected_bias = [c["bias"] for c in cars if c["method"] == "idispnet_detected"]
+    assert summary["car_bias_idispnet_detected_median_abs"] == pytest.approx(np.median(np.abs(detected_bias)), abs=1e-4)
+
+
+def test_table3_compares_every_method_on_idispnet_pixels(evaluated) -> None:
+    """Table 3's rows, and SGBM's and the full-frame network's object EPE recomputed by loops over
     cars on the pixels where iDispNet predicted each car."""
     from kitti.formats import KittiLayout, read_label, read_png_uint16
 
@@ -87,10 +130,10 @@ def test_table2_compares_every_method_on_idispnet_pixels(evaluated) -> None:
     for name, values in per_car.items():
         assert values and np.isclose(rows[(name, "exact")]["object_epe"], np.mean(values), rtol=1e-6)
     md = (out / "report.md").read_text()
-    assert "## Table 2" in md and "| exact | idispnet |" in md
+    assert "## Table 3" in md and "| exact | idispnet |" in md
     summary = pipe.store.manifest("evaluate", out.name)["summary"]
     best = min(rows[(m, "exact")]["object_epe"] for m in ("sgbm", "fullframe_net"))
-    assert np.isclose(summary["table2_idispnet_gain_vs_best_full_frame_exact"],
+    assert np.isclose(summary["table3_idispnet_gain_vs_best_full_frame_exact"],
                       1 - rows[("idispnet", "exact")]["object_epe"] / best, atol=1e-4)
 
 
@@ -114,8 +157,9 @@ def test_runtime_and_report(evaluated) -> None:
     # per table row, every row as wide as its header.
     tables = _html_tables(page)
     md_tables = _markdown_tables(md)
-    # Table 1 (R11, R40, the claims, box errors), Table 2, every disparity reading, Table 4, runtime
-    assert len(tables) == len(md_tables) == 8
+    # Table 1 (R11, R40, the claims, box errors), Table 3, every disparity reading, the per-car
+    # bias by depth, Table 4, runtime
+    assert len(tables) == len(md_tables) == 9
     for html_rows, md_rows in zip(tables, md_tables):
         assert [len(r) for r in html_rows] == [len(r) for r in md_rows]
         assert html_rows == md_rows  # the same cells, in the same places
