@@ -47,8 +47,9 @@ from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames as frames_of
 from readers.outputs import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
+from stages.predict_box3d import frame_preview
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
-from viz.previews import bias_vs_depth
+from viz.previews import bias_vs_depth, precision_recall, stack_pngs
 
 CODE_VERSION = 5
 
@@ -188,13 +189,14 @@ def _car_boxes(records) -> np.ndarray:
     return Boxes3D.from_labels([r for r in records if r.type == "Car"]).array
 
 
-def _detection_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
+def _detection_table(ctx: StageContext, frames: list[dict]) -> tuple[list[dict], list[tuple]]:
     """Per Table 1 row: the devkit's Car APs (long format, one row per definition / metric /
-    setting) and, in each row, the share of GT cars found and the median box errors."""
+    setting) and, in each row, the share of GT cars found and the median box errors; and per row
+    its moderate AP_3d @0.7 precision-recall curve (R40 samples) as ``(name, recall, precision)``."""
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     ids = [f["image_id"] for f in frames]
     gt = {i: read_label(layout.label_2(i)) if layout.label_2(i).exists() else [] for i in ids}
-    rows = []
+    rows, curves = [], []
     for stage, name in detection_rows(ctx.extra["pseudo_gt"].variant):
         art = ctx.inputs[stage]
         pred = {i: art.read("label_2", i, kitti_eval.read_predictions) if art.path("label_2", i).exists() else []
@@ -214,7 +216,11 @@ def _detection_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
                  "matched_0_25": int(len(err["depth"])),
                  **{f"median_{k}_error": float(np.median(v)) if len(v) else float("nan") for k, v in err.items()}}
         extra["median_heading_error"] = float(np.degrees(extra["median_heading_error"]))
-        ap = kitti_eval.evaluate(gt, pred, ["Car"]).get("Car", {})
+        result = kitti_eval.evaluate_with_curves(gt, pred, ["Car"])
+        ap = result.ap.get("Car", {})
+        curve = result.curves.get(("Car", "0.7", "R40", "3d"))
+        if curve is not None:
+            curves.append((name, curve.recall_positions, curve.precision[1]))
         for setting, per in ap.items():
             for definition, metrics in per.items():
                 for metric in ("bev", "3d"):
@@ -222,7 +228,34 @@ def _detection_table(ctx: StageContext, frames: list[dict]) -> list[dict]:
                         e, m_, h = metrics[metric]
                         rows.append({"method": name, "stage": stage, "definition": definition, "metric": metric,
                                      "iou": float(setting), "easy": e, "moderate": m_, "hard": h, **extra})
-    return rows
+    return rows, curves
+
+
+PREVIEW_FRAMES = 3
+
+
+def _frame_previews(ctx: StageContext, frames: list[dict], png: Path) -> list[str]:
+    """The ``PREVIEW_FRAMES`` frames with the most labelled cars (ties: lowest id), each as
+    predict-box3d-detected's preview (left image with GT and predicted 3D boxes, bird's-eye view
+    with the clouds), one under another; returns their ids."""
+    layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
+    count = {f["image_id"]: sum(r.type == "Car" for r in read_label(layout.label_2(f["image_id"])))
+             if layout.label_2(f["image_id"]).exists() else 0 for f in frames}
+    predicted = ctx.inputs["predict-box3d-detected"]
+    done = {r["image_id"] for r in predicted.rows("frames") if r["status"] == "ok"}
+    ids = sorted((i for i in count if i in done), key=lambda i: (-count[i], i))[:PREVIEW_FRAMES]
+    parts = []
+    for image_id in ids:
+        part = png.with_name(f".{image_id}.{png.name}")
+        frame_preview(predicted, part, image_id)
+        parts.append(part)
+    if parts:
+        stack_pngs(parts, png)
+    else:
+        precision_recall([], png, "no frame with 3D detections")
+    for part in parts:
+        part.unlink()
+    return ids
 
 
 def _table1_markdown(rows: list[dict], definition: str) -> str:
@@ -352,7 +385,10 @@ def _run(ctx: StageContext) -> dict:
     t0 = time.perf_counter()
     frames = _frames(ctx)
     disparity, cars = _disparity_table(ctx, frames)
-    detection = _detection_table(ctx, frames)
+    detection, curves = _detection_table(ctx, frames)
+    precision_recall(curves, ctx.output("pr_png"), "Car AP_3d @0.7, moderate: precision against recall (R40 samples)")
+    preview_ids = _frame_previews(ctx, frames, ctx.output("frames_png"))
+    summary_extra = {"preview_frames": preview_ids}
     runtime = _runtime_table(ctx)
     write_table(ctx.output("disparity"), disparity)
     write_table(ctx.output("car_bias"), cars, schema=CAR_BIAS_SCHEMA)
@@ -396,7 +432,8 @@ def _run(ctx: StageContext) -> dict:
     atomic_write_text(ctx.output("report_md"), "\n".join(md))
     _write_html(ctx, "\n".join(md))
     best = {(r["method"], r["reference"], r["region"]): r for r in disparity}
-    summary: dict = {"split": ctx.params.split, "frames": len(frames), "seconds": round(time.perf_counter() - t0, 2)}
+    summary: dict = {"split": ctx.params.split, "frames": len(frames), "seconds": round(time.perf_counter() - t0, 2),
+                     **summary_extra}
     for key in (("pseudo_gt", "exact", "instance"), ("sgbm", "exact", "full_frame"),
                 ("pseudo_gt", "lidar", "instance"), ("sgbm", "lidar", "full_frame")):
         if key in best:
@@ -449,7 +486,10 @@ def _write_html(ctx: StageContext, markdown_text: str) -> None:
     pseudo_gt_preview(ctx.inputs["render-pseudo-gt"], png)
     body = markdown.markdown(markdown_text, extensions=["tables"], output_format="html")
     images = ""
-    for title, path in (("Per-car disparity bias against depth", ctx.output("bias_png")), ("Pseudo-GT preview", png)):
+    shown = (("Table 1: precision against recall", ctx.output("pr_png")),
+             ("Ours on a few frames (green: GT, orange: predicted)", ctx.output("frames_png")),
+             ("Per-car disparity bias against depth", ctx.output("bias_png")), ("Pseudo-GT preview", png))
+    for title, path in shown:
         data = base64.b64encode(path.read_bytes()).decode()
         images += (f"<h2>{title}</h2>\n"
                    f"<img style='max-width:100%' alt='{title.lower()}' src='data:image/png;base64,{data}'>\n")
@@ -477,6 +517,9 @@ OUTPUTS = (
     Output("car_bias", "car_bias.parquet", "table",
            description="per reference car and disparity method: signed mean bias (px), depth (m), pixels"),
     Output("bias_png", "bias_vs_depth.png", "png", description="each car's disparity bias against its depth"),
+    Output("pr_png", "precision_recall.png", "png", description="Table 1's rows: AP_3d @0.7 moderate PR curves"),
+    Output("frames_png", "frames_3d.png", "png",
+           description="a few frames: GT and ours' 3D boxes on the left image and in a bird's-eye view"),
 )
 
 

@@ -166,7 +166,7 @@ def _predict(ctx: StageContext, ids: list[str], clouds: str, trained: str, oracl
     return rows
 
 
-def _preview(predicted: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
+def frame_preview(predicted: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
     """The frame's GT and predicted 3D boxes on the left image and in a bird's-eye view with its
     instance points (a preview for a person: it reads the labels, the stage never does)."""
     frames = predicted.rows("frames")
@@ -221,7 +221,7 @@ def box3d_prediction(name: str, clouds: str, trained: str, oracle: bool, descrip
         items=_items,
         process=partial(_process, clouds=clouds, trained=trained, oracle=oracle),
         finalize=_finalize,
-        preview=_preview,
+        preview=frame_preview,
         chunk_size=25,
         unversioned=("batch_size",),
         description=description,

@@ -461,3 +461,42 @@ def bias_vs_depth(cars: list[dict], png: Path, size: tuple[int, int] = (420, 260
         panels.append(_scatter_panel(x, y, size, title, (0.0, max(far, 1.0)), (-limit, limit), "depth (m)",
                                      "bias (px)"))
     _write_tiles(panels, 2, png)
+
+
+def precision_recall(curves: list[tuple[str, np.ndarray, np.ndarray]], png: Path, title: str,
+                     size: tuple[int, int] = (680, 380)) -> None:
+    """Precision-recall curves ``(name, recall, precision)`` on one 0..1 square, one colour each and a
+    legend, as a PNG."""
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    x0, x1, y0, y1 = 46, w - 14, h - 30, 28
+    cv2.putText(img, title, (x0, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (x0, y1), (x1, y0), (200, 200, 200), 1)
+    for v in (0.0, 0.5, 1.0):
+        cv2.putText(img, f"{v:g}", (14, int(y0 + (y1 - y0) * v) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1)
+        cv2.putText(img, f"{v:g}", (int(x0 + (x1 - x0) * v) - 6, h - 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    (90, 90, 90), 1)
+    cv2.putText(img, "recall", ((x0 + x1) // 2 - 20, h - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
+    cv2.putText(img, "precision", (x0 + 4, y1 + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
+    colours = [(30, 90, 200), (220, 120, 20), (40, 160, 60), (180, 40, 160), (120, 120, 120)]
+    for k, (name, recall, precision) in enumerate(curves):
+        colour = colours[k % len(colours)]
+        r, p = np.asarray(recall, float), np.asarray(precision, float)
+        pts = np.stack([x0 + (x1 - x0) * r, y0 + (y1 - y0) * p], 1).round().astype(np.int32)
+        cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
+        y = y1 + 34 + 16 * k
+        cv2.line(img, (x1 - 370, y - 4), (x1 - 350, y - 4), colour, 2)
+        cv2.putText(img, name[:56], (x1 - 344, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (30, 30, 30), 1, cv2.LINE_AA)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def stack_pngs(parts: list[Path], png: Path) -> None:
+    """PNGs one under another (narrower ones padded white on the right), as one PNG."""
+    images = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p in parts]
+    if not images or any(i is None for i in images):
+        raise ValueError(f"cannot stack {parts}")
+    width = max(i.shape[1] for i in images)
+    padded = [np.pad(i, ((0, 0), (0, width - i.shape[1]), (0, 0)), constant_values=255) for i in images]
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), np.concatenate(padded, axis=0))

@@ -96,7 +96,7 @@ def test_detected_roi_disparity_and_per_car_bias_recomputed_by_loops(evaluated) 
     md = (out / "report.md").read_text()
     assert "## Per-car disparity bias against depth" in md and "| idispnet_detected | exact |" in md
     page = (out / "report.html").read_text()
-    assert page.count("data:image/png;base64,") == 2
+    assert page.count("data:image/png;base64,") == 4
     summary = pipe.artifact("evaluate").summary
     detected_bias = [c["bias"] for c in cars if c["method"] == "idispnet_detected"]
     assert summary["car_bias_idispnet_detected_median_abs"] == pytest.approx(np.median(np.abs(detected_bias)), abs=1e-4)
