@@ -262,3 +262,19 @@ def test_table_4_has_no_whole_when_a_part_recorded_no_time() -> None:
     assert "predict-idisp-detected" in rows[-1]["detail"]
     clouds.summary["seconds_per_frame"] = 0.25
     assert inference_runtime(box3d)[-1]["seconds_per_frame"] == pytest.approx(0.85)
+
+
+def test_bias_by_depth_against_hand_computed_bins() -> None:
+    """Two cars at 12 m and 18 m (f*B = 360: disparities 30 and 20) and one at 45 m: the bins hold
+    them, with their median signed and absolute bias and the depth error Z - f*B / (d + b)."""
+    from stages.evaluate import bias_by_depth
+
+    cars = [{"method": "m", "reference": "exact", "bias": b, "disparity": 360.0 / z, "depth": z}
+            for b, z in ((0.3, 12.0), (-0.5, 18.0), (0.1, 45.0))]
+    rows = {r["depth"]: r for r in bias_by_depth(cars)}
+    assert set(rows) == {"10-20 m", ">= 40 m"}
+    near = rows["10-20 m"]
+    assert near["cars"] == 2 and near["median_bias"] == pytest.approx(-0.1) and near["median_abs_bias"] == pytest.approx(0.4)
+    errors = [abs(12.0 - 360.0 / 30.3), abs(18.0 - 360.0 / 19.5)]
+    assert near["median_depth_error"] == pytest.approx(np.median(errors))
+    assert rows[">= 40 m"]["median_depth_error"] == pytest.approx(abs(45.0 - 360.0 / (8.0 + 0.1)))

@@ -288,7 +288,8 @@ def _checkpoints(store: Path) -> list[Path]:
 def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, run: Run, tmp_path: Path) -> None:
     store = tmp_path / "artifacts"
     shutil.copytree(store_copy, store, symlinks=True)
-    args = ["--set", "train_idisp.steps=400", "--set", "training.checkpoint_every=20",
+    # 100 steps: the kill lands right after the first checkpoint (step 20), 80 steps before the end
+    args = ["--set", "train_idisp.steps=100", "--set", "training.checkpoint_every=20",
             "--set", "training.log_every=20", "--set", "train_idisp.val_every=0"]
     cli = str(Path(sys.executable).parent / "disprcnn")
     cmd = [cli, "train-idisp", "--profile", "tiny", "--artifacts", str(store), *args]
@@ -307,9 +308,9 @@ def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, r
     pipe = tiny_pipeline(store, tuple(a for a in args if a != "--set"))
     out = pipe.store.version_dir("train-idisp", pipe.resolve("train-idisp").version)
     summary = json.loads((out / "manifest.json").read_text())["summary"]
-    assert summary["steps"] == 400 and summary["resumed_from"] >= 20
+    assert summary["steps"] == 100 and summary["resumed_from"] >= 20
     log = pq.read_table(out / "log.parquet").to_pylist()
-    assert [r["step"] for r in log] == list(range(20, 401, 20))
+    assert [r["step"] for r in log] == list(range(20, 101, 20))
 
 
 @pytest.mark.slow
