@@ -86,6 +86,7 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
     """One pair -> (a row per detection: 2D score, status, points, box, score; the KITTI label text)."""
     from stages.predict_2d import detect_frame, instance_png
     from stages.predict_box3d import frame_boxes, label_text
+    from networks.instance_data import unclip_right_boxes
     from stages.predict_idisp import predict_frame
 
     with fixed_threads(models.threads):
@@ -100,6 +101,7 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
             row.update(zip(box2d_columns("roi_left"), map(float, boxes_l[k])))
             row.update(zip(box2d_columns("roi_right"), map(float, boxes_r[k])))
             rois.append(row)
+        rois = unclip_right_boxes(rois)
         t1 = time.perf_counter()
         p = models.predict_idisp
         _, _, points, point_line = predict_frame(models.idisp[1], models.idisp[0], left, right, masks, rois, calib,

@@ -147,6 +147,26 @@ def jitter_roi_boxes(instances: list[dict], share: float, rng: np.random.Generat
     return out
 
 
+def unclip_right_boxes(rows: list[dict], border: float = 0.5) -> list[dict]:
+    """Detected RoI rows with each right box that a detector clipped at the image's left border
+    rebuilt from its right edge.
+
+    A car cut by the left border of the right image has its right box's ``x1`` at 0, while the
+    left box (the car sits further right there) may be whole or cut too; the pair's offset
+    ``x1_l - x1_r`` is then the car's disparity minus the cut, and the crop's residual leaves
+    iDispNet's range (on the demo's val detections: 59 of the 87 pairs whose offset was over 10 px
+    off). Such a pair (``roi_right_x1 <= border``) gets ``x1_r = x2_r - (x2_l - x1_l)``: the left
+    box's width, and the offset of the right edges, which no left border cuts. The right crop
+    then reaches past the image, where ``roi_align`` reads zeros, as for the pseudo-GT's pairs."""
+    out = []
+    for r in rows:
+        left_w = float(r["roi_left_x2"]) - float(r["roi_left_x1"])
+        if float(r["roi_right_x1"]) <= border and float(r["roi_right_x2"]) - left_w < float(r["roi_right_x1"]):
+            r = {**r, "roi_right_x1": float(r["roi_right_x2"]) - left_w}
+        out.append(r)
+    return out
+
+
 def frame_rois(usable: list[dict], height: int, width: int):
     """The ``StereoRoIs`` of a frame's usable instances (pixel-centre boxes -> edge boxes, unclipped)."""
     left = edge_boxes([r["left_box"] for r in usable], inclusive=False)

@@ -39,7 +39,7 @@ from kitti.formats import (
     write_image,
 )
 from kitti.instances import box2d_columns
-from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise
+from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise, unclip_right_boxes
 from networks.roi_align import crop_pair, to_full_frame, to_points
 from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
@@ -58,6 +58,7 @@ from readers.sections import DetectedRoIParams
 from viz.previews import colorize
 
 CODE_VERSION = 1
+DETECTED_CODE_VERSION = 2  # 2: right boxes clipped at the left border rebuilt (unclip_right_boxes)
 
 
 @dataclass(frozen=True)
@@ -170,6 +171,7 @@ def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
             row.update(status=err.status, reason=str(err))
             continue
         masks = detected_masks(detected, image_id, mine, left.shape[:2])
+        mine = unclip_right_boxes(mine)
         disparity, inst_rows, points, point_line = predict_frame(
             model, config, left, right, masks, mine, read_calib(layout.calib(image_id)), p.batch_size, p.resample)
         with_detection(inst_rows, mine)
@@ -258,7 +260,7 @@ DETECTED_STAGE = Stage(
     name=DETECTED_STAGE_NAME,
     section="predict_idisp",
     params_cls=PredictIDispParams,
-    code_version=CODE_VERSION,
+    code_version=DETECTED_CODE_VERSION,
     upstream=("dataset", "predict-2d", "train-idisp"),
     outputs=OUTPUTS,
     reads=("detected_rois",),

@@ -14,6 +14,7 @@ from networks.instance_data import (
     normalise,
     pad_to_multiple,
     random_crop_origin,
+    unclip_right_boxes,
 )
 
 H, W = 60, 120
@@ -137,3 +138,23 @@ def test_a_jitter_never_leaves_a_box_under_two_pixels() -> None:
         assert not box_problem([m[k] for k in ("roi_left_x1", "roi_left_y1", "roi_left_x2", "roi_left_y2")],
                                [m[k] for k in ("roi_right_x1", "roi_right_y1", "roi_right_x2", "roi_right_y2")],
                                H, W)
+
+
+def test_a_right_box_clipped_at_the_left_border_is_rebuilt_from_its_right_edge() -> None:
+    """A car of constant disparity 20 on the left image's columns 0..39 sits on -20..19 in the right
+    image: a detector clips that right box to 0..19, the pair's offset becomes 0 and the crop's
+    target 20 x 32 / 40 = 16 leaves the range [-16, 16). Rebuilt, the right box is -20..19 and the
+    target is 0 on every mask pixel; a pair away from the border is left as it was."""
+    disp, inst, left, right = _frame(20.0, (0, 10, 39, 49))
+    pixels = int((inst > 0).sum())
+    clipped = _row(1, [0.0, 10.0, 39.0, 49.0], [0.0, 10.0, 19.0, 49.0], pixels=pixels)
+    samples, rows = build_roi_set(left, right, disp, inst, [clipped], 32, (-16, 16))
+    assert rows[0]["status"] == "out_of_range"
+    mended = unclip_right_boxes([clipped])[0]
+    assert mended["roi_right_x1"] == -20.0 and mended["roi_right_x2"] == 19.0
+    samples, rows = build_roi_set(left, right, disp, inst, [mended], 32, (-16, 16))
+    assert rows[0]["status"] == "ok" and rows[0]["offset"] == 20.0
+    v = samples.valid[0]
+    assert v.sum() > 0.9 * 32 * 32 and torch.allclose(samples.target[0][v], torch.tensor(0.0), atol=1e-5)
+    inside = _row(2, [40.0, 10.0, 79.0, 49.0], [24.0, 10.0, 59.0, 49.0])
+    assert unclip_right_boxes([inside]) == [inside]
