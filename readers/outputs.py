@@ -9,7 +9,16 @@ from typing import Iterator, Sequence
 import numpy as np
 import pyarrow as pa
 
-from kitti.formats import KittiLayout, read_disparity_png, read_image, read_png_uint16, write_image
+from kitti.formats import (
+    KittiLayout,
+    read_calib,
+    read_disparity_png,
+    read_image,
+    read_label,
+    read_png_uint16,
+    write_image,
+)
+from kitti.geometry import Boxes3D
 from kitti.instances import Instances, box2d_columns
 from networks.box3d import Box3DConfig, Box3DNet
 from networks.idispnet import IDispNet, IDispNetConfig
@@ -19,7 +28,7 @@ from pipeline.catalog import Artifact, ArtifactError, MissingArtifactError
 from shape_prior.fitting import to_basis_frame
 from shape_prior.meshes import MeshReadError, read_mesh
 from shape_prior.pca import ShapeBasis
-from viz.previews import colorize, loss_curves, pseudo_gt_frame
+from viz.previews import colorize, detections_3d_frame, loss_curves, pseudo_gt_frame
 
 
 def kitti_root(dataset: Artifact) -> Path:
@@ -183,6 +192,33 @@ DETECTED_INSTANCES_SCHEMA = pa.schema(
     [("image_id", pa.string()), ("line", pa.int64()), ("status", pa.string()), ("reason", pa.string()),
      ("points", pa.int64()), ("mean_disparity", pa.float64()), ("median_depth", pa.float64()),
      ("score_2d", pa.float64())] + [(c, pa.float64()) for c in box2d_columns("left")])
+
+
+# A predicted 3D box in predict-box3d's tables: centre (rect frame), size, heading.
+BOX_COLUMNS = ("x", "y", "z", "h", "w", "l", "ry")
+
+
+def box3d_frame_preview(predicted: Artifact, png: Path, item: str | None = None, instance: str | None = None, *,
+                        clouds: str) -> None:
+    """The frame's GT and predicted 3D boxes on the left image and in a bird's-eye view with its
+    instance points from stage ``clouds`` (a preview for a person: it reads the labels, predict-box3d
+    never does)."""
+    frames = predicted.rows("frames")
+    if item is None:
+        if not frames:
+            raise ValueError(f"{predicted.ref}: no frame was predicted")
+        item = max(frames, key=lambda f: (f["boxes"], f["image_id"]))["image_id"]
+    elif item not in {f["image_id"] for f in frames}:
+        raise ValueError(f"{predicted.ref}: no frame {item!r}")
+    layout = KittiLayout(kitti_root(predicted.input("dataset")))
+    labels = read_label(layout.label_2(item)) if layout.label_2(item).exists() else []
+    gt = Boxes3D.from_labels([r for r in labels if r.type == "Car"]).array
+    rows = [r for r in predicted.rows("boxes", filters=[("image_id", "=", item)]) if r["status"] == "ok"]
+    pred = np.array([[r[k] for k in BOX_COLUMNS] for r in rows], float).reshape(-1, 7)
+    cloud_of = instance_clouds(predicted.input(clouds), item)
+    points = np.concatenate(list(cloud_of.values())) if cloud_of else np.zeros((0, 3))
+    detections_3d_frame(read_image(layout.image_2(item)), read_calib(layout.calib(item)), item, gt,
+                        pred, np.array([r["score"] for r in rows], float), points, png)
 
 
 def detected_rois(predicted: Artifact, image_ids: Sequence[str], min_score: float) -> dict[str, list[dict]]:

@@ -45,13 +45,13 @@ from kitti.formats import KittiLayout, read_calib, read_label, read_velodyne
 from kitti.geometry import Boxes3D, lidar_disparity
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
+from readers.outputs import box3d_frame_preview, kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
 from readers.outputs import frames as frames_of
-from readers.outputs import kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
-from stages.predict_box3d import frame_preview
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
 from viz.previews import bias_vs_depth, precision_recall, stack_pngs
 
-CODE_VERSION = 5
+# 6: the precision-recall legend moved under the axes (it hid the curves).
+CODE_VERSION = 6
 
 
 @dataclass(frozen=True)
@@ -247,7 +247,7 @@ def _frame_previews(ctx: StageContext, frames: list[dict], png: Path) -> list[st
     parts = []
     for image_id in ids:
         part = png.with_name(f".{image_id}.{png.name}")
-        frame_preview(predicted, part, image_id)
+        box3d_frame_preview(predicted, part, image_id, clouds="predict-idisp-detected")
         parts.append(part)
     if parts:
         stack_pngs(parts, png)

@@ -25,25 +25,29 @@ import zlib
 from collections import Counter
 from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
-from kitti.formats import KittiLayout, LabelRecord, format_label_line, read_calib, read_image, read_label
-from kitti.geometry import Boxes3D, alpha_from_ry
+from kitti.formats import LabelRecord, format_label_line
+from kitti.geometry import alpha_from_ry
 from kitti.instances import box2d_columns
 from networks.cloud_data import predict_boxes
 from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from readers.outputs import cached_box3d, image_ids_of_splits, instance_clouds, kitti_root, pseudo_gt_instances
-from viz.previews import detections_3d_frame
+from readers.outputs import (
+    BOX_COLUMNS,
+    box3d_frame_preview,
+    cached_box3d,
+    image_ids_of_splits,
+    instance_clouds,
+    pseudo_gt_instances,
+)
 
 CODE_VERSION = 2
-BOX_COLUMNS = ("x", "y", "z", "h", "w", "l", "ry")
 BOXES_SCHEMA = pa.schema([("image_id", pa.string()), ("line", pa.int64()), ("points", pa.int64()),
                           ("status", pa.string()), ("score", pa.float64()), ("predicted_iou", pa.float64())]
                          + [(k, pa.float64()) for k in BOX_COLUMNS])
@@ -166,27 +170,6 @@ def _predict(ctx: StageContext, ids: list[str], clouds: str, trained: str, oracl
     return rows
 
 
-def frame_preview(predicted: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
-    """The frame's GT and predicted 3D boxes on the left image and in a bird's-eye view with its
-    instance points (a preview for a person: it reads the labels, the stage never does)."""
-    frames = predicted.rows("frames")
-    if item is None:
-        if not frames:
-            raise ValueError(f"{predicted.ref}: no frame was predicted")
-        item = max(frames, key=lambda f: (f["boxes"], f["image_id"]))["image_id"]
-    elif item not in {f["image_id"] for f in frames}:
-        raise ValueError(f"{predicted.ref}: no frame {item!r}")
-    layout = KittiLayout(kitti_root(predicted.input("dataset")))
-    labels = read_label(layout.label_2(item)) if layout.label_2(item).exists() else []
-    gt = Boxes3D.from_labels([r for r in labels if r.type == "Car"]).array
-    rows = [r for r in predicted.rows("boxes", filters=[("image_id", "=", item)]) if r["status"] == "ok"]
-    pred = np.array([[r[k] for k in BOX_COLUMNS] for r in rows], float).reshape(-1, 7)
-    clouds = instance_clouds(predicted.input(CLOUDS_OF[predicted.stage]), item)
-    points = np.concatenate(list(clouds.values())) if clouds else np.zeros((0, 3))
-    detections_3d_frame(read_image(layout.image_2(item)), read_calib(layout.calib(item)), item, gt,
-                        pred, np.array([r["score"] for r in rows], float), points, png)
-
-
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     rows = sorted(rows, key=lambda r: r["image_id"])
     instances = [i for r in rows for i in r["instance_rows"]]
@@ -221,7 +204,7 @@ def box3d_prediction(name: str, clouds: str, trained: str, oracle: bool, descrip
         items=_items,
         process=partial(_process, clouds=clouds, trained=trained, oracle=oracle),
         finalize=_finalize,
-        preview=frame_preview,
+        preview=partial(box3d_frame_preview, clouds=clouds),
         chunk_size=25,
         unversioned=("batch_size",),
         description=description,

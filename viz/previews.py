@@ -467,26 +467,28 @@ def precision_recall(curves: list[tuple[str, np.ndarray, np.ndarray]], png: Path
                      size: tuple[int, int] = (680, 380)) -> None:
     """Precision-recall curves ``(name, recall, precision)`` on one 0..1 square, one colour each and a
     legend, as a PNG."""
-    w, h = size
+    # The legend goes in a band under the axes, where it cannot hide a curve.
+    w, plot_h = size
+    h = plot_h + 16 * len(curves) + 8
     img = np.full((h, w, 3), 255, np.uint8)
-    x0, x1, y0, y1 = 46, w - 14, h - 30, 28
-    cv2.putText(img, title, (x0, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+    x0, x1, y0, y1 = 46, w - 14, plot_h - 30, 40
+    cv2.putText(img, title, (x0, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
     cv2.rectangle(img, (x0, y1), (x1, y0), (200, 200, 200), 1)
     for v in (0.0, 0.5, 1.0):
         cv2.putText(img, f"{v:g}", (14, int(y0 + (y1 - y0) * v) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1)
-        cv2.putText(img, f"{v:g}", (int(x0 + (x1 - x0) * v) - 6, h - 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+        cv2.putText(img, f"{v:g}", (int(x0 + (x1 - x0) * v) - 6, plot_h - 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
                     (90, 90, 90), 1)
-    cv2.putText(img, "recall", ((x0 + x1) // 2 - 20, h - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
-    cv2.putText(img, "precision", (x0 + 4, y1 + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
+    cv2.putText(img, "recall", ((x0 + x1) // 2 - 20, plot_h - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
+    cv2.putText(img, "precision", (6, y1 - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
     colours = [(30, 90, 200), (220, 120, 20), (40, 160, 60), (180, 40, 160), (120, 120, 120)]
     for k, (name, recall, precision) in enumerate(curves):
         colour = colours[k % len(colours)]
         r, p = np.asarray(recall, float), np.asarray(precision, float)
         pts = np.stack([x0 + (x1 - x0) * r, y0 + (y1 - y0) * p], 1).round().astype(np.int32)
         cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
-        y = y1 + 34 + 16 * k
-        cv2.line(img, (x1 - 370, y - 4), (x1 - 350, y - 4), colour, 2)
-        cv2.putText(img, name[:56], (x1 - 344, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (30, 30, 30), 1, cv2.LINE_AA)
+        y = plot_h + 14 + 16 * k
+        cv2.line(img, (x0, y - 4), (x0 + 20, y - 4), colour, 2)
+        cv2.putText(img, name[:80], (x0 + 26, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (30, 30, 30), 1, cv2.LINE_AA)
     png.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(png), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
