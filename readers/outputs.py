@@ -4,7 +4,7 @@ damaged file is reported with its path by the handle."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -194,6 +194,20 @@ DETECTED_INSTANCES_SCHEMA = pa.schema(
      ("score_2d", pa.float64())] + [(c, pa.float64()) for c in box2d_columns("left")])
 
 
+def preview_item(artifact: Artifact, choices: list[dict], item: str | None, key: Callable[[dict], Any],
+                 known: set[str] | None = None) -> str:
+    """The frame a preview shows: ``item`` when it is among ``known`` (default: the ids of
+    ``choices``), else an error naming the version; with no ``item``, the first frame of ``choices``
+    with the largest ``key(row)``."""
+    if item is None:
+        if not choices:
+            raise ValueError(f"{artifact.ref}: no frame to preview")
+        return max(choices, key=key)["image_id"]
+    if item not in (known if known is not None else {f["image_id"] for f in choices}):
+        raise ValueError(f"{artifact.ref}: no frame {item!r}")
+    return item
+
+
 # A predicted 3D box in predict-box3d's tables: centre (rect frame), size, heading.
 BOX_COLUMNS = ("x", "y", "z", "h", "w", "l", "ry")
 
@@ -203,13 +217,7 @@ def box3d_frame_preview(predicted: Artifact, png: Path, item: str | None = None,
     """The frame's GT and predicted 3D boxes on the left image and in a bird's-eye view with its
     instance points from stage ``clouds`` (a preview for a person: it reads the labels, predict-box3d
     never does)."""
-    frames = predicted.rows("frames")
-    if item is None:
-        if not frames:
-            raise ValueError(f"{predicted.ref}: no frame was predicted")
-        item = max(frames, key=lambda f: (f["boxes"], f["image_id"]))["image_id"]
-    elif item not in {f["image_id"] for f in frames}:
-        raise ValueError(f"{predicted.ref}: no frame {item!r}")
+    item = preview_item(predicted, predicted.rows("frames"), item, lambda f: (f["boxes"], f["image_id"]))
     layout = KittiLayout(kitti_root(predicted.input("dataset")))
     labels = read_label(layout.label_2(item)) if layout.label_2(item).exists() else []
     gt = Boxes3D.from_labels([r for r in labels if r.type == "Car"]).array

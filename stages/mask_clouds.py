@@ -38,6 +38,7 @@ from readers.outputs import (
     image_ids_of_splits,
     kitti_root,
     load_disparity,
+    preview_item,
 )
 from readers.sections import DetectedRoIParams
 from synthetic.exact_gt import has_exact_gt, read_disparity_gt
@@ -147,12 +148,7 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
 def _preview(clouds: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
     """The left image with each detected instance's points coloured by depth (projected back)."""
     frames = [f for f in clouds.rows("frames") if f["status"] == "ok"]
-    if item is None:
-        if not frames:
-            raise ValueError(f"{clouds.ref}: no frame has clouds")
-        item = max(frames, key=lambda f: (f["points"], f["image_id"]))["image_id"]
-    elif item not in {f["image_id"] for f in frames}:
-        raise ValueError(f"{clouds.ref}: no frame {item!r} with clouds")
+    item = preview_item(clouds, frames, item, lambda f: (f["points"], f["image_id"]))
     layout = KittiLayout(kitti_root(clouds.input("dataset")))
     image = read_image(layout.image_2(item))
     calib = read_calib(layout.calib(item))

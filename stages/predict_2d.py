@@ -39,7 +39,7 @@ from networks.smrcnn_data import batch_inputs, box_scale, network_size, resize_i
 from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from readers.outputs import cached_detector, image_ids_of_splits, kitti_root
+from readers.outputs import cached_detector, image_ids_of_splits, kitti_root, preview_item
 from viz.previews import stereo_detections_frame
 
 CODE_VERSION = 1
@@ -151,13 +151,8 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
 
 def _preview(predicted: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
     frames = predicted.rows("frames")
-    if item is None:
-        ok = [f for f in frames if f["status"] == "ok"]
-        if not ok:
-            raise ValueError(f"{predicted.ref}: no frame was predicted")
-        item = max(ok, key=lambda f: f["detections"])["image_id"]
-    elif item not in {f["image_id"] for f in frames}:
-        raise ValueError(f"{predicted.ref}: no frame {item!r}")
+    item = preview_item(predicted, [f for f in frames if f["status"] == "ok"], item, lambda f: f["detections"],
+                        known={f["image_id"] for f in frames})
     layout = KittiLayout(kitti_root(predicted.input("dataset")))
     dets = Instances.from_table(predicted.table("detections", filters=[("image_id", "=", item)]))
     masks = predicted.read("masks", item, read_png_uint16)

@@ -52,6 +52,7 @@ from readers.outputs import (
     image_ids_of_splits,
     kitti_root,
     load_pseudo_gt,
+    preview_item,
     pseudo_gt_instances,
 )
 from readers.sections import DetectedRoIParams
@@ -218,12 +219,7 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
 
 def _preview(predictions: Artifact, png: Path, item: str | None = None, instance: str | None = None) -> None:
     frames = [f for f in predictions.rows("frames") if f.get("status", "ok") == "ok"]
-    if item is None:
-        if not frames:
-            raise ValueError(f"{predictions.ref}: no frame was predicted")
-        item = max(frames, key=lambda r: r["rois"])["image_id"]
-    elif item not in {r["image_id"] for r in frames}:
-        raise ValueError(f"{predictions.ref}: no frame {item!r}")
+    item = preview_item(predictions, frames, item, lambda f: f["rois"])
     image = read_image(KittiLayout(kitti_root(predictions.input("dataset"))).image_2(item))
     disp = predictions.npz("predictions", item)["disparity"]
     over = np.where((disp > 0)[..., None], colorize(disp, invalid=disp <= 0), image // 2)
