@@ -7,6 +7,7 @@ anything runs. Running a target runs each missing ancestor first; complete versi
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import multiprocessing
 import os
@@ -41,6 +42,11 @@ from pipeline.store import (
 CHUNK_SIZE_SECTION = "chunk_size"
 
 
+def part_fingerprint(obj: Any) -> str:
+    """Short hash of a JSON-able object (canonical key order)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
+
+
 class OptionError(ValueError):
     """A run option the user gave is not valid (``--workers 0``, ``--shard 3/2``)."""
 
@@ -53,6 +59,11 @@ class Resolved:
     inputs: dict[str, str]  # upstream stage -> version
     reads: dict[str, Any]  # other sections this stage reads
     fingerprint: str | None
+    # What the version hashes for each upstream: its version, or for an upstream whose parts this
+    # stage reads (Stage.reads_parts), a key of that upstream's code, params and those parts.
+    input_keys: dict[str, str] = field(default_factory=dict)
+    parts: dict[str, str] | None = None  # this stage's own part fingerprints (Stage.parts)
+    read_parts: dict[str, list[str]] = field(default_factory=dict)  # upstream -> parts it reads
 
 
 @dataclass(frozen=True)
@@ -138,11 +149,36 @@ class Pipeline:
         params = self.config[st.section]
         inputs = {up: self.resolve(up).version for up in st.upstream_for(self.config)}
         reads = {sec: self._versioned_section(sec) for sec in st.reads}
-        fingerprint = st.fingerprint(params) if st.fingerprint else None
-        version = version_id(st.name, st.versioned_keys(params), inputs, fingerprint, st.code_version, reads)
-        res = Resolved(st, version, params, inputs, reads, fingerprint)
+        parts = st.parts(params) if st.parts else None
+        if parts is not None:
+            fingerprint: str | None = part_fingerprint(parts)
+        else:
+            fingerprint = st.fingerprint(params) if st.fingerprint else None
+        input_keys, read_parts = dict(inputs), {}
+        for up, names in st.reads_parts.items():
+            if up not in inputs:
+                raise ValueError(f"stage {name}: reads_parts names {up!r}, which is not upstream of it")
+            key = self._parts_key(up, names)
+            if key is not None:
+                input_keys[up], read_parts[up] = key, sorted(names)
+        version = version_id(st.name, st.versioned_keys(params), input_keys, fingerprint, st.code_version, reads)
+        res = Resolved(st, version, params, inputs, reads, fingerprint, input_keys, parts, read_parts)
         self._resolved[name] = res
         return res
+
+    def _parts_key(self, up: str, names: Sequence[str]) -> str | None:
+        """The key that stands for ``up`` in a reader of its parts ``names`` only: ``up``'s
+        code version, versioned params, own input keys and those parts' fingerprints. None where
+        ``up`` has no parts for this profile (a synthetic root): the reader keys on its version."""
+        res = self.resolve(up)
+        if res.parts is None:
+            return None
+        unknown = sorted(set(names) - set(res.parts))
+        if unknown:
+            raise ValueError(f"stage {up} has no parts {unknown}; its parts: {', '.join(sorted(res.parts))}")
+        key = {"code_version": res.stage.code_version, "params": res.stage.versioned_keys(res.params),
+               "inputs": res.input_keys, "reads": res.reads, "parts": {n: res.parts[n] for n in sorted(names)}}
+        return "parts:" + part_fingerprint(key)
 
     def _versioned_section(self, section: str) -> dict:
         """A section as another stage reading it sees it: without its owner's unversioned keys."""
@@ -398,6 +434,8 @@ class Pipeline:
             "inputs": res.inputs,
             "reads": res.reads,
             "fingerprint": res.fingerprint,
+            "parts": res.parts,
+            "read_parts": res.read_parts,
             "created": now_iso(),
             "wall_seconds": round(wall, 3),
             "work_seconds": round(work, 3),

@@ -65,7 +65,12 @@ class Stage:
     ``upstream`` may be a tuple or a function of the loaded config (a stage whose inputs depend on
     a parameter, e.g. ``dataset`` reads synth-data only when no real KITTI root is given).
     ``fingerprint`` returns a content fingerprint of any external input (a KITTI root, a CAD
-    folder) so that the version id changes when that input does.
+    folder) so that the version id changes when that input does. A stage whose external input
+    splits into parts that different readers need (a KITTI root's images, calib, labels) gives
+    ``parts`` instead: one content fingerprint per part, all of them in its own version. A stage
+    downstream that reads only some of them names them in ``reads_parts`` ({upstream: parts}): its
+    version then depends on that upstream's code, params and those parts, not on the upstream's
+    version, so a label edit leaves a stage that reads only images and calib as it is.
     """
 
     name: str
@@ -80,6 +85,8 @@ class Stage:
     process: Callable[[StageContext, list[str]], list[dict]] | None = None
     finalize: Callable[[StageContext, list[dict]], dict] | None = None
     fingerprint: Callable[[Any], str | None] | None = None
+    parts: Callable[[Any], dict[str, str] | None] | None = None
+    reads_parts: Mapping[str, Sequence[str]] = field(default_factory=dict)
     preview: Callable[..., None] | None = None  # preview(artifact, png_path, item=, instance=)
     # Items per chunk when the profile's [chunk_size] section names none for this stage's section.
     chunk_size: int = 8
@@ -100,6 +107,10 @@ class Stage:
         check_outputs(self.name, self.outputs)
         if not dataclasses.is_dataclass(self.params_cls):
             raise ValueError(f"stage {self.name}: params_cls must be a dataclass")
+        if self.parts is not None and self.fingerprint is not None:
+            raise ValueError(f"stage {self.name}: give fingerprint or parts, not both")
+        if any(not names for names in self.reads_parts.values()):
+            raise ValueError(f"stage {self.name}: reads_parts names an upstream without parts")
         if self.chunk_size < 1:
             raise ValueError(f"stage {self.name}: chunk size must be >= 1")
         unknown = set(self.unversioned) - {f.name for f in dataclasses.fields(self.params_cls)}

@@ -4,7 +4,10 @@ The root is the synthetic world of ``synth-data`` when ``dataset.root`` is empty
 object folder (``training/{image_2,image_3,calib,label_2,velodyne}``, ``ImageSets/*.txt``). Each
 frame is parsed once here; a frame that cannot be read (a malformed label line, a missing calib, a
 truncated PNG) gets status ``error`` and a message naming the file, line and field, and the stage
-goes on. Later stages read ``frames.parquet`` and skip frames whose status is not ``ok``.
+goes on. Later stages read ``frames.parquet`` and skip frames whose status is not ``ok``, except a
+stage that reads only some parts of the root (init-disparity: the images), which checks those
+itself. On a real root the version hashes one content fingerprint per part (images, calib,
+labels, velodyne, splits, other: ``root_parts``), and such a stage depends on its parts only.
 
 Output: ``dataset.json`` (where the root is), ``frames.parquet``, ``objects.parquet`` (every label
 line with its KITTI difficulty).
@@ -40,10 +43,19 @@ def _upstream(config) -> tuple[str, ...]:
     return () if config["dataset"].root else ("synth-data",)
 
 
-def fingerprint_root(params: DatasetParams) -> str | None:
-    """Content fingerprint of a real KITTI root: every file's relative path and size, plus the bytes
-    of the small text files (labels, calib, splits), where edits are likely. Images and LiDAR are
-    covered by their sizes only, which keeps this to seconds for all of KITTI."""
+# Which part of a KITTI root a file belongs to, by its folder (``Stage.parts``): a stage that reads
+# only some parts (init-disparity: the pair and its calib) keeps its version when another changes.
+ROOT_PARTS = {"training/image_2": "images", "training/image_3": "images", "training/calib": "calib",
+              "training/label_2": "labels", "training/velodyne": "velodyne", "ImageSets": "splits"}
+OTHER_PART = "other"
+
+
+def root_parts(params: DatasetParams) -> dict[str, str] | None:
+    """Content fingerprints of a real KITTI root, one per part (``ROOT_PARTS``, the rest under
+    ``other``): every file's relative path and size, plus the bytes of the small text files (labels,
+    calib, splits), where edits are likely. Images and LiDAR are covered by their sizes only, which
+    keeps this to seconds for all of KITTI. None for the synthetic world (synth-data's version
+    covers it)."""
     if not params.root:
         return None
     root = Path(params.root).resolve()
@@ -51,7 +63,7 @@ def fingerprint_root(params: DatasetParams) -> str | None:
         # Checked here, not when the profile loads, so commands that never read the root
         # (synth-data, say) work while it is not mounted.
         raise ConfigError(f"dataset.root {params.root!r} is not a directory")
-    h = hashlib.sha256()
+    hashes = {part: hashlib.sha256() for part in (*sorted(set(ROOT_PARTS.values())), OTHER_PART)}
     seen: set[Path] = set()
     for sub in ("training", "ImageSets"):
         base = root / sub
@@ -68,10 +80,13 @@ def fingerprint_root(params: DatasetParams) -> str | None:
             for fname in sorted(filenames):
                 path = Path(dirpath) / fname
                 rel = path.relative_to(root).as_posix()
+                folder = rel.rsplit("/", 1)[0]
+                h = hashes[next((p for f, p in ROOT_PARTS.items() if folder == f or folder.startswith(f + "/")),
+                                OTHER_PART)]
                 h.update(f"{rel}\0{path.stat().st_size}\0".encode())
                 if path.suffix == ".txt":
                     h.update(path.read_bytes())
-    return h.hexdigest()[:16]
+    return {part: h.hexdigest()[:16] for part, h in hashes.items()}
 
 
 OUTPUTS = (
@@ -198,7 +213,7 @@ STAGE = Stage(
     items=_items,
     process=_process,
     finalize=_finalize,
-    fingerprint=fingerprint_root,
+    parts=root_parts,
     preview=_preview,
     chunk_size=50,
     description="Validate and index the KITTI root (synthetic, or dataset.root) for every later stage.",

@@ -1,7 +1,8 @@
 """``init-disparity``: the full-frame left disparity that the LiDAR-free pseudo-GT ("pob") lifts to points.
 
-Per frame of the dataset (frames whose dataset status is not ``ok`` get a ``skipped`` row carrying the
-dataset's error), either
+Per frame the dataset lists, whatever its dataset status (the stage reads only the images, and
+its version depends on that part of a real root only: a label or calib edit keeps its maps),
+either
 
 * ``source = ""``: OpenCV SGBM on the rectified pair (``kitti.stereo.sgbm_disparity``), and with
   ``lr_check`` a left-right consistency check against the right view's SGBM disparity
@@ -33,7 +34,7 @@ import pyarrow as pa
 from fileio.arrays import write_table
 from kitti.formats import KittiFormatError, KittiLayout, read_image, read_png_uint16, write_png_uint16
 from kitti.stereo import left_right_check, sgbm_disparity, sgbm_disparity_right
-from pipeline.catalog import Artifact, Output
+from pipeline.catalog import Output
 from pipeline.config import ConfigError
 from pipeline.stage import Stage, StageContext
 from readers.outputs import disparity_preview, kitti_root
@@ -105,21 +106,22 @@ OUTPUTS = (
 )
 
 
-def _dataset_frames(dataset: Artifact) -> dict[str, dict]:
-    rows = dataset.rows("frames", columns=["image_id", "status", "error", "width", "height", "has_image_3"])
-    return {r["image_id"]: r for r in rows}
-
-
 def _items(ctx: StageContext) -> list[str]:
-    return list(_dataset_frames(ctx.inputs["dataset"]))
+    # Every frame the dataset lists, whatever its status: the stage reads only the images (its
+    # version keys on that part of the root, Stage.reads_parts) and checks them itself, so a bad
+    # label or a missing calib, which SGBM never reads, does not cost the frame its map.
+    return [r["image_id"] for r in ctx.inputs["dataset"].rows("frames", columns=["image_id"])]
 
 
 def _from_sgbm(params: InitDisparityParams, layout: KittiLayout, image_id: str,
-               frame: dict) -> tuple[np.ndarray, float]:
+               left: np.ndarray) -> tuple[np.ndarray, float]:
     """(uint16 KITTI map, lr_rejected fraction) computed from the stereo pair."""
-    if not frame["has_image_3"]:
+    if not layout.image_3(image_id).exists():
         raise FileNotFoundError(f"{layout.image_3(image_id)}: no right image, SGBM needs the pair")
-    left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
+    right = read_image(layout.image_3(image_id))
+    if right.shape != left.shape:
+        raise KittiFormatError(layout.image_3(image_id), f"size {right.shape[1]}x{right.shape[0]} differs from "
+                                                         f"image_2's {left.shape[1]}x{left.shape[0]}", field="image")
     disp = sgbm_disparity(left, right, **params.sgbm_kwargs())
     rejected = 0.0
     if params.lr_check:
@@ -130,36 +132,33 @@ def _from_sgbm(params: InitDisparityParams, layout: KittiLayout, image_id: str,
     return np.round(disp * 256.0).astype(np.uint16), rejected
 
 
-def _from_source(params: InitDisparityParams, image_id: str, frame: dict) -> np.ndarray:
+def _from_source(params: InitDisparityParams, image_id: str, left: np.ndarray) -> np.ndarray:
     path = Path(params.source).resolve() / f"{image_id}.png"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such disparity map")
     raw = read_png_uint16(path)  # the integer map, copied bit for bit
-    if raw.shape != (frame["height"], frame["width"]):
+    if raw.shape != left.shape[:2]:
         raise KittiFormatError(path, f"size {raw.shape[1]}x{raw.shape[0]} differs from image_2's "
-                                     f"{frame['width']}x{frame['height']}")
+                                     f"{left.shape[1]}x{left.shape[0]}")
     return raw
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     params: InitDisparityParams = ctx.params
-    frames = _dataset_frames(ctx.inputs["dataset"])
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     rows = []
     for image_id in ids:
-        frame = frames[image_id]
-        row = {"image_id": image_id, "status": "ok", "error": "", "width": int(frame["width"] or 0),
-               "height": int(frame["height"] or 0), "density": 0.0, "lr_rejected": 0.0, "seconds": 0.0}
+        row = {"image_id": image_id, "status": "ok", "error": "", "width": 0, "height": 0, "density": 0.0,
+               "lr_rejected": 0.0, "seconds": 0.0}
         rows.append(row)
-        if frame["status"] != "ok":
-            row["status"], row["error"] = "skipped", f"dataset status {frame['status']}: {frame['error']}"
-            continue
         start = time.perf_counter()
         try:
+            left = read_image(layout.image_2(image_id))
+            row["height"], row["width"] = int(left.shape[0]), int(left.shape[1])
             if params.source:
-                raw, rejected = _from_source(params, image_id, frame), 0.0
+                raw, rejected = _from_source(params, image_id, left), 0.0
             else:
-                raw, rejected = _from_sgbm(params, layout, image_id, frame)
+                raw, rejected = _from_sgbm(params, layout, image_id, left)
             write_png_uint16(ctx.output("disparity", image_id), raw)
         except FileNotFoundError as err:
             row["status"], row["error"] = "missing", str(err)
@@ -185,7 +184,7 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
     def mean(key: str) -> float:
         return float(np.mean([r[key] for r in ok])) if ok else float("nan")
 
-    counts = {s: sum(1 for r in rows if r["status"] == s) for s in ("ok", "skipped", "missing", "error")}
+    counts = {s: sum(1 for r in rows if r["status"] == s) for s in ("ok", "missing", "error")}
     return {
         "source": "dir" if ctx.params.source else "sgbm",
         "frames": len(rows),
@@ -202,6 +201,8 @@ STAGE = Stage(
     params_cls=InitDisparityParams,
     code_version=CODE_VERSION,
     upstream=("dataset",),
+    # The images only: a label, calib or LiDAR edit keeps this version and its SGBM maps.
+    reads_parts={"dataset": ("images",)},
     outputs=OUTPUTS,
     items=_items,
     process=_process,

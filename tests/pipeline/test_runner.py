@@ -77,6 +77,7 @@ def make(tmp_path: Path, n_items: int = 10, scale: float = 1.0, offset: float = 
 def _reset() -> None:
     FAIL_AT.clear()
     CALLS.clear()
+    PARTS.clear()
 
 
 def test_run_publishes_manifest_latest_and_reuses(tmp_path: Path) -> None:
@@ -255,3 +256,75 @@ def test_merge_without_any_shard_run_says_so(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="nothing to merge"):
         pipe.run("source", RunOptions(merge=True))
     assert not list(pipe.store.stage_dir("source").glob(".partial-*"))
+
+
+# -- versions at the grain a stage reads (Stage.parts / reads_parts) -----------------------------
+PARTS: dict[str, str] = {}  # the toy source's external input, one fingerprint per part
+
+
+def _parts_stages(reader_parts: tuple[str, ...] = ("a",)) -> list[Stage]:
+    source = Stage("source", "source", SourceParams, 1, (), outputs=SOURCE_OUTPUTS, items=_items, process=_process,
+                   finalize=_finalize, parts=lambda params: dict(PARTS) if PARTS else None)
+    part_reader = Stage("sum", "sum", SumParams, 1, ("source",), outputs=(Output("sum", "sum.txt", "text"),),
+                        run=_sum_run, reads_parts={"source": reader_parts})
+    whole_reader = Stage("whole", "sum", SumParams, 1, ("source",), outputs=(Output("sum", "sum.txt", "text"),),
+                         run=_sum_run)
+    return [source, part_reader, whole_reader]
+
+
+def _parts_versions(tmp_path: Path, scale: float = 1.0, reader_parts: tuple[str, ...] = ("a",)) -> dict[str, str]:
+    cfg = Config("test", {"source": SourceParams(4, scale), "sum": SumParams(0.0)})
+    pipe = Pipeline(_parts_stages(reader_parts), cfg, Store(tmp_path / "artifacts"))
+    return {name: pipe.resolve(name).version for name in ("source", "sum", "whole")}
+
+
+def test_a_reader_of_some_parts_keeps_its_version_when_another_part_changes(tmp_path: Path) -> None:
+    PARTS.update(a="1", b="1")
+    before = _parts_versions(tmp_path)
+    PARTS["b"] = "2"
+    after_b = _parts_versions(tmp_path)
+    assert after_b["source"] != before["source"] and after_b["whole"] != before["whole"]
+    assert after_b["sum"] == before["sum"]  # reads part a only
+    PARTS["a"] = "2"
+    after_a = _parts_versions(tmp_path)
+    assert after_a["sum"] != after_b["sum"]
+    # The upstream's own params and code still count: they change what every part turns into.
+    assert _parts_versions(tmp_path, scale=2.0)["sum"] != after_a["sum"]
+
+
+def test_without_parts_a_reader_keys_on_the_upstream_version(tmp_path: Path) -> None:
+    PARTS.clear()  # parts() gives None (the synthetic world): the whole version counts
+    one, two = _parts_versions(tmp_path), _parts_versions(tmp_path, scale=2.0)
+    assert one["sum"] != two["sum"]
+    cfg = Config("test", {"source": SourceParams(4, 1.0), "sum": SumParams(0.0)})
+    pipe = Pipeline(_parts_stages(), cfg, Store(tmp_path / "artifacts"))
+    pipe.run("sum", RunOptions(quiet=True))
+    manifest = pipe.artifact("sum").manifest
+    assert manifest["read_parts"] == {} and manifest["inputs"] == {"source": pipe.resolve("source").version}
+
+
+def test_parts_are_recorded_and_a_reused_reader_is_up_to_date(tmp_path: Path) -> None:
+    PARTS.update(a="1", b="1")
+    cfg = Config("test", {"source": SourceParams(4, 1.0), "sum": SumParams(0.0)})
+    pipe = Pipeline(_parts_stages(), cfg, Store(tmp_path / "artifacts"))
+    assert pipe.run("sum", RunOptions(quiet=True))[-1].status == "published"
+    assert pipe.artifact("source").manifest["parts"] == {"a": "1", "b": "1"}
+    assert pipe.artifact("sum").manifest["read_parts"] == {"source": ["a"]}
+    PARTS["b"] = "2"
+    pipe = Pipeline(_parts_stages(), cfg, Store(tmp_path / "artifacts"))
+    results = pipe.run("sum", RunOptions(quiet=True))
+    assert [r.status for r in results] == ["published", "up to date"]  # a new source, the same sum
+
+
+def test_reads_parts_errors_name_the_stage_and_the_parts(tmp_path: Path) -> None:
+    PARTS.update(a="1")
+    with pytest.raises(ValueError, match=r"no parts \['z'\]; its parts: a"):
+        _parts_versions(tmp_path, reader_parts=("z",))
+    cfg = Config("test", {"source": SourceParams(4, 1.0), "sum": SumParams(0.0)})
+    orphan = Stage("sum", "sum", SumParams, 1, (), outputs=(Output("sum", "sum.txt", "text"),), run=_sum_run,
+                   reads_parts={"source": ("a",)})
+    with pytest.raises(ValueError, match="not upstream of it"):
+        Pipeline([_parts_stages()[0], orphan], cfg, Store(tmp_path / "artifacts")).resolve("sum")
+    with pytest.raises(ValueError, match="fingerprint or parts"):
+        Stage("x", "sum", SumParams, 1, (), outputs=(Output("sum", "sum.txt", "text"),), run=_sum_run,
+              fingerprint=lambda p: "f", parts=lambda p: {"a": "1"})

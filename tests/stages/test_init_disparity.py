@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import tiny_pipeline
 
-from kitti.formats import read_image, read_png_uint16, write_disparity_png, write_png_uint16
+from kitti.formats import read_image, read_png_uint16, write_disparity_png, write_image, write_png_uint16
 from pipeline.catalog import Artifact
 from pipeline.runner import Pipeline, RunOptions
 from readers.outputs import kitti_root, load_disparity
@@ -148,15 +148,75 @@ def test_missing_source_folder_is_a_config_error(store_copy: Path, tmp_path: Pat
         tiny_pipeline(store_copy, (f"init_disparity.source={tmp_path / 'nope'}",)).resolve("init-disparity")
 
 
-def test_real_frames_without_a_right_image_and_a_bad_dataset_frame(kitti_fixtures: Path, tmp_path: Path) -> None:
+def test_real_frames_without_a_right_image_or_a_calib(kitti_fixtures: Path, tmp_path: Path) -> None:
     root = tmp_path / "kitti"
     shutil.copytree(kitti_fixtures, root)
     for p in root.rglob("*"):
         p.chmod(0o755 if p.is_dir() else 0o644)
-    (root / "training" / "calib" / "000004.txt").unlink()  # the dataset stage marks it an error
-    _, out = run_stage(tmp_path / "artifacts", f"dataset.root={root}")
+    (root / "training" / "calib" / "000004.txt").unlink()  # a dataset error, but SGBM never reads calib
+    pipe, out = run_stage(tmp_path / "artifacts", f"dataset.root={root}")
+    assert {r["image_id"]: r["status"] for r in pipe.artifact("dataset").rows("frames")}["000004"] == "error"
     rows = frames_of(out)
-    assert rows["000004"]["status"] == "skipped" and "000004.txt" in rows["000004"]["error"]
-    others = [r for i, r in rows.items() if i != "000004"]
-    assert others and all(r["status"] == "missing" and "image_3" in r["error"] for r in others)
+    assert rows and all(r["status"] == "missing" and "image_3" in r["error"] for r in rows.values())
     assert out.items("disparity") == []
+
+
+def _real_root_with_pairs(fixtures: Path, root: Path, frames: int = 2) -> list[str]:
+    """The real fixture frames, each given a right view (its left image moved 6 px: SGBM finds a
+    plane at disparity 6), trimmed to ``frames`` frames to keep SGBM short."""
+    shutil.copytree(fixtures, root)
+    for p in root.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    ids = sorted(p.stem for p in (root / "training" / "image_2").glob("*.png"))
+    for image_id in ids[frames:]:
+        for folder, ext in (("image_2", "png"), ("calib", "txt"), ("label_2", "txt"), ("velodyne", "bin")):
+            (root / "training" / folder / f"{image_id}.{ext}").unlink(missing_ok=True)
+    (root / "training" / "image_3").mkdir()
+    for image_id in ids[:frames]:
+        left = read_image(root / "training" / "image_2" / f"{image_id}.png")
+        write_image(root / "training" / "image_3" / f"{image_id}.png", np.roll(left, -6, axis=1))
+    return ids[:frames]
+
+
+def test_a_label_or_calib_edit_keeps_the_maps_an_image_edit_does_not(kitti_fixtures: Path, tmp_path: Path) -> None:
+    """init-disparity reads only the images of a real root: its version follows their content,
+    while the dataset and every stage that reads labels (fit-shapes) get new versions."""
+    root = tmp_path / "kitti"
+    first, second = _real_root_with_pairs(kitti_fixtures, root)
+    store = tmp_path / "artifacts"
+
+    def versions() -> dict[str, str]:
+        pipe = tiny_pipeline(store, (f"dataset.root={root}",))
+        return {name: pipe.resolve(name).version for name in ("dataset", "init-disparity", "fit-shapes")}
+
+    pipe, out = run_stage(store, f"dataset.root={root}")
+    assert [r["status"] for r in frames_of(out).values()] == ["ok", "ok"]
+    assert out.manifest["read_parts"] == {"dataset": ["images"]}
+    assert set(pipe.artifact("dataset").manifest["parts"]) >= {"images", "calib", "labels", "velodyne"}
+    before = versions()
+
+    label = root / "training" / "label_2" / f"{first}.txt"
+    label.write_text(label.read_text() + "DontCare -1 -1 -10 0.0 0.0 10.0 10.0 -1 -1 -1 -1000 -1000 -1000 -10\n")
+    after_label = versions()
+    assert after_label["dataset"] != before["dataset"] and after_label["fit-shapes"] != before["fit-shapes"]
+    assert after_label["init-disparity"] == before["init-disparity"]
+    pipe = tiny_pipeline(store, (f"dataset.root={root}",))
+    assert [r.status for r in pipe.run("init-disparity", RunOptions(quiet=True))] == ["published", "up to date"]
+
+    # A malformed label makes the frame a dataset error; its map, made from the images, stays.
+    label.write_text("Car 0.00 0 oops\n")
+    pipe = tiny_pipeline(store, (f"dataset.root={root}",))
+    assert pipe.resolve("init-disparity").version == before["init-disparity"]
+    pipe.run("dataset", RunOptions(quiet=True))
+    dataset_rows = {r["image_id"]: r for r in pipe.artifact("dataset").rows("frames")}
+    assert dataset_rows[first]["status"] == "error" and f"{first}.txt" in dataset_rows[first]["error"]
+    assert frames_of(pipe.artifact("init-disparity"))[first]["status"] == "ok"
+
+    calib = root / "training" / "calib" / f"{second}.txt"
+    calib.write_text(calib.read_text().replace("P2:", "P2: ", 1))
+    after_calib = versions()
+    assert after_calib["init-disparity"] == before["init-disparity"] and after_calib["dataset"] != after_label["dataset"]
+
+    right = root / "training" / "image_3" / f"{second}.png"
+    write_image(right, np.roll(read_image(right), -2, axis=1)[:-2])  # other pixels, other size
+    assert versions()["init-disparity"] != before["init-disparity"]
