@@ -1,6 +1,8 @@
 """Benchmarks (``make bench``): speed and quality figures written as JSON artifacts, never timed tests."""
 from __future__ import annotations
 
+import json
+import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -589,7 +591,127 @@ def infer_runtime(pipe, n_frames: int = 10, threads: int = 2) -> dict:
             "idispnet_speedup_over_full_frame": round(full / mean["idispnet"], 2) if mean["idispnet"] else None}
 
 
-BENCHMARKS: dict[str, Callable] = {"infer-runtime": infer_runtime, "smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
+# One training through networks.tasks.launch in a fresh process: the OpenMP settings of its
+# environment are the ones libgomp reads when torch loads, as for a user's `disprcnn train-*`.
+_CONTENTION_CHILD = """
+import json, sys, time
+from pathlib import Path
+import torch
+import pyarrow.parquet as pq
+from networks.tasks import _task_from_payload, launch
+from networks.training import TrainSchedule
+spec = json.loads(sys.argv[1])
+task = _task_from_payload(torch.load(spec["payload"], weights_only=True))
+schedule = TrainSchedule(steps=spec["steps"], batch_size=spec["batch"], lr=1e-4, warmup_steps=0, weight_decay=0.0,
+                         min_lr_ratio=1.0, checkpoint_every=1000, log_every=1, val_every=0)
+t0 = time.perf_counter()
+summary = launch(task, schedule, Path(spec["out"]), progress=False, threads=spec["threads"])
+wall = time.perf_counter() - t0
+seconds = [r["seconds"] for r in pq.read_table(Path(spec["out"]) / "log.parquet").to_pylist()]
+print(json.dumps({"wall": wall, "step_seconds": [b - a for a, b in zip(seconds, seconds[1:])],
+                  "start": summary.get("wait_policy_at_start", "default"),
+                  "switches": summary.get("wait_policy_switches")}))
+"""
+
+# A competitor as the issue measured it: one single-threaded process that never sleeps.
+_BUSY_LOOP = "while True:\n    pass\n"
+
+
+def _contention_payloads(pipe, directory: Path, smrcnn_steps: int, idisp_steps: int) -> dict[str, tuple[Path, int, int]]:
+    """The two trainings the issue measured, as torchrun-style payloads: the stereo detector on
+    the profile's first train frames, iDispNet on RoIs of the profile's size (random pixels: a
+    step's cost does not depend on them). name -> (payload, batch, steps)."""
+    import torch
+
+    from networks.idispnet import IDispNetConfig
+    from networks.instance_data import RoISet
+    from networks.tasks import RoITask, StereoDetectionTask, _payload
+    from readers.outputs import frames_of_split
+    from stages.train_smrcnn import resolve_bf16, training_frames
+
+    pipe.run("render-pseudo-gt")
+    dataset, render = pipe.artifact("dataset"), pipe.artifact("render-pseudo-gt")
+    sm_config, sm_training = pipe.config["smrcnn"], pipe.config["train_smrcnn"]
+    sm_batch = sm_training.batch_size
+    frames = frames_of_split(dataset, "train")[:sm_batch * (smrcnn_steps + 1)]
+    train_set, _ = training_frames(dataset, render, frames, sm_config.image_scale)
+    bf16 = resolve_bf16(sm_training.bf16)
+    idisp_config: IDispNetConfig = pipe.config["idispnet"]
+    idisp_batch, size = pipe.config["train_idisp"].batch_size, idisp_config.roi_size
+    n = idisp_batch * (idisp_steps + 1)
+    gen = torch.Generator().manual_seed(0)
+    rois = RoISet(torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8, generator=gen),
+                  torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8, generator=gen),
+                  idisp_config.min_disp / 2 + torch.rand((n, size, size), generator=gen) * (idisp_config.max_disp - idisp_config.min_disp) / 2,
+                  torch.ones((n, size, size), dtype=torch.bool), torch.ones(n, dtype=torch.float64), [{}] * n)
+    tasks = {"train-smrcnn": (StereoDetectionTask(sm_config, train_set, 0.0, bf16), sm_batch, smrcnn_steps),
+             "train-idisp": (RoITask(idisp_config, rois, RoISet.empty(size), 0.0), idisp_batch, idisp_steps)}
+    out = {}
+    for name, (task, batch, steps) in tasks.items():
+        path = directory / f"{name}.pt"
+        torch.save(_payload(task), path)
+        out[name] = (path, batch, steps)
+    return out
+
+
+def training_contention(pipe, smrcnn_steps: int = 12, idisp_steps: int = 24, threads: int = 2) -> dict:
+    """Seconds per training step of the stereo detector and of iDispNet (the profile's sizes and
+    batches, ``threads`` as the demo trains) through ``networks.tasks.launch``, each run in a fresh
+    process: on the idle machine and beside one busy single-threaded process that starts before it,
+    *before* (``DISPRCNN_ADAPTIVE_WAIT=0``: libgomp's default wait policy throughout) and *after*
+    (the policy chosen by the load, ``networks.contention``). Median step after the first; the
+    wall time includes the process start and any hand-over. Run it on an otherwise idle machine."""
+    import subprocess
+    import sys
+    import tempfile
+
+    from networks.contention import ADAPTIVE_ENV
+
+    repo = Path(__file__).resolve().parents[1]
+    base_env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", ADAPTIVE_ENV)}
+    base_env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(repo), base_env.get("PYTHONPATH")]))
+    result: dict = {"cpus": os.cpu_count(), "threads": threads, "competitor": "python busy loop, one thread",
+                    "trainings": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        payloads = _contention_payloads(pipe, Path(tmp), smrcnn_steps, idisp_steps)
+        for name, (path, batch, steps) in payloads.items():
+            rows = []
+            for setting in ("before", "after"):
+                for busy in (False, True):
+                    env = dict(base_env)
+                    if setting == "before":
+                        env[ADAPTIVE_ENV] = "0"
+                    out = Path(tmp) / f"{name}-{setting}-{int(busy)}"
+                    spec = json.dumps({"payload": str(path), "threads": threads, "batch": batch, "steps": steps,
+                                       "out": str(out)})
+                    competitor = subprocess.Popen([sys.executable, "-c", _BUSY_LOOP]) if busy else None
+                    try:
+                        if busy:
+                            time.sleep(1.0)  # running before the training starts, as on a shared box
+                        done = subprocess.run([sys.executable, "-c", _CONTENTION_CHILD, spec], env=env, cwd=repo,
+                                              capture_output=True, text=True, check=False)
+                    finally:
+                        if competitor is not None:
+                            competitor.kill()
+                            competitor.wait()
+                    if done.returncode != 0:
+                        raise RuntimeError(f"{name} training process failed: {done.stderr[-2000:]}")
+                    run = json.loads(done.stdout.strip().splitlines()[-1])
+                    rows.append({"setting": setting, "busy_competitor": busy,
+                                 "step_seconds": round(float(np.median(run["step_seconds"])), 4),
+                                 "wall_seconds": round(run["wall"], 2), "wait_policy_at_start": run["start"],
+                                 "wait_policy_switches": run["switches"] or []})
+            step = {(r["setting"], r["busy_competitor"]): r["step_seconds"] for r in rows}
+            result["trainings"][name] = {
+                "batch_size": batch, "steps": steps, "cases": rows,
+                "before_busy_over_idle": round(step[("before", True)] / step[("before", False)], 2),
+                # the issue's goals: busy at most 2.5x idle, idle at most 10 % slower than before
+                "after_busy_over_idle": round(step[("after", True)] / step[("after", False)], 2),
+                "after_idle_over_before_idle": round(step[("after", False)] / step[("before", False)], 3)}
+    return result
+
+
+BENCHMARKS: dict[str, Callable] = {"training-contention": training_contention, "infer-runtime": infer_runtime, "smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
                                    "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,
                                    "kitti-eval": kitti_eval}

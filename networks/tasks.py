@@ -22,6 +22,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -30,6 +31,7 @@ from torch import nn
 from fileio.atomic import atomic_write_text, atomic_write_with
 from networks.box3d import BOX3D_LOSS_NAMES, Box3DConfig, Box3DNet, box3d_losses
 from networks.cloud_data import CloudSet, canonical_iou, sample_points
+from networks.contention import ADAPTIVE_ENV, BUSY_CORES, PASSIVE, PolicySwitch, adaptive_wait_enabled, other_cores_now
 from networks.idispnet import INPUT_MULTIPLE, IDispNet, IDispNetConfig, masked_smooth_l1
 from networks.instance_data import (
     RoISet,
@@ -41,6 +43,7 @@ from networks.roi_align import photometric_jitter
 from networks.smrcnn import LOSS_NAMES, StereoMaskRCNN, StereoMaskRCNNConfig
 from networks.smrcnn_data import StereoFrameSet, batch_inputs
 from networks.training import (
+    CheckpointError,
     TrainResult,
     TrainSchedule,
     distributed_env,
@@ -50,6 +53,10 @@ from networks.training import (
 
 PAYLOAD = "payload.pt"
 SPEC = "spec.json"
+RESULT = "result.json"
+ERROR = "error.json"  # a training child's error of a type in CHILD_ERRORS, for its parent to raise
+CHILD_ERRORS: dict[str, type[Exception]] = {e.__name__: e for e in (CheckpointError, FloatingPointError, ValueError,
+                                                                    TypeError)}
 
 
 class RoITask:
@@ -344,13 +351,11 @@ def launch(task, schedule: TrainSchedule, out_dir: Path, nproc: int = 1, progres
     if nproc < 1:
         raise ValueError(f"nproc must be >= 1, got {nproc}")
     if nproc == 1:
-        with fixed_threads(threads):
-            return _result_summary(train(task, schedule, out_dir, progress=progress, description=description))
-    payload_path = out_dir / PAYLOAD
-    atomic_write_with(payload_path, lambda handle: torch.save(_payload(task), handle))
-    spec = {"schedule": dataclasses.asdict(schedule), "out_dir": str(out_dir), "progress": progress,
-            "description": description}
-    (out_dir / SPEC).write_text(json.dumps(spec, indent=1))
+        if not adaptive_wait_enabled():
+            with fixed_threads(threads):
+                return _result_summary(train(task, schedule, out_dir, progress=progress, description=description))
+        return _launch_by_load(task, schedule, out_dir, progress, description, threads)
+    _write_payload(task, schedule, out_dir, progress, description)
     env = dict(os.environ)
     # The ranks share the machine's cores: by default an equal share each.
     if threads is not None:
@@ -361,9 +366,85 @@ def launch(task, schedule: TrainSchedule, out_dir: Path, nproc: int = 1, progres
     done = subprocess.run(cmd, env=env)
     if done.returncode != 0:
         raise RuntimeError(f"torchrun with {nproc} processes failed (exit {done.returncode}): {' '.join(cmd)}")
-    summary = json.loads((out_dir / "result.json").read_text())
-    payload_path.unlink()
+    summary = json.loads((out_dir / RESULT).read_text())
+    (out_dir / PAYLOAD).unlink()
     return summary
+
+
+def _write_payload(task, schedule: TrainSchedule, out_dir: Path, progress: bool, description: str,
+                   **extra) -> None:
+    atomic_write_with(out_dir / PAYLOAD, lambda handle: torch.save(_payload(task), handle))
+    spec = {"schedule": dataclasses.asdict(schedule), "out_dir": str(out_dir), "progress": progress,
+            "description": description, **extra}
+    (out_dir / SPEC).write_text(json.dumps(spec, indent=1))
+
+
+def _launch_by_load(task, schedule: TrainSchedule, out_dir: Path, progress: bool, description: str,
+                    threads: int | None, passive: bool | None = None,
+                    switch: Callable[[bool], Callable[[int], bool]] | None = None) -> dict:
+    """One training process at a time, each under the wait policy the machine's load asks for
+    (``networks.contention``): this process under libgomp's default, a child process under
+    ``PASSIVE``, handing over at a checkpoint whenever the load crosses a threshold for a while.
+    ``passive``: the first policy (default: from a second's sample of the load); ``switch(passive)``:
+    the stop rule of a process under that policy (default: ``PolicySwitch``), for the tests."""
+    others = None
+    if passive is None:
+        others = other_cores_now()
+        passive = others is not None and others >= BUSY_CORES
+    start = {"wait_policy_at_start": PASSIVE if passive else "default",
+             "other_cores_at_start": None if others is None else round(others, 3)}
+    switch = switch or (lambda p: PolicySwitch(p))
+    switches: list[dict] = []
+    segments: list[dict] = []
+    try:
+        while True:
+            if passive:
+                if not (out_dir / PAYLOAD).exists():
+                    _write_payload(task, schedule, out_dir, progress, description)
+                summary = _train_passive_child(out_dir, threads)
+            else:
+                rule = switch(False)
+                with fixed_threads(threads):
+                    summary = _result_summary(train(task, schedule, out_dir, progress=progress,
+                                                    description=description, should_stop=rule))
+                summary["other_cores"] = getattr(rule, "other_cores", None)
+            segments.append(summary)
+            if summary["steps"] >= schedule.steps:
+                break
+            passive = not passive
+            cores = summary.get("other_cores")
+            switches.append({"step": summary["steps"], "to": PASSIVE if passive else "default",
+                             "other_cores": None if cores is None else round(float(cores), 3)})
+    finally:
+        (out_dir / PAYLOAD).unlink(missing_ok=True)
+    summary = {k: v for k, v in segments[-1].items() if k != "other_cores"}
+    summary.update(resumed_from=segments[0]["resumed_from"],
+                   seconds=round(sum(float(seg["seconds"]) for seg in segments), 2), **start,
+                   wait_policy_switches=switches)
+    return summary
+
+
+def _train_passive_child(out_dir: Path, threads: int | None) -> dict:
+    """Go on training in a fresh process under ``OMP_WAIT_POLICY=PASSIVE`` until done or until the
+    machine is idle again; its result summary (``steps`` below the schedule's when it stopped)."""
+    spec = json.loads((out_dir / SPEC).read_text())
+    spec["stop_when_idle"] = True
+    (out_dir / SPEC).write_text(json.dumps(spec, indent=1))
+    env = {**os.environ, "OMP_WAIT_POLICY": PASSIVE}
+    env.pop(ADAPTIVE_ENV, None)
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
+    for stale in (RESULT, ERROR):
+        (out_dir / stale).unlink(missing_ok=True)
+    cmd = [sys.executable, "-m", "networks.tasks", str(out_dir / SPEC)]
+    done = subprocess.run(cmd, env=env)
+    if (out_dir / ERROR).exists():  # the child's error, raised here as it would be in one process
+        error = json.loads((out_dir / ERROR).read_text())
+        raise CHILD_ERRORS[error["type"]](error["message"])
+    if done.returncode != 0:
+        raise RuntimeError(f"the training process under OMP_WAIT_POLICY={PASSIVE} failed (exit {done.returncode}): "
+                           f"{' '.join(cmd)}")
+    return json.loads((out_dir / RESULT).read_text())
 
 
 def _result_summary(result: TrainResult) -> dict:
@@ -378,11 +459,22 @@ def _main(spec_path: str) -> None:
     out_dir = Path(spec["out_dir"])
     payload = torch.load(out_dir / PAYLOAD, weights_only=True)
     task = _task_from_payload(payload)
-    result = train(task, TrainSchedule(**spec["schedule"]), out_dir, progress=spec["progress"],
-                   description=spec["description"])
+    # A process launched for a busy machine hands back when it is idle again (_launch_by_load).
+    rule = PolicySwitch(passive=True) if spec.get("stop_when_idle") else None
+    try:
+        result = train(task, TrainSchedule(**spec["schedule"]), out_dir, progress=spec["progress"],
+                       description=spec["description"], should_stop=rule)
+    except tuple(CHILD_ERRORS.values()) as err:
+        if rule is None:
+            raise
+        atomic_write_text(out_dir / ERROR, json.dumps({"type": type(err).__name__, "message": str(err)}))
+        raise
     rank, _, _ = distributed_env()
     if rank == 0:
-        atomic_write_text(out_dir / "result.json", json.dumps(_result_summary(result)))
+        summary = _result_summary(result)
+        if rule is not None:
+            summary["other_cores"] = rule.other_cores
+        atomic_write_text(out_dir / RESULT, json.dumps(summary))
 
 
 if __name__ == "__main__":

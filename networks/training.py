@@ -37,7 +37,7 @@ import time
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterator, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -380,8 +380,13 @@ def _resolve_device(device: torch.device | str | None, local_rank: int) -> torch
 
 
 def train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, *, device: torch.device | str | None = None,
-          progress: bool = True, description: str = "train") -> TrainResult:
+          progress: bool = True, description: str = "train",
+          should_stop: Callable[[int], bool] | None = None) -> TrainResult:
     """Train ``task`` to ``schedule.steps`` steps in ``out_dir``, resuming from its newest checkpoint.
+
+    ``should_stop(steps_done)``, asked after each step (one process only), ends the call early with
+    a checkpoint of that step: the result's ``steps`` is then below ``schedule.steps``, and a later
+    call resumes there, to the same weights as a run that never stopped.
 
     Writes ``out_dir/checkpoints/step_*.pt`` and ``out_dir/log.parquet`` (rank 0). Raises
     CheckpointError for an unreadable checkpoint or one of a different schedule, FloatingPointError
@@ -392,6 +397,8 @@ def train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, *, device: to
     rank, world_size, local_rank = distributed_env()
     if schedule.batch_size % world_size:
         raise ValueError(f"batch_size {schedule.batch_size} does not divide by world_size {world_size}")
+    if should_stop is not None and world_size > 1:
+        raise ValueError("should_stop needs one process: ranks would have to agree on when to stop")
     device = _resolve_device(device, local_rank)
     created_group = False
     if world_size > 1 and not dist.is_initialized():
@@ -400,14 +407,16 @@ def train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, *, device: to
         dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
         created_group = True
     try:
-        return _train(task, schedule, out_dir, device, rank, world_size, progress, description, started)
+        return _train(task, schedule, out_dir, device, rank, world_size, progress, description, started,
+                      should_stop)
     finally:
         if created_group:
             dist.destroy_process_group()
 
 
 def _train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, device: torch.device, rank: int,
-           world_size: int, progress: bool, description: str, started: float) -> TrainResult:
+           world_size: int, progress: bool, description: str, started: float,
+           should_stop: Callable[[int], bool] | None = None) -> TrainResult:
     distributed = world_size > 1
     checkpoint_dir = out_dir / CHECKPOINT_DIR
     if rank == 0:
@@ -506,7 +515,8 @@ def _train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, device: torc
                 row.update({f"val_{name}": value for name, value in metrics.items()})
                 _add_row(rows, row)
                 window_seconds, window_steps, window_terms = 0.0, 0, {}
-            if last or done % schedule.checkpoint_every == 0:
+            stop = not last and should_stop is not None and should_stop(done)
+            if last or stop or done % schedule.checkpoint_every == 0:
                 last_path = checkpoint_dir / f"step_{done:07d}.pt"
                 if rank == 0:
                     _save_checkpoint(last_path, done, model, optimizer, scheduler, rows, schedule, world_size,
@@ -516,6 +526,8 @@ def _train(task: TrainTask, schedule: TrainSchedule, out_dir: Path, device: torc
                     dist.barrier()  # nobody runs ahead while rank 0 may still be pruning
             bar.set_postfix(loss=f"{loss_value:.4g}", lr=f"{used_lr:.3g}", refresh=False)
             bar.update(1)
+            if stop:
+                return TrainResult(done, start, last_path, rows, time.perf_counter() - started)
     finally:
         bar.close()
     return TrainResult(schedule.steps, start, last_path, rows, time.perf_counter() - started)
