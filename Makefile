@@ -171,6 +171,7 @@ bench: $(STAMP)
 	$(DISPRCNN) bench idisp-runtime $(PROFILE_ARGS)
 	$(DISPRCNN) bench smrcnn-speed $(PROFILE_ARGS)
 	$(DISPRCNN) bench infer-runtime $(PROFILE_ARGS)
+	$(DISPRCNN) bench training-contention $(PROFILE_ARGS)
 
 clean-artifacts:
 	rm -rf artifacts/*/ artifacts/bench

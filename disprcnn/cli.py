@@ -296,20 +296,33 @@ def bench_file_name(name: str, profile: str, overrides: tuple[str, ...] = ()) ->
 @click.argument("name")
 @profile_options
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="JSON result path.")
-def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Path | None, out: Path | None) -> None:
+@click.option("--root", "kitti", type=click.Path(path_type=Path), default=None,
+              help="A KITTI object root, for the benchmarks that read real frames (real-pseudo-gt).")
+def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Path | None, out: Path | None,
+              kitti: Path | None) -> None:
     """Run a benchmark (see disprcnn/bench.py) and write its result as an artifact."""
+    import inspect
+
     from disprcnn.bench import BENCHMARKS
 
     if name not in BENCHMARKS:
         _fail(KeyError(f"unknown benchmark {name!r}; known: {', '.join(BENCHMARKS)}"))
+    bench = BENCHMARKS[name]
+    takes_root = "root" in inspect.signature(bench).parameters
+    if kitti is not None and not takes_root:
+        _fail(OptionError(f"benchmark {name!r} reads no KITTI root; --root is for: "
+                               + ", ".join(n for n, f in BENCHMARKS.items() if "root" in inspect.signature(f).parameters)))
+    if kitti is not None and not kitti.is_dir():
+        _fail(FileNotFoundError(f"--root {kitti}: no such directory"))
     root = (artifacts or default_artifacts()).resolve()
     try:
         pipe = make_pipeline(profile, overrides, root)
-        result = BENCHMARKS[name](pipe)
+        result = bench(pipe, root=kitti.resolve()) if kitti is not None else bench(pipe)
     except (*USER_ERRORS, ValueError, RuntimeError) as err:
         _fail(err)
         return
-    out = out or root / "bench" / bench_file_name(name, profile, overrides)
+    tail = (*overrides, f"root={kitti.resolve()}") if kitti is not None else overrides
+    out = out or root / "bench" / bench_file_name(name, profile, tail)
     if overrides:
         result = {**result, "overrides": list(overrides)}
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,7 @@
 """The console script: stage commands, config errors, artifacts / inspect / diff, and the Makefile."""
 from __future__ import annotations
 
+import inspect
 import re
 import shutil
 import subprocess
@@ -223,3 +224,31 @@ def test_compare_stores_sees_through_timings_but_not_content(tiny_run, tmp_path:
     label.write_text(label.read_text().replace("Car", "Van", 1))
     res = invoke("compare-stores", str(a), str(b))
     assert res.exit_code == 1 and "training/label_2/000000.txt: differs" in res.output and "DIFFERENT" in res.output
+
+
+def test_bench_root_reaches_the_benchmarks_that_read_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``bench --root DIR``: the benchmark gets DIR (not the profile's dataset.root), its result
+    file is named after it; a benchmark that reads no root, or a missing DIR, is a clear error."""
+    from disprcnn import bench
+
+    seen: list[Path] = []
+
+    def reads_root(pipe, root: Path | None = None) -> dict:
+        seen.append(root)
+        return {"root": str(root), "profile_root": pipe.config["dataset"].root}
+
+    monkeypatch.setitem(bench.BENCHMARKS, "fake-real", reads_root)
+    monkeypatch.setitem(bench.BENCHMARKS, "fake-plain", lambda pipe: {"ok": True})
+    user_root = tmp_path / "my kitti"
+    user_root.mkdir()
+    res = invoke("bench", "fake-real", "--profile", "tiny", "--artifacts", str(tmp_path / "a"), "--root", str(user_root))
+    assert res.exit_code == 0, res.output
+    assert seen == [user_root.resolve()]
+    written = list((tmp_path / "a" / "bench").glob("fake-real-tiny-root=*.json"))
+    assert len(written) == 1 and str(user_root.resolve()) in written[0].read_text()
+    res = invoke("bench", "fake-plain", "--profile", "tiny", "--artifacts", str(tmp_path / "a"), "--root", str(user_root))
+    assert res.exit_code == 2 and "reads no KITTI root" in res.output and "fake-real" in res.output
+    res = invoke("bench", "fake-real", "--profile", "tiny", "--artifacts", str(tmp_path / "a"),
+                 "--root", str(tmp_path / "absent"))
+    assert res.exit_code == 2 and "absent" in res.output
+    assert "root" in inspect.signature(bench.BENCHMARKS["real-pseudo-gt"]).parameters
