@@ -165,6 +165,32 @@ def run_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None, st
     run_stage_command(stage, profile, overrides, artifacts, workers, shard, merge, no_upstream)
 
 
+@main.command("upstream")
+@profile_options
+@click.argument("stage")
+@click.option("--workers", type=int, default=1, show_default=True, help="Process pool size (per-item stages).")
+def upstream_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None, stage: str, workers: int) -> None:
+    """Run whatever STAGE needs that is missing, but not STAGE: the step before a fan-out of
+    `--shard I/N` tasks (shards never build upstream stages, or they would race for them)."""
+    try:
+        pipe = make_pipeline(profile, overrides, (artifacts or default_artifacts()).resolve())
+        needed = pipe.ancestors(stage)[:-1]
+        results = []
+        for name in needed:
+            results += pipe.run(name, RunOptions(workers=workers), upstream=False)
+            if results[-1].status not in ("up to date", "published"):
+                break
+    except (*USER_ERRORS, ValueError, RuntimeError, OSError) as err:
+        _fail(err)
+        return
+    for result in results:
+        click.echo(result.message)
+    if not needed:
+        click.echo(f"{stage}: nothing upstream")
+    if results and results[-1].status not in ("up to date", "published"):
+        sys.exit(1)
+
+
 @main.command("dag")
 @profile_options
 def dag_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None) -> None:

@@ -84,9 +84,9 @@ def read_pair(left_path: Path, right_path: Path, calib_path: Path) -> tuple[np.n
 def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarray, calib: Calibration
                 ) -> tuple[list[dict], str]:
     """One pair -> (a row per detection: 2D score, status, points, box, score; the KITTI label text)."""
+    from networks.instance_data import unclip_right_boxes
     from stages.predict_2d import detect_frame, instance_png
     from stages.predict_box3d import frame_boxes, label_text
-    from networks.instance_data import unclip_right_boxes
     from stages.predict_idisp import predict_frame
 
     with fixed_threads(models.threads):
