@@ -20,6 +20,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -55,6 +56,9 @@ PAYLOAD = "payload.pt"
 SPEC = "spec.json"
 RESULT = "result.json"
 ERROR = "error.json"  # a training child's error of a type in CHILD_ERRORS, for its parent to raise
+# Set to a file path, a training of nproc > 1 prepares its payload, writes its spec's path there and
+# waits for ranks started elsewhere (several nodes) instead of starting torchrun itself.
+EXTERNAL_LAUNCH_ENV = "DISPRCNN_EXTERNAL_LAUNCH"
 CHILD_ERRORS: dict[str, type[Exception]] = {e.__name__: e for e in (CheckpointError, FloatingPointError, ValueError,
                                                                     TypeError)}
 
@@ -355,7 +359,9 @@ def launch(task, schedule: TrainSchedule, out_dir: Path, nproc: int = 1, progres
             with fixed_threads(threads):
                 return _result_summary(train(task, schedule, out_dir, progress=progress, description=description))
         return _launch_by_load(task, schedule, out_dir, progress, description, threads)
-    _write_payload(task, schedule, out_dir, progress, description)
+    _write_payload(task, schedule, out_dir, progress, description, nproc=nproc)
+    if os.environ.get(EXTERNAL_LAUNCH_ENV):
+        return _await_external_ranks(out_dir, nproc, Path(os.environ[EXTERNAL_LAUNCH_ENV]))
     env = dict(os.environ)
     # The ranks share the machine's cores: by default an equal share each.
     if threads is not None:
@@ -368,6 +374,27 @@ def launch(task, schedule: TrainSchedule, out_dir: Path, nproc: int = 1, progres
         raise RuntimeError(f"torchrun with {nproc} processes failed (exit {done.returncode}): {' '.join(cmd)}")
     summary = json.loads((out_dir / RESULT).read_text())
     (out_dir / PAYLOAD).unlink()
+    return summary
+
+
+def _await_external_ranks(out_dir: Path, nproc: int, spec_pointer: Path, poll_seconds: float = 2.0) -> dict:
+    """Several nodes: the ranks are started by someone else (``srun torchrun --nnodes ...``, see
+    cluster/slurm/train_multinode.sbatch), this process only prepared the payload. Write the spec's
+    path to ``spec_pointer`` for them and wait for rank 0's result (or a rank's error)."""
+    for stale in (RESULT, ERROR):  # of an earlier coordinator of this version that was killed
+        (out_dir / stale).unlink(missing_ok=True)
+    spec_pointer.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(spec_pointer, str(out_dir / SPEC) + "\n")
+    print(f"waiting for {nproc} ranks started elsewhere: torchrun ... -m networks.tasks {out_dir / SPEC}",
+          file=sys.stderr, flush=True)
+    while not (out_dir / RESULT).exists():
+        if (out_dir / ERROR).exists():
+            error = json.loads((out_dir / ERROR).read_text())
+            raise CHILD_ERRORS[error["type"]](error["message"])
+        time.sleep(poll_seconds)
+    summary = json.loads((out_dir / RESULT).read_text())
+    (out_dir / PAYLOAD).unlink(missing_ok=True)
+    spec_pointer.unlink(missing_ok=True)
     return summary
 
 
@@ -461,15 +488,20 @@ def _main(spec_path: str) -> None:
     task = _task_from_payload(payload)
     # A process launched for a busy machine hands back when it is idle again (_launch_by_load).
     rule = PolicySwitch(passive=True) if spec.get("stop_when_idle") else None
+    rank, world_size, _ = distributed_env()
+    if spec.get("nproc") not in (None, world_size):
+        # The global batch splits over the ranks and the version names their number.
+        message = f"this training was prepared for {spec['nproc']} ranks, torchrun started {world_size}"
+        if rank == 0:
+            atomic_write_text(out_dir / ERROR, json.dumps({"type": "ValueError", "message": message}))
+        raise ValueError(message)
     try:
         result = train(task, TrainSchedule(**spec["schedule"]), out_dir, progress=spec["progress"],
                        description=spec["description"], should_stop=rule)
     except tuple(CHILD_ERRORS.values()) as err:
-        if rule is None:
-            raise
-        atomic_write_text(out_dir / ERROR, json.dumps({"type": type(err).__name__, "message": str(err)}))
+        if rank == 0:  # for a parent that waits on this training (a PASSIVE child, external ranks)
+            atomic_write_text(out_dir / ERROR, json.dumps({"type": type(err).__name__, "message": str(err)}))
         raise
-    rank, _, _ = distributed_env()
     if rank == 0:
         summary = _result_summary(result)
         if rule is not None:

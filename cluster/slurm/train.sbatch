@@ -4,7 +4,7 @@
 # shared store: a preempted or requeued job resumes from its last checkpoint.
 # Usage: sbatch --export=ALL,STAGE=train-idisp,PROFILE=paper,STORE=/shared/store,NPROC=4 \
 #            --gpus-per-node=4 cluster/slurm/train.sbatch
-# Several nodes per training are not supported yet: launch() starts torchrun --standalone.
+# Several nodes: train_multinode.sbatch.
 #SBATCH --job-name=disprcnn-train
 #SBATCH --nodes=1
 #SBATCH --cpus-per-task=16

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from conftest import tiny_pipeline
 from testutil import REPO, tree_digest
 
@@ -131,3 +132,49 @@ def test_the_kubernetes_manifests_pass_the_schema_and_agree_on_the_shard_count()
     broken["spec"]["template"]["spec"]["containers"][0]["volumeMount"] = []  # a misspelt field
     with pytest.raises(kubernetes_validate.ValidationError):
         kubernetes_validate.validate(broken, "1.30.0", strict=True)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_the_multinode_script_trains_through_external_ranks_as_torchrun_would(store_copy: Path, tmp_path: Path) -> None:
+    """train_multinode.sbatch with one node of two ranks, its launcher (srun) replaced by a plain
+    command: the stage prepares the payload and waits, the script's torchrun trains, the stage
+    publishes; the weights equal those of the stage starting torchrun itself."""
+    from networks.training import latest_checkpoint_in, load_checkpoint
+
+    store = tmp_path / "store"
+    shutil.copytree(store_copy, store, symlinks=True)
+    env = {**os.environ, "STAGE": "train-idisp", "STORE": str(store), "PROFILE": "tiny", "REPO": str(REPO),
+           "DISPRCNN": DISPRCNN, "PYTHON": sys.executable, "NPROC_PER_NODE": "2", "SLURM_CPUS_PER_TASK": "2",
+           "LAUNCH_RANKS": "", "MASTER_ADDR": "127.0.0.1", "RDZV_PORT": str(_free_port()), "SLURM_JOB_ID": "77"}
+    for name in ("SLURM_NNODES", "RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_PORT"):
+        env.pop(name, None)
+    settings = ("training.nproc=2", "training.threads=1")
+    pipe = tiny_pipeline(store, settings)
+    shutil.rmtree(store / "train-idisp", ignore_errors=True)
+    done = subprocess.run(["bash", str(SLURM / "train_multinode.sbatch")], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "waiting for 2 ranks started elsewhere" in done.stderr
+    version = pipe.resolve("train-idisp").version
+    assert pipe.store.is_complete("train-idisp", version)
+    art = pipe.artifact("train-idisp")
+    assert art.manifest["params"]["steps"] == art.manifest["summary"]["steps"]
+    assert not (store / ".launch" / "77.spec").exists() and not (art.root / "payload.pt").exists()
+    external = load_checkpoint(latest_checkpoint_in(art.folder("checkpoints")))["model"]
+
+    inside = tmp_path / "inside"
+    shutil.copytree(store_copy, inside, symlinks=True)
+    shutil.rmtree(inside / "train-idisp", ignore_errors=True)
+    own = tiny_pipeline(inside, settings)
+    assert own.run("train-idisp")[-1].status == "published" and own.resolve("train-idisp").version == version
+    internal = load_checkpoint(latest_checkpoint_in(own.artifact("train-idisp").folder("checkpoints")))["model"]
+    assert external.keys() == internal.keys()
+    assert all(torch.equal(external[k], internal[k]) for k in external)
