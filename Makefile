@@ -27,14 +27,14 @@ PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIA
 STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
-	fit-shapes render-pseudo-gt pseudo-gt train-smrcnn predict-2d evaluate-2d train-idisp predict-idisp train-box3d \
+	fit-shapes render-pseudo-gt check-pseudo-gt pseudo-gt train-smrcnn predict-2d evaluate-2d train-idisp predict-idisp train-box3d \
 	predict-idisp-detected clouds-sgbm clouds-exact train-box3d-detected predict-box3d-detected train-box3d-sgbm \
 	predict-box3d-sgbm train-box3d-exact predict-box3d-exact \
 	predict-box3d detect train-fullframe predict-fullframe evaluate \
 	dag artifacts report clean-artifacts
 
 # Every sink of the DAG (the runner builds what each needs).
-all: evaluate evaluate-2d
+all: evaluate evaluate-2d check-pseudo-gt
 
 # The virtual environment: torch pinned to the builds this machine ships; pyproject keeps loose
 # ranges so GPU machines keep their own.
@@ -72,9 +72,13 @@ fit-shapes: $(STAMP)
 render-pseudo-gt: $(STAMP)
 	$(DISPRCNN) render-pseudo-gt $(STAGE_ARGS)
 
+# The pseudo-GT's depth against LiDAR, where the root has scans (its quality on real data).
+check-pseudo-gt: $(STAMP)
+	$(DISPRCNN) check-pseudo-gt $(STAGE_ARGS)
+
 # The product's headline: data -> cad-library -> shape-basis -> (init-disparity) -> fit-shapes ->
-# render-pseudo-gt, LiDAR-free by default (VARIANT=vob fits to LiDAR instead).
-pseudo-gt: render-pseudo-gt
+# render-pseudo-gt, LiDAR-free by default (VARIANT=vob fits to LiDAR instead), and its LiDAR check.
+pseudo-gt: render-pseudo-gt check-pseudo-gt
 
 # The stereo Mask R-CNN, from scratch, on label_2 left boxes and the pseudo-GT's right boxes and masks
 # (NPROC=2 trains under torchrun); a killed run resumes from its newest checkpoint.

@@ -254,7 +254,8 @@ def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
     """vob pseudo-GT on real KITTI frames (``root``; else the profile's ``dataset.root`` when it
     names one, else the shared fixtures, ``disprcnn.fixtures.kitti_fixtures``): for each
     labelled car, the rendered depth against the LiDAR points that project into its rendered mask
-    (median absolute depth error). The profile's settings, except: dataset.root = ``root``,
+    (median absolute depth error; ``kitti.instance_points.lidar_depth_check``, as check-pseudo-gt
+    measures every run). The profile's settings, except: dataset.root = ``root``,
     pseudo_gt.variant = vob, and a procedural CAD library scaled to KITTI's car sizes
     (cad.size_rule = dims, as the paper profile has it) unless the profile names a cad.dir.
 
@@ -266,8 +267,7 @@ def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
 
     from disprcnn.fixtures import kitti_fixtures
     from kitti.formats import KittiLayout, read_calib, read_velodyne
-    from kitti.geometry import Boxes3D
-    from kitti.instance_points import in_box_mask
+    from kitti.instance_points import lidar_depth_check
     from pipeline.config import Config
     from pipeline.runner import Pipeline, RunOptions
     from readers.outputs import load_instances, load_pseudo_gt
@@ -285,32 +285,23 @@ def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
     real.run("render-pseudo-gt", RunOptions(quiet=True))
     render, fit = real.artifact("render-pseudo-gt"), real.artifact("fit-shapes")
     layout = KittiLayout(root)
+    fp = real.config["fit_shapes"]
+    by_frame: dict[str, list[dict]] = {}
+    for r in load_instances(fit).rows():
+        if r["type"] == "Car":
+            by_frame.setdefault(r["image_id"], []).append(r)
     cars = []
-    for r in load_instances(fit):
-        if r["type"] != "Car":
-            continue
-        calib = read_calib(layout.calib(r["image_id"]))
-        disp, inst = load_pseudo_gt(render, r["image_id"])
-        pts = calib.velo_to_rect(read_velodyne(layout.velodyne(r["image_id"]))[:, :3])
-        pts = pts[pts[:, 2] > 0.5]
-        uv, depth = calib.rect_to_img(pts, 2)
-        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
-        ok = (u >= 0) & (v >= 0) & (u < inst.shape[1]) & (v < inst.shape[0])
-        u, v, depth = u[ok], v[ok], depth[ok]
-        pts = pts[ok]
-        hit = inst[v, u] == r["line"]
-        fp = real.config["fit_shapes"]
-        in_box = np.zeros(len(pts), bool)
-        if r["h"] > 0 and r["w"] > 0 and r["l"] > 0:
-            box = Boxes3D.from_rows([r])
-            in_box = in_box_mask(pts, box, fp.box_enlarge, fp.ground_clearance)[0]
-        err = np.abs(calib.fu * calib.baseline / np.where(hit, disp[v, u], 1.0) - depth)
-        row = {"image_id": r["image_id"], "line": r["line"], "depth_m": round(r["loc_z"], 2),
-               "fit_status": r["status"], "points_fitted": r["n_points"],
-               "lidar_in_mask": int(hit.sum()), "lidar_in_mask_and_box": int((hit & in_box).sum())}
-        for key, sel in (("median_abs_depth_error_m", hit & in_box), ("median_abs_depth_error_all_in_mask_m", hit)):
-            row[key] = round(float(np.median(err[sel])), 4) if sel.any() else None
-        cars.append(row)
+    for image_id, rows in sorted(by_frame.items()):
+        calib = read_calib(layout.calib(image_id))
+        disp, inst = load_pseudo_gt(render, image_id)
+        lidar = calib.velo_to_rect(read_velodyne(layout.velodyne(image_id))[:, :3])
+        checked = lidar_depth_check(calib, lidar, disp, inst, rows, fp.box_enlarge, fp.ground_clearance)
+        for r, c in zip(rows, checked):
+            cars.append({"image_id": image_id, "line": r["line"], "depth_m": round(r["loc_z"], 2),
+                         "fit_status": r["status"], "points_fitted": r["n_points"],
+                         "lidar_in_mask": c["lidar_in_mask"], "lidar_in_mask_and_box": c["lidar_in_mask_and_box"],
+                         **{k: None if c[k] is None else round(c[k], 4)
+                            for k in ("median_abs_depth_error_m", "median_abs_depth_error_all_in_mask_m")}})
     out: dict = {"root": str(root), "render_pseudo_gt_version": render.version, "cars": cars}
     for key in ("median_abs_depth_error_m", "median_abs_depth_error_all_in_mask_m"):
         errs = [c[key] for c in cars if c[key] is not None]

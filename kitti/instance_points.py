@@ -7,6 +7,8 @@ returns inside its footprint would otherwise pull the shape's underside down to 
 """
 from __future__ import annotations
 
+from typing import Mapping, Sequence
+
 import numpy as np
 
 from kitti.geometry import Boxes3D, Calibration, in_object_box
@@ -163,3 +165,52 @@ class FrameRays:
             pick = np.random.default_rng(seed).choice(len(samples), size=max_samples, replace=False)
             samples = samples[np.sort(pick)]
         return samples
+
+
+LIDAR_CHECK_STATUSES = ("ok", "no_points", "not_rendered")
+
+
+def lidar_depth_check(calib: Calibration, lidar_rect: np.ndarray, disparity: np.ndarray, instance: np.ndarray,
+                      cars: Sequence[Mapping], enlarge: float, ground_clearance: float) -> list[dict]:
+    """A rendered disparity map against LiDAR, per car: each LiDAR point (rect frame, in front of
+    the camera) projects to its nearest pixel of camera 2; the map's depth there, ``fu * b / d``,
+    is compared with the point's depth. Two point sets per car: those in its rendered mask
+    (``instance == line``) and inside its box enlarged by ``enlarge`` m with the bottom raised by
+    ``ground_clearance`` (the car's own surface), and every point in the mask (the LiDAR sits
+    0.27 m behind camera 2 and sees some road and wall the car hides from the camera).
+
+    ``cars``: rows with ``line`` and the box (``loc_x, loc_y, loc_z, h, w, l, ry``). Per car: its
+    status (``not_rendered``: no mask pixel; ``no_points``: no LiDAR point in mask and box), point
+    counts, and the median absolute and median signed (rendered - LiDAR) depth errors in metres."""
+    pts = np.asarray(lidar_rect, np.float64).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1) & (pts[:, 2] > 0.5)]
+    uv, depth = calib.rect_to_img(pts, 2)
+    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    height, width = instance.shape
+    seen = (u >= 0) & (v >= 0) & (u < width) & (v < height)
+    pts, u, v, depth = pts[seen], u[seen], v[seen], depth[seen]
+    owner = instance[v, u]
+    d = disparity[v, u].astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rendered = np.where(d > 0, calib.fu * calib.baseline / d, np.nan)
+    out = []
+    for row in cars:
+        line = int(row["line"])
+        hit = (owner == line) & np.isfinite(rendered)
+        result = {"line": line, "mask_pixels": int((instance == line).sum()), "lidar_in_mask": int(hit.sum()),
+                  "lidar_in_mask_and_box": 0, "median_abs_depth_error_m": None, "median_depth_error_m": None,
+                  "median_abs_depth_error_all_in_mask_m": None}
+        if hit.any():
+            in_box = np.zeros(len(pts), bool)
+            in_box[hit] = in_box_mask(pts[hit], Boxes3D.from_rows([row]), enlarge, ground_clearance)[0]
+            err = rendered - depth
+            result["median_abs_depth_error_all_in_mask_m"] = float(np.median(np.abs(err[hit])))
+            own = hit & in_box
+            result["lidar_in_mask_and_box"] = int(own.sum())
+            if own.any():
+                result["median_abs_depth_error_m"] = float(np.median(np.abs(err[own])))
+                result["median_depth_error_m"] = float(np.median(err[own]))
+        result["status"] = ("not_rendered" if result["mask_pixels"] == 0
+                            else "ok" if result["lidar_in_mask_and_box"] else "no_points")
+        out.append(result)
+    return out

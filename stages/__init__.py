@@ -7,6 +7,7 @@ from networks.smrcnn import StereoMaskRCNNConfig
 from readers.sections import ChunkSizes, DetectedRoIParams, PseudoGtParams, TrainingParams
 from stages import (
                     cad_library,
+                    check_pseudo_gt,
                     dataset,
                     evaluate,
                     evaluate_2d,
@@ -27,7 +28,7 @@ from stages import (
 )
 
 STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE, init_disparity.STAGE,
-          fit_shapes.STAGE, render_pseudo_gt.STAGE, train_smrcnn.STAGE, predict_2d.STAGE, evaluate_2d.STAGE,
+          fit_shapes.STAGE, render_pseudo_gt.STAGE, check_pseudo_gt.STAGE, train_smrcnn.STAGE, predict_2d.STAGE, evaluate_2d.STAGE,
           train_idisp.STAGE, predict_idisp.STAGE, predict_idisp.DETECTED_STAGE, mask_clouds.SGBM_STAGE,
           mask_clouds.EXACT_STAGE, train_box3d.STAGE, train_box3d.DETECTED_STAGE, train_box3d.SGBM_STAGE,
           train_box3d.EXACT_STAGE, *predict_box3d.STAGES, train_fullframe.STAGE, predict_fullframe.STAGE,

@@ -118,3 +118,64 @@ def test_bad_arguments_are_refused() -> None:
     with pytest.raises(ValueError, match="free space needs"):
         rays.free_space(box, -1.0, STEP, 0.0, 10, [0])
 
+
+
+# -- the pseudo-GT against LiDAR (lidar_depth_check) ------------------------------------------------
+
+
+def test_lidar_check_equals_a_point_by_point_projection() -> None:
+    """One car's rendered mask (a rectangle at a constant disparity) and LiDAR points: some on the
+    car, well inside its box; some 3 m behind it (the road the LiDAR sees past the car's edge)
+    projecting into the mask; some outside the mask; a NaN. Counts and median errors against a loop
+    that projects each point with P2 itself and tests the box in the car's own frame."""
+    from kitti.geometry import Calibration
+    from kitti.instance_points import lidar_depth_check
+
+    calib = Calibration.from_stereo(fu=720.0, cu=620.0, cv=180.0, baseline=0.54)
+    height, width = 370, 1240
+    car = {"line": 3, "loc_x": 0.5, "loc_y": 1.6, "loc_z": 15.0, "h": 1.5, "w": 1.7, "l": 4.0, "ry": 0.3}
+    rng = np.random.default_rng(0)
+    c, s = np.cos(car["ry"]), np.sin(car["ry"])
+    # car points in its object frame (x along the heading, y down from the bottom), well inside
+    obj = np.stack([rng.uniform(-1.6, 1.6, 200), rng.uniform(-1.3, -0.4, 200), rng.uniform(-0.6, 0.6, 200)], 1)
+    on_car = np.stack([c * obj[:, 0] + s * obj[:, 2], obj[:, 1], -s * obj[:, 0] + c * obj[:, 2]], 1) \
+        + [car["loc_x"], car["loc_y"], car["loc_z"]]
+    behind = on_car[:60] * (18.0 / on_car[:60, 2:3])  # the same rays, 3 m further: outside the box
+    far_side = on_car[:20] + [30.0, 0.0, 0.0]  # off to the right: outside the mask
+    points = np.vstack([on_car, behind, far_side, [[np.nan, 0.0, 10.0]]])
+    disparity = np.zeros((height, width), np.float32)
+    instance = np.zeros((height, width), np.uint16)
+    uv = on_car[:, :2] / on_car[:, 2:3] * calib.fu + [620.0, 180.0]
+    x0, y0 = np.floor(uv.min(0)).astype(int) - 2
+    x1, y1 = np.ceil(uv.max(0)).astype(int) + 2
+    instance[y0:y1, x0:x1] = 3
+    disparity[y0:y1, x0:x1] = calib.fu * calib.baseline / 15.2  # the car rendered at 15.2 m
+    instance[5:9, 5:9] = 4  # a car with pixels and no point on it
+    disparity[5:9, 5:9] = 10.0
+    cars = [car, {**car, "line": 4}, {**car, "line": 9}]  # line 9 has no pixel
+    got = {r["line"]: r for r in lidar_depth_check(calib, points, disparity, instance, cars, 0.2, 0.05)}
+
+    # brute force: P2 @ [x y z 1], nearest pixel, the car's frame by the inverse rotation
+    in_mask, own, errors_own, errors_mask = 0, 0, [], []
+    for p in points:
+        if not np.all(np.isfinite(p)) or p[2] <= 0.5:
+            continue
+        x, y, w = calib.P2 @ np.append(p, 1.0)
+        u, v = int(round(x / w)), int(round(y / w))
+        if not (0 <= u < width and 0 <= v < height) or instance[v, u] != 3:
+            continue
+        err = calib.fu * calib.baseline / float(disparity[v, u]) - p[2]
+        in_mask += 1
+        errors_mask.append(err)
+        d = p - [car["loc_x"], car["loc_y"], car["loc_z"]]
+        xo, yo, zo = c * d[0] - s * d[2], d[1], s * d[0] + c * d[2]
+        if abs(xo) < 2.0 and abs(zo) < 0.85 and -1.5 < yo < -0.05:
+            own += 1
+            errors_own.append(err)
+    assert own == 200 and in_mask == 260
+    assert got[3]["status"] == "ok" and got[3]["lidar_in_mask"] == in_mask and got[3]["lidar_in_mask_and_box"] == own
+    assert got[3]["median_abs_depth_error_m"] == pytest.approx(np.median(np.abs(errors_own)))
+    assert got[3]["median_depth_error_m"] == pytest.approx(np.median(errors_own))
+    assert got[3]["median_abs_depth_error_all_in_mask_m"] == pytest.approx(np.median(np.abs(errors_mask)))
+    assert got[4]["status"] == "no_points" and got[4]["mask_pixels"] == 16 and got[4]["median_abs_depth_error_m"] is None
+    assert got[9]["status"] == "not_rendered" and got[9]["lidar_in_mask"] == 0
