@@ -4,9 +4,10 @@ libgomp, the OpenMP runtime of torch's CPU wheels, reads ``OMP_WAIT_POLICY`` onc
 loads. By default a thread that finishes its share of a parallel region spins for a while before it
 sleeps: on an idle machine that saves a wake-up in each of the thousands of regions of a training
 step. With another busy process on the cores, the spinning threads take CPU time from the one
-thread that still has work, and a step costs 2.4-3.3x its idle time on this project's 2-core machine;
-under ``PASSIVE`` (a waiting thread sleeps at once) 1.4-1.8x. But ``PASSIVE`` costs the idle machine
-a wake-up per region: iDispNet's steps took 40-60 % longer (``disprcnn bench training-contention``).
+thread that still has work, and a step costs several times its idle time on a 2-core machine, far
+less under ``PASSIVE`` (a waiting thread sleeps at once); ``disprcnn bench training-contention``
+measures both. But ``PASSIVE`` costs the idle machine a wake-up per region (iDispNet's steps were
+measured tens of percent slower idle when this was written), so it is not set for good.
 
 So a training (``networks.tasks.launch``, one process) measures how many cores other processes use
 (``/proc/stat`` less its own CPU time), starts under the policy the load asks for, and switches when

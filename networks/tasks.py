@@ -412,7 +412,7 @@ def _launch_by_load(task, schedule: TrainSchedule, out_dir: Path, progress: bool
     """One training process at a time, each under the wait policy the machine's load asks for
     (``networks.contention``): this process under libgomp's default, a child process under
     ``PASSIVE``, handing over at a checkpoint whenever the load crosses a threshold for a while.
-    ``passive``: the first policy (default: from a second's sample of the load); ``switch(passive)``:
+    ``passive``: the first policy (default: from half a second's sample of the load); ``switch(passive)``:
     the stop rule of a process under that policy (default: ``PolicySwitch``), for the tests."""
     others = None
     if passive is None:
