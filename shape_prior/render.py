@@ -8,18 +8,25 @@ project to, which is most of the saving on a 1242x375 frame with a few cars.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 from scipy import ndimage
 
+from kitti.geometry import Boxes3D
 from synthetic.render import RayCaster, camera_center
 from synthetic.scene import Scene
+
+# The scene id of occluder proxies: never an instance (label line numbers stay far below it).
+OCCLUDER_ID = 65535
 
 
 @dataclass(frozen=True)
 class InstanceRender:
     depth: np.ndarray  # (H, W) float64 rect-frame Z of the nearest instance surface, 0 where none
     instance: np.ndarray  # (H, W) uint16: the instance id of that surface, 0 where none
+    # (H, W) uint16: where an occluder is the nearest surface, the instance it hides there (0: none)
+    hidden: np.ndarray | None = None
 
 
 def project_box(vertices_rect: np.ndarray, P: np.ndarray, width: int, height: int,
@@ -53,15 +60,21 @@ def in_view(vertices_rect: np.ndarray, P: np.ndarray, width: int, height: int, m
 
 
 def render_instances(meshes: list[tuple[np.ndarray, np.ndarray, int]], P: np.ndarray, width: int, height: int,
-                     min_depth: float = 0.5) -> InstanceRender:
-    """Render ``(vertices in the rect frame, faces, instance id >= 1)`` meshes with camera P."""
+                     min_depth: float = 0.5, occluders: Sequence[tuple[np.ndarray, np.ndarray]] = ()
+                     ) -> InstanceRender:
+    """Render ``(vertices in the rect frame, faces, instance id >= 1)`` meshes with camera P.
+    ``occluders`` (vertices, faces) take part in the depth test but are never written: a pixel
+    where one is nearest is empty, and ``hidden`` says which instance, if any, it hides there
+    (a second cast of those rays without the occluders)."""
     depth = np.zeros((height, width))
     instance = np.zeros((height, width), np.uint16)
+    hidden = np.zeros((height, width), np.uint16)
     parts = [(v, f, 0, int(i)) for v, f, i in meshes if len(f)]
     boxes = [project_box(v, P, width, height, min_depth) for v, f, _ in meshes if len(f)]
     boxes = [b for b in boxes if b is not None]
     if not parts or not boxes:
-        return InstanceRender(depth, instance)
+        return InstanceRender(depth, instance, hidden)
+    blockers = [(np.asarray(v, float), np.asarray(f), 0, OCCLUDER_ID) for v, f in occluders if len(f)]
     # One ray per pixel centre inside any instance's projected box (a pixel outside all of them
     # cannot see an instance).
     covered = np.zeros((height, width), bool)
@@ -72,15 +85,48 @@ def render_instances(meshes: list[tuple[np.ndarray, np.ndarray, int]], P: np.nda
     m_inv = np.linalg.inv(P[:, :3])
     dirs = np.stack([uu, vv, np.ones(uu.size)], axis=1) @ m_inv.T
     dirs *= np.sign(np.linalg.det(P[:, :3])) / np.linalg.norm(dirs, axis=1, keepdims=True)
+    ray, z, ids = _nearest(parts + blockers, P, dirs, min_depth)
+    blocked = ids == OCCLUDER_ID
+    rows, cols = vv[ray].astype(int), uu[ray].astype(int)
+    depth[rows[~blocked], cols[~blocked]] = z[~blocked]
+    instance[rows[~blocked], cols[~blocked]] = ids[~blocked]
+    if blocked.any():  # the rays an occluder won, cast again without occluders
+        again = ray[blocked]
+        ray2, _, behind = _nearest(parts, P, dirs[again], min_depth)
+        hidden[vv[again[ray2]].astype(int), uu[again[ray2]].astype(int)] = behind
+    return InstanceRender(depth, instance, hidden)
+
+
+def _nearest(parts: list, P: np.ndarray, dirs: np.ndarray, min_depth: float
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ray index, Z, scene id) of each ray's nearest surface in front of ``min_depth``."""
     scene = Scene.from_parts(parts, car_colors=np.zeros((max(part[3] for part in parts) + 1, 3)))
     idx, hits = RayCaster(scene, indexed=True).cast_compact(camera_center(P), dirs)
     z = hits.point[:, 2]
     front = z > min_depth
-    idx, z, face = idx[front], z[front], hits.face[front]
-    rows, cols = vv[idx].astype(int), uu[idx].astype(int)
-    depth[rows, cols] = z
-    instance[rows, cols] = scene.face_object[face].astype(np.uint16)
-    return InstanceRender(depth, instance)
+    return idx[front], z[front], scene.face_object[hits.face[front]].astype(np.uint16)
+
+
+PERSON_CLASSES = ("Pedestrian", "Person_sitting", "Cyclist")
+
+
+def occluder_mesh(row: dict, sides: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """A labelled non-car object's proxy in the rect frame (vertices, faces): its box, or for a
+    person or rider an upright elliptic prism inscribed in it (a person fills little of the box)."""
+    h, w, l = row["h"], row["w"], row["l"]
+    if row["type"] in PERSON_CLASSES:
+        t = np.linspace(0.0, 2 * np.pi, sides, endpoint=False)
+        ring = np.stack([l / 2 * np.cos(t), np.zeros(sides), w / 2 * np.sin(t)], 1)
+    else:
+        ring = np.array([[l / 2, 0, w / 2], [-l / 2, 0, w / 2], [-l / 2, 0, -w / 2], [l / 2, 0, -w / 2]])
+    n = len(ring)
+    top = ring + [0.0, -h, 0.0]
+    vertices = np.vstack([ring, top, [[0.0, 0.0, 0.0], [0.0, -h, 0.0]]])
+    k = np.arange(n)
+    sides_ = np.concatenate([np.stack([k, (k + 1) % n, n + k], 1), np.stack([(k + 1) % n, n + (k + 1) % n, n + k], 1)])
+    caps = np.concatenate([np.stack([np.full(n, 2 * n), (k + 1) % n, k], 1),
+                           np.stack([np.full(n, 2 * n + 1), n + k, n + (k + 1) % n], 1)])
+    return Boxes3D.from_rows([row]).object_to_rect(vertices, 0), np.concatenate([sides_, caps]).astype(np.int64)
 
 
 def mask_boxes(instance: np.ndarray) -> dict[int, tuple[float, float, float, float]]:

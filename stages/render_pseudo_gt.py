@@ -16,7 +16,10 @@ without a fit (too few points) are rendered with its z for them, the mean shape 
 (or their box's mean shape under ``fit_shapes.size_prior``); diverged ones and unsupported
 classes are not. ``clip_to_box`` cuts every shape to its GT box (plus ``clip_margin``) before
 marching cubes, the field's intersection with the box's, so no surface reaches out of its box
-over a neighbour; ``vertices_inside_box`` is measured on the uncut shape, as fitted.
+over a neighbour; ``vertices_inside_box`` is measured on the uncut shape, as fitted. Labelled
+objects of ``occluder_classes`` (vans, trucks, people, ...) join the depth test as proxies
+(``occluder_mesh``) and are never written, so a car behind one is not painted over it; each car's
+``pixels_hidden_by_objects`` counts the pixels they took from it.
 
 Output: ``pseudo_gt/<image_id>.npz`` (``disparity`` float32, 0 = no object; ``instance`` uint16),
 ``instances.parquet`` (per instance: pixel count, left, right and RoI boxes, mean disparity, the
@@ -45,11 +48,11 @@ from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames, kitti_root, load_basis, load_disparity, load_instances, pseudo_gt_preview
 from readers.sections import point_source_upstream
-from shape_prior.render import in_view, mask_boxes, project_box, render_instances
+from shape_prior.render import in_view, mask_boxes, occluder_mesh, project_box, render_instances
 from shape_prior.surface import fitted_mesh
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
 
-CODE_VERSION = 9
+CODE_VERSION = 10  # 10: labelled non-car objects occlude the cars (occluder_classes)
 RENDERED = ("ok", "mean_shape", "no_points")
 
 
@@ -61,8 +64,15 @@ class RenderPseudoGtParams:
     # Cut each shape to its GT box enlarged by clip_margin metres before meshing.
     clip_to_box: bool
     clip_margin: float
+    # Labelled objects of these classes occlude the cars in the depth test (never written as
+    # instances): vehicles as their boxes, people and riders (shape_prior.render.PERSON_CLASSES)
+    # as an upright elliptic cylinder inside theirs.
+    occluder_classes: tuple[str, ...]
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "occluder_classes", tuple(self.occluder_classes))
+        if "Car" in self.occluder_classes or "DontCare" in self.occluder_classes:
+            raise ValueError("occluder_classes: Car is rendered as an instance, DontCare has no box")
         if self.min_depth <= 0:
             raise ValueError("min_depth > 0 required")
         if not (np.isfinite(self.clip_margin) and self.clip_margin >= 0):
@@ -89,6 +99,15 @@ def instance_mesh(basis, row: dict, params: RenderPseudoGtParams) -> tuple[np.nd
                        row["shift"], params.clip_margin if params.clip_to_box else None)
 
 
+def _occluders(rows: list[dict], classes: tuple[str, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
+    out = []
+    for r in rows:
+        box = np.array([r["h"], r["w"], r["l"], r["loc_x"], r["loc_y"], r["loc_z"], r["ry"]], float)
+        if r["type"] in classes and np.all(np.isfinite(box)) and np.all(box[:3] > 0):
+            out.append(occluder_mesh(r))
+    return out
+
+
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     p = ctx.params
     basis = load_basis(ctx.inputs["shape-basis"])
@@ -109,7 +128,9 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             rect = box.object_to_rect(v, 0) if len(v) else v
             meshes.append((rect, f, r["line"]))
             records.append((r, rect, float(inside.mean()) if len(uncut) else 0.0))
-        rendered = render_instances(meshes, calib.P2, width, height, p.min_depth)
+        occluders = _occluders(by_frame.get(image_id, []), p.occluder_classes)
+        rendered = render_instances(meshes, calib.P2, width, height, p.min_depth, occluders)
+        hidden = np.bincount(rendered.hidden.ravel().astype(np.int64), minlength=1)
         disparity = np.where(rendered.depth > 0, calib.fu * calib.baseline / np.maximum(rendered.depth, 1e-9), 0.0)
         save_npz(ctx.output("pseudo_gt", image_id), compress=1, disparity=disparity.astype(np.float32),
                  instance=rendered.instance)
@@ -130,6 +151,8 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
             instances.append({
                 "image_id": image_id, "line": r["line"], "fit_status": r["status"],
                 "pixels": n_px,
+                # pixels a labelled non-car object in front took from this car's rendered surface
+                "pixels_hidden_by_objects": int(hidden[line]) if line < len(hidden) else 0,
                 **dict(zip(box2d_columns("left"), left or nan4)),
                 **dict(zip(box2d_columns("right"), right or nan4)),
                 **dict(zip(box2d_columns("roi_left"), roi_left or nan4)),
@@ -137,7 +160,7 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
                 "mean_disparity": float(sums[line] / n_px) if n_px else 0.0,
                 "vertices_inside_box": inside,
             })
-        rows.append({"image_id": image_id, "status": "ok", "instances_rendered": len(records),
+        rows.append({"image_id": image_id, "status": "ok", "instances_rendered": len(records), "occluders": len(occluders),
                      "object_pixels": int((rendered.instance > 0).sum()),
                      "seconds": round(time.perf_counter() - t0, 4), "instances": instances})
     return rows

@@ -319,3 +319,42 @@ def test_preview_writes_a_png(runs: dict[str, Run], tmp_path: Path) -> None:
     png2 = tmp_path / "item.png"
     STAGE.preview(run.pipe.artifact("render-pseudo-gt"), png2, item=item)
     assert png2.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_labelled_pedestrian_in_front_of_a_car_takes_its_pixels(kitti_fixtures: Path, store_copy: Path,
+                                                                   tmp_path: Path) -> None:
+    """A real frame (fixture 000003, one car at 13 m) given a Pedestrian label 3 m in front of the
+    car on its line of sight: rendered with occluders, the car loses exactly the pixels it has in a
+    render without them that the pedestrian now covers, and counts them; nothing is written where
+    the pedestrian stands."""
+    import shutil
+
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti_fixtures, root)
+    for p in root.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    label = root / "training" / "label_2" / "000003.txt"
+    car = label.read_text().splitlines()[0].split()
+    x, y, z = (float(v) for v in car[11:14])
+    k = (z - 3.0) / z
+    label.write_text(label.read_text() + f"Pedestrian 0.00 0 0.0 0 0 10 10 1.75 0.60 0.80 {x * k:.2f} {y:.2f} "
+                                         f"{z * k:.2f} 0.0\n")
+    base = (f"dataset.root={root}", "pseudo_gt.variant=vob")
+    runs = {}
+    for name, extra in (("with", ()), ("without", ("render_pseudo_gt.occluder_classes=[]",))):
+        pipe = tiny_pipeline(store_copy, (*base, *extra))
+        result = pipe.run("render-pseudo-gt", RunOptions(quiet=True))[-1]
+        assert result.status in ("published", "up to date"), result.message
+        art = pipe.artifact("render-pseudo-gt")
+        row = next(r for r in art.rows("instances") if r["image_id"] == "000003" and r["line"] == 1)
+        frame = next(f for f in art.rows("frames") if f["image_id"] == "000003")
+        with np.load(result.path / "pseudo_gt" / "000003.npz") as npz:
+            runs[name] = (row, frame, npz["instance"].copy())
+    (with_row, with_frame, with_map), (plain_row, plain_frame, plain_map) = runs["with"], runs["without"]
+    assert with_frame["occluders"] == 1 and plain_frame["occluders"] == 0
+    assert plain_row["pixels_hidden_by_objects"] == 0 and with_row["pixels_hidden_by_objects"] > 100
+    assert with_row["pixels"] + with_row["pixels_hidden_by_objects"] == plain_row["pixels"]
+    assert np.all(plain_map[with_map == 1] == 1)  # the car keeps no pixel it did not have
+    # the pedestrian's pixels (the car's lost ones) are written as nothing, not as a car
+    lost = (plain_map == 1) & (with_map != 1)
+    assert lost.sum() == with_row["pixels_hidden_by_objects"] and np.all(with_map[lost] == 0)
