@@ -443,7 +443,9 @@ def _launch_by_load(task, schedule: TrainSchedule, out_dir: Path, progress: bool
             switches.append({"step": summary["steps"], "to": PASSIVE if passive else "default",
                              "other_cores": None if cores is None else round(float(cores), 3)})
     finally:
-        (out_dir / PAYLOAD).unlink(missing_ok=True)
+        # Hand-over files only: an in-process training leaves none of them in its version.
+        for name in (PAYLOAD, SPEC, RESULT, ERROR):
+            (out_dir / name).unlink(missing_ok=True)
     summary = {k: v for k, v in segments[-1].items() if k != "other_cores"}
     summary.update(resumed_from=segments[0]["resumed_from"],
                    seconds=round(sum(float(seg["seconds"]) for seg in segments), 2), **start,

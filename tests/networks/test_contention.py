@@ -126,7 +126,7 @@ def test_a_training_handed_to_a_passive_child_ends_on_the_same_weights(tmp_path:
     for key in a["model"]:
         assert torch.equal(a["model"][key], b["model"][key]), key
     assert [r["step"] for r in b["log"]] == list(range(1, 10))
-    assert not (tmp_path / "switched" / PAYLOAD).exists()
+    assert not any((tmp_path / "switched" / name).exists() for name in (PAYLOAD, "spec.json", "result.json"))
 
 
 def test_a_bad_checkpoint_raises_the_same_error_from_the_child(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
