@@ -254,8 +254,7 @@ def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
     """vob pseudo-GT on real KITTI frames (``root``; else the profile's ``dataset.root`` when it
     names one, else the shared fixtures, ``disprcnn.fixtures.kitti_fixtures``): for each
     labelled car, the rendered depth against the LiDAR points that project into its rendered mask
-    (median absolute depth error; ``kitti.instance_points.lidar_depth_check``, as check-pseudo-gt
-    measures every run). The profile's settings, except: dataset.root = ``root``,
+    (median absolute depth error: check-pseudo-gt's table, joined with the fits). The profile's settings, except: dataset.root = ``root``,
     pseudo_gt.variant = vob, and a procedural CAD library scaled to KITTI's car sizes
     (cad.size_rule = dims, as the paper profile has it) unless the profile names a cad.dir.
 
@@ -266,11 +265,9 @@ def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
     import dataclasses
 
     from disprcnn.fixtures import kitti_fixtures
-    from kitti.formats import KittiLayout, read_calib, read_velodyne
-    from kitti.instance_points import lidar_depth_check
     from pipeline.config import Config
     from pipeline.runner import Pipeline, RunOptions
-    from readers.outputs import load_instances, load_pseudo_gt
+    from readers.outputs import load_instances
     from stages import STAGES
 
     root = Path(root or pipe.config["dataset"].root or kitti_fixtures())
@@ -282,26 +279,17 @@ def real_pseudo_gt(pipe, root: Path | None = None) -> dict:
     if not sections["cad"].dir:
         sections["cad"] = dataclasses.replace(sections["cad"], size_rule="dims")
     real = Pipeline(STAGES, Config(pipe.config.profile, sections), pipe.store)
-    real.run("render-pseudo-gt", RunOptions(quiet=True))
+    real.run("check-pseudo-gt", RunOptions(quiet=True))  # the per-car LiDAR check every run makes
     render, fit = real.artifact("render-pseudo-gt"), real.artifact("fit-shapes")
-    layout = KittiLayout(root)
-    fp = real.config["fit_shapes"]
-    by_frame: dict[str, list[dict]] = {}
-    for r in load_instances(fit).rows():
-        if r["type"] == "Car":
-            by_frame.setdefault(r["image_id"], []).append(r)
+    fitted = {(r["image_id"], r["line"]): r for r in load_instances(fit).rows()}
     cars = []
-    for image_id, rows in sorted(by_frame.items()):
-        calib = read_calib(layout.calib(image_id))
-        disp, inst = load_pseudo_gt(render, image_id)
-        lidar = calib.velo_to_rect(read_velodyne(layout.velodyne(image_id))[:, :3])
-        checked = lidar_depth_check(calib, lidar, disp, inst, rows, fp.box_enlarge, fp.ground_clearance)
-        for r, c in zip(rows, checked):
-            cars.append({"image_id": image_id, "line": r["line"], "depth_m": round(r["loc_z"], 2),
-                         "fit_status": r["status"], "points_fitted": r["n_points"],
-                         "lidar_in_mask": c["lidar_in_mask"], "lidar_in_mask_and_box": c["lidar_in_mask_and_box"],
-                         **{k: None if c[k] is None else round(c[k], 4)
-                            for k in ("median_abs_depth_error_m", "median_abs_depth_error_all_in_mask_m")}})
+    for c in real.artifact("check-pseudo-gt").rows("cars"):
+        r = fitted[(c["image_id"], c["line"])]
+        cars.append({"image_id": c["image_id"], "line": c["line"], "depth_m": round(r["loc_z"], 2),
+                     "fit_status": r["status"], "points_fitted": r["n_points"],
+                     "lidar_in_mask": c["lidar_in_mask"], "lidar_in_mask_and_box": c["lidar_in_mask_and_box"],
+                     **{k: None if c[k] is None else round(c[k], 4)
+                        for k in ("median_abs_depth_error_m", "median_abs_depth_error_all_in_mask_m")}})
     out: dict = {"root": str(root), "render_pseudo_gt_version": render.version, "cars": cars}
     for key in ("median_abs_depth_error_m", "median_abs_depth_error_all_in_mask_m"):
         errs = [c[key] for c in cars if c[key] is not None]

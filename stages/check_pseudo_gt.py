@@ -85,8 +85,9 @@ def _run(ctx: StageContext) -> dict:
         rows += [{**b, **c} for b, c in zip(base, checked)]
     write_table(ctx.output("cars"), [{name: r.get(name) for name in CARS_SCHEMA.names} for r in rows],
                 schema=CARS_SCHEMA)
-    for r in [r for r in rows if r["status"] == "error"][:10]:
-        print(f"check-pseudo-gt: frame {r['image_id']}: {r['reason']}", file=sys.stderr)
+    failed = {r["image_id"]: r["reason"] for r in rows if r["status"] == "error"}  # one line per frame
+    for image_id, reason in list(failed.items())[:10]:
+        print(f"check-pseudo-gt: frame {image_id}: {reason}", file=sys.stderr)
     return _summary(rows, ctx.params, ctx.extra["pseudo_gt"].variant)
 
 

@@ -63,7 +63,7 @@ def test_the_switch_asks_for_the_other_policy_only_after_its_dwell(passive: bool
         s.advance(1.0, own_cores=1.0, other_cores=others)
         answers.append(rule(step))
     assert not any(answers[:29])  # before min_seconds, whatever the load
-    assert all(answers[30:]) == stops and rule.other_cores == pytest.approx(others)
+    assert answers[30:] == [stops] * 10 and rule.other_cores == pytest.approx(others)
 
 
 def test_a_user_choice_or_no_proc_turns_the_switching_off(tmp_path: Path) -> None:
