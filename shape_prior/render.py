@@ -137,3 +137,29 @@ def mask_boxes(instance: np.ndarray) -> dict[int, tuple[float, float, float, flo
         if sl is not None:
             out[i] = (float(sl[1].start), float(sl[0].start), float(sl[1].stop - 1), float(sl[0].stop - 1))
     return out
+
+
+def nearest_disparity_map(uv: np.ndarray, disparity: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A sparse disparity map (0 = no sample) from points at image positions ``uv`` (N, 2): each
+    pixel keeps its largest disparity, the nearest surface that projects there."""
+    out = np.zeros((height, width))
+    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    keep = (u >= 0) & (v >= 0) & (u < width) & (v < height) & np.isfinite(disparity) & (disparity > 0)
+    np.maximum.at(out, (v[keep], u[keep]), disparity[keep])
+    return out
+
+
+def nearer_evidence(instance: np.ndarray, disparity: np.ndarray, evidence: np.ndarray, margin_px: float,
+                    margin_rel: float, support_px: int) -> np.ndarray:
+    """Bool (H, W): instance pixels where the source the shapes were fitted to (a disparity map,
+    0 = none) shows a surface clearly in front of the rendered one, by more than ``margin_px``
+    and more than ``margin_rel`` of the rendered disparity (as KITTI's D1 outlier test, so that
+    stereo noise on the car itself does not count), kept where such pixels form a
+    ``support_px`` square at least (a morphological opening: an isolated outlier of the source
+    removes nothing). ``support_px`` <= 1 keeps every such pixel."""
+    front = (instance > 0) & (evidence > 0) & (disparity > 0)
+    gap = np.where(front, evidence - disparity, 0.0)
+    front &= (gap > margin_px) & (gap > margin_rel * disparity)
+    if support_px > 1 and front.any():
+        front = ndimage.binary_opening(front, structure=np.ones((support_px, support_px), bool))
+    return front

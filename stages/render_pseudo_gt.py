@@ -19,7 +19,11 @@ marching cubes, the field's intersection with the box's, so no surface reaches o
 over a neighbour; ``vertices_inside_box`` is measured on the uncut shape, as fitted. Labelled
 objects of ``occluder_classes`` (vans, trucks, people, ...) join the depth test as proxies
 (``occluder_mesh``) and are never written, so a car behind one is not painted over it; each car's
-``pixels_hidden_by_objects`` counts the pixels they took from it.
+``pixels_hidden_by_objects`` counts the pixels they took from it. Then the fit's own source (the
+init disparity for pob, the LiDAR for vob) has its say: where it shows a surface clearly in front
+of the rendered car (``evidence_margin_px`` and ``evidence_margin_rel``, on ``evidence_support_px``
+squares), the pixel leaves the mask (a pole, an unlabelled object, a label missing); each car's
+``pixels_removed_by_evidence`` counts them.
 
 Output: ``pseudo_gt/<image_id>.npz`` (``disparity`` float32, 0 = no object; ``instance`` uint16),
 ``instances.parquet`` (per instance: pixel count, left, right and RoI boxes, mean disparity, the
@@ -38,21 +42,31 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from scipy import ndimage
 
 from fileio.arrays import save_npz, write_table
 from kitti.disparity_metrics import DisparityAccumulator, mask_iou, mean_mask_iou
-from kitti.formats import KittiLayout, read_calib
+from kitti.formats import KittiLayout, read_calib, read_velodyne_finite
 from kitti.geometry import Boxes3D, in_object_box
 from kitti.instances import box2d_columns
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames, kitti_root, load_basis, load_disparity, load_instances, pseudo_gt_preview
 from readers.sections import point_source_upstream
-from shape_prior.render import in_view, mask_boxes, occluder_mesh, project_box, render_instances
+from shape_prior.render import (
+    InstanceRender,
+    in_view,
+    mask_boxes,
+    nearer_evidence,
+    nearest_disparity_map,
+    occluder_mesh,
+    project_box,
+    render_instances,
+)
 from shape_prior.surface import fitted_mesh
-from synthetic.exact_gt import exact_car_truth, has_exact_gt
+from synthetic.exact_gt import exact_car_truth, exact_objects, has_exact_gt
 
-CODE_VERSION = 10  # 10: labelled non-car objects occlude the cars (occluder_classes)
+CODE_VERSION = 11  # 10: labelled non-car objects occlude the cars; 11: the source's nearer surfaces leave the masks
 RENDERED = ("ok", "mean_shape", "no_points")
 
 
@@ -68,9 +82,18 @@ class RenderPseudoGtParams:
     # instances): vehicles as their boxes, people and riders (shape_prior.render.PERSON_CLASSES)
     # as an upright elliptic cylinder inside theirs.
     occluder_classes: tuple[str, ...]
+    # A rendered pixel leaves its car's mask where the fit's source (pob: init disparity; vob: the
+    # LiDAR, its points spread over evidence_support_px squares) is nearer by more than both margins
+    # (px, and a share of the rendered disparity), on evidence_support_px squares at least.
+    evidence_rule: bool
+    evidence_margin_px: float
+    evidence_margin_rel: float
+    evidence_support_px: int
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "occluder_classes", tuple(self.occluder_classes))
+        if not (self.evidence_margin_px >= 0 and self.evidence_margin_rel >= 0 and self.evidence_support_px >= 1):
+            raise ValueError("evidence_margin_px and evidence_margin_rel must be >= 0, evidence_support_px >= 1")
         if "Car" in self.occluder_classes or "DontCare" in self.occluder_classes:
             raise ValueError("occluder_classes: Car is rendered as an instance, DontCare has no box")
         if self.min_depth <= 0:
@@ -108,6 +131,29 @@ def _occluders(rows: list[dict], classes: tuple[str, ...]) -> list[tuple[np.ndar
     return out
 
 
+def _source_disparity(ctx: StageContext, layout: KittiLayout, image_id: str, calib, width: int,
+                      height: int) -> np.ndarray:
+    """The disparity the fit's source shows in image 2 (0 = nothing, also for a frame without a map
+    or a scan): pob's init-disparity map;
+    vob's LiDAR points projected (nearest per pixel), spread over evidence_support_px squares so
+    that the sparse rows of a scan survive the support test."""
+    if ctx.extra["pseudo_gt"].variant == "pob":
+        try:
+            return load_disparity(ctx.inputs["init-disparity"], image_id).astype(np.float64)
+        except FileNotFoundError:  # a frame without a map: its init-disparity status says why
+            return np.zeros((height, width))
+    velo = layout.velodyne(image_id)
+    if not velo.exists():
+        return np.zeros((height, width))
+    xyz, _ = read_velodyne_finite(velo)
+    pts = calib.velo_to_rect(xyz)
+    pts = pts[pts[:, 2] > ctx.params.min_depth]
+    uv, depth = calib.rect_to_img(pts, 2)
+    sparse = nearest_disparity_map(uv, calib.fu * calib.baseline / depth, width, height)
+    k = ctx.params.evidence_support_px
+    return ndimage.maximum_filter(sparse, size=k) if k > 1 else sparse
+
+
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
     p = ctx.params
     basis = load_basis(ctx.inputs["shape-basis"])
@@ -132,6 +178,15 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         rendered = render_instances(meshes, calib.P2, width, height, p.min_depth, occluders)
         hidden = np.bincount(rendered.hidden.ravel().astype(np.int64), minlength=1)
         disparity = np.where(rendered.depth > 0, calib.fu * calib.baseline / np.maximum(rendered.depth, 1e-9), 0.0)
+        removed = np.zeros(1, np.int64)
+        if p.evidence_rule and (rendered.instance > 0).any():
+            evidence = _source_disparity(ctx, layout, image_id, calib, width, height)
+            front = nearer_evidence(rendered.instance, disparity, evidence, p.evidence_margin_px,
+                                    p.evidence_margin_rel, p.evidence_support_px)
+            removed = np.bincount(rendered.instance[front].astype(np.int64), minlength=1)
+            rendered = InstanceRender(np.where(front, 0.0, rendered.depth),
+                                      np.where(front, 0, rendered.instance).astype(np.uint16), rendered.hidden)
+            disparity = np.where(front, 0.0, disparity)
         save_npz(ctx.output("pseudo_gt", image_id), compress=1, disparity=disparity.astype(np.float32),
                  instance=rendered.instance)
         instances = []
@@ -153,6 +208,8 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
                 "pixels": n_px,
                 # pixels a labelled non-car object in front took from this car's rendered surface
                 "pixels_hidden_by_objects": int(hidden[line]) if line < len(hidden) else 0,
+                # pixels the fit's source showed a nearer surface at, taken out of the mask after the render
+                "pixels_removed_by_evidence": int(removed[line]) if line < len(removed) else 0,
                 **dict(zip(box2d_columns("left"), left or nan4)),
                 **dict(zip(box2d_columns("right"), right or nan4)),
                 **dict(zip(box2d_columns("roi_left"), roi_left or nan4)),
@@ -179,11 +236,19 @@ def evaluate_against_gt(pseudo_gt: Callable[[str], dict], root: Path, image_ids:
       disparity, so occlusion boundaries add their depth jumps.
 
     SGBM is measured on the same pixel sets. ``pseudo_gt(image_id)``: a frame's arrays.
+
+    ``occluded_by_objects`` (where synth-data's objects table says which cars a non-car object
+    hides in part) and ``all_cars``: per car, its mask's precision (the share of its pseudo-GT mask
+    that is the car in the exact instance map), the mask's EPE (the pseudo-GT against the exact
+    disparity on the mask: painting over an occluder shows here) and its object EPE on the GT
+    car pixels (full-frame reading), each averaged over the cars with a mask.
     """
     layout = KittiLayout(root)
     names = ("instance", "full_frame") + (("sgbm_instance", "sgbm_full_frame") if sgbm is not None else ())
     acc = {name: DisparityAccumulator() for name in names}
     ious = []
+    objects = exact_objects(root)
+    per_car: dict[str, list[tuple[float, float, float]]] = {"occluded_by_objects": [], "all_cars": []}
     for image_id in image_ids:
         gt, car_inst, cars = exact_car_truth(root, image_id)
         calib = read_calib(layout.calib(image_id))
@@ -194,6 +259,19 @@ def evaluate_against_gt(pseudo_gt: Callable[[str], dict], root: Path, image_ids:
         acc["instance"].add(pgt, gt, car_inst, fb, valid_pred=matched)
         acc["full_frame"].add(pgt, gt, car_inst, fb)
         ious.append(mask_iou(np.where(np.isin(inst, cars), inst, 0), car_inst, match="id"))
+        for line in cars:
+            mask = inst == line
+            if not mask.any():
+                continue
+            own = car_inst == line
+            on_gt = own & (pgt > 0)
+            on_mask = mask & (gt > 0)
+            stats = (float(own[mask].mean()),
+                     float(np.abs(pgt[on_mask] - gt[on_mask]).mean()) if on_mask.any() else float("nan"),
+                     float(np.abs(pgt[on_gt] - gt[on_gt]).mean()) if on_gt.any() else float("nan"))
+            per_car["all_cars"].append(stats)
+            if objects.get((image_id, line), {}).get("hidden_by_others_2", 0):
+                per_car["occluded_by_objects"].append(stats)
         if sgbm is not None:
             sgbm_map = load_disparity(sgbm, image_id)
             acc["sgbm_instance"].add(sgbm_map, gt, car_inst, fb, valid_pred=matched)
@@ -201,6 +279,11 @@ def evaluate_against_gt(pseudo_gt: Callable[[str], dict], root: Path, image_ids:
     out: dict = {"frames": len(image_ids)}
     out.update({name: a.summary() for name, a in acc.items()})
     out["mask_iou"] = mean_mask_iou(ious)
+    for name, stats in per_car.items():
+        a = np.array(stats, float).reshape(-1, 3)
+        out[name] = {"cars": len(a), "mask_precision_mean": round(float(np.nanmean(a[:, 0])), 4) if len(a) else None,
+                     "mask_epe_mean": round(float(np.nanmean(a[:, 1])), 4) if len(a) else None,
+                     "object_epe_mean": round(float(np.nanmean(a[:, 2])), 4) if len(a) else None}
     return out
 
 

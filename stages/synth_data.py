@@ -31,7 +31,7 @@ from synthetic.spec import WorldSpec
 from synthetic.world import generate_frame
 from viz.previews import draw_frame_boxes
 
-CODE_VERSION = 5
+CODE_VERSION = 6  # 6: pedestrians, cyclists, vans and trucks; car paint and glass detail
 
 
 @dataclass(frozen=True)

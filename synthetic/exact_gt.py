@@ -51,3 +51,14 @@ def exact_car_truth(root: Path, image_id: str) -> tuple[np.ndarray, np.ndarray, 
     instance = read_png_uint16(instance_gt_path(root, image_id)).astype(np.int64)
     cars = [i for i, rec in enumerate(read_label(KittiLayout(root).label_2(image_id)), start=1) if rec.type == "Car"]
     return disparity, np.where(np.isin(instance, cars), instance, 0), cars
+
+
+def exact_objects(root: Path) -> dict[tuple[str, int], dict]:
+    """synth-data's object rows (``objects.parquet`` beside the KITTI folders) by (image id, label
+    line); empty for a root without it."""
+    path = Path(root) / "objects.parquet"
+    if not path.exists():
+        return {}
+    import pyarrow.parquet as pq
+
+    return {(r["image_id"], int(r["label_line"])): r for r in pq.read_table(path).to_pylist()}

@@ -26,7 +26,7 @@ import embreex.rtcore_scene as _rtcs
 import numpy as np
 
 from synthetic import textures
-from synthetic.materials import MATERIALS, PAINT
+from synthetic.materials import MATERIALS, OBJECT_COLOURED
 from synthetic.scene import Scene
 
 SECONDARY_OFFSET = 1e-3
@@ -320,9 +320,9 @@ def surface_albedo(
     footprint: np.ndarray | None,
     texture_seed: int,
 ) -> np.ndarray:
-    """Albedo (N, 3): base colour (per-car paint colour for PAINT) times the material's texture."""
+    """Albedo (N, 3): base colour (the object's own colour for paint and cloth) times the material's texture."""
     albedo = _BASE[material].copy()
-    paint = (material == PAINT) & (object_id > 0) & (object_id < len(scene.car_colors))
+    paint = np.isin(material, OBJECT_COLOURED) & (object_id > 0) & (object_id < len(scene.car_colors))
     albedo[paint] = np.asarray(scene.car_colors, dtype=np.float64)[object_id[paint]]
     tex = _MAT_TEXTURE[material]
     for k, name in enumerate(_TEXTURE_NAMES):

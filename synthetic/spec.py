@@ -28,6 +28,11 @@ class WorldSpec:
     exposure_jitter: float
     dontcare_height: float
     lidar_dropout: float
+    # Occluders (synthetic.street_objects): up to this many per frame, each count drawn uniformly.
+    max_pedestrians: int
+    max_cyclists: int
+    max_vans: int
+    max_trucks: int
 
     def __post_init__(self) -> None:
         if self.width < 8 or self.height < 8:
@@ -42,6 +47,8 @@ class WorldSpec:
             raise ValueError("lidar_dropout must be in [0, 1)")
         if self.noise_sigma < 0 or self.exposure_jitter < 0 or self.dontcare_height < 0:
             raise ValueError("noise_sigma, exposure_jitter and dontcare_height must be >= 0")
+        if min(self.max_pedestrians, self.max_cyclists, self.max_vans, self.max_trucks) < 0:
+            raise ValueError("max_pedestrians, max_cyclists, max_vans and max_trucks must be >= 0")
         if self.camera_height <= 0:
             raise ValueError("camera_height must be positive")
 

@@ -268,9 +268,68 @@ def tyre(
     return _grey(1.0 + 0.35 * f)
 
 
+def car_paint(
+    points: np.ndarray,
+    normals: np.ndarray,
+    *,
+    footprint: np.ndarray | None = None,
+    seed: int = 0,
+    ground_y: float = 1.65,
+) -> np.ndarray:
+    """Car paint as a street sees it: road dust and grime, denser towards the sills, fine speckle and
+    thin dark seam-like streaks; glossy reflections come on top from the material.
+
+    Without it a painted panel is one flat colour plus reflections that move between the views, which
+    makes synthetic cars far harder for stereo than real ones (real cars carry dirt, seams, badges).
+    Evaluated in 3D (a car body has no single plane), so it is the same for both cameras.
+    """
+    height = ground_y - points[:, 1]
+    speckle = fractal_noise(points, (0.015, 0.03, 0.06, 0.12, 0.25, 0.5), (0.5, 0.9, 1.0, 1.0, 0.8, 0.6),
+                            seed * 19 + 1, footprint)
+    # Grime: patchy, strongest near the ground (splash from the wheels), fading by 0.9 m.
+    patches = value_noise(points / 0.35 + 3.3, seed * 19 + 2)
+    low = np.clip((0.9 - height) / 0.6, 0.0, 1.0)
+    grime = np.clip(0.35 * low + 0.6 * (patches - 0.45), 0.0, 0.8)
+    streak = value_noise(points / np.array([0.9, 0.05, 0.9]) + 11.7, seed * 19 + 3)
+    seam = _line_darkness(np.abs(streak - 0.5), 0.04, None if footprint is None else footprint / 0.05)
+    f = (1.0 + 1.1 * speckle) * (1.0 - 0.45 * grime) * (1.0 - 0.5 * seam)
+    # Grime tints towards a road-dust brown, which also lifts dark paint: dust is lighter than black.
+    dust = np.array([0.42, 0.38, 0.32])
+    return (f[:, None] * (1.0 - 0.5 * grime[:, None]) + grime[:, None] * 0.5 * dust / 0.2)
+
+
+def car_glass(
+    points: np.ndarray,
+    normals: np.ndarray,
+    *,
+    footprint: np.ndarray | None = None,
+    seed: int = 0,
+    ground_y: float = 1.65,
+) -> np.ndarray:
+    """Tinted glass showing a cluttered interior (seats, headrests, a dashboard) behind it, as 3D
+    noise of strong contrast at 5-40 cm; the mirror image still comes from the material."""
+    inner = fractal_noise(points, (0.05, 0.12, 0.25, 0.5), (0.5, 1.0, 1.0, 0.7), seed * 23 + 1, footprint)
+    return _grey(np.clip(1.0 + 1.6 * inner, 0.1, 3.0))
+
+
+def cloth(
+    points: np.ndarray,
+    normals: np.ndarray,
+    *,
+    footprint: np.ndarray | None = None,
+    seed: int = 0,
+    ground_y: float = 1.65,
+) -> np.ndarray:
+    """Clothing: folds and weave as 3D noise at 2-30 cm."""
+    f = fractal_noise(points, (0.02, 0.05, 0.12, 0.3), (0.4, 0.8, 1.0, 0.8), seed * 29 + 1, footprint)
+    return _grey(1.0 + 0.6 * f)
+
+
 TextureFn = Callable[..., np.ndarray]
 
-TEXTURES: dict[str, TextureFn] = {"asphalt": asphalt, "paving": paving, "facade": facade, "tyre": tyre}
+TEXTURES: dict[str, TextureFn] = {"asphalt": asphalt, "paving": paving, "facade": facade, "tyre": tyre,
+                                  "car_paint": car_paint, "car_glass": car_glass,
+                                  "cloth": cloth}
 """Texture functions by the names ``Material.texture`` uses."""
 
 

@@ -31,6 +31,8 @@ from synthetic.lidar import LidarSpec, scan
 from synthetic.render import RayCaster, render_view
 from synthetic.scene import Scene, crease_corner_normals
 from synthetic.spec import WorldSpec
+from synthetic.street_objects import StreetObject
+from synthetic.street_objects import build as build_street_object
 
 CAR_CREASE_DEG = 35.0  # dihedral angle above which a car mesh edge is shaded as a sharp crease
 
@@ -52,6 +54,30 @@ class CarPlacement:
     role: str  # parked | driving | turned
 
 
+# Van and truck paint: fleets are mostly white; clothing: muted, often dark.
+FLEET_PALETTE = np.array([[0.88, 0.88, 0.86], [0.86, 0.86, 0.87], [0.7, 0.71, 0.72], [0.1, 0.2, 0.45],
+                          [0.6, 0.08, 0.06], [0.85, 0.75, 0.2]])
+CLOTH_PALETTE = np.array([[0.08, 0.08, 0.1], [0.15, 0.17, 0.3], [0.35, 0.33, 0.3], [0.5, 0.12, 0.1],
+                          [0.2, 0.3, 0.22], [0.7, 0.68, 0.62], [0.55, 0.45, 0.3], [0.12, 0.25, 0.55]])
+
+
+@dataclass(frozen=True)
+class ObjectPlacement:
+    """A non-car street object (synthetic.street_objects): its kind, mesh seed, size and pose."""
+
+    kind: str  # Pedestrian | Cyclist | Van | Truck
+    seed: int
+    height: float
+    width: float
+    length: float
+    x: float  # bottom centre, rect frame
+    y: float
+    z: float
+    ry: float
+    color: tuple[float, float, float]
+    role: str  # sidewalk | roadside | crossing | lane | parked | driving
+
+
 @dataclass(frozen=True)
 class Layout:
     road_left: float
@@ -62,6 +88,7 @@ class Layout:
     poles: tuple[tuple[float, float, float], ...]  # x, z, height
     cars: tuple[CarPlacement, ...]
     sun: tuple[float, float, float]
+    others: tuple[ObjectPlacement, ...] = ()
 
 
 def _footprint(x: float, z: float, ry: float, length: float, width: float, margin: float) -> np.ndarray:
@@ -165,7 +192,71 @@ def sample_layout(spec: WorldSpec, rng: np.random.Generator) -> Layout:
     elev = np.deg2rad(rng.uniform(25.0, 60.0))
     azim = rng.uniform(-np.pi, np.pi)
     sun = (float(np.cos(elev) * np.sin(azim)), float(-np.sin(elev)), float(np.cos(elev) * np.cos(azim)))
-    return Layout(road_left, road_right, lane_lines, sidewalk, tuple(buildings), tuple(poles), tuple(cars), sun)
+    # Drawn after the cars and the sun, so those stay what they were in a world without occluders.
+    others = _place_others(spec, rng, road_left, road_right, sidewalk, footprints)
+    return Layout(road_left, road_right, lane_lines, sidewalk, tuple(buildings), tuple(poles), tuple(cars), sun,
+                  others)
+
+
+def _place_others(spec: WorldSpec, rng: np.random.Generator, road_left: float, road_right: float,
+                  sidewalk: float, footprints: list[np.ndarray]) -> tuple[ObjectPlacement, ...]:
+    """Pedestrians on the sidewalks, in the parking strips and crossing; cyclists in the outer lanes;
+    vans and trucks parked or driving: each kept off every footprint placed before it."""
+    g = spec.camera_height
+    half_fov = (spec.width / 2) / spec.focal
+    counts = {"Pedestrian": int(rng.integers(0, spec.max_pedestrians + 1)),
+              "Cyclist": int(rng.integers(0, spec.max_cyclists + 1)),
+              "Van": int(rng.integers(0, spec.max_vans + 1)), "Truck": int(rng.integers(0, spec.max_trucks + 1))}
+    placed: list[ObjectPlacement] = []
+    for kind, n in counts.items():
+        done = attempts = 0
+        while done < n and attempts < 40 * n:
+            attempts += 1
+            seed = int(rng.integers(0, 2**31 - 1))
+            obj = build_street_object(kind, seed)
+            z = float(spec.min_depth + (0.8 * spec.max_depth - spec.min_depth) * rng.random() ** 1.2)
+            y, side = g, (-1 if rng.random() < 0.5 else 1)
+            edge = road_left if side < 0 else road_right
+            along = -np.pi / 2 if side > 0 else np.pi / 2  # the car convention: right side drives away
+            if kind == "Pedestrian":
+                role = str(rng.choice(["sidewalk", "roadside", "crossing"], p=[0.45, 0.35, 0.2]))
+                if role == "sidewalk":
+                    x, y = edge - side * float(rng.uniform(0.4, min(sidewalk, 3.0) - 0.3)), g - 0.15
+                elif role == "roadside":
+                    x = edge + side * float(rng.uniform(0.4, 2.3))
+                else:
+                    x = float(rng.uniform(road_left + 0.5, road_right - 0.5))
+                ry = float(rng.uniform(-np.pi, np.pi))
+            elif kind == "Cyclist":
+                role = "lane"
+                x = edge + side * float(rng.uniform(2.8, 3.6))
+                ry = along + float(rng.normal(0.0, 0.08))
+            else:
+                role = str(rng.choice(["parked", "driving"], p=[0.5, 0.5]))
+                if role == "parked":
+                    x = edge + side * (obj.width / 2 + float(rng.uniform(0.15, 0.5)))
+                else:
+                    x = float(rng.uniform(road_left + 2.5 + obj.width, road_right - 2.5 - obj.width))
+                ry = along + float(rng.normal(0.0, 0.04))
+            ry = float(np.arctan2(np.sin(ry), np.cos(ry)))
+            x, z, ry = _round2(x), _round2(z), _round2(ry)
+            if abs(x) > z * half_fov * 1.15 + 1.0 or (abs(x) < 1.6 and z < 6.0):
+                continue
+            fp = _footprint(x, z, ry, obj.length, obj.width, 0.0)
+            if fp[:, 1].min() < 1.0:
+                continue
+            if kind in ("Van", "Truck", "Cyclist") and (fp[:, 0].min() < road_left + 0.1
+                                                        or fp[:, 0].max() > road_right - 0.1):
+                continue
+            if any(_rects_overlap(_footprint(x, z, ry, obj.length, obj.width, 0.2), other) for other in footprints):
+                continue
+            palette = CLOTH_PALETTE if kind in ("Pedestrian", "Cyclist") else FLEET_PALETTE
+            color = palette[int(rng.integers(len(palette)))] * float(rng.uniform(0.9, 1.05))
+            placed.append(ObjectPlacement(kind, seed, _round2(obj.height), _round2(obj.width), _round2(obj.length),
+                                          x, y, z, ry, tuple(np.clip(color, 0, 1).tolist()), role))
+            footprints.append(fp)
+            done += 1
+    return tuple(placed)
 
 
 def car_to_rect(vertices: np.ndarray, x: float, y: float, z: float, ry: float) -> np.ndarray:
@@ -217,11 +308,22 @@ def build_scene(layout: Layout, spec: WorldSpec) -> tuple[Scene, list[CarMesh]]:
         # Body panels shade smoothly (as real paint does); creases, wheels and lamps stay sharp.
         normals = crease_corner_normals(v, mesh.mesh.faces, CAR_CREASE_DEG)
         parts.append((v, mesh.mesh.faces, mesh.face_material, k, normals))
-    colors = np.zeros((len(layout.cars) + 1, 3))
+    n_cars = len(layout.cars)
+    for j, obj in enumerate(layout.others, start=n_cars + 1):
+        mesh = street_object_mesh(obj)
+        parts.append((car_to_rect(mesh.vertices, obj.x, obj.y, obj.z, obj.ry), mesh.faces, mesh.face_material, j))
+    # Object ids: cars 1..n_cars, then the other objects; each carries its own paint or clothing colour.
+    colors = np.zeros((n_cars + len(layout.others) + 1, 3))
     for k, car in enumerate(layout.cars, start=1):
         colors[k] = car.color
+    for j, obj in enumerate(layout.others, start=n_cars + 1):
+        colors[j] = obj.color
     scene = Scene.from_parts(parts, colors, sun_direction=np.array(layout.sun), ground_y=g)
     return scene, cars
+
+
+def street_object_mesh(obj: ObjectPlacement) -> StreetObject:
+    return build_street_object(obj.kind, obj.seed)
 
 
 @dataclass
@@ -243,11 +345,12 @@ class Frame:
 
 
 def _silhouette_pixels(mesh_v: np.ndarray, faces: np.ndarray, calib: Calibration,
-                       rect: tuple[int, int, int, int]) -> int:
-    """Pixels of image_2 covered by the car alone (no occluders), by ray casting its own mesh."""
+                       rect: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the image_2 pixels the object alone covers (no occluders), by ray casting
+    its own mesh in its box's image rectangle."""
     u0, v0, u1, v1 = rect
     if u1 < u0 or v1 < v0:
-        return 0
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     solo = Scene(vertices=mesh_v, faces=faces, face_material=np.zeros(len(faces), np.int16),
                  face_object=np.ones(len(faces), np.int32), car_colors=np.zeros((2, 3)))
     caster = RayCaster(solo)
@@ -257,23 +360,30 @@ def _silhouette_pixels(mesh_v: np.ndarray, faces: np.ndarray, calib: Calibration
     dirs = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], 1) @ np.linalg.inv(K).T
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     hits = caster.cast(np.broadcast_to(centre, dirs.shape), dirs)
-    return int((hits.face >= 0).sum())
+    seen = hits.face >= 0
+    return vv.ravel()[seen].astype(np.int64), uu.ravel()[seen].astype(np.int64)
 
 
 def make_labels(layout: Layout, scene: Scene, cars: list[CarMesh], object_id_2: np.ndarray,
                 calib: Calibration, spec: WorldSpec) -> tuple[list[LabelRecord], np.ndarray, list[dict]]:
-    """Label lines for the cars visible in image_2, the car-index -> label-line map, object rows."""
+    """Label lines for the objects visible in image_2 (cars, then pedestrians, cyclists, vans and
+    trucks), the scene object id -> label line map, and one row per line."""
     g = spec.camera_height
     W, H = spec.width, spec.height
-    counts = np.bincount(object_id_2.ravel(), minlength=len(cars) + 1)
+    n_objects = len(layout.cars) + len(layout.others)
+    counts = np.bincount(object_id_2.ravel(), minlength=n_objects + 1)
+    # (scene id, class, bottom centre, ry, (h, w, l), colour, role, car params or None)
+    placed = [(k, "Car", (car.x, g, car.z), car.ry, (car.params.height, car.params.width, car.params.length),
+               car.color, car.role, car.params) for k, car in enumerate(layout.cars, start=1)]
+    placed += [(k, o.kind, (o.x, o.y, o.z), o.ry, (o.height, o.width, o.length), o.color, o.role, None)
+               for k, o in enumerate(layout.others, start=len(layout.cars) + 1)]
     entries = []
-    for k, car in enumerate(layout.cars, start=1):
+    for k, kind, (x, y, z), ry, (h, w, l), _, _, _ in placed:
         if counts[k] == 0:
             continue
         rows, cols = np.nonzero(object_id_2 == k)
         bbox = (float(cols.min()), float(rows.min()), float(cols.max()), float(rows.max()))
-        p = car.params
-        box = Boxes3D([[car.x, g, car.z, p.height, p.width, p.length, car.ry]])
+        box = Boxes3D([[x, y, z, h, w, l, ry]])
         bu0, bv0, bu1, bv1 = box.project(calib, camera=2).array[0]  # unclipped: truncation needs it
         area = max((bu1 - bu0) * (bv1 - bv0), 1e-9)
         inside = max(0.0, min(bu1, W - 1) - max(bu0, 0)) * max(0.0, min(bv1, H - 1) - max(bv0, 0))
@@ -282,32 +392,40 @@ def make_labels(layout: Layout, scene: Scene, cars: list[CarMesh], object_id_2: 
                 int(min(np.ceil(bu1), W - 1)), int(min(np.ceil(bv1), H - 1)))
         mesh_v = scene.vertices[scene.faces[scene.face_object == k]].reshape(-1, 3)
         faces = np.arange(len(mesh_v)).reshape(-1, 3)
-        silhouette = max(_silhouette_pixels(mesh_v, faces, calib, rect), int(counts[k]))
+        sil_rows, sil_cols = _silhouette_pixels(mesh_v, faces, calib, rect)
+        silhouette = max(len(sil_rows), int(counts[k]))
         visible = counts[k] / silhouette
         occluded = 0 if visible >= 0.95 else (1 if visible >= 0.5 else 2)
         dontcare = (bbox[3] - bbox[1] + 1) < spec.dontcare_height
-        entries.append((dontcare, car.z, k, bbox, truncation, occluded, int(counts[k]), silhouette))
-    entries.sort(key=lambda e: (e[0], e[1]))  # cars by depth, DontCare lines last (as KITTI)
-    line_of = np.zeros(len(cars) + 1, np.uint16)
+        # Of its silhouette, the pixels a non-car object shows instead: what the occlusion rules of
+        # render-pseudo-gt are measured on.
+        in_front = object_id_2[sil_rows, sil_cols]
+        by_others = int((in_front > len(layout.cars)).sum())
+        entries.append((dontcare, z, k, bbox, truncation, occluded, int(counts[k]), silhouette, by_others))
+    entries.sort(key=lambda e: (e[0], e[1]))  # objects by depth, DontCare lines last (as KITTI)
+    line_of = np.zeros(n_objects + 1, np.uint16)
     labels: list[LabelRecord] = []
     objects: list[dict] = []
-    for line, (dontcare, _, k, bbox, truncation, occluded, visible_px, silhouette) in enumerate(entries, start=1):
-        car = layout.cars[k - 1]
+    car_fields = [f.name for f in dataclasses.fields(CarParams)]
+    for line, (dontcare, _, k, bbox, truncation, occluded, visible_px, silhouette, by_others) in enumerate(entries,
+                                                                                                           start=1):
+        _, kind, (x, y, z), ry, (h, w, l), color, role, params = placed[k - 1]
         line_of[k] = line
         if dontcare:
             labels.append(LabelRecord("DontCare", -1.0, -1, -10.0, bbox, (-1.0, -1.0, -1.0),
                                       (-1000.0, -1000.0, -1000.0), -10.0, None))
         else:
-            alpha = float(alpha_from_ry(car.ry, car.x, car.z))
-            p = car.params
-            labels.append(LabelRecord("Car", round(truncation, 2), occluded, round(alpha, 2), bbox,
-                                      (p.height, p.width, p.length), (car.x, g, car.z), car.ry, None))
-        row = {"label_line": line, "label_type": labels[-1].type, "scene_index": k, "role": car.role,
-               "x": car.x, "y": g, "z": car.z, "rotation_y": car.ry,
-               "color_r": car.color[0], "color_g": car.color[1], "color_b": car.color[2],
+            alpha = float(alpha_from_ry(ry, x, z))
+            labels.append(LabelRecord(kind, round(truncation, 2), occluded, round(alpha, 2), bbox,
+                                      (h, w, l), (x, y, z), ry, None))
+        row = {"label_line": line, "label_type": labels[-1].type, "object_class": kind, "scene_index": k,
+               "role": role, "x": x, "y": y, "z": z, "rotation_y": ry,
+               "color_r": color[0], "color_g": color[1], "color_b": color[2],
                "visible_pixels_2": visible_px, "silhouette_pixels_2": silhouette,
-               "truncation": truncation, "occlusion": occluded}
-        row.update({f"mesh_{key}": val for key, val in dataclasses.asdict(car.params).items()})
+               "hidden_by_others_2": by_others, "truncation": truncation, "occlusion": occluded}
+        # The car family's parameters (None for the other objects, which are no car mesh).
+        values = dataclasses.asdict(params) if params is not None else dict.fromkeys(car_fields)
+        row.update({f"mesh_{key}": val for key, val in values.items()})
         objects.append(row)
     return labels, line_of, objects
 
@@ -346,7 +464,7 @@ def generate_frame(spec: WorldSpec, seed: int, index: int) -> Frame:
         out[hit] = (fb / depth[hit].astype(np.float64)).astype(np.float32)
         return out
 
-    lidar_counts = np.bincount(lidar.object_id, minlength=len(cars) + 1)
+    lidar_counts = np.bincount(lidar.object_id, minlength=len(layout.cars) + len(layout.others) + 1)
     for row in objects:
         row["lidar_points"] = int(lidar_counts[row["scene_index"]])
     return Frame(

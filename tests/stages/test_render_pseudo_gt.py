@@ -293,7 +293,12 @@ def test_quality_table_against_the_exact_gt(runs: dict[str, Run]) -> None:
         expected = {"frames", "instance", "full_frame", "mask_iou"}
         if variant == "pob":
             expected |= {"sgbm_instance", "sgbm_full_frame"}
-        assert set(quality) == expected
+        assert set(quality) == expected | {"all_cars", "occluded_by_objects"}
+        cars = quality["all_cars"]
+        # one entry per GT car with a mask: at most the matched instances, and a share in (0, 1]
+        assert 1 <= cars["cars"] <= quality["mask_iou"]["instances"]
+        assert 0 < cars["mask_precision_mean"] <= 1 and cars["mask_epe_mean"] >= 0
+        assert quality["occluded_by_objects"]["cars"] <= cars["cars"]
         for name in expected - {"frames", "mask_iou"}:
             table = quality[name]
             assert {"pixel_epe", "object_epe", "d1", "density", "pixels", "valid_pixels"} <= set(table)
@@ -339,7 +344,7 @@ def test_a_labelled_pedestrian_in_front_of_a_car_takes_its_pixels(kitti_fixtures
     k = (z - 3.0) / z
     label.write_text(label.read_text() + f"Pedestrian 0.00 0 0.0 0 0 10 10 1.75 0.60 0.80 {x * k:.2f} {y:.2f} "
                                          f"{z * k:.2f} 0.0\n")
-    base = (f"dataset.root={root}", "pseudo_gt.variant=vob")
+    base = (f"dataset.root={root}", "pseudo_gt.variant=vob", "render_pseudo_gt.evidence_rule=false")
     runs = {}
     for name, extra in (("with", ()), ("without", ("render_pseudo_gt.occluder_classes=[]",))):
         pipe = tiny_pipeline(store_copy, (*base, *extra))
@@ -358,3 +363,59 @@ def test_a_labelled_pedestrian_in_front_of_a_car_takes_its_pixels(kitti_fixtures
     # the pedestrian's pixels (the car's lost ones) are written as nothing, not as a car
     lost = (plain_map == 1) & (with_map != 1)
     assert lost.sum() == with_row["pixels_hidden_by_objects"] and np.all(with_map[lost] == 0)
+
+
+def test_lidar_in_front_of_a_car_takes_its_pixels_out_of_the_mask(kitti_fixtures: Path, store_copy: Path,
+                                                                   tmp_path: Path) -> None:
+    """The second occlusion rule, vob: a dense patch of LiDAR points (an unlabelled board, 0.6 m
+    square) added about 3 m in front of the fixture car on its line of sight. The car loses the mask
+    pixels the patch's points cover, spread to evidence_support_px squares as the stage does, and
+    no other (computed here from the points and the calibration alone); it counts them; the rest
+    of its mask is unchanged."""
+    import shutil
+
+    from scipy import ndimage
+
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti_fixtures, root)
+    for p in root.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    calib = read_calib(root / "training" / "calib" / "000003.txt")
+    car = (root / "training" / "label_2" / "000003.txt").read_text().splitlines()[0].split()
+    x, y, z = (float(v) for v in car[11:14])
+    h = float(car[8])
+    k = (z - 5.0) / z  # 5 m before the box centre, about 3 m before the car's near face
+    centre = np.array([x * k, (y - h / 2) * k, z * k])
+    a, b = np.meshgrid(np.linspace(-0.3, 0.3, 61), np.linspace(-0.3, 0.3, 61))
+    board = centre + np.stack([a.ravel(), b.ravel(), np.zeros(a.size)], axis=1)  # facing the camera
+    velo_path = root / "training" / "velodyne" / "000003.bin"
+    velo = np.fromfile(velo_path, np.float32).reshape(-1, 4)
+    # rect -> velodyne: invert x_rect = R0 (Tr [x_velo; 1])
+    tr = calib.Tr_velo_to_cam
+    cam = np.linalg.solve(calib.R0_rect, board.T).T
+    board_velo = np.linalg.solve(tr[:, :3], (cam - tr[:, 3]).T).T
+    added = np.hstack([board_velo, np.full((len(board_velo), 1), 0.5)]).astype(np.float32)
+    np.concatenate([velo, added]).tofile(velo_path)
+    base = (f"dataset.root={root}", "pseudo_gt.variant=vob", "render_pseudo_gt.occluder_classes=[]")
+    maps = {}
+    for name, rule in (("with", "true"), ("without", "false")):
+        pipe = tiny_pipeline(store_copy, (*base, f"render_pseudo_gt.evidence_rule={rule}"))
+        result = pipe.run("render-pseudo-gt", RunOptions(quiet=True))[-1]
+        assert result.status in ("published", "up to date"), result.message
+        art = pipe.artifact("render-pseudo-gt")
+        row = next(r for r in art.rows("instances") if r["image_id"] == "000003" and r["line"] == 1)
+        with np.load(result.path / "pseudo_gt" / "000003.npz") as npz:
+            maps[name] = (row, npz["instance"].copy())
+    (with_row, with_map), (plain_row, plain_map) = maps["with"], maps["without"]
+    support = pipe.config["render_pseudo_gt"].evidence_support_px
+    uv, _ = calib.rect_to_img(board, 2)
+    covered = np.zeros(plain_map.shape, bool)
+    covered[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)] = True
+    covered = ndimage.binary_dilation(covered, np.ones((support, support), bool))
+    lost = (plain_map == 1) & (with_map != 1)
+    expected = (plain_map == 1) & covered
+    assert expected.sum() > 200
+    assert plain_row["pixels_removed_by_evidence"] == 0
+    assert with_row["pixels_removed_by_evidence"] == lost.sum() == plain_row["pixels"] - with_row["pixels"]
+    assert np.all(with_map[lost] == 0) and not np.any(lost & ~expected)
+    assert lost.sum() >= 0.95 * expected.sum()  # the opening trims at most the patch's rim
