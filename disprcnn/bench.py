@@ -690,7 +690,52 @@ def training_contention(pipe, smrcnn_steps: int = 12, idisp_steps: int = 24, thr
     return result
 
 
+#: The occlusion rules of render-pseudo-gt, off and on one at a time (overrides of its section).
+OCCLUSION_SETTINGS = {"none": {"occluder_classes": (), "evidence_rule": False},
+                      "labelled_objects": {"evidence_rule": False},
+                      "labelled_objects_and_evidence": {}}
+
+
+def occlusion_rules(pipe, variants: tuple[str, ...] = ("pob", "vob")) -> dict:
+    """The pseudo-GT on the synthetic world with render-pseudo-gt's occlusion rules off, with the
+    labelled non-car objects only, and with the source's evidence too (the profile's settings
+    otherwise), for each variant: its quality table against the exact GT, for the cars non-car
+    objects hide in part (mask precision, mask EPE, object EPE) and pooled (full-frame and instance
+    object EPE, mask IoU), with the pixels each rule took. Each setting is a version of its own in
+    the store, so a rerun only reads them."""
+    import dataclasses
+
+    from pipeline.config import Config
+    from pipeline.runner import Pipeline, RunOptions
+    from stages import STAGES
+
+    out: dict = {"settings": {k: {a: list(b) if isinstance(b, tuple) else b for a, b in v.items()}
+                              for k, v in OCCLUSION_SETTINGS.items()}}
+    for variant in variants:
+        for name, change in OCCLUSION_SETTINGS.items():
+            sections = dict(pipe.config.sections)
+            sections["pseudo_gt"] = dataclasses.replace(sections["pseudo_gt"], variant=variant)
+            sections["render_pseudo_gt"] = dataclasses.replace(sections["render_pseudo_gt"], **change)
+            run = Pipeline(STAGES, Config(pipe.config.profile, sections), pipe.store)
+            run.run("render-pseudo-gt", RunOptions(quiet=True))
+            art = run.artifact("render-pseudo-gt")
+            quality = art.manifest["summary"].get("quality_vs_exact_gt")
+            if quality is None:
+                raise ValueError("occlusion-rules needs the synthetic world's exact GT (dataset.root empty)")
+            rows = art.rows("instances")
+            out[f"{variant}/{name}"] = {
+                "render_pseudo_gt_version": art.version,
+                "occluded_by_objects": quality["occluded_by_objects"], "all_cars": quality["all_cars"],
+                "full_frame_object_epe": quality["full_frame"]["object_epe"],
+                "instance_object_epe": quality["instance"]["object_epe"],
+                "mask_iou": quality["mask_iou"]["mean_iou"],
+                "pixels_hidden_by_objects": int(sum(r["pixels_hidden_by_objects"] for r in rows)),
+                "pixels_removed_by_evidence": int(sum(r.get("pixels_removed_by_evidence", 0) for r in rows)),
+            }
+    return out
+
+
 BENCHMARKS: dict[str, Callable] = {"training-contention": training_contention, "infer-runtime": infer_runtime, "smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
                                    "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,
-                                   "kitti-eval": kitti_eval}
+                                   "kitti-eval": kitti_eval, "occlusion-rules": occlusion_rules}

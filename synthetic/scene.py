@@ -55,9 +55,10 @@ class Scene:
         corner_normals = None
         if any(c is not None for c in corners):
             filled = []
+            all_verts = np.concatenate(verts)  # faces index the concatenation
             for v, f, c in zip(verts, faces, corners):
                 if c is None:  # flat: the face normal at all three corners
-                    tri = np.concatenate(verts)[f]
+                    tri = all_verts[f]
                     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
                     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
                     c = np.repeat(n[:, None, :], 3, axis=1)

@@ -10,6 +10,7 @@ LiDAR, and that the exact GT knows which pixels they took.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -171,8 +172,10 @@ def truck(rng: np.random.Generator) -> StreetObject:
 BUILDERS = {"Pedestrian": pedestrian, "Cyclist": cyclist, "Van": van, "Truck": truck}
 
 
+@functools.lru_cache(maxsize=64)
 def build(kind: str, seed: int) -> StreetObject:
-    """The object of ``kind`` for a seed (deterministic)."""
+    """The object of ``kind`` for a seed (deterministic; cached, as a frame's layout and its scene
+    both ask for it: treat the arrays as read-only)."""
     try:
         fn = BUILDERS[kind]
     except KeyError:

@@ -284,8 +284,7 @@ def car_paint(
     Evaluated in 3D (a car body has no single plane), so it is the same for both cameras.
     """
     height = ground_y - points[:, 1]
-    speckle = fractal_noise(points, (0.015, 0.03, 0.06, 0.12, 0.25, 0.5), (0.5, 0.9, 1.0, 1.0, 0.8, 0.6),
-                            seed * 19 + 1, footprint)
+    speckle = fractal_noise(points, (0.02, 0.05, 0.12, 0.3), (0.7, 1.0, 1.0, 0.7), seed * 19 + 1, footprint)
     # Grime: patchy, strongest near the ground (splash from the wheels), fading by 0.9 m.
     patches = value_noise(points / 0.35 + 3.3, seed * 19 + 2)
     low = np.clip((0.9 - height) / 0.6, 0.0, 1.0)
@@ -307,8 +306,8 @@ def car_glass(
     ground_y: float = 1.65,
 ) -> np.ndarray:
     """Tinted glass showing a cluttered interior (seats, headrests, a dashboard) behind it, as 3D
-    noise of strong contrast at 5-40 cm; the mirror image still comes from the material."""
-    inner = fractal_noise(points, (0.05, 0.12, 0.25, 0.5), (0.5, 1.0, 1.0, 0.7), seed * 23 + 1, footprint)
+    noise of strong contrast at 6-40 cm; the mirror image still comes from the material."""
+    inner = fractal_noise(points, (0.06, 0.15, 0.4), (0.6, 1.0, 0.8), seed * 23 + 1, footprint)
     return _grey(np.clip(1.0 + 1.6 * inner, 0.1, 3.0))
 
 

@@ -210,31 +210,33 @@ def _place_others(spec: WorldSpec, rng: np.random.Generator, road_left: float, r
     placed: list[ObjectPlacement] = []
     for kind, n in counts.items():
         done = attempts = 0
+        seed = obj = None
         while done < n and attempts < 40 * n:
             attempts += 1
-            seed = int(rng.integers(0, 2**31 - 1))
-            obj = build_street_object(kind, seed)
+            if obj is None:  # a new object after each one placed; a rejected one is tried elsewhere
+                seed = int(rng.integers(0, 2**31 - 1))
+                obj = build_street_object(kind, seed)
             z = float(spec.min_depth + (0.8 * spec.max_depth - spec.min_depth) * rng.random() ** 1.2)
             y, side = g, (-1 if rng.random() < 0.5 else 1)
-            edge = road_left if side < 0 else road_right
+            edge = road_left if side < 0 else road_right  # the curb; + side is outwards, - side onto the road
             along = -np.pi / 2 if side > 0 else np.pi / 2  # the car convention: right side drives away
             if kind == "Pedestrian":
                 role = str(rng.choice(["sidewalk", "roadside", "crossing"], p=[0.45, 0.35, 0.2]))
                 if role == "sidewalk":
-                    x, y = edge - side * float(rng.uniform(0.4, min(sidewalk, 3.0) - 0.3)), g - 0.15
-                elif role == "roadside":
-                    x = edge + side * float(rng.uniform(0.4, 2.3))
+                    x, y = edge + side * float(rng.uniform(0.4, min(sidewalk, 3.0) - 0.3)), g - 0.15
+                elif role == "roadside":  # in the parking strip, between or beside parked cars
+                    x = edge - side * float(rng.uniform(0.4, 2.3))
                 else:
                     x = float(rng.uniform(road_left + 0.5, road_right - 0.5))
                 ry = float(rng.uniform(-np.pi, np.pi))
             elif kind == "Cyclist":
                 role = "lane"
-                x = edge + side * float(rng.uniform(2.8, 3.6))
+                x = edge - side * float(rng.uniform(2.8, 3.6))  # the outer lane, just off the parking strip
                 ry = along + float(rng.normal(0.0, 0.08))
             else:
                 role = str(rng.choice(["parked", "driving"], p=[0.5, 0.5]))
                 if role == "parked":
-                    x = edge + side * (obj.width / 2 + float(rng.uniform(0.15, 0.5)))
+                    x = edge - side * (obj.width / 2 + float(rng.uniform(0.15, 0.5)))
                 else:
                     x = float(rng.uniform(road_left + 2.5 + obj.width, road_right - 2.5 - obj.width))
                 ry = along + float(rng.normal(0.0, 0.04))
@@ -256,6 +258,7 @@ def _place_others(spec: WorldSpec, rng: np.random.Generator, road_left: float, r
                                           x, y, z, ry, tuple(np.clip(color, 0, 1).tolist()), role))
             footprints.append(fp)
             done += 1
+            obj = None
     return tuple(placed)
 
 

@@ -94,8 +94,11 @@ def test_one_row_per_labelled_object_with_consistent_fits(runs, variant: str) ->
         elif r["status"] in ("mean_shape", "no_points"):  # the box's mean shape (size_prior)
             np.testing.assert_allclose(r["z"], prior.mean([r["h"], r["w"], r["l"]])[0], rtol=1e-12)
             assert r["iterations"] == 0
-    ok = [r for r in rows if r["status"] == "ok"]
-    assert len(ok) >= len(rows) - 2, "nearly every synthetic car has enough points for a fit"
+    # The world's pedestrians, cyclists, vans and trucks get a row each and no fit.
+    cars = [r for r in rows if r["type"] == "Car"]
+    assert all(r["status"] == "unsupported_class" for r in rows if r["type"] != "Car")
+    ok = [r for r in cars if r["status"] == "ok"]
+    assert len(ok) >= len(cars) - 2, "nearly every synthetic car has enough points for a fit"
     # The fit did something: on average well below the loss where it started (the box's mean
     # shape), and for nearly every car below that of the library's mean shape (z = 0, where the
     # paper's fits start). The same objective, size prior and free space included, rebuilt from the

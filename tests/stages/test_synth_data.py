@@ -414,3 +414,66 @@ def test_two_concurrent_shard_processes_publish_the_unsharded_result(tmp_path: P
     assert sum("published" in o for o in outputs) == 1, outputs  # exactly one shard publishes
     version = tiny_pipeline(art).resolve("synth-data").version
     assert tree_digest(art / "synth-data" / version) == tree_digest(tiny_synth_root)
+
+
+def test_frame_street_objects_fill_their_labelled_boxes(root: Path) -> None:
+    """Every pixel the exact GT gives a pedestrian, cyclist, van or truck, back-projected with its
+    exact disparity, lies inside that object's labelled 3D box (KITTI's convention: bottom
+    centre, h w l, rotation about y); and the world has such objects at all."""
+    from kitti.formats import read_calib, read_label, read_png_uint16
+
+    kinds = set()
+    for image_id in ids_of(root):
+        calib = read_calib(root / "training" / "calib" / f"{image_id}.txt")
+        disp = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
+        inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
+        for line, rec in enumerate(read_label(root / "training" / "label_2" / f"{image_id}.txt"), start=1):
+            if rec.type in ("Car", "DontCare"):
+                continue
+            kinds.add(rec.type)
+            vs, us = np.nonzero(inst == line)
+            assert len(us), (image_id, line)
+            depth = calib.fu * calib.baseline / disp[vs, us].astype(np.float64)
+            pts = calib.img_to_rect(us, vs, depth, 2)
+            local = (pts - np.array(rec.location)) @ rotation_y(rec.rotation_y)  # rect -> object frame
+            h, w, l = rec.dimensions
+            tol = 0.03  # labels carry 2 decimals; the disparity is float32
+            assert np.all(np.abs(local[:, 0]) <= l / 2 + tol), (image_id, rec.type)
+            assert np.all(np.abs(local[:, 2]) <= w / 2 + tol), (image_id, rec.type)
+            assert np.all((local[:, 1] <= tol) & (local[:, 1] >= -h - tol)), (image_id, rec.type)
+    assert kinds, "no pedestrian, cyclist, van or truck in any frame"
+
+
+def test_frame_hidden_by_others_is_the_car_silhouette_a_non_car_shows(root: Path) -> None:
+    """objects.parquet's hidden_by_others_2: of the car's own silhouette (its mesh alone, cast here
+    by brute force), the pixels where the exact instance map shows a non-car object."""
+    from kitti.formats import read_calib, read_png_uint16
+
+    objects = pq.read_table(root / "objects.parquet").to_pylist()
+    n_cars = 0
+    for image_id in ids_of(root)[:2]:
+        calib = read_calib(root / "training" / "calib" / f"{image_id}.txt")
+        inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
+        rows = {o["label_line"]: o for o in objects if o["image_id"] == image_id}
+        others = np.array([0] + [rows[i]["object_class"] != "Car" for i in range(1, len(rows) + 1)], bool)
+        K = calib.P2[:, :3]
+        centre = -np.linalg.solve(K, calib.P2[:, 3])
+        for line, mesh in car_meshes(root, image_id).items():
+            uv = mesh.vertices @ calib.P2[:, :3].T + calib.P2[:, 3]
+            front = uv[:, 2] > 0.1
+            uv = uv[front, :2] / uv[front, 2:]
+            u0, v0 = np.floor(np.maximum(uv.min(0), 0)).astype(int)
+            u1 = int(min(np.ceil(uv[:, 0].max()), inst.shape[1] - 1))
+            v1 = int(min(np.ceil(uv[:, 1].max()), inst.shape[0] - 1))
+            vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
+            vv, uu = vv.ravel(), uu.ravel()
+            dirs = np.stack([uu, vv, np.ones(len(uu))], 1) @ np.linalg.inv(K).T
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            tris = mesh.vertices[mesh.faces]
+            seen = np.concatenate([np.isfinite(first_hit_depth(centre, dirs[i:i + 64], tris))
+                                   for i in range(0, len(dirs), 64)])
+            expect = int(others[inst[vv[seen], uu[seen]]].sum())
+            got = rows[line]["hidden_by_others_2"]
+            assert abs(got - expect) <= 2 + 0.02 * expect, (image_id, line, got, expect)
+            n_cars += 1
+    assert n_cars >= 3
