@@ -104,9 +104,10 @@ def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
         frame = generate_frame(spec, ctx.params.seed, int(image_id))
         write_frame(ctx, image_id, frame)
         n_cars = sum(1 for lab in frame.labels if lab.type == "Car")
+        n_dontcare = sum(1 for lab in frame.labels if lab.type == "DontCare")
         rows.append({
             "image_id": image_id, "split": split_of(ctx.params, image_id), "status": "ok",
-            "n_cars": n_cars, "n_dontcare": len(frame.labels) - n_cars, "n_lidar_points": len(frame.velodyne),
+            "n_cars": n_cars, "n_dontcare": n_dontcare, "n_others": len(frame.labels) - n_cars - n_dontcare, "n_lidar_points": len(frame.velodyne),
             "seconds": round(time.perf_counter() - start, 3),
             "objects": [dict(o, image_id=image_id) for o in frame.objects],
         })
@@ -126,12 +127,18 @@ def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
         write_table(ctx.output("objects"), [{k: o[k] for k in cols} for o in objects])
     seconds = np.array([r["seconds"] for r in rows])
     cars = [o for o in objects if o["label_type"] == "Car"]
+    by_type: dict[str, int] = {}
+    for o in objects:
+        by_type[o["label_type"]] = by_type.get(o["label_type"], 0) + 1
     return {
         "frames": len(rows),
         "train_frames": sum(1 for r in rows if r["split"] == "train"),
         "val_frames": sum(1 for r in rows if r["split"] == "val"),
         "cars": len(cars),
-        "dontcare": len(objects) - len(cars),
+        "dontcare": by_type.get("DontCare", 0),
+        "labels_by_type": dict(sorted(by_type.items())),
+        # cars a pedestrian, cyclist, van or truck hides in part (what the occlusion rules are for)
+        "cars_hidden_by_others": sum(1 for o in cars if o["hidden_by_others_2"] > 0),
         "cars_per_frame": round(len(cars) / max(len(rows), 1), 3),
         "median_seconds_per_frame": round(float(np.median(seconds)), 3) if len(seconds) else 0.0,
         "occluded_share": round(sum(1 for o in cars if o["occlusion"] > 0) / max(len(cars), 1), 3),
