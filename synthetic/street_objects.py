@@ -18,7 +18,8 @@ import trimesh
 
 from synthetic import materials as M
 
-# KITTI's label statistics (train split, metres): the ranges each kind is drawn from.
+# The KITTI classes these objects are labelled with; each builder draws sizes within KITTI's usual
+# range for its class (metres).
 KINDS = ("Pedestrian", "Cyclist", "Van", "Truck")
 
 
@@ -133,7 +134,7 @@ def cyclist(rng: np.random.Generator) -> StreetObject:
 
 
 def van(rng: np.random.Generator) -> StreetObject:
-    """A delivery van: a tall body, a short sloped nose, a windshield and side windows, four wheels."""
+    """A delivery van: a tall body, a lower nose, a windshield and cab side windows, four wheels."""
     L, W, H = float(rng.uniform(4.8, 5.6)), float(rng.uniform(1.9, 2.05)), float(rng.uniform(1.95, 2.5))
     r, clear = 0.33, 0.22
     nose = 0.8

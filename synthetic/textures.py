@@ -292,7 +292,9 @@ def car_paint(
     streak = value_noise(points / np.array([0.9, 0.05, 0.9]) + 11.7, seed * 19 + 3)
     seam = _line_darkness(np.abs(streak - 0.5), 0.04, None if footprint is None else footprint / 0.05)
     f = (1.0 + 1.1 * speckle) * (1.0 - 0.45 * grime) * (1.0 - 0.5 * seam)
-    # Grime tints towards a road-dust brown, which also lifts dark paint: dust is lighter than black.
+    # Grime pulls the factor towards a road-dust tint (it multiplies the paint colour: light paint
+    # turns browner and darker, dark paint changes little). Speckle troughs may go below 0: the
+    # renderer clips the colour.
     dust = np.array([0.42, 0.38, 0.32])
     return (f[:, None] * (1.0 - 0.5 * grime[:, None]) + grime[:, None] * 0.5 * dust / 0.2)
 
