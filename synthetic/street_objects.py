@@ -55,10 +55,11 @@ def _capsule(a, b, radius: float, material: int) -> tuple:
     d = b - a
     length = float(np.linalg.norm(d))
     mesh = trimesh.creation.capsule(height=max(length, 1e-3), radius=radius, count=[8, 6])
-    # trimesh's capsule runs along +z from 0 to height: rotate +z onto d, then move to a.
+    # trimesh's capsule is centred on the origin, its sphere centres at z = -+height/2: rotate +z
+    # onto d, then move the centre to the middle of a and b.
     axis = d / max(length, 1e-9)
     rot = trimesh.geometry.align_vectors([0.0, 0.0, 1.0], axis)
-    v = mesh.vertices @ rot[:3, :3].T + a
+    v = mesh.vertices @ rot[:3, :3].T + (a + b) / 2
     return v, mesh.faces, material
 
 
@@ -100,9 +101,10 @@ def pedestrian(rng: np.random.Generator) -> StreetObject:
         parts.append(_capsule(foot, [0.0, -hip, side], 0.075 * s, M.CLOTH))
         hand = np.array([-sign * 0.7 * stride, -0.47 * h, side * 2.5])
         parts.append(_capsule([0.0, -shoulder + 0.04 * s, side * 2.3], hand, 0.045 * s, M.CLOTH))
-    torso = trimesh.creation.capsule(height=shoulder - hip - 0.1 * s, radius=0.15 * s, count=[10, 6])
+    # The torso from the hips to the shoulders (the capsule's caps included), centred between them.
+    torso = trimesh.creation.capsule(height=shoulder - hip - 0.3 * s, radius=0.15 * s, count=[10, 6])
     tv = torso.vertices[:, [0, 2, 1]] * np.array([0.75, -1.0, 1.3])  # along -y, deeper across than along
-    parts.append((tv + np.array([0.0, -hip - 0.02 * s, 0.0]), torso.faces, M.CLOTH))
+    parts.append((tv + np.array([0.0, -(hip + shoulder) / 2, 0.0]), torso.faces, M.CLOTH))
     head = trimesh.creation.icosphere(subdivisions=2, radius=0.11 * s)
     parts.append(_placed(head, M.SKIN, (0.02 * s, -h + 0.11 * s, 0.0)))
     return _assemble("Pedestrian", parts)
