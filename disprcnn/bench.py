@@ -719,7 +719,7 @@ def occlusion_rules(pipe, variants: tuple[str, ...] = ("pob", "vob")) -> dict:
             run = Pipeline(STAGES, Config(pipe.config.profile, sections), pipe.store)
             run.run("render-pseudo-gt", RunOptions(quiet=True))
             art = run.artifact("render-pseudo-gt")
-            quality = art.manifest["summary"].get("quality_vs_exact_gt")
+            quality = art.summary.get("quality_vs_exact_gt")
             if quality is None:
                 raise ValueError("occlusion-rules needs the synthetic world's exact GT (dataset.root empty)")
             rows = art.rows("instances")

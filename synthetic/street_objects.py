@@ -18,10 +18,6 @@ import trimesh
 
 from synthetic import materials as M
 
-# The KITTI classes these objects are labelled with; each builder draws sizes within KITTI's usual
-# range for its class (metres).
-KINDS = ("Pedestrian", "Cyclist", "Van", "Truck")
-
 
 @dataclass(frozen=True)
 class StreetObject:
@@ -42,12 +38,8 @@ def _placed(mesh: trimesh.Trimesh, material: int, shift=(0.0, 0.0, 0.0)) -> tupl
 
 def _rod(a: np.ndarray, b: np.ndarray, radius: float, material: int, sections: int = 8) -> tuple:
     """A closed cylinder from point a to point b."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    length = float(np.linalg.norm(b - a))
-    seg = np.stack([a, b])
-    mesh = trimesh.creation.cylinder(radius=radius, segment=seg, sections=sections) if length > 1e-6 else \
-        trimesh.creation.icosphere(subdivisions=1, radius=radius)
-    return mesh.vertices if length > 1e-6 else mesh.vertices + a, mesh.faces, material
+    mesh = trimesh.creation.cylinder(radius=radius, segment=np.array([a, b], float), sections=sections)
+    return mesh.vertices, mesh.faces, material
 
 
 def _capsule(a, b, radius: float, material: int) -> tuple:
@@ -173,6 +165,9 @@ def truck(rng: np.random.Generator) -> StreetObject:
 
 
 BUILDERS = {"Pedestrian": pedestrian, "Cyclist": cyclist, "Van": van, "Truck": truck}
+# The KITTI classes these objects are labelled with; each builder draws sizes within KITTI's usual
+# range for its class (metres).
+KINDS = tuple(BUILDERS)
 
 
 @functools.lru_cache(maxsize=64)

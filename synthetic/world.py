@@ -31,7 +31,6 @@ from synthetic.lidar import LidarSpec, scan
 from synthetic.render import RayCaster, render_view
 from synthetic.scene import Scene, crease_corner_normals
 from synthetic.spec import WorldSpec
-from synthetic.street_objects import StreetObject
 from synthetic.street_objects import build as build_street_object
 
 CAR_CREASE_DEG = 35.0  # dihedral angle above which a car mesh edge is shaded as a sharp crease
@@ -313,7 +312,7 @@ def build_scene(layout: Layout, spec: WorldSpec) -> tuple[Scene, list[CarMesh]]:
         parts.append((v, mesh.mesh.faces, mesh.face_material, k, normals))
     n_cars = len(layout.cars)
     for j, obj in enumerate(layout.others, start=n_cars + 1):
-        mesh = street_object_mesh(obj)
+        mesh = build_street_object(obj.kind, obj.seed)
         parts.append((car_to_rect(mesh.vertices, obj.x, obj.y, obj.z, obj.ry), mesh.faces, mesh.face_material, j))
     # Object ids: cars 1..n_cars, then the other objects; each carries its own paint or clothing colour.
     colors = np.zeros((n_cars + len(layout.others) + 1, 3))
@@ -323,10 +322,6 @@ def build_scene(layout: Layout, spec: WorldSpec) -> tuple[Scene, list[CarMesh]]:
         colors[j] = obj.color
     scene = Scene.from_parts(parts, colors, sun_direction=np.array(layout.sun), ground_y=g)
     return scene, cars
-
-
-def street_object_mesh(obj: ObjectPlacement) -> StreetObject:
-    return build_street_object(obj.kind, obj.seed)
 
 
 @dataclass
