@@ -11,6 +11,7 @@ the material's reflectance plus noise. Rays that hit nothing within ``max_range`
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,12 +60,19 @@ class LidarSpec:
         return np.deg2rad(self.azimuth_step_deg) * np.arange(self.n_azimuth)
 
     def directions(self) -> np.ndarray:
-        """Unit ray directions (n_beams * n_azimuth, 3) in the velodyne frame, beam-major."""
-        el = self.elevations()[:, None]
-        az = self.azimuths()[None, :]
-        up = np.broadcast_to(np.sin(el), (el.size, az.size))
-        d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), up], axis=-1)
-        return d.reshape(-1, 3)
+        """Unit ray directions (n_beams * n_azimuth, 3) in the velodyne frame, beam-major (read-only:
+        computed once per sensor model, as every frame fires the same rays)."""
+        return _directions(self)
+
+
+@functools.lru_cache(maxsize=8)
+def _directions(spec: LidarSpec) -> np.ndarray:
+    el = spec.elevations()[:, None]
+    az = spec.azimuths()[None, :]
+    up = np.broadcast_to(np.sin(el), (el.size, az.size))
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), up], axis=-1).reshape(-1, 3)
+    d.flags.writeable = False
+    return d
 
 
 @dataclass

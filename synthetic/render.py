@@ -19,6 +19,7 @@ Two ray casters share one interface: ``RayCaster`` (Embree, fast) and ``Referenc
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import embreex.mesh_construction as _mc
@@ -94,6 +95,17 @@ class BaseRayCaster:
 
     def _raw(self, origins: np.ndarray, dirs: np.ndarray, t_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
+
+    @functools.cached_property
+    def barycentric_terms(self) -> tuple[np.ndarray, ...]:
+        """Per face: the edges e0, e1 from the first corner, their Gram terms d00, d01, d11, the
+        determinant (1 where degenerate) and whether it is usable. A face is hit by thousands of
+        rays, so shading computes these once per face instead of once per hit."""
+        e0, e1 = self._tris[:, 1] - self._tris[:, 0], self._tris[:, 2] - self._tris[:, 0]
+        d00, d01, d11 = (np.einsum("ij,ij->i", a, b) for a, b in ((e0, e0), (e0, e1), (e1, e1)))
+        denom = d00 * d11 - d01 * d01
+        ok = np.abs(denom) > 1e-300
+        return e0, e1, d00, d01, d11, np.where(ok, denom, 1.0), ok
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, t_max: float | np.ndarray | None = None) -> Hits:
         """Closest hit of each ray; ``origins`` is (N, 3) or (3,), ``dirs`` (N, 3) (normalised here)."""
@@ -191,6 +203,26 @@ class RayCaster(BaseRayCaster):
             query="OCCLUDED",
         )
         return np.asarray(res) >= 0
+
+
+def rays_meet(triangles: np.ndarray, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Boolean (N,): each ray meets one of ``triangles`` (F, 3, 3). The same float32 geometry, rays
+    and Embree query as ``RayCaster(scene).cast(origins, dirs).mask``, without building a Scene or
+    computing normals and hit points: for silhouettes of one object, where only coverage counts."""
+    origins, dirs = _prepare_rays(origins, dirs)
+    tris = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+    if len(dirs) == 0 or len(tris) == 0:
+        return np.zeros(len(dirs), dtype=bool)
+    scene = _rtcs.EmbreeScene()
+    mesh = _mc.TriangleMesh(scene, tris.astype(np.float32))  # the scene holds no reference to it
+    res = scene.run(
+        np.ascontiguousarray(np.broadcast_to(origins, dirs.shape), dtype=np.float32),
+        np.ascontiguousarray(dirs, dtype=np.float32),
+        dists=np.full(len(dirs), 1e37, dtype=np.float32),
+        output=1,
+    )
+    del mesh  # only now
+    return np.asarray(res["primID"]) >= 0
 
 
 class ReferenceRayCaster(BaseRayCaster):
@@ -346,17 +378,18 @@ def shading_normals(scene: Scene, caster: BaseRayCaster, hits: Hits) -> np.ndarr
     itself where the scene has no corner normals."""
     if scene.corner_normals is None or len(hits.face) == 0:
         return hits.normal
-    tri = np.take(caster._tris, hits.face, axis=0)  # (N, 3, 3)
-    e0, e1, ep = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], hits.point - tri[:, 0]
-    d00, d01, d11 = (np.einsum("ij,ij->i", a, b) for a, b in ((e0, e0), (e0, e1), (e1, e1)))
+    face = hits.face
+    e0_f, e1_f, d00_f, d01_f, d11_f, denom_f, ok_f = caster.barycentric_terms
+    e0, e1 = np.take(e0_f, face, axis=0), np.take(e1_f, face, axis=0)
+    d00, d01, d11 = np.take(d00_f, face), np.take(d01_f, face), np.take(d11_f, face)
+    denom, ok = np.take(denom_f, face), np.take(ok_f, face)
+    ep = hits.point - np.take(caster._v0, face, axis=0)
     d20, d21 = np.einsum("ij,ij->i", ep, e0), np.einsum("ij,ij->i", ep, e1)
-    denom = d00 * d11 - d01 * d01
-    ok = np.abs(denom) > 1e-300
-    b1 = np.where(ok, (d11 * d20 - d01 * d21) / np.where(ok, denom, 1.0), 1.0 / 3.0)
-    b2 = np.where(ok, (d00 * d21 - d01 * d20) / np.where(ok, denom, 1.0), 1.0 / 3.0)
+    b1 = np.where(ok, (d11 * d20 - d01 * d21) / denom, 1.0 / 3.0)
+    b2 = np.where(ok, (d00 * d21 - d01 * d20) / denom, 1.0 / 3.0)
     b1, b2 = np.clip(b1, 0.0, 1.0), np.clip(b2, 0.0, 1.0)
     b0 = np.clip(1.0 - b1 - b2, 0.0, 1.0)
-    corners = np.take(scene.corner_normals, hits.face, axis=0)  # (N, 3, 3)
+    corners = np.take(scene.corner_normals, face, axis=0)  # (N, 3, 3)
     ns = b0[:, None] * corners[:, 0] + b1[:, None] * corners[:, 1] + b2[:, None] * corners[:, 2]
     length = np.linalg.norm(ns, axis=1, keepdims=True)
     ns = np.where(length > 1e-9, ns / np.maximum(length, 1e-300), hits.normal)

@@ -23,11 +23,18 @@ _PRIMES = (np.uint32(0x8DA6B343), np.uint32(0xD8163841), np.uint32(0xCB1AB31F))
 
 def _mix(h: np.ndarray) -> np.ndarray:
     """32-bit avalanche finaliser (murmur3 fmix32 constants); uint32 arithmetic wraps as intended."""
-    h = h ^ (h >> np.uint32(16))
-    h = h * np.uint32(0x85EBCA6B)
-    h = h ^ (h >> np.uint32(13))
-    h = h * np.uint32(0xC2B2AE35)
-    return h ^ (h >> np.uint32(16))
+    return _mix_inplace(h.copy())
+
+
+def _mix_inplace(h: np.ndarray) -> np.ndarray:
+    """``_mix`` overwriting ``h`` (a uint32 array the caller owns): half the temporaries, which is
+    what the noise spends its time on."""
+    h ^= h >> np.uint32(16)
+    h *= np.uint32(0x85EBCA6B)
+    h ^= h >> np.uint32(13)
+    h *= np.uint32(0xC2B2AE35)
+    h ^= h >> np.uint32(16)
+    return h
 
 
 def _seed_word(seed: int) -> np.uint32:
@@ -40,7 +47,7 @@ def lattice_word(cells: np.ndarray, seed: int) -> np.ndarray:
     h = np.full(len(cells), _seed_word(seed), dtype=np.uint32)
     for a in range(cells.shape[1]):
         # int64 -> uint32 wraps negatives modulo 2^32, which keeps the hash defined everywhere.
-        h = _mix(h ^ (cells[:, a].astype(np.uint32) * _PRIMES[a]))
+        h = _mix_inplace(h ^ (cells[:, a].astype(np.uint32) * _PRIMES[a]))
     return h
 
 
@@ -67,11 +74,12 @@ def value_noise(coords: np.ndarray, seed: int) -> np.ndarray:
     for a in range(dim):
         h += cell[:, a] * _PRIMES[a]
     scale = np.float32(1.0 / 2.0**32)
-    corners = []
-    for bits in np.ndindex(*(2,) * dim):  # first axis most significant, matching the lerp below
+    values = np.empty((2**dim, n), dtype=np.float32)
+    for c, bits in enumerate(np.ndindex(*(2,) * dim)):  # first axis most significant, as the lerp below
         off = np.uint32(sum(int(_PRIMES[a]) * b for a, b in enumerate(bits)) & 0xFFFFFFFF)
-        corners.append(_mix(h + off).astype(np.float32) * scale)
-    values = np.stack(corners).reshape((2,) * dim + (n,))
+        values[c] = _mix_inplace(h + off)
+        values[c] *= scale
+    values = values.reshape((2,) * dim + (n,))
     for a in range(dim):  # collapse the leading (axis a) corner dimension each time
         values = values[0] + (values[1] - values[0]) * weight[:, a]
     return values

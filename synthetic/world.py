@@ -28,7 +28,7 @@ from kitti.geometry import Boxes3D, Calibration, alpha_from_ry, rotation_y
 from synthetic import materials as M
 from synthetic.cars import CarMesh, CarParams, build_car_mesh, sample_car_params
 from synthetic.lidar import LidarSpec, scan
-from synthetic.render import RayCaster, render_view
+from synthetic.render import RayCaster, rays_meet, render_view
 from synthetic.scene import Scene, crease_corner_normals
 from synthetic.spec import WorldSpec
 from synthetic.street_objects import build as build_street_object
@@ -342,23 +342,19 @@ class Frame:
     objects: list[dict] = field(default_factory=list)  # one row per labelled car
 
 
-def _silhouette_pixels(mesh_v: np.ndarray, faces: np.ndarray, calib: Calibration,
+def _silhouette_pixels(triangles: np.ndarray, calib: Calibration,
                        rect: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols) of the image_2 pixels the object alone covers (no occluders), by ray casting
-    its own mesh in its box's image rectangle."""
+    its own triangles (F, 3, 3) in its box's image rectangle."""
     u0, v0, u1, v1 = rect
     if u1 < u0 or v1 < v0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    solo = Scene(vertices=mesh_v, faces=faces, face_material=np.zeros(len(faces), np.int16),
-                 face_object=np.ones(len(faces), np.int32), car_colors=np.zeros((2, 3)))
-    caster = RayCaster(solo)
     uu, vv = np.meshgrid(np.arange(u0, u1 + 1, dtype=float), np.arange(v0, v1 + 1, dtype=float))
     K = calib.P2[:, :3]
     centre = calib.camera_center(2)
     dirs = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], 1) @ np.linalg.inv(K).T
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    hits = caster.cast(np.broadcast_to(centre, dirs.shape), dirs)
-    seen = hits.face >= 0
+    seen = rays_meet(triangles, np.broadcast_to(centre, dirs.shape), dirs)
     return vv.ravel()[seen].astype(np.int64), uu.ravel()[seen].astype(np.int64)
 
 
@@ -388,9 +384,8 @@ def make_labels(layout: Layout, scene: Scene, cars: list[CarMesh], object_id_2: 
         truncation = float(np.clip(1.0 - inside / area, 0.0, 1.0))
         rect = (int(max(np.floor(bu0), 0)), int(max(np.floor(bv0), 0)),
                 int(min(np.ceil(bu1), W - 1)), int(min(np.ceil(bv1), H - 1)))
-        mesh_v = scene.vertices[scene.faces[scene.face_object == k]].reshape(-1, 3)
-        faces = np.arange(len(mesh_v)).reshape(-1, 3)
-        sil_rows, sil_cols = _silhouette_pixels(mesh_v, faces, calib, rect)
+        triangles = scene.vertices[scene.faces[scene.face_object == k]]
+        sil_rows, sil_cols = _silhouette_pixels(triangles, calib, rect)
         silhouette = max(len(sil_rows), int(counts[k]))
         visible = counts[k] / silhouette
         occluded = 0 if visible >= 0.95 else (1 if visible >= 0.5 else 2)

@@ -15,6 +15,7 @@ from synthetic.render import (
     ViewRender,
     camera_center,
     camera_rays,
+    rays_meet,
     render_view,
 )
 from synthetic.scene import Scene
@@ -152,6 +153,26 @@ def test_reference_caster_matches_embree() -> None:
     assert (RayCaster(scene).cast(origins, dirs, t_max=4.2).mask[clear] == short[clear]).all()
 
 
+def test_rays_meet_is_the_casters_hit_mask() -> None:
+    """The silhouette query (no Scene, no hit points) answers exactly as a full cast does."""
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    box = trimesh.creation.box(extents=[1.0, 2.0, 0.5])
+    box.apply_translation([1.2, 0.3, 0.5])
+    scene = make_scene([(sphere.vertices, sphere.faces, M.PAINT, 1), (box.vertices, box.faces, M.GLASS, 1)])
+    rng = np.random.default_rng(4)
+    origins = rng.normal(0.0, 1.0, (3000, 3)) * 0.3 + [0.0, 0.0, -5.0]
+    dirs = (rng.normal(0.0, 0.15, (3000, 3)) + [0.0, 0.0, 1.0]) * 2.5  # unnormalised on purpose
+    triangles = scene.vertices[scene.faces]
+    met = rays_meet(triangles, origins, dirs)
+    assert 0.2 < met.mean() < 0.95
+    np.testing.assert_array_equal(met, RayCaster(scene).cast(origins, dirs).mask)
+    assert (met == ReferenceRayCaster(scene).cast(origins, dirs).mask).mean() > 0.998
+    # One shared origin, no triangles, no rays.
+    np.testing.assert_array_equal(rays_meet(triangles, origins[0], dirs), RayCaster(scene).cast(origins[0], dirs).mask)
+    assert not rays_meet(np.zeros((0, 3, 3)), origins, dirs).any()
+    assert rays_meet(triangles, origins[:0], dirs[:0]).shape == (0,)
+
+
 def test_empty_scene_is_all_sky() -> None:
     scene = make_scene([])
     view = render(scene, kitti_p(False), noise_sigma=0.0)
@@ -281,6 +302,26 @@ def test_textures_are_pure_functions_of_world_points(name: str) -> None:
     assert 0.2 < full.mean() < 2.0 and full.std() > 0.05
     other = textures.evaluate(name, pts, normals, seed=4)
     assert (other != full).any()
+
+
+def test_hash_finaliser_is_murmur3_fmix32() -> None:
+    """Against murmur3's fmix32 in Python integers; the in-place variant leaves no trace on a copy."""
+    def fmix32(h: int) -> int:
+        h ^= h >> 16
+        h = (h * 0x85EBCA6B) & 0xFFFFFFFF
+        h ^= h >> 13
+        h = (h * 0xC2B2AE35) & 0xFFFFFFFF
+        return h ^ (h >> 16)
+
+    words = np.random.default_rng(0).integers(0, 2**32, 2000, dtype=np.uint64).astype(np.uint32)
+    words[:3] = (0, 1, 0xFFFFFFFF)
+    before = words.copy()
+    expected = np.array([fmix32(int(w)) for w in words], dtype=np.uint32)
+    np.testing.assert_array_equal(textures._mix(words), expected)
+    np.testing.assert_array_equal(words, before)  # _mix does not touch its input
+    mixed = textures._mix_inplace(words)
+    assert mixed is words
+    np.testing.assert_array_equal(words, expected)
 
 
 def test_fractal_noise_fades_unresolved_octaves() -> None:
