@@ -80,6 +80,80 @@ def synth_speed(pipe, n_frames: int = 6) -> dict:
             "median_seconds": {k: float(np.median(v)) for k, v in phases.items()}}
 
 
+_FRAME_TIMER = """
+import sys, time
+sys.path.insert(0, sys.argv[1])
+from pipeline.config import load_config
+from stages import SCHEMA
+import synthetic.world as world
+assert world.__file__.startswith(sys.argv[1]), world.__file__
+params = load_config(sys.argv[2], [], SCHEMA)["synth_data"]
+spec = params.world()
+world.generate_frame(spec, params.seed, 0)  # imports, caches and JIT before the first timed frame
+print("ready", flush=True)
+for line in sys.stdin:
+    t0 = time.perf_counter()
+    world.generate_frame(spec, params.seed, int(line))
+    print(time.perf_counter() - t0, flush=True)
+"""
+
+
+def synth_speed_vs(pipe, ref: str = "HEAD", frames: int = 0) -> dict:
+    """Seconds per synthetic frame of this checkout against git revision ``ref``, interleaved.
+
+    One worker process per code tree (``ref`` in a temporary git worktree), each generating the
+    profile's val frames with its own world settings; the frames alternate between the workers with
+    the order rotated each frame, so this VM's drifting speed falls on both alike. ``frames`` limits
+    the count (0: the whole val split). The ref must have ``stages.SCHEMA`` and ``pipeline.config``.
+    """
+    import subprocess
+    import sys
+    import tempfile
+
+    from stages.synth_data import frame_ids, split_of
+
+    repo = Path(__file__).resolve().parents[1]
+    params = pipe.config["synth_data"]
+    ids = [int(i) for i in frame_ids(params) if split_of(params, i) == "val"]
+    ids = ids[:frames] if frames > 0 else ids
+    try:
+        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", f"{ref}^{{commit}}"],
+                                capture_output=True, text=True, check=True).stdout.strip()
+    except (subprocess.CalledProcessError, FileNotFoundError) as err:
+        raise ValueError(f"--ref {ref!r}: not a git revision of {repo}") from err
+    with tempfile.TemporaryDirectory(prefix="synth-speed-vs-") as tmp:
+        ref_tree = Path(tmp) / "ref"
+        subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", str(ref_tree), commit],
+                       capture_output=True, check=True)
+        trees = {"ref": ref_tree, "this": repo}
+        try:
+            workers = {name: subprocess.Popen([sys.executable, "-c", _FRAME_TIMER, str(tree), pipe.config.profile],
+                                              cwd=tree, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                       for name, tree in trees.items()}
+            for name, w in workers.items():
+                if w.stdout.readline().strip() != "ready":
+                    raise RuntimeError(f"the {name} worker ({trees[name]}) did not start")
+            seconds: dict[str, list[float]] = {name: [] for name in workers}
+            order = list(workers)
+            for n, image_id in enumerate(ids):
+                for name in order[n % 2:] + order[:n % 2]:
+                    workers[name].stdin.write(f"{image_id}\n")
+                    workers[name].stdin.flush()
+                    seconds[name].append(float(workers[name].stdout.readline()))
+            for w in workers.values():
+                w.stdin.close()
+                w.wait()
+        finally:
+            subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(ref_tree)],
+                           capture_output=True)
+    ref_s, this_s = np.array(seconds["ref"]), np.array(seconds["this"])
+    return {"ref": ref, "ref_commit": commit, "frames": len(ids),
+            "ref_seconds": {"sum": float(ref_s.sum()), "median": float(np.median(ref_s))},
+            "this_seconds": {"sum": float(this_s.sum()), "median": float(np.median(this_s))},
+            "ratio_of_sums": float(this_s.sum() / ref_s.sum()),
+            "median_per_frame_ratio": float(np.median(this_s / ref_s))}
+
+
 def _library_meshes(pipe) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:
     from readers.outputs import load_mesh, load_models
 
@@ -735,7 +809,8 @@ def occlusion_rules(pipe, variants: tuple[str, ...] = ("pob", "vob")) -> dict:
     return out
 
 
-BENCHMARKS: dict[str, Callable] = {"training-contention": training_contention, "infer-runtime": infer_runtime, "smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed, "tsdf": tsdf,
+BENCHMARKS: dict[str, Callable] = {"training-contention": training_contention, "infer-runtime": infer_runtime, "smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed,
+                                   "synth-speed-vs": synth_speed_vs, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
                                    "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,
                                    "kitti-eval": kitti_eval, "occlusion-rules": occlusion_rules}

@@ -324,8 +324,9 @@ def bench_file_name(name: str, profile: str, overrides: tuple[str, ...] = ()) ->
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="JSON result path.")
 @click.option("--root", "kitti", type=click.Path(path_type=Path), default=None,
               help="A KITTI object root, for the benchmarks that read real frames (real-pseudo-gt).")
+@click.option("--ref", default=None, help="A git revision to compare this checkout with (synth-speed-vs).")
 def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Path | None, out: Path | None,
-              kitti: Path | None) -> None:
+              kitti: Path | None, ref: str | None) -> None:
     """Run a benchmark (see disprcnn/bench.py) and write its result as an artifact."""
     import inspect
 
@@ -340,14 +341,19 @@ def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Pa
                                + ", ".join(n for n, f in BENCHMARKS.items() if "root" in inspect.signature(f).parameters)))
     if kitti is not None and not kitti.is_dir():
         _fail(FileNotFoundError(f"--root {kitti}: no such directory"))
+    if ref is not None and "ref" not in inspect.signature(bench).parameters:
+        _fail(OptionError(f"benchmark {name!r} compares with no git revision; --ref is for: "
+                          + ", ".join(n for n, f in BENCHMARKS.items() if "ref" in inspect.signature(f).parameters)))
     root = (artifacts or default_artifacts()).resolve()
+    kwargs = {**({"root": kitti.resolve()} if kitti is not None else {}), **({"ref": ref} if ref is not None else {})}
     try:
         pipe = make_pipeline(profile, overrides, root)
-        result = bench(pipe, root=kitti.resolve()) if kitti is not None else bench(pipe)
+        result = bench(pipe, **kwargs)
     except (*USER_ERRORS, ValueError, RuntimeError) as err:
         _fail(err)
         return
-    tail = (*overrides, f"root={kitti.resolve()}") if kitti is not None else overrides
+    tail = (*overrides, *((f"root={kitti.resolve()}",) if kitti is not None else ()),
+            *((f"ref={ref}",) if ref is not None else ()))
     out = out or root / "bench" / bench_file_name(name, profile, tail)
     if overrides:
         result = {**result, "overrides": list(overrides)}

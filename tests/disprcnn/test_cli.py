@@ -252,3 +252,22 @@ def test_bench_root_reaches_the_benchmarks_that_read_one(tmp_path: Path, monkeyp
                  "--root", str(tmp_path / "absent"))
     assert res.exit_code == 2 and "absent" in res.output
     assert "root" in inspect.signature(bench.BENCHMARKS["real-pseudo-gt"]).parameters
+
+
+def test_bench_ref_reaches_the_benchmarks_that_compare_revisions(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """``bench --ref REV`` goes to a benchmark that takes a revision and names its result file;
+    elsewhere it is a usage error; synth-speed-vs refuses a name git does not know, naming it."""
+    from disprcnn import bench
+    from disprcnn.cli import make_pipeline
+
+    seen: list[str] = []
+    monkeypatch.setitem(bench.BENCHMARKS, "fake-vs", lambda pipe, ref="HEAD": seen.append(ref) or {"ref": ref})
+    monkeypatch.setitem(bench.BENCHMARKS, "fake-plain", lambda pipe: {"ok": True})
+    res = invoke("bench", "fake-vs", "--profile", "tiny", "--artifacts", str(tmp_path), "--ref", "abc123")
+    assert res.exit_code == 0, res.output
+    assert seen == ["abc123"] and (tmp_path / "bench" / "fake-vs-tiny-ref=abc123.json").is_file()
+    res = invoke("bench", "fake-plain", "--profile", "tiny", "--artifacts", str(tmp_path), "--ref", "abc123")
+    assert res.exit_code == 2 and "--ref is for" in res.output and "synth-speed-vs" in res.output
+    with pytest.raises(ValueError, match="no-such-revision-anywhere"):
+        bench.synth_speed_vs(make_pipeline("tiny", (), tmp_path), ref="no-such-revision-anywhere")
