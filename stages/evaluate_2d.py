@@ -37,7 +37,7 @@ from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt, pseudo_
 from shape_prior.render import mask_boxes
 from synthetic.exact_gt import has_exact_gt, instance_gt_path
 
-CODE_VERSION = 1
+CODE_VERSION = 2  # 2: matches carry the label's occlusion level; mask IoU by occlusion level
 
 
 @dataclass(frozen=True)
@@ -113,7 +113,8 @@ def _run(ctx: StageContext) -> dict:
             pgt_instance = np.zeros_like(inst_l)
         for g, (line, rec) in enumerate(cars):
             exact_mask = inst_l == line
-            row = {"image_id": image_id, "line": line, "detection": -1, "score": np.nan, "left_iou": np.nan,
+            row = {"image_id": image_id, "line": line, "occlusion": int(rec.occluded), "detection": -1,
+                   "score": np.nan, "left_iou": np.nan,
                    "right_iou": np.nan, "mask_iou": np.nan, "disparity_error": np.nan,
                    "pseudo_gt_mask_iou": _mask_iou(pgt_instance == line, exact_mask) if exact_mask.any() else np.nan,
                    "pseudo_gt_disparity_error": np.nan, "pseudo_gt_right_iou": np.nan}
@@ -155,8 +156,9 @@ def _run(ctx: StageContext) -> dict:
         if matches:
             col["mask_iou_tp"] = np.where(col["left_iou"] >= 0.7, col["mask_iou"], np.nan)
 
-        def stat(key: str, fn) -> float | None:
+        def stat(key: str, fn, where: np.ndarray | None = None) -> float | None:
             v = col.get(key, np.zeros(0))
+            v = v[where] if where is not None else v
             v = v[np.isfinite(v)]
             return round(float(fn(v)), 4) if len(v) else None
 
@@ -168,6 +170,15 @@ def _run(ctx: StageContext) -> dict:
                        disparity_error_median_px=stat("disparity_error", np.median),
                        pseudo_gt_disparity_error_median_px=stat("pseudo_gt_disparity_error", np.median),
                        pseudo_gt_right_iou_mean=stat("pseudo_gt_right_iou", np.mean))
+        # Where the mask IoU is lost: KITTI's occlusion levels (0 visible, 1 partly, 2 largely
+        # occluded), the detections' masks beside the pseudo-GT's on the same cars.
+        for level in (0, 1, 2):
+            on = col["occlusion"] == level if matches else np.zeros(0, bool)
+            matched = on & (col["detection"] >= 0) if matches else on
+            summary[f"occlusion_{level}"] = {
+                "cars": int(on.sum()), "cars_matched": int(matched.sum()),
+                "mask_iou_mean": stat("mask_iou", np.mean, matched),
+                "pseudo_gt_mask_iou_mean": stat("pseudo_gt_mask_iou", np.mean, matched)}
     return summary
 
 

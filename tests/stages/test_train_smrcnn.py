@@ -21,7 +21,7 @@ from testutil import run_to
 from disprcnn.inspect import write_preview
 from kitti import evaluation as kitti_eval
 from kitti.box_iou import iou_2d
-from kitti.formats import KittiLayout, read_image, read_png_uint16, write_image
+from kitti.formats import KittiLayout, read_image, read_label, read_png_uint16, write_image
 from kitti.instances import Instances
 from kitti.stereo_detection import greedy_matches
 from networks.smrcnn import LOSS_NAMES, StereoMaskRCNNConfig
@@ -112,6 +112,17 @@ def test_evaluate_2d_tables(pipe) -> None:
     pgt = [m["pseudo_gt_mask_iou"] for m in matches if np.isfinite(m["pseudo_gt_mask_iou"])]
     assert art.summary["pseudo_gt_mask_iou_mean"] == pytest.approx(np.mean(pgt), abs=1e-4)
     assert 0.5 < art.summary["pseudo_gt_mask_iou_mean"] <= 1.0
+    # the breakdown by the labels' occlusion level, recomputed from the labels and the rows
+    layout = KittiLayout(kitti_root(pipe.artifact("dataset")))
+    for m in matches:
+        assert m["occlusion"] == read_label(layout.label_2(m["image_id"]))[m["line"] - 1].occluded
+    assert sum(art.summary[f"occlusion_{k}"]["cars"] for k in (0, 1, 2)) == len(matches)
+    for k in (0, 1, 2):
+        mine = [m["mask_iou"] for m in matches if m["occlusion"] == k and m["detection"] >= 0
+                and np.isfinite(m["mask_iou"])]
+        level = art.summary[f"occlusion_{k}"]
+        assert level["cars_matched"] == sum(1 for m in matches if m["occlusion"] == k and m["detection"] >= 0)
+        assert level["mask_iou_mean"] == (pytest.approx(np.mean(mine), abs=1e-4) if mine else None)
     # each car's figures again, from the files themselves: the exact instance maps, the pseudo-GT
     # masks, the predicted masks and boxes
     root = kitti_root(pipe.artifact("dataset"))
