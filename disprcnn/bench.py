@@ -126,6 +126,7 @@ def synth_speed_vs(pipe, ref: str = "HEAD", frames: int = 0) -> dict:
         subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", str(ref_tree), commit],
                        capture_output=True, check=True)
         trees = {"ref": ref_tree, "this": repo}
+        workers: dict[str, subprocess.Popen] = {}
         try:
             workers = {name: subprocess.Popen([sys.executable, "-c", _FRAME_TIMER, str(tree), pipe.config.profile],
                                               cwd=tree, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -144,6 +145,9 @@ def synth_speed_vs(pipe, ref: str = "HEAD", frames: int = 0) -> dict:
                 w.stdin.close()
                 w.wait()
         finally:
+            for w in workers.values():  # after an error, no worker outlives the worktree
+                if w.poll() is None:
+                    w.kill()
             subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(ref_tree)],
                            capture_output=True)
     ref_s, this_s = np.array(seconds["ref"]), np.array(seconds["this"])

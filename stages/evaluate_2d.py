@@ -172,9 +172,10 @@ def _run(ctx: StageContext) -> dict:
                        pseudo_gt_right_iou_mean=stat("pseudo_gt_right_iou", np.mean))
         # Where the mask IoU is lost: KITTI's occlusion levels (0 visible, 1 partly, 2 largely
         # occluded), the detections' masks beside the pseudo-GT's on the same cars.
+        occlusion, detection = col.get("occlusion", np.zeros(0)), col.get("detection", np.zeros(0))
         for level in (0, 1, 2):
-            on = col["occlusion"] == level if matches else np.zeros(0, bool)
-            matched = on & (col["detection"] >= 0) if matches else on
+            on = occlusion == level
+            matched = on & (detection >= 0)
             summary[f"occlusion_{level}"] = {
                 "cars": int(on.sum()), "cars_matched": int(matched.sum()),
                 "mask_iou_mean": stat("mask_iou", np.mean, matched),

@@ -158,6 +158,17 @@ class BaseRayCaster:
         return self.cast(origins, dirs, t_max).mask
 
 
+def _embree_run(embree: _rtcs.EmbreeScene, origins: np.ndarray, dirs: np.ndarray, dists: np.ndarray, **query):
+    """One Embree query: origins (N, 3) or (1, 3), unit dirs (N, 3) and maximum distances (N,), all
+    handed over as contiguous float32 (Embree's precision)."""
+    return embree.run(
+        np.ascontiguousarray(np.broadcast_to(origins, dirs.shape), dtype=np.float32),
+        np.ascontiguousarray(dirs, dtype=np.float32),
+        dists=np.ascontiguousarray(dists, dtype=np.float32),
+        **query,
+    )
+
+
 class RayCaster(BaseRayCaster):
     """Embree ray caster built once per Scene (about 7M rays/s on one core)."""
 
@@ -176,13 +187,7 @@ class RayCaster(BaseRayCaster):
                 self._mesh = _mc.TriangleMesh(self._embree, self._tris.astype(np.float32))
 
     def _raw(self, origins: np.ndarray, dirs: np.ndarray, t_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        dists = np.minimum(t_max, 1e37).astype(np.float32)
-        res = self._embree.run(
-            np.ascontiguousarray(np.broadcast_to(origins, dirs.shape), dtype=np.float32),
-            np.ascontiguousarray(dirs, dtype=np.float32),
-            dists=dists,
-            output=1,
-        )
+        res = _embree_run(self._embree, origins, dirs, np.minimum(t_max, 1e37), output=1)
         # On a miss Embree leaves tfar at the requested maximum, so primID is the only miss flag.
         face = res["primID"]
         return res["tfar"].astype(np.float64), face
@@ -195,13 +200,7 @@ class RayCaster(BaseRayCaster):
         if n == 0 or self.n_faces == 0:
             return np.zeros(n, dtype=bool)
         tmax = np.full(n, 1e37) if t_max is None else np.minimum(np.asarray(t_max, float), 1e37)
-        tmax = np.broadcast_to(tmax, (n,))
-        res = self._embree.run(
-            np.ascontiguousarray(np.broadcast_to(origins, dirs.shape), dtype=np.float32),
-            np.ascontiguousarray(dirs, dtype=np.float32),
-            dists=np.ascontiguousarray(tmax, dtype=np.float32),
-            query="OCCLUDED",
-        )
+        res = _embree_run(self._embree, origins, dirs, np.broadcast_to(tmax, (n,)), query="OCCLUDED")
         return np.asarray(res) >= 0
 
 
@@ -215,12 +214,7 @@ def rays_meet(triangles: np.ndarray, origins: np.ndarray, dirs: np.ndarray) -> n
         return np.zeros(len(dirs), dtype=bool)
     scene = _rtcs.EmbreeScene()
     mesh = _mc.TriangleMesh(scene, tris.astype(np.float32))  # the scene holds no reference to it
-    res = scene.run(
-        np.ascontiguousarray(np.broadcast_to(origins, dirs.shape), dtype=np.float32),
-        np.ascontiguousarray(dirs, dtype=np.float32),
-        dists=np.full(len(dirs), 1e37, dtype=np.float32),
-        output=1,
-    )
+    res = _embree_run(scene, origins, dirs, np.full(len(dirs), 1e37), output=1)
     del mesh  # only now
     return np.asarray(res["primID"]) >= 0
 

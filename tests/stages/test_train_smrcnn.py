@@ -120,9 +120,12 @@ def test_evaluate_2d_tables(pipe) -> None:
     for k in (0, 1, 2):
         mine = [m["mask_iou"] for m in matches if m["occlusion"] == k and m["detection"] >= 0
                 and np.isfinite(m["mask_iou"])]
+        pseudo = [m["pseudo_gt_mask_iou"] for m in matches if m["occlusion"] == k and m["detection"] >= 0
+                  and np.isfinite(m["pseudo_gt_mask_iou"])]
         level = art.summary[f"occlusion_{k}"]
         assert level["cars_matched"] == sum(1 for m in matches if m["occlusion"] == k and m["detection"] >= 0)
         assert level["mask_iou_mean"] == (pytest.approx(np.mean(mine), abs=1e-4) if mine else None)
+        assert level["pseudo_gt_mask_iou_mean"] == (pytest.approx(np.mean(pseudo), abs=1e-4) if pseudo else None)
     # each car's figures again, from the files themselves: the exact instance maps, the pseudo-GT
     # masks, the predicted masks and boxes
     root = kitti_root(pipe.artifact("dataset"))

@@ -129,14 +129,19 @@ def test_reprojection_on_slanted_and_curved_surfaces() -> None:
         assert (np.einsum("ij,ij->i", hits.normal[m], dirs[m]) < 0).all()
 
 
-def test_reference_caster_matches_embree() -> None:
+def sphere_and_box(seed: int) -> tuple[Scene, np.ndarray, np.ndarray]:
+    """A sphere and a box beside it, and 3,000 rays from about z = -5 towards them, unnormalised."""
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
     box = trimesh.creation.box(extents=[1.0, 2.0, 0.5])
     box.apply_translation([1.2, 0.3, 0.5])
     scene = make_scene([(sphere.vertices, sphere.faces, M.PAINT, 1), (box.vertices, box.faces, M.GLASS, 1)])
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     origins = rng.normal(0.0, 1.0, (3000, 3)) * 0.3 + [0.0, 0.0, -5.0]
-    dirs = rng.normal(0.0, 0.15, (3000, 3)) + [0.0, 0.0, 1.0]
+    return scene, origins, rng.normal(0.0, 0.15, (3000, 3)) + [0.0, 0.0, 1.0]
+
+
+def test_reference_caster_matches_embree() -> None:
+    scene, origins, dirs = sphere_and_box(3)
     fast = RayCaster(scene).cast(origins, dirs * 3.0)  # unnormalised on purpose
     ref = ReferenceRayCaster(scene).cast(origins, dirs)
     assert 0.2 < fast.mask.mean() < 0.95
@@ -155,13 +160,8 @@ def test_reference_caster_matches_embree() -> None:
 
 def test_rays_meet_is_the_casters_hit_mask() -> None:
     """The silhouette query (no Scene, no hit points) answers exactly as a full cast does."""
-    sphere = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
-    box = trimesh.creation.box(extents=[1.0, 2.0, 0.5])
-    box.apply_translation([1.2, 0.3, 0.5])
-    scene = make_scene([(sphere.vertices, sphere.faces, M.PAINT, 1), (box.vertices, box.faces, M.GLASS, 1)])
-    rng = np.random.default_rng(4)
-    origins = rng.normal(0.0, 1.0, (3000, 3)) * 0.3 + [0.0, 0.0, -5.0]
-    dirs = (rng.normal(0.0, 0.15, (3000, 3)) + [0.0, 0.0, 1.0]) * 2.5  # unnormalised on purpose
+    scene, origins, dirs = sphere_and_box(4)
+    dirs = dirs * 2.5  # unnormalised on purpose
     triangles = scene.vertices[scene.faces]
     met = rays_meet(triangles, origins, dirs)
     assert 0.2 < met.mean() < 0.95
