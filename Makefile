@@ -28,8 +28,8 @@ STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
 	fit-shapes render-pseudo-gt check-pseudo-gt pseudo-gt train-smrcnn predict-2d evaluate-2d train-idisp predict-idisp train-box3d \
-	predict-idisp-detected clouds-sgbm clouds-exact train-box3d-detected predict-box3d-detected train-box3d-sgbm \
-	predict-box3d-sgbm train-box3d-exact predict-box3d-exact \
+	predict-idisp-detected clouds-sgbm clouds-fullframe clouds-exact train-box3d-detected predict-box3d-detected train-box3d-sgbm \
+	predict-box3d-sgbm predict-box3d-fullframe train-box3d-exact predict-box3d-exact \
 	predict-box3d detect train-fullframe predict-fullframe evaluate \
 	dag artifacts report clean-artifacts
 
@@ -101,19 +101,23 @@ predict-idisp: $(STAMP)
 	$(DISPRCNN) predict-idisp $(STAGE_ARGS)
 
 # iDispNet on predict-2d's detected RoIs and masks, and the baselines' clouds in the same masks
-# (SGBM; the exact disparity, an oracle for scoring).
+# (SGBM; the full-frame network, on the frames predict-fullframe covers; the exact disparity, an
+# oracle for scoring).
 predict-idisp-detected: $(STAMP)
 	$(DISPRCNN) predict-idisp-detected $(STAGE_ARGS)
 
 clouds-sgbm: $(STAMP)
 	$(DISPRCNN) clouds-sgbm $(STAGE_ARGS)
 
+clouds-fullframe: $(STAMP)
+	$(DISPRCNN) clouds-fullframe $(STAGE_ARGS)
+
 clouds-exact: $(STAMP)
 	$(DISPRCNN) clouds-exact $(STAGE_ARGS)
 
 # The 3D detector on instance clouds and its KITTI label files: train-box3d / predict-box3d on the
 # oracle RoIs' clouds, and one detector per method on the detected RoIs' clouds (-detected: ours,
-# -sgbm, -exact). `make detect` is the whole chain from stereo images to our 3D boxes.
+# -sgbm, -exact; -fullframe borrows -sgbm's detector). `make detect` is the whole chain from stereo images to our 3D boxes.
 train-box3d: $(STAMP)
 	$(DISPRCNN) train-box3d $(STAGE_ARGS)
 
@@ -131,6 +135,9 @@ train-box3d-sgbm: $(STAMP)
 
 predict-box3d-sgbm: $(STAMP)
 	$(DISPRCNN) predict-box3d-sgbm $(STAGE_ARGS)
+
+predict-box3d-fullframe: $(STAMP)
+	$(DISPRCNN) predict-box3d-fullframe $(STAGE_ARGS)
 
 train-box3d-exact: $(STAMP)
 	$(DISPRCNN) train-box3d-exact $(STAGE_ARGS)

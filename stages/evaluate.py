@@ -14,8 +14,9 @@
 - **Table 1, 3D detection** (``kitti.evaluation``, the devkit's rules): Car AP_bev and AP_3d at IoU
   0.7 and 0.5, R11 (the paper's val table) and R40, of every row that writes 3D detections
   (``detection_rows``: ours, Pseudo-LiDAR (SGBM) and the exact disparity, each on predict-2d's
-  detected masks with a detector trained on its own clouds, and the oracle-2D row on the pseudo-GT
-  RoIs);
+  detected masks with a detector trained on its own clouds; Pseudo-LiDAR with the full-frame
+  network's disparity in the same masks, through the SGBM row's detector; and the oracle-2D row on
+  the pseudo-GT RoIs);
   beside each, the share of GT cars a detection matches at 3D IoU >= 0.7 (``kitti.detection3d``,
   greedy by score; the devkit barely charges the last missed cars), and the median centre (along
   the viewing ray and across it), heading and size errors of the detections matched at >= 0.25.
@@ -51,7 +52,7 @@ from synthetic.exact_gt import exact_car_truth, has_exact_gt
 from viz.previews import bias_vs_depth, precision_recall, stack_pngs
 
 # 6: the precision-recall legend moved under the axes (it hid the curves).
-CODE_VERSION = 6
+CODE_VERSION = 7  # 7: the Pseudo-LiDAR (full-frame network) row and its claim
 
 
 @dataclass(frozen=True)
@@ -72,9 +73,11 @@ def _upstream(config) -> tuple[str, ...]:
 
 def detection_rows(variant: str) -> tuple[tuple[str, str], ...]:
     """Table 1's rows: (the stage whose label_2 files are scored, the row's name). Every row but
-    the last uses predict-2d's detections and masks and a 3D detector trained on its own clouds."""
+    the last uses predict-2d's detections and masks; each has a 3D detector trained on its own
+    clouds, but the full-frame network's, which takes the SGBM row's (see predict_box3d)."""
     return (("predict-box3d-detected", f"Ours ({variant}): iDispNet on detected RoIs"),
             ("predict-box3d-sgbm", "Pseudo-LiDAR (SGBM) in the detected masks"),
+            ("predict-box3d-fullframe", "Pseudo-LiDAR (full-frame network) in the detected masks, SGBM row's detector"),
             ("predict-box3d-exact", "Oracle disparity (exact, in the detected masks)"),
             ("predict-box3d", "Oracle 2D: iDispNet on pseudo-GT boxes and masks"))
 MATCH_IOU_SHARE = 0.7  # a GT car counts as found at this 3D IoU
@@ -278,8 +281,8 @@ def _table1_markdown(rows: list[dict], definition: str) -> str:
 
 def claims(rows: list[dict]) -> list[dict]:
     """The paper's claims on Table 1 (AP_3d at 0.7, moderate, R11), each with the figures compared
-    and whether it holds here: ours >= Pseudo-LiDAR (SGBM) + 15, and ours >= 70 % of the
-    exact-disparity ceiling on the same detections."""
+    and whether it holds here: ours >= Pseudo-LiDAR (SGBM) + 15, ours >= Pseudo-LiDAR (full-frame
+    network), and ours >= 70 % of the exact-disparity ceiling on the same detections."""
     ap = {r["stage"]: r["moderate"] for r in rows
           if r["definition"] == "R11" and r["metric"] == "3d" and r["iou"] == 0.7}
     out = []
@@ -287,6 +290,10 @@ def claims(rows: list[dict]) -> list[dict]:
     if ours is not None and sgbm is not None:
         out.append({"claim": "ours >= Pseudo-LiDAR (SGBM) + 15 (paper: 47.15 vs 27.4 on KITTI val)",
                     "ours": ours, "reference": sgbm, "goal": sgbm + 15.0, "holds": bool(ours >= sgbm + 15.0)})
+    network = ap.get("predict-box3d-fullframe")
+    if ours is not None and network is not None:
+        out.append({"claim": "ours >= Pseudo-LiDAR (full-frame network)", "ours": ours, "reference": network,
+                    "goal": network, "holds": bool(ours >= network)})
     if ours is not None and exact is not None:
         out.append({"claim": "ours >= 70 % of the oracle disparity", "ours": ours, "reference": exact,
                     "goal": 0.7 * exact, "holds": bool(ours >= 0.7 * exact)})

@@ -5,6 +5,9 @@ Pseudo-LiDAR with F-PointNet, restricted to the instance mask). Two stages, one 
 
 - ``clouds-sgbm``: init-disparity's maps (OpenCV SGBM with the left-right check), the
   Pseudo-LiDAR (SGBM) row of Table 1;
+- ``clouds-fullframe``: predict-fullframe's maps (the full-frame network), the Pseudo-LiDAR
+  (full-frame network) row, on the frames that stage predicted (it covers part of val only: a
+  whole frame is its slow pass on a CPU);
 - ``clouds-exact``: the synthetic world's exact disparity, the ceiling of the disparity part (an
   oracle: it reads evaluation-only ground truth, so it exists only to be scored, never at
   inference; on a root without exact GT its frames get the status ``no_exact_gt``).
@@ -97,6 +100,15 @@ def _sgbm_map(ctx: StageContext, layout: KittiLayout, image_id: str) -> np.ndarr
     return load_disparity(ctx.inputs["init-disparity"], image_id)
 
 
+def _fullframe_items(ctx: StageContext) -> list[str]:
+    covered = set(ctx.inputs["predict-fullframe"].table("frames", columns=["image_id"]).column("image_id").to_pylist())
+    return [i for i in _items(ctx) if i in covered]
+
+
+def _fullframe_map(ctx: StageContext, layout: KittiLayout, image_id: str) -> np.ndarray:
+    return load_disparity(ctx.inputs["predict-fullframe"], image_id)
+
+
 def _exact_map(ctx: StageContext, layout: KittiLayout, image_id: str) -> np.ndarray:
     if not has_exact_gt(layout.root):
         raise LookupError("no_exact_gt", f"{layout.root} carries no exact disparity (not the synthetic world)")
@@ -173,14 +185,18 @@ OUTPUTS = (
 )
 
 
-def _stage(name: str, upstream: tuple[str, ...], disparity_of: Callable, description: str) -> Stage:
+def _stage(name: str, upstream: tuple[str, ...], disparity_of: Callable, description: str,
+           items: Callable = _items) -> Stage:
     return Stage(name=name, section="mask_clouds", params_cls=MaskCloudsParams, code_version=CODE_VERSION,
-                 upstream=upstream, outputs=OUTPUTS, reads=("detected_rois",), items=_items,
+                 upstream=upstream, outputs=OUTPUTS, reads=("detected_rois",), items=items,
                  process=partial(_process, disparity_of=disparity_of), finalize=_finalize, preview=_preview,
                  chunk_size=25, description=description)
 
 
 SGBM_STAGE = _stage("clouds-sgbm", ("dataset", "predict-2d", "init-disparity"), _sgbm_map,
                     "Pseudo-LiDAR (SGBM) clouds: init-disparity's SGBM map in each detected mask, back-projected.")
+FULLFRAME_STAGE = _stage("clouds-fullframe", ("dataset", "predict-2d", "predict-fullframe"), _fullframe_map,
+                         "Pseudo-LiDAR (full-frame network) clouds: predict-fullframe's map in each detected "
+                         "mask, back-projected, on the frames it predicted.", items=_fullframe_items)
 EXACT_STAGE = _stage("clouds-exact", ("dataset", "predict-2d"), _exact_map,
                      "Oracle-disparity clouds: the exact disparity in each detected mask (synthetic GT, for scoring).")

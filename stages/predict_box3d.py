@@ -211,11 +211,16 @@ def box3d_prediction(name: str, clouds: str, trained: str, oracle: bool, descrip
     )
 
 
-# Each prediction stage: (its clouds, its detector). Table 1's rows are these stages.
+# Each prediction stage: (its clouds, its detector). Table 1's rows are these stages. The
+# full-frame network's clouds borrow the SGBM row's detector: training one on its own clouds needs
+# the network on every train frame (about 12 minutes more on 2 cores), so its row is the
+# Pseudo-LiDAR detector fed the network's disparity instead of SGBM's.
 CLOUDS_OF = {"predict-box3d": "predict-idisp", "predict-box3d-detected": "predict-idisp-detected",
-             "predict-box3d-sgbm": "clouds-sgbm", "predict-box3d-exact": "clouds-exact"}
+             "predict-box3d-sgbm": "clouds-sgbm", "predict-box3d-fullframe": "clouds-fullframe",
+             "predict-box3d-exact": "clouds-exact"}
 TRAINED_BY = {"predict-box3d": "train-box3d", "predict-box3d-detected": "train-box3d-detected",
-              "predict-box3d-sgbm": "train-box3d-sgbm", "predict-box3d-exact": "train-box3d-exact"}
+              "predict-box3d-sgbm": "train-box3d-sgbm", "predict-box3d-fullframe": "train-box3d-sgbm",
+              "predict-box3d-exact": "train-box3d-exact"}
 STAGES = tuple(box3d_prediction(name, CLOUDS_OF[name], TRAINED_BY[name], name == "predict-box3d",
                                 f"3D boxes from {CLOUDS_OF[name]}'s instance clouds (detector: {TRAINED_BY[name]}).")
                for name in CLOUDS_OF)

@@ -1,5 +1,5 @@
 """Table 1's detected-RoI rows on the tiny synthetic world: predict-idisp-detected and the
-baselines' clouds (clouds-sgbm, clouds-exact) on predict-2d's detections, their detectors'
+baselines' clouds (clouds-sgbm, clouds-fullframe, clouds-exact) on predict-2d's detections, their detectors'
 label targets, predict-box3d-detected's files, and ``disprcnn infer`` (the same bytes as the DAG,
 reading only image_2, image_3 and calib; one user pair; bad pairs)."""
 from __future__ import annotations
@@ -27,7 +27,7 @@ from stages.evaluate import detection_rows
 from stages.mask_clouds import mask_points
 from synthetic.exact_gt import read_disparity_gt
 
-CLOUD_STAGES = ("predict-idisp-detected", "clouds-sgbm", "clouds-exact")
+CLOUD_STAGES = ("predict-idisp-detected", "clouds-sgbm", "clouds-fullframe", "clouds-exact")
 
 
 
@@ -53,6 +53,11 @@ def _detections(pipe) -> dict[str, list[dict]]:
 def test_every_cloud_stage_lifts_the_same_detections_on_their_masks(pipe, stage: str) -> None:
     art = pipe.artifact(stage)
     dets = _detections(pipe)
+    if stage == "clouds-fullframe":  # the frames the full-frame network predicted, and only those
+        covered = {r["image_id"] for r in pipe.artifact("predict-fullframe").rows("frames")}
+        assert sorted(r["image_id"] for r in art.rows("frames")) == sorted(
+            i for i in image_ids_of_splits(pipe.artifact("dataset"), pipe.config["mask_clouds"].splits) if i in covered)
+        dets = {i: d for i, d in dets.items() if i in covered}
     rows = art.rows("instances")
     assert sorted((r["image_id"], r["line"]) for r in rows) == sorted(
         (i, d["rank"] + 1) for i, ds in dets.items() for d in ds)
@@ -75,7 +80,7 @@ def test_every_cloud_stage_lifts_the_same_detections_on_their_masks(pipe, stage:
                 assert np.abs(uv - np.round(uv)).max() < 1e-3
 
 
-@pytest.mark.parametrize("stage", ("clouds-sgbm", "clouds-exact"))
+@pytest.mark.parametrize("stage", ("clouds-sgbm", "clouds-fullframe", "clouds-exact"))
 def test_baseline_clouds_are_their_maps_on_the_masks(pipe, stage: str) -> None:
     """The points of every detection recomputed pixel by pixel from the map and the mask."""
     art = pipe.artifact(stage)
@@ -85,7 +90,8 @@ def test_baseline_clouds_are_their_maps_on_the_masks(pipe, stage: str) -> None:
     assert frames
     for f in frames[:3]:
         image_id = f["image_id"]
-        disp = (load_disparity(pipe.artifact("init-disparity"), image_id) if stage == "clouds-sgbm"
+        maps = {"clouds-sgbm": "init-disparity", "clouds-fullframe": "predict-fullframe"}
+        disp = (load_disparity(pipe.artifact(maps[stage]), image_id) if stage in maps
                 else read_disparity_gt(root, image_id))
         masks = pipe.artifact("predict-2d").read("masks", image_id, read_png_uint16)
         calib = read_calib(layout.calib(image_id))

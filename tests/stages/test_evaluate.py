@@ -172,13 +172,17 @@ def test_runtime_and_report(evaluated) -> None:
     for stage, art in parts.items():
         assert table4[stage] == pytest.approx(art.summary["seconds_per_frame"], abs=6e-4)
     assert table4[""] == pytest.approx(sum(a.summary["seconds_per_frame"] for a in parts.values()), abs=2e-3)
-    # the claims: ours against SGBM + 15 and 70 % of the exact disparity, from Table 1's own cells
+    # the claims: ours against SGBM + 15, the full-frame network and 70 % of the exact disparity,
+    # from Table 1's own cells
     ap = {r["stage"]: r["moderate"] for r in pq.read_table(out / "detection.parquet").to_pylist()
           if r["definition"] == "R11" and r["metric"] == "3d" and r["iou"] == 0.7}
     claims = {row[0]: row for row in tables[2][1:]}
     sgbm = next(v for k, v in claims.items() if "SGBM" in k)
     assert float(sgbm[3]) == pytest.approx(ap["predict-box3d-sgbm"] + 15, abs=0.006)
     assert sgbm[4] == str(ap["predict-box3d-detected"] >= ap["predict-box3d-sgbm"] + 15)
+    network = next(v for k, v in claims.items() if "full-frame" in k)
+    assert float(network[3]) == pytest.approx(ap["predict-box3d-fullframe"], abs=0.006)
+    assert network[4] == str(ap["predict-box3d-detected"] >= ap["predict-box3d-fullframe"])
 
 
 def _markdown_tables(md: str) -> list[list[list[str]]]:
