@@ -768,6 +768,86 @@ def training_contention(pipe, smrcnn_steps: int = 12, idisp_steps: int = 24, thr
     return result
 
 
+def _labels_digest(texts: dict[str, str]) -> str:
+    """One sha256 over a set of label files' texts, in frame order (equal digests: equal files)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for image_id in sorted(texts):
+        h.update(f"{image_id}\n{texts[image_id]}\0".encode())
+    return h.hexdigest()
+
+
+def box3d_seeds(pipe, seeds: tuple[int, ...] = (1, 2),
+                rows: tuple[str, ...] = ("predict-box3d-detected", "predict-box3d-sgbm")) -> dict:
+    """How much of a Table 1 gap one 3D-detector training's seed can make: each row's detector
+    retrained (its train-box3d stage, the store's clouds, the profile's recipe) with
+    ``training.seed`` = each of ``seeds``, in a scratch folder, its boxes predicted as its
+    predict-box3d stage predicts them (the same functions and threads), and AP_bev / AP_3d at 0.7
+    (R11 and R40, easy / moderate / hard) on evaluate's frames by the devkit; the store's version
+    (the profile's seed) first. Only [training].seed changes, so nothing upstream is retrained
+    (as a profile override it would reach every training); the store is left as it was."""
+    import dataclasses
+    import tempfile
+
+    from kitti import evaluation as kitti_eval
+    from kitti.formats import KittiLayout, parse_label_line, read_label
+    from networks.box3d import Box3DConfig, Box3DNet
+    from networks.training import fixed_threads, latest_checkpoint_in, load_model_weights
+    from pipeline.runner import RunOptions
+    from readers.outputs import instance_clouds, kitti_root
+    from stages.evaluate import _frames
+    from stages.predict_box3d import CLOUDS_OF, TRAINED_BY, _detected, frame_boxes, label_text
+
+    pipe.run("evaluate", RunOptions(quiet=True))
+    ids = [f["image_id"] for f in _frames(pipe.context("evaluate"))]
+    layout = KittiLayout(kitti_root(pipe.artifact("dataset")))
+    gt = {i: read_label(layout.label_2(i)) for i in ids}
+    predict = pipe.config["predict_box3d"]
+
+    def table(pred: dict) -> dict:
+        car = kitti_eval.evaluate(gt, pred, ["Car"])["Car"]["0.7"]
+        return {f"{metric}_{d}": [round(v, 2) for v in car[d][metric]] for d in ("R11", "R40") for metric in ("bev", "3d")}
+
+    out: dict = {"frames": len(ids), "seeds": [pipe.config["training"].seed, *seeds], "rows": {}}
+    for row in rows:
+        clouds, trained = pipe.artifact(CLOUDS_OF[row]), TRAINED_BY[row]
+        store_boxes = pipe.artifact(row)
+        texts = {i: store_boxes.path("label_2", i).read_text() for i in ids}
+        runs = [{"seed": pipe.config["training"].seed, "version": pipe.artifact(trained).version,
+                 "labels_sha256": _labels_digest(texts),
+                 **table({i: store_boxes.read("label_2", i, kitti_eval.read_predictions) for i in ids})}]
+        detections, _ = _detected(clouds, ids)
+        for seed in seeds:
+            with tempfile.TemporaryDirectory(prefix=f"box3d-seed{seed}-") as tmp:
+                ctx = pipe.context(trained, Path(tmp))
+                ctx = dataclasses.replace(ctx, extra={**ctx.extra, "training": dataclasses.replace(
+                    ctx.extra["training"], seed=seed)})
+                t0 = time.perf_counter()
+                pipe.stage(trained).run(ctx)
+                seconds = time.perf_counter() - t0
+                config = Box3DConfig(**json.loads(ctx.output("network").read_text()))
+                net = Box3DNet(config)
+                load_model_weights(net, latest_checkpoint_in(ctx.output("checkpoints")))
+                net.eval()
+            pred, texts = {}, {}
+            with fixed_threads(predict.threads):
+                for i in ids:
+                    mine = detections.get(i, {})
+                    _, records = frame_boxes(net, i, mine, instance_clouds(clouds, i) if mine else {},
+                                             predict.min_points, predict.batch_size)
+                    # through the label file's text, as evaluate reads the stage's files
+                    texts[i] = label_text(records)
+                    pred[i] = [parse_label_line(line, f"{trained}/seed{seed}/{i}.txt", k)
+                               for k, line in enumerate(texts[i].splitlines(), start=1)]
+            runs.append({"seed": seed, "train_seconds": round(seconds, 1), "labels_sha256": _labels_digest(texts),
+                         **table(pred)})
+        moderate = [r["3d_R11"][1] for r in runs]
+        out["rows"][row] = {"runs": runs, "ap_3d_R11_moderate_mean": round(float(np.mean(moderate)), 2),
+                            "ap_3d_R11_moderate_spread": round(float(np.max(moderate) - np.min(moderate)), 2)}
+    return out
+
+
 #: The occlusion rules of render-pseudo-gt, off and on one at a time (overrides of its section).
 OCCLUSION_SETTINGS = {"none": {"occluder_classes": (), "evidence_rule": False},
                       "labelled_objects": {"evidence_rule": False},
@@ -817,4 +897,5 @@ BENCHMARKS: dict[str, Callable] = {"training-contention": training_contention, "
                                    "synth-speed-vs": synth_speed_vs, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
                                    "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,
-                                   "kitti-eval": kitti_eval, "occlusion-rules": occlusion_rules}
+                                   "kitti-eval": kitti_eval, "occlusion-rules": occlusion_rules,
+                                   "box3d-seeds": box3d_seeds}

@@ -328,3 +328,23 @@ def test_previews(pipe, tmp_path: Path, stage: str) -> None:
     assert image.shape[1] == left.shape[1] and image.shape[0] > left.shape[0]
     with pytest.raises(ValueError, match="no frame"):
         write_preview(art, tmp_path / "x.png", item="nope")
+
+
+def test_box3d_seed_bench_retrains_with_only_the_seed_changed(pipe) -> None:
+    """``bench box3d-seeds``: retrained with the profile's own seed, a row's detector gives the
+    store's APs exactly (the same recipe, clouds and prediction path), so the other seeds' spread
+    is the seed's alone; the store gains no version."""
+    from disprcnn.bench import box3d_seeds
+
+    seed = pipe.config["training"].seed
+    versions = set(pipe.store.versions("train-box3d-sgbm"))
+    out = box3d_seeds(pipe, seeds=(seed, seed + 1), rows=("predict-box3d-sgbm",))
+    runs = out["rows"]["predict-box3d-sgbm"]["runs"]
+    assert [r["seed"] for r in runs] == [seed, seed, seed + 1]
+    keys = [k for k in runs[0] if k.startswith(("bev_", "3d_"))]
+    assert len(keys) == 4 and all(runs[1][k] == runs[0][k] for k in keys)
+    # the same label files, byte for byte; another seed trains another detector
+    assert runs[1]["labels_sha256"] == runs[0]["labels_sha256"] != runs[2]["labels_sha256"]
+    moderate = [r["3d_R11"][1] for r in runs]
+    assert out["rows"]["predict-box3d-sgbm"]["ap_3d_R11_moderate_spread"] == pytest.approx(max(moderate) - min(moderate), abs=0.006)
+    assert set(pipe.store.versions("train-box3d-sgbm")) == versions
