@@ -6,14 +6,6 @@ crop-and-align of paper eqs. 2-4, targets on the rendered mask); a fixed subset 
 frames' RoIs measures the validation EPE in image pixels. Every instance gets a row in
 ``rois.parquet`` with its status (``ok``, ``empty_mask``, ``bad_box`` with the box, ``out_of_range``).
 
-Beside each exact pair: ``jitter_copies`` pairs moved at random (``roi_jitter``), and with
-``detected_pairs`` the box pair of the predict-2d train detection matched to the instance (score
->= ``[detected_rois] min_score``, left boxes at 2D IoU >= ``match_iou``, greedy by score; a right
-box clipped at the border rebuilt as predict-idisp-detected rebuilds it), with the same pseudo-GT
-mask and disparity as targets: the pairs the network is given at test time, as the paper's
-pipeline trains on its own detections. ``rois.parquet``'s ``pair`` says which (``exact``,
-``jittered``, ``detected``); an instance no detection matches has no detected row.
-
 Training (``networks.training``): AdamW with the paper's weight decay 0.01, linear warm-up then
 cosine decay, checkpoints every ``checkpoint_every`` steps (atomic; a killed run resumes from the
 newest, and ends with the planned number of steps), a tqdm bar with the loss, ``log.parquet`` with
@@ -31,30 +23,21 @@ import time
 import zlib
 from collections import Counter
 from dataclasses import dataclass
-from typing import Iterable
 
 import numpy as np
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
-from kitti.box_iou import greedy_assign, iou_2d
 from kitti.formats import KittiLayout, read_image
 from networks.idispnet import IDispNetConfig
-from networks.instance_data import LEFT_BOX, RIGHT_BOX, RoISet, build_roi_set, jitter_roi_boxes, unclip_right_boxes
+from networks.instance_data import RoISet, build_roi_set, jitter_roi_boxes
 from networks.tasks import RoITask, launch
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from readers.outputs import (
-    detected_rois,
-    frames_of_split,
-    kitti_root,
-    load_pseudo_gt,
-    pseudo_gt_instances,
-    training_preview,
-)
-from readers.sections import TRAINING_OUTPUTS, DetectedRoIParams, TrainingParams
+from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances, training_preview
+from readers.sections import TRAINING_OUTPUTS, TrainingParams
 
-CODE_VERSION = 3  # 3: rois.parquet's pair column; detected pairs (detected_pairs)
+CODE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -68,7 +51,6 @@ class TrainIDispParams:
     val_every: int  # steps between validations (reporting only: not in the version id)
     roi_jitter: float  # std of each box edge's move, as a share of the box's width / height (0 = off)
     jitter_copies: int  # moved copies of each train RoI beside the exact one (0 with roi_jitter 0)
-    detected_pairs: bool  # one more sample per train instance: its matched predict-2d detection's pair
 
     def __post_init__(self) -> None:
         if not 0 <= self.roi_jitter < 0.5 or self.jitter_copies < 0:
@@ -81,35 +63,16 @@ class TrainIDispParams:
             raise ValueError("val_rois must be >= 0 and max_out_of_range in [0, 1]")
 
 
-def detected_pairs_of(instances: Iterable[dict], detections: list[dict], match_iou: float) -> list[dict]:
-    """The frame's pseudo-GT instance rows that a detection matches, each with that detection's box
-    pair in place of its own (``roi_left_*`` / ``roi_right_*``; right boxes clipped at the border
-    rebuilt, ``unclip_right_boxes``): detections best score first, each taking the free instance
-    whose left RoI box it overlaps most at 2D IoU >= ``match_iou``."""
-    rows = list(instances)
-    if not rows or not detections:
-        return []
-    dets = unclip_right_boxes(detections)
-    det_left = np.array([[d[k] for k in LEFT_BOX] for d in dets], float)
-    inst_left = np.array([[float(r[k]) for k in LEFT_BOX] for r in rows], float)
-    taken = greedy_assign(iou_2d(det_left, inst_left), np.array([d["score_2d"] for d in dets], float), match_iou)
-    out = [{**rows[t], **{k: d[k] for k in (*LEFT_BOX, *RIGHT_BOX)}} for d, t in zip(dets, taken) if t >= 0]
-    return sorted(out, key=lambda r: int(r["line"]))
-
-
 def roi_samples(dataset: Artifact, render: Artifact, frames: list[dict], size: int,
                 disparity_range: tuple[int, int], max_out_of_range: float, limit: int | None = None,
-                jitter: float = 0.0, copies: int = 0, seed: int = 0,
-                detections: dict[str, list[dict]] | None = None, match_iou: float = 0.5):
+                jitter: float = 0.0, copies: int = 0, seed: int = 0):
     """The RoI samples and status rows of some frames (``limit``: stop once that many samples).
     A frame without a right image gives its instances the status ``no_right_image``.
 
     ``copies`` > 0 adds that many samples per instance with the RoI pair moved
     (``jitter_roi_boxes``, std ``jitter``), drawn from a generator seeded by ``seed``, the frame
-    and the copy, so that a frame's samples do not depend on which other frames are read.
-    ``detections`` (frame -> predict-2d's RoI rows, ``readers.outputs.detected_rois``) adds a
-    sample per matched instance with its detection's pair (``detected_pairs_of``). Every sample has
-    a status row; ``copy`` is 0 for the exact pair, ``pair`` says exact, jittered or detected."""
+    and the copy, so that a frame's samples do not depend on which other frames are read. Every
+    sample has a status row; ``copy`` is 0 for the exact pair."""
     layout = KittiLayout(kitti_root(dataset))
     by_frame = pseudo_gt_instances(render)
     parts, rows, n = [], [], 0
@@ -124,22 +87,15 @@ def roi_samples(dataset: Artifact, render: Artifact, frames: list[dict], size: i
             continue
         disparity, instance_map = load_pseudo_gt(render, f["image_id"])
         left, right = read_image(layout.image_2(f["image_id"])), read_image(layout.image_3(f["image_id"]))
-        sets = []
         for copy in range(copies + 1):
             pairs = instances
             if copy:
                 rng = np.random.default_rng([seed, zlib.crc32(f["image_id"].encode()), copy])
                 pairs = jitter_roi_boxes(instances, jitter, rng)
-            sets.append((copy, "jittered" if copy else "exact", pairs))
-        if detections is not None:
-            matched = detected_pairs_of(instances, detections.get(f["image_id"], []), match_iou)
-            if matched:
-                sets.append((copies + 1, "detected", matched))
-        for copy, kind, pairs in sets:
             samples, status = build_roi_set(left, right, disparity, instance_map, pairs, size, disparity_range,
                                             max_out_of_range)
             parts.append(samples)
-            rows.extend({**r, "split": f["split"], "copy": copy, "pair": kind} for r in status)
+            rows.extend({**r, "split": f["split"], "copy": copy} for r in status)
             n += len(samples)
         if limit is not None and n >= limit:
             break
@@ -147,7 +103,7 @@ def roi_samples(dataset: Artifact, render: Artifact, frames: list[dict], size: i
     return (merged.first(limit) if limit is not None else merged), rows
 
 
-ROI_COLUMNS = ("image_id", "line", "split", "copy", "pair", "status", "reason", "offset", "roi_width", "roi_height", "mask_pixels",
+ROI_COLUMNS = ("image_id", "line", "split", "copy", "status", "reason", "offset", "roi_width", "roi_height", "mask_pixels",
                "target_pixels", "out_of_range")
 
 
@@ -158,16 +114,10 @@ def _run(ctx: StageContext) -> dict:
     config: IDispNetConfig = ctx.extra["idispnet"]
     schedule = training.schedule(p.steps, p.batch_size, p.val_every)
     rng = (config.min_disp, config.max_disp)
-    train_frames = frames_of_split(ctx.inputs["dataset"], "train")
-    detections, match_iou = None, 0.5
-    if p.detected_pairs:
-        rois: DetectedRoIParams = ctx.extra["detected_rois"]
-        detections = detected_rois(ctx.inputs["predict-2d"], [f["image_id"] for f in train_frames], rois.min_score)
-        match_iou = rois.match_iou
-    train_set, train_rows = roi_samples(ctx.inputs["dataset"], ctx.inputs["render-pseudo-gt"], train_frames,
-                                        config.roi_size, rng, p.max_out_of_range, jitter=p.roi_jitter,
-                                        copies=p.jitter_copies, seed=training.seed, detections=detections,
-                                        match_iou=match_iou)
+    train_set, train_rows = roi_samples(ctx.inputs["dataset"], ctx.inputs["render-pseudo-gt"],
+                                        frames_of_split(ctx.inputs["dataset"], "train"), config.roi_size, rng,
+                                        p.max_out_of_range, jitter=p.roi_jitter, copies=p.jitter_copies,
+                                        seed=training.seed)
     val_set, val_rows = roi_samples(ctx.inputs["dataset"], ctx.inputs["render-pseudo-gt"],
                                     frames_of_split(ctx.inputs["dataset"], "val"), config.roi_size, rng,
                                     p.max_out_of_range, limit=p.val_rois)
@@ -178,15 +128,9 @@ def _run(ctx: StageContext) -> dict:
     result = launch(RoITask(config, train_set, val_set, training.jitter), schedule, ctx.workdir, training.nproc,
                     description="train-idisp", threads=training.threads)
     counts = Counter(r["status"] for r in train_rows if not r.get("copy"))
-    ok_pairs = Counter(r["pair"] for r in train_rows if r["status"] == "ok")
     return {"base_channels": config.base_channels, "roi_size": config.roi_size, "train_rois": len(train_set),
-            "jittered_train_rois": ok_pairs["jittered"], "detected_train_rois": ok_pairs["detected"],
-            "val_rois": len(val_set),
+            "jittered_train_rois": sum(1 for r in train_rows if r.get("copy") and r["status"] == "ok"), "val_rois": len(val_set),
             "train_instances": dict(sorted(counts.items())), "prepare_seconds": round(prep, 2), **result}
-
-
-def _upstream(config) -> tuple[str, ...]:
-    return ("dataset", "render-pseudo-gt") + (("predict-2d",) if config["train_idisp"].detected_pairs else ())
 
 
 OUTPUTS = TRAINING_OUTPUTS + (
@@ -199,9 +143,9 @@ STAGE = Stage(
     section="train_idisp",
     params_cls=TrainIDispParams,
     code_version=CODE_VERSION,
-    upstream=_upstream,
+    upstream=("dataset", "render-pseudo-gt"),
     outputs=OUTPUTS,
-    reads=("idispnet", "training", "detected_rois"),
+    reads=("idispnet", "training"),
     run=_run,
     preview=training_preview,
     unversioned=("val_every",),

@@ -65,7 +65,7 @@ def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
     assert p.jitter_copies > 0
     for copy in range(p.jitter_copies + 1):
         assert sorted((r["image_id"], r["line"]) for r in rows
-                      if r["image_id"] in train_ids and r["copy"] == copy and r["pair"] != "detected") == expected
+                      if r["image_id"] in train_ids and r["copy"] == copy) == expected
     assert all(r["copy"] == 0 for r in rows if r["image_id"] not in train_ids)
     moved = {(r["image_id"], r["line"], r["copy"]): r["offset"] for r in rows if r["status"] == "ok"}
     assert any(abs(off - moved[(i, line, 0)]) > 1e-3 for (i, line, c), off in moved.items()
@@ -73,9 +73,7 @@ def test_roi_table_training_log_and_checkpoint(run: Run) -> None:
     assert {r["status"] for r in rows} <= set(STATUSES)
     summary = run.manifest("train-idisp")["summary"]
     assert summary["train_rois"] == sum(1 for r in rows if r["image_id"] in train_ids and r["status"] == "ok") > 0
-    assert summary["jittered_train_rois"] == sum(1 for r in rows if r["pair"] == "jittered" and r["status"] == "ok") > 0
-    assert summary["detected_train_rois"] == sum(1 for r in rows if r["pair"] == "detected" and r["status"] == "ok") > 0
-    assert {r["pair"] for r in rows if r["copy"] == 0} == {"exact"}
+    assert summary["jittered_train_rois"] == sum(1 for r in rows if r["copy"] and r["status"] == "ok") > 0
     assert summary["steps"] == p.steps and summary["resumed_from"] == 0
     ckpts = sorted((run.dir["train-idisp"] / "checkpoints").glob("step_*.pt"))
     assert [c.name for c in ckpts] == [f"step_{p.steps:07d}.pt"]
@@ -355,44 +353,3 @@ def test_weights_and_predictions_do_not_depend_on_the_thread_count_of_the_run(ru
     assert a.items("predictions") == b.items("predictions")
     for image_id in a.items("predictions"):
         assert a.path("predictions", image_id).read_bytes() == b.path("predictions", image_id).read_bytes()
-
-
-def test_detected_pairs_are_the_matched_detections_boxes(run: Run) -> None:
-    """train-idisp's detected rows: the instances a predict-2d train detection takes (recomputed
-    here by brute force: best score first, the free instance of highest left-box IoU at >=
-    match_iou), each cropped with that detection's pair (its offset x1_l - x1_r and width, a
-    right box clipped at x = 0 rebuilt from its right edge); val frames get none."""
-    from kitti.box_iou import iou_2d
-    from readers.outputs import detected_rois
-
-    assert run.pipe.config["train_idisp"].detected_pairs
-    rois = run.pipe.config["detected_rois"]
-    rows = [r for r in pq.read_table(run.dir["train-idisp"] / "rois.parquet").to_pylist() if r["pair"] == "detected"]
-    train_ids = [f["image_id"] for f in frames_of_split(run.art["dataset"], "train")]
-    assert rows and {r["image_id"] for r in rows} <= set(train_ids)
-    dets = detected_rois(run.pipe.artifact("predict-2d"), train_ids, rois.min_score)
-    by_frame = pseudo_gt_instances(run.art["render-pseudo-gt"])
-    expected = {}
-    for image_id in train_ids:
-        inst = list(by_frame.get(image_id, []))
-        if not inst or not dets.get(image_id):
-            continue
-        ib = np.array([[r["roi_left_x1"], r["roi_left_y1"], r["roi_left_x2"], r["roi_left_y2"]] for r in inst], float)
-        free = set(range(len(inst)))
-        for d in sorted(dets[image_id], key=lambda d: -d["score_2d"]):
-            box = np.array([[d["roi_left_x1"], d["roi_left_y1"], d["roi_left_x2"], d["roi_left_y2"]]], float)
-            iou = iou_2d(box, ib)[0]
-            best = max(free, key=lambda k: iou[k], default=None)
-            if best is None or iou[best] < rois.match_iou:
-                continue
-            free.discard(best)
-            width = d["roi_left_x2"] - d["roi_left_x1"]
-            x1_r = d["roi_right_x1"]
-            if x1_r <= 0.5 and d["roi_right_x2"] - width < x1_r:
-                x1_r = d["roi_right_x2"] - width
-            expected[(image_id, int(inst[best]["line"]))] = (d["roi_left_x1"] - x1_r, width)
-    assert sorted((r["image_id"], r["line"]) for r in rows) == sorted(expected)
-    for r in rows:
-        if r["status"] in ("ok", "out_of_range", "empty_mask"):  # a RoI was cropped: its pair is the detection's
-            offset, width = expected[(r["image_id"], r["line"])]
-            assert r["offset"] == pytest.approx(offset, abs=1.01) and r["roi_width"] == pytest.approx(width, abs=1.01)
