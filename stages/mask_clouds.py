@@ -1,6 +1,6 @@
 """Instance clouds of the baselines, on the same detections as ``predict-idisp-detected``: a
 full-frame disparity map, kept on each detected mask and back-projected (the frustum style of
-Pseudo-LiDAR with F-PointNet, restricted to the instance mask). Two stages, one section
+Pseudo-LiDAR with F-PointNet, restricted to the instance mask). Three stages, one section
 (``[mask_clouds]``), the detections of ``[detected_rois]``:
 
 - ``clouds-sgbm``: init-disparity's maps (OpenCV SGBM with the left-right check), the

@@ -9,7 +9,7 @@ is ``score_2d x predicted 3D IoU``; on these oracle RoIs (pseudo-GT boxes and ma
 ``too_few_points`` and no box (the car counts as missed: a guessed box would hide the failure).
 
 The same stage on the detected RoIs' clouds (``predict-box3d-detected``, ``-sgbm``, ``-exact``, each
-with the train-box3d of its clouds): the instances are detections, the 2D score and box are
+with the train-box3d of its clouds; ``-fullframe`` with ``-sgbm``'s detector, see ``CLOUDS_OF``): the instances are detections, the 2D score and box are
 predict-2d's (carried by the cloud stage's instance table), and a frame the cloud stage could not
 make (a missing right image, no disparity map) keeps its status in ``frames.parquet`` with an empty
 label file, so the devkit counts its cars as missed.
