@@ -54,6 +54,11 @@ def frames_of_split(dataset: Artifact, split: str) -> list[dict]:
     return rows if split == "all" else [f for f in rows if split in (f["split"] or "").split(",")]
 
 
+def frame_ids(stage_output: Artifact) -> set[str]:
+    """The image ids of a per-frame stage's ``frames`` table (the frames it covered, any status)."""
+    return set(stage_output.table("frames", columns=["image_id"]).column("image_id").to_pylist())
+
+
 def image_ids_of_splits(dataset: Artifact, splits: Sequence[str]) -> list[str]:
     """The sorted ids of the dataset's ``ok`` frames in any of ``splits``."""
     return sorted({f["image_id"] for split in splits for f in frames_of_split(dataset, split)})

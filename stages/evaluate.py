@@ -46,7 +46,14 @@ from kitti.formats import KittiLayout, read_calib, read_label, read_velodyne
 from kitti.geometry import Boxes3D, lidar_disparity
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
-from readers.outputs import box3d_frame_preview, kitti_root, load_disparity, load_pseudo_gt, pseudo_gt_preview
+from readers.outputs import (
+    box3d_frame_preview,
+    frame_ids,
+    kitti_root,
+    load_disparity,
+    load_pseudo_gt,
+    pseudo_gt_preview,
+)
 from readers.outputs import frames as frames_of
 from synthetic.exact_gt import exact_car_truth, has_exact_gt
 from viz.previews import bias_vs_depth, precision_recall, stack_pngs
@@ -89,7 +96,7 @@ def _frames(ctx: StageContext) -> list[dict]:
     if ctx.params.split != "all":
         frames = [f for f in frames if ctx.params.split in f["split"].split(",")]
     # Every method on the same frames: those the (slow) full-frame network predicted.
-    covered = set(ctx.inputs["predict-fullframe"].table("frames", columns=["image_id"]).column("image_id").to_pylist())
+    covered = frame_ids(ctx.inputs["predict-fullframe"])
     frames = [f for f in frames if f["image_id"] in covered]
     if not frames:
         raise ValueError(f"evaluate: no usable frame in split {ctx.params.split!r}")

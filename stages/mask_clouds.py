@@ -38,6 +38,7 @@ from readers.outputs import (
     DETECTED_INSTANCES_SCHEMA,
     detected_frames,
     detected_masks,
+    frame_ids,
     image_ids_of_splits,
     kitti_root,
     load_disparity,
@@ -101,7 +102,7 @@ def _sgbm_map(ctx: StageContext, layout: KittiLayout, image_id: str) -> np.ndarr
 
 
 def _fullframe_items(ctx: StageContext) -> list[str]:
-    covered = set(ctx.inputs["predict-fullframe"].table("frames", columns=["image_id"]).column("image_id").to_pylist())
+    covered = frame_ids(ctx.inputs["predict-fullframe"])
     return [i for i in _items(ctx) if i in covered]
 
 

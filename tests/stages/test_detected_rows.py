@@ -348,3 +348,25 @@ def test_box3d_seed_bench_retrains_with_only_the_seed_changed(pipe) -> None:
     moderate = [r["3d_R11"][1] for r in runs]
     assert out["rows"]["predict-box3d-sgbm"]["ap_3d_R11_moderate_spread"] == pytest.approx(max(moderate) - min(moderate), abs=0.006)
     assert set(pipe.store.versions("train-box3d-sgbm")) == versions
+
+
+def test_fullframe_clouds_cover_only_the_frames_the_network_predicted(pipe) -> None:
+    """The tiny profile's full-frame network predicts every frame, so the filter is checked here
+    with a predict-fullframe that covered two of them: clouds-fullframe's items are exactly those
+    two, in its splits' order."""
+    import dataclasses
+
+    import pyarrow as pa
+
+    from stages.mask_clouds import FULLFRAME_STAGE
+
+    ids = image_ids_of_splits(pipe.artifact("dataset"), pipe.config["mask_clouds"].splits)
+    kept = [ids[-1], ids[0]]
+
+    class TwoFrames:
+        def table(self, name, columns=None):
+            return pa.table({"image_id": kept})
+
+    ctx = pipe.context("clouds-fullframe")
+    ctx = dataclasses.replace(ctx, inputs={**ctx.inputs, "predict-fullframe": TwoFrames()})
+    assert FULLFRAME_STAGE.items(ctx) == [ids[0], ids[-1]]
