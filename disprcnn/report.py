@@ -64,6 +64,10 @@ def build_report(pipe: Pipeline) -> str:
                      "created": m.get("created", ""), "wall (s)": round(float(m.get("wall_seconds", 0.0)), 1),
                      "items": ", ".join(f"{v} {k}" for k, v in sorted((items.get("by_status") or {}).items()))})
         published.append(art)
+    if published:  # what a fresh run of these versions costs, one stage after another
+        total = sum(float(a.manifest.get("wall_seconds", 0.0)) for a in published)
+        rows.append({"stage": f"total ({len(published)} stages)", "version": "", "status": "", "created": "",
+                     "wall (s)": f"{total:.0f} ({total / 60:.1f} min)", "items": ""})
     lines += _table(rows) + [""]
     for art in published:
         summary = art.summary

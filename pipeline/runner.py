@@ -148,7 +148,8 @@ class Pipeline:
         st = self.stage(name)
         params = self.config[st.section]
         inputs = {up: self.resolve(up).version for up in st.upstream_for(self.config)}
-        reads = {sec: self._versioned_section(sec) for sec in st.reads}
+        reads = {sec: params_to_dict(st.pinned[sec]) if sec in st.pinned else self._versioned_section(sec)
+                 for sec in st.reads}
         parts = st.parts(params) if st.parts else None
         if parts is not None:
             fingerprint: str | None = part_fingerprint(parts)
@@ -216,8 +217,9 @@ class Pipeline:
 
     def context(self, name: str, workdir: Path | None = None) -> StageContext:
         res = self.resolve(name)
-        inputs = {up: self.store.artifact(up, v, self.outputs_of) for up, v in res.inputs.items()}
-        extra = {sec: self.config[sec] for sec in res.stage.reads}
+        st = res.stage
+        inputs = {st.inputs_as.get(up, up): self.store.artifact(up, v, self.outputs_of) for up, v in res.inputs.items()}
+        extra = {sec: st.section_value(sec, self.config) for sec in st.reads}
         wd = workdir if workdir is not None else self.store.partial_dir(name, res.version)
         return StageContext(name, res.version, res.params, inputs, wd, extra, tuple(res.stage.outputs))
 

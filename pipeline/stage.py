@@ -95,6 +95,13 @@ class Stage:
     # recorded in the manifest, left out of the version id, so changing them reuses the output.
     # A params class may list more in its ``UNVERSIONED`` class attribute.
     unversioned: Sequence[str] = ()
+    # A stage's code reused under another name, as one member of a family (render-pseudo-gt-vob):
+    # ``inputs_as`` maps an upstream of this stage to the name its code reads it under (its base
+    # stage's upstream, render-pseudo-gt-vob's fit-shapes-vob as "fit-shapes"); ``pinned`` fixes
+    # sections it reads to values of its own instead of the profile's (pseudo_gt.variant = "vob"),
+    # in its version like any read.
+    inputs_as: Mapping[str, str] = field(default_factory=dict)
+    pinned: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         per_item = (self.items, self.process, self.finalize)
@@ -111,6 +118,13 @@ class Stage:
             raise ValueError(f"stage {self.name}: give fingerprint or parts, not both")
         if any(not names for names in self.reads_parts.values()):
             raise ValueError(f"stage {self.name}: reads_parts names an upstream without parts")
+        if set(self.pinned) - set(self.reads):
+            raise ValueError(f"stage {self.name}: pins sections it does not read: {sorted(set(self.pinned) - set(self.reads))}")
+        if not callable(self.upstream) and set(self.inputs_as) - set(self.upstream):
+            raise ValueError(f"stage {self.name}: inputs_as names stages not upstream of it: "
+                             f"{sorted(set(self.inputs_as) - set(self.upstream))}")
+        if len(set(self.inputs_as.values())) != len(self.inputs_as):
+            raise ValueError(f"stage {self.name}: inputs_as gives two upstreams one name")
         if self.chunk_size < 1:
             raise ValueError(f"stage {self.name}: chunk size must be >= 1")
         unknown = set(self.unversioned) - {f.name for f in dataclasses.fields(self.params_cls)}
@@ -124,6 +138,10 @@ class Stage:
     def upstream_for(self, config: Any) -> tuple[str, ...]:
         up = self.upstream(config) if callable(self.upstream) else self.upstream
         return tuple(up)
+
+    def section_value(self, section: str, config: Any) -> Any:
+        """What this stage sees of a section it reads: its pinned value, else the profile's."""
+        return self.pinned[section] if section in self.pinned else config[section]
 
     def versioned_keys(self, params: Any) -> dict:
         """The params that enter the version id: all but ``unversioned`` and the class's ``UNVERSIONED``."""

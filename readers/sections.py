@@ -20,6 +20,11 @@ class PseudoGtParams:
     variant: Literal["pob", "vob"]
 
 
+# What the vob family (fit-shapes-vob and below, Table 1's "Ours (vob)" row) pins, whatever the
+# profile's variant.
+LIDAR_POINTS = PseudoGtParams("vob")
+
+
 def point_source_upstream(config) -> tuple[str, ...]:
     """The stage the points come from, for every stage that reads them: init-disparity for the
     stereo variant (pob), none for LiDAR (vob), which dataset already indexes."""

@@ -101,7 +101,6 @@ class ConvexFamily:
     def single(self, i: int):
         """The same residuals for instance i alone: x (n,) -> (r (m,), J (m, n))."""
         a, c, g, h, inv_sigma = self.a[i], self.c[i], self.g[i], self.h[i], self.inv_sigma
-        p, q = a.shape[0], g.shape[0]
 
         def fun_single(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             u = g @ x + h

@@ -27,12 +27,15 @@ from stages import (
                     train_smrcnn,
 )
 
+# The -vob family (fit-shapes-vob to predict-box3d-vob) is Table 1's Ours (vob) row beside a pob
+# profile; evaluate builds it only with evaluate.vob_row = true.
 STAGES = (synth_data.STAGE, dataset.STAGE, cad_library.STAGE, shape_basis.STAGE, init_disparity.STAGE,
           fit_shapes.STAGE, render_pseudo_gt.STAGE, check_pseudo_gt.STAGE, train_smrcnn.STAGE, predict_2d.STAGE, evaluate_2d.STAGE,
           train_idisp.STAGE, predict_idisp.STAGE, predict_idisp.DETECTED_STAGE, train_fullframe.STAGE,
           predict_fullframe.STAGE, mask_clouds.SGBM_STAGE, mask_clouds.FULLFRAME_STAGE, mask_clouds.EXACT_STAGE,
           train_box3d.STAGE, train_box3d.DETECTED_STAGE, train_box3d.SGBM_STAGE, train_box3d.EXACT_STAGE,
-          *predict_box3d.STAGES, evaluate.STAGE)
+          fit_shapes.VOB_STAGE, render_pseudo_gt.VOB_STAGE, train_idisp.VOB_STAGE, predict_idisp.DETECTED_VOB_STAGE,
+          train_box3d.VOB_STAGE, *predict_box3d.STAGES, evaluate.STAGE)
 
 # Profile sections: one per stage (stages of one family share theirs: predict-idisp and
 # predict-idisp-detected, clouds-*, train-box3d*, predict-box3d*), plus those several stages read:

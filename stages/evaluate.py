@@ -15,8 +15,9 @@
   0.7 and 0.5, R11 (the paper's val table) and R40, of every row that writes 3D detections
   (``detection_rows``: ours, Pseudo-LiDAR (SGBM) and the exact disparity, each on predict-2d's
   detected masks with a detector trained on its own clouds; Pseudo-LiDAR with the full-frame
-  network's disparity in the same masks, through the SGBM row's detector; and the oracle-2D row on
-  the pseudo-GT RoIs);
+  network's disparity in the same masks, through the SGBM row's detector; the oracle-2D row on
+  the pseudo-GT RoIs; and, with ``vob_row``, Ours (vob): the same detections through an iDispNet
+  trained on the LiDAR-fitted pseudo-GT, the -vob stages);
   beside each, the share of GT cars a detection matches at 3D IoU >= 0.7 (``kitti.detection3d``,
   greedy by score; the devkit barely charges the last missed cars), and the median centre (along
   the viewing ray and across it), heading and size errors of the detections matched at >= 0.25.
@@ -59,13 +60,17 @@ from synthetic.exact_gt import exact_car_truth, has_exact_gt
 from viz.previews import bias_vs_depth, precision_recall, stack_pngs
 
 # 6: the precision-recall legend moved under the axes (it hid the curves).
-CODE_VERSION = 7  # 7: the Pseudo-LiDAR (full-frame network) row and its claim
+# 7: the Pseudo-LiDAR (full-frame network) row and its claim.
+CODE_VERSION = 8  # 8: the Ours (vob) row (evaluate.vob_row) and its claim
 
 
 @dataclass(frozen=True)
 class EvaluateParams:
     split: str  # the frames evaluated: a split of the dataset (val), or "all"
     lidar_min_depth: float  # metres: LiDAR returns closer than this are not projected
+    # Table 1's Ours (vob) row beside a pob profile: the -vob family (fit-shapes-vob to
+    # predict-box3d-vob), about 20 minutes more of the demo on 2 cores.
+    vob_row: bool
 
     def __post_init__(self) -> None:
         if not self.split or self.lidar_min_depth <= 0:
@@ -75,14 +80,22 @@ class EvaluateParams:
 def _upstream(config) -> tuple[str, ...]:
     # init-disparity is Table 3's SGBM row, whichever point source the pseudo-GT used.
     return ("dataset", "render-pseudo-gt", "init-disparity", "predict-idisp", "predict-idisp-detected",
-            "predict-fullframe", *(stage for stage, _ in detection_rows("pob")))
+            "predict-fullframe", *(stage for stage, _ in detection_rows(config["pseudo_gt"].variant,
+                                                                        config["evaluate"].vob_row)))
 
 
-def detection_rows(variant: str) -> tuple[tuple[str, str], ...]:
+VOB_ROW = "predict-box3d-vob"
+
+
+def detection_rows(variant: str, vob_row: bool = False) -> tuple[tuple[str, str], ...]:
     """Table 1's rows: (the stage whose label_2 files are scored, the row's name). Every row but
-    the last uses predict-2d's detections and masks; each has a 3D detector trained on its own
-    clouds, but the full-frame network's, which takes the SGBM row's (see predict_box3d)."""
-    return (("predict-box3d-detected", f"Ours ({variant}): iDispNet on detected RoIs"),
+    the oracle-2D one uses predict-2d's detections and masks; each has a 3D detector trained on its
+    own clouds, but the full-frame network's, which takes the SGBM row's (see predict_box3d).
+    ``vob_row`` adds Ours (vob), the iDispNet trained on LiDAR-fitted pseudo-GT, beside a pob
+    profile (a vob profile's own row is that already)."""
+    vob = ((VOB_ROW, "Ours (vob): iDispNet trained on the LiDAR-fitted pseudo-GT, detected RoIs"),) \
+        if vob_row and variant == "pob" else ()
+    return (("predict-box3d-detected", f"Ours ({variant}): iDispNet on detected RoIs"), *vob,
             ("predict-box3d-sgbm", "Pseudo-LiDAR (SGBM) in the detected masks"),
             ("predict-box3d-fullframe", "Pseudo-LiDAR (full-frame network) in the detected masks, SGBM row's detector"),
             ("predict-box3d-exact", "Oracle disparity (exact, in the detected masks)"),
@@ -207,7 +220,7 @@ def _detection_table(ctx: StageContext, frames: list[dict]) -> tuple[list[dict],
     ids = [f["image_id"] for f in frames]
     gt = {i: read_label(layout.label_2(i)) if layout.label_2(i).exists() else [] for i in ids}
     rows, curves = [], []
-    for stage, name in detection_rows(ctx.extra["pseudo_gt"].variant):
+    for stage, name in detection_rows(ctx.extra["pseudo_gt"].variant, ctx.params.vob_row):
         art = ctx.inputs[stage]
         pred = {i: art.read("label_2", i, kitti_eval.read_predictions) if art.path("label_2", i).exists() else []
                 for i in ids}
@@ -289,7 +302,8 @@ def _table1_markdown(rows: list[dict], definition: str) -> str:
 def claims(rows: list[dict]) -> list[dict]:
     """The paper's claims on Table 1 (AP_3d at 0.7, moderate, R11), each with the figures compared
     and whether it holds here: ours >= Pseudo-LiDAR (SGBM) + 15, ours >= Pseudo-LiDAR (full-frame
-    network), and ours >= 70 % of the exact-disparity ceiling on the same detections."""
+    network), ours (pob) >= 95 % of ours (vob) where that row was built, and ours >= 70 % of the
+    exact-disparity ceiling on the same detections."""
     ap = {r["stage"]: r["moderate"] for r in rows
           if r["definition"] == "R11" and r["metric"] == "3d" and r["iou"] == 0.7}
     out = []
@@ -301,6 +315,10 @@ def claims(rows: list[dict]) -> list[dict]:
     if ours is not None and network is not None:
         out.append({"claim": "ours >= Pseudo-LiDAR (full-frame network)", "ours": ours, "reference": network,
                     "goal": network, "holds": bool(ours >= network)})
+    vob = ap.get(VOB_ROW)
+    if ours is not None and vob is not None:
+        out.append({"claim": "ours (pob) >= 95 % of ours (vob) (paper: 47.15 vs 47.73)", "ours": ours,
+                    "reference": vob, "goal": 0.95 * vob, "holds": bool(ours >= 0.95 * vob)})
     if ours is not None and exact is not None:
         out.append({"claim": "ours >= 70 % of the oracle disparity", "ours": ours, "reference": exact,
                     "goal": 0.7 * exact, "holds": bool(ours >= 0.7 * exact)})
@@ -418,6 +436,9 @@ def _run(ctx: StageContext) -> dict:
           _table1_markdown(detection, "R11"), "", "The same with 40 recall positions (R40):", "",
           _table1_markdown(detection, "R40"), "",
           "The paper's claims on these rows:", "", _markdown_table(claims(detection), CLAIM_COLUMNS), "",
+          *(() if ctx.params.vob_row or ctx.extra["pseudo_gt"].variant != "pob" else (
+              "Ours (vob) and its claim (pob >= 95 % of vob) are not in this evaluation: `make vob-row` "
+              "builds them (evaluate.vob_row = true, the -vob stages).", "")),
           "Box errors: medians over the detections matched at 3D IoU >= 0.25 (depth: along the car's "
           "viewing ray in the ground plane; lateral: across it).", "",
           _markdown_table(errors, BOX_ERROR_COLUMNS), "",

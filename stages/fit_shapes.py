@@ -58,6 +58,7 @@ regenerates them.
 """
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from collections import Counter
 from dataclasses import dataclass
@@ -72,7 +73,7 @@ from kitti.instance_points import FramePoints, FrameRays, disparity_points, poin
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames, kitti_root, load_basis, load_disparity, load_instances, load_points
-from readers.sections import point_source_upstream
+from readers.sections import LIDAR_POINTS, point_source_upstream
 from shape_prior.fitting import TERM_KEYS, FitSettings, build_problem, fit_batch, shape_scale
 from shape_prior.objective import FitWeights
 from shape_prior.solver import TERMINATION
@@ -419,3 +420,8 @@ STAGE = Stage(
     chunk_size=25,
     description="Per-car shape codes fitted to LiDAR (vob) or stereo (pob) points with a batched LM solver.",
 )
+
+# Table 1's "Ours (vob)" row starts here: the same fit on LiDAR points, whatever the profile's variant.
+VOB_STAGE = dataclasses.replace(
+    STAGE, name="fit-shapes-vob", upstream=("dataset", "shape-basis"), pinned={"pseudo_gt": LIDAR_POINTS},
+    description="fit-shapes on LiDAR points (vob), for Table 1's Ours (vob) row beside a pob profile.")

@@ -217,10 +217,10 @@ def box3d_prediction(name: str, clouds: str, trained: str, oracle: bool, descrip
 # Pseudo-LiDAR detector fed the network's disparity instead of SGBM's.
 CLOUDS_OF = {"predict-box3d": "predict-idisp", "predict-box3d-detected": "predict-idisp-detected",
              "predict-box3d-sgbm": "clouds-sgbm", "predict-box3d-fullframe": "clouds-fullframe",
-             "predict-box3d-exact": "clouds-exact"}
+             "predict-box3d-exact": "clouds-exact", "predict-box3d-vob": "predict-idisp-detected-vob"}
 TRAINED_BY = {"predict-box3d": "train-box3d", "predict-box3d-detected": "train-box3d-detected",
               "predict-box3d-sgbm": "train-box3d-sgbm", "predict-box3d-fullframe": "train-box3d-sgbm",
-              "predict-box3d-exact": "train-box3d-exact"}
+              "predict-box3d-exact": "train-box3d-exact", "predict-box3d-vob": "train-box3d-vob"}
 STAGES = tuple(box3d_prediction(name, CLOUDS_OF[name], TRAINED_BY[name], name == "predict-box3d",
                                 f"3D boxes from {CLOUDS_OF[name]}'s instance clouds (detector: {TRAINED_BY[name]}).")
                for name in CLOUDS_OF)

@@ -21,9 +21,11 @@ Output: ``predictions/<image_id>.npz`` with ``disparity`` (H, W float32, 0 = non
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import Counter
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -196,10 +198,10 @@ def with_detection(instance_rows: list[dict], detections: list[dict]) -> None:
             r[dst] = d[src]
 
 
-def _finalize(ctx: StageContext, rows: list[dict]) -> dict:
+def _finalize(ctx: StageContext, rows: list[dict], detected: bool = False) -> dict:
+    """``detected``: the instances are predict-2d's detections (their scores and boxes kept)."""
     rows = sorted(rows, key=lambda r: r["image_id"])
     instances = [dict(i, reason=i.get("reason", "")) for r in rows for i in r["instance_rows"]]
-    detected = ctx.stage == DETECTED_STAGE_NAME
     if detected:
         cols = DETECTED_INSTANCES_SCHEMA.names
         write_table(ctx.output("instances"), [{k: i.get(k) for k in cols} for i in instances],
@@ -262,9 +264,15 @@ DETECTED_STAGE = Stage(
     reads=("detected_rois",),
     items=_items,
     process=_process_detected,
-    finalize=_finalize,
+    finalize=partial(_finalize, detected=True),
     preview=_preview,
     chunk_size=25,
     unversioned=("batch_size",),
     description="iDispNet on predict-2d's detected RoIs and masks -> instance point clouds (what inference has).",
 )
+
+# Table 1's Ours (vob) row: the same detections, through the iDispNet trained on the LiDAR-fitted pseudo-GT.
+DETECTED_VOB_STAGE = dataclasses.replace(
+    DETECTED_STAGE, name="predict-idisp-detected-vob", upstream=("dataset", "predict-2d", "train-idisp-vob"),
+    inputs_as={"train-idisp-vob": "train-idisp"},
+    description="predict-idisp-detected with train-idisp-vob's iDispNet (Table 1's Ours (vob) row).")

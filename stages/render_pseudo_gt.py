@@ -36,6 +36,7 @@ nothing it produces depends on it.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,7 +53,7 @@ from kitti.instances import box2d_columns
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames, kitti_root, load_basis, load_disparity, load_instances, pseudo_gt_preview
-from readers.sections import point_source_upstream
+from readers.sections import LIDAR_POINTS, point_source_upstream
 from shape_prior.render import (
     InstanceRender,
     in_view,
@@ -340,3 +341,8 @@ STAGE = Stage(
     chunk_size=10,
     description="Instance disparity, masks and left/right boxes rendered from the fitted shapes.",
 )
+
+VOB_STAGE = dataclasses.replace(
+    STAGE, name="render-pseudo-gt-vob", upstream=("dataset", "shape-basis", "fit-shapes-vob"),
+    inputs_as={"fit-shapes-vob": "fit-shapes"}, pinned={"pseudo_gt": LIDAR_POINTS},
+    description="render-pseudo-gt of fit-shapes-vob's LiDAR fits (Table 1's Ours (vob) row).")

@@ -211,5 +211,7 @@ DETECTED_STAGE = box3d_training("train-box3d-detected", "predict-idisp-detected"
                                 "The 3D detector on iDispNet's clouds of the detected RoIs (targets by 2D IoU).")
 SGBM_STAGE = box3d_training("train-box3d-sgbm", "clouds-sgbm", "matched",
                             "The 3D detector on the SGBM (Pseudo-LiDAR) clouds of the detected masks.")
+VOB_STAGE = box3d_training("train-box3d-vob", "predict-idisp-detected-vob", "matched",
+                           "The 3D detector on the vob iDispNet's clouds of the detected RoIs (Table 1's Ours (vob)).")
 EXACT_STAGE = box3d_training("train-box3d-exact", "clouds-exact", "matched",
                              "The 3D detector on the exact-disparity (oracle) clouds of the detected masks.")

@@ -151,3 +151,8 @@ STAGE = Stage(
     unversioned=("val_every",),
     description="iDispNet trained on pseudo-GT instance disparity (checkpoints, resume, torchrun DDP).",
 )
+
+VOB_STAGE = dataclasses.replace(
+    STAGE, name="train-idisp-vob", upstream=("dataset", "render-pseudo-gt-vob"),
+    inputs_as={"render-pseudo-gt-vob": "render-pseudo-gt"},
+    description="iDispNet trained on the LiDAR-fitted (vob) pseudo-GT (Table 1's Ours (vob) row).")

@@ -328,3 +328,53 @@ def test_reads_parts_errors_name_the_stage_and_the_parts(tmp_path: Path) -> None
     with pytest.raises(ValueError, match="fingerprint or parts"):
         Stage("x", "sum", SumParams, 1, (), outputs=(Output("sum", "sum.txt", "text"),), run=_sum_run,
               fingerprint=lambda p: "f", parts=lambda p: {"a": "1"})
+
+
+def _offset_sum_run(ctx: StageContext) -> dict:
+    """``sum`` that also adds the ``source`` section's scale it reads (a pinned section's test)."""
+    values = ctx.inputs["source"].table("items")["value"].to_pylist()
+    total = sum(values) + ctx.params.offset + 1000 * ctx.extra["source"].scale
+    ctx.output("sum").write_text(f"{total}\n")
+    return {"sum": total}
+
+
+def test_a_family_member_reads_its_renamed_upstream_and_its_pinned_section(tmp_path: Path) -> None:
+    """A stage reused under another name (the -vob family): ``inputs_as`` hands it a renamed
+    upstream under its base's name; ``pinned`` replaces a section it reads, in its version too."""
+    import dataclasses
+
+    cfg = Config("test", {"source": SourceParams(4, 1.0), "sum": SumParams(0.5)})
+    base = Stage("sum", "sum", SumParams, 1, ("source",), outputs=(Output("sum", "sum.txt", "text"),),
+                 run=_offset_sum_run, reads=("source",))
+    other_source = dataclasses.replace(SOURCE, name="source-b")  # same code and section: same items
+    member = dataclasses.replace(base, name="sum-b", upstream=("source-b",), inputs_as={"source-b": "source"},
+                                 pinned={"source": SourceParams(4, 3.0)})
+    pipe = Pipeline([SOURCE, base, other_source, member], cfg, Store(tmp_path / "artifacts"))
+    pipe.run("sum", RunOptions(quiet=True))
+    pipe.run("sum-b", RunOptions(quiet=True))
+    values = sum(int(i) * 1.0 for i in range(4))
+    assert pipe.artifact("sum").summary["sum"] == values + 0.5 + 1000 * 1.0
+    assert pipe.artifact("sum-b").summary["sum"] == values + 0.5 + 1000 * 3.0  # the pinned scale
+    assert pipe.artifact("sum-b").manifest["inputs"] == {"source-b": pipe.resolve("source-b").version}
+    assert pipe.resolve("sum-b").reads == {"source": {"n_items": 4, "scale": 3.0}}
+    # The profile's section no longer moves the member's version; the pinned value does.
+    cfg2 = Config("test", {"source": SourceParams(4, 2.0), "sum": SumParams(0.5)})
+    pipe2 = Pipeline([SOURCE, base, other_source, member], cfg2, Store(tmp_path / "artifacts"))
+    assert pipe2.resolve("sum").version != pipe.resolve("sum").version
+    assert pipe2.resolve("sum-b").reads == pipe.resolve("sum-b").reads
+    repinned = dataclasses.replace(member, pinned={"source": SourceParams(4, 4.0)})
+    pipe3 = Pipeline([SOURCE, base, other_source, repinned], cfg, Store(tmp_path / "artifacts"))
+    assert pipe3.resolve("sum-b").version != pipe.resolve("sum-b").version
+
+
+def test_family_declarations_are_checked() -> None:
+    import dataclasses
+
+    base = Stage("sum", "sum", SumParams, 1, ("source",), outputs=(Output("sum", "sum.txt", "text"),),
+                 run=_offset_sum_run, reads=("source",))
+    with pytest.raises(ValueError, match="pins sections it does not read"):
+        dataclasses.replace(base, pinned={"sum": SumParams(0.0)})
+    with pytest.raises(ValueError, match="not upstream of it"):
+        dataclasses.replace(base, inputs_as={"source-b": "source"})
+    with pytest.raises(ValueError, match="two upstreams one name"):
+        dataclasses.replace(base, upstream=("a", "b"), inputs_as={"a": "x", "b": "x"})

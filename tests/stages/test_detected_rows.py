@@ -27,7 +27,7 @@ from stages.evaluate import detection_rows
 from stages.mask_clouds import mask_points
 from synthetic.exact_gt import read_disparity_gt
 
-CLOUD_STAGES = ("predict-idisp-detected", "clouds-sgbm", "clouds-fullframe", "clouds-exact")
+CLOUD_STAGES = ("predict-idisp-detected", "predict-idisp-detected-vob", "clouds-sgbm", "clouds-fullframe", "clouds-exact")
 
 
 
@@ -179,7 +179,7 @@ def test_table1_rows_recomputed_from_each_rows_label_files(pipe) -> None:
     highest-IoU free car)."""
     art = pipe.artifact("evaluate")
     rows = art.rows("detection")
-    assert {r["method"] for r in rows} == {name for _, name in detection_rows(pipe.config["pseudo_gt"].variant)}
+    assert {r["method"] for r in rows} == {name for _, name in detection_rows(pipe.config["pseudo_gt"].variant, pipe.config["evaluate"].vob_row)}
     md = art.path("report_md").read_text()
     layout = KittiLayout(kitti_root(pipe.artifact("dataset")))
     covered = set(r["image_id"] for r in pipe.artifact("predict-fullframe").rows("frames"))
@@ -187,7 +187,7 @@ def test_table1_rows_recomputed_from_each_rows_label_files(pipe) -> None:
     ids = [f["image_id"] for f in dataset_frames(pipe.artifact("dataset"), ok_only=True)
            if f["image_id"] in covered and (split == "all" or split in f["split"].split(","))]
     gt = {i: read_label(layout.label_2(i)) for i in ids}
-    for stage, name in detection_rows(pipe.config["pseudo_gt"].variant):
+    for stage, name in detection_rows(pipe.config["pseudo_gt"].variant, pipe.config["evaluate"].vob_row):
         assert f"| {name} |" in md
         files = pipe.artifact(stage)
         pred = {i: files.read("label_2", i, kitti_eval.read_predictions) for i in ids}

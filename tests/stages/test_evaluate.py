@@ -183,6 +183,11 @@ def test_runtime_and_report(evaluated) -> None:
     network = next(v for k, v in claims.items() if "full-frame" in k)
     assert float(network[3]) == pytest.approx(ap["predict-box3d-fullframe"], abs=0.006)
     assert network[4] == str(ap["predict-box3d-detected"] >= ap["predict-box3d-fullframe"])
+    vob = next(v for k, v in claims.items() if "(vob)" in k)  # the tiny profile builds the row
+    assert float(vob[2]) == pytest.approx(ap["predict-box3d-vob"], abs=0.006)
+    assert float(vob[3]) == pytest.approx(0.95 * ap["predict-box3d-vob"], abs=0.006)
+    assert vob[4] == str(ap["predict-box3d-detected"] >= 0.95 * ap["predict-box3d-vob"])
+    assert "make vob-row" not in md  # the hint is for profiles without the row
 
 
 def _markdown_tables(md: str) -> list[list[list[str]]]:
