@@ -25,15 +25,14 @@ THREADS_PER_PROC = $(shell n=$$(nproc); t=$$((n / $(NPROC))); [ $$t -ge 1 ] && e
 PROFILE_ARGS = --profile $(PROFILE) $(foreach s,$(SET),--set '$(s)')$(if $(VARIANT), --set 'pseudo_gt.variant=$(VARIANT)')$(if \
 	$(NPROC), --set 'training.nproc=$(NPROC)' --set 'training.threads=$(THREADS_PER_PROC)')
 STAGE_ARGS = $(PROFILE_ARGS) --workers $(WORKERS)
-# Table 1's Ours (vob) row's stages (see vob-row).
-VOB_STAGES := fit-shapes-vob render-pseudo-gt-vob train-idisp-vob predict-idisp-detected-vob train-box3d-vob predict-box3d-vob
 
 .PHONY: all test bench venv data synth-data dataset init-disparity cad-library shape-basis shape-prior \
 	fit-shapes render-pseudo-gt check-pseudo-gt pseudo-gt train-smrcnn predict-2d evaluate-2d train-idisp predict-idisp train-box3d \
 	predict-idisp-detected clouds-sgbm clouds-fullframe clouds-exact train-box3d-detected predict-box3d-detected train-box3d-sgbm \
 	predict-box3d-sgbm predict-box3d-fullframe train-box3d-exact predict-box3d-exact \
 	predict-box3d detect train-fullframe predict-fullframe evaluate \
-	vob-row $(VOB_STAGES) dag artifacts report clean-artifacts
+	vob-row fit-shapes-vob render-pseudo-gt-vob train-idisp-vob predict-idisp-detected-vob train-box3d-vob \
+	predict-box3d-vob dag artifacts report clean-artifacts
 
 # Every sink of the DAG (the runner builds what each needs).
 all: evaluate evaluate-2d check-pseudo-gt
@@ -162,8 +161,23 @@ evaluate: $(STAMP)
 # Table 1's Ours (vob) row beside the pob profile: the -vob family (LiDAR fits -> their pseudo-GT ->
 # an iDispNet -> its clouds of the detected RoIs -> a 3D detector), about 20 minutes on 2 cores past
 # make all, then the evaluation with the row and its claim. Each -vob stage is a target too.
-$(VOB_STAGES): $(STAMP)
-	$(DISPRCNN) $@ $(STAGE_ARGS)
+fit-shapes-vob: $(STAMP)
+	$(DISPRCNN) fit-shapes-vob $(STAGE_ARGS)
+
+render-pseudo-gt-vob: $(STAMP)
+	$(DISPRCNN) render-pseudo-gt-vob $(STAGE_ARGS)
+
+train-idisp-vob: $(STAMP)
+	$(DISPRCNN) train-idisp-vob $(STAGE_ARGS)
+
+predict-idisp-detected-vob: $(STAMP)
+	$(DISPRCNN) predict-idisp-detected-vob $(STAGE_ARGS)
+
+train-box3d-vob: $(STAMP)
+	$(DISPRCNN) train-box3d-vob $(STAGE_ARGS)
+
+predict-box3d-vob: $(STAMP)
+	$(DISPRCNN) predict-box3d-vob $(STAGE_ARGS)
 
 vob-row: $(STAMP)
 	$(DISPRCNN) evaluate $(STAGE_ARGS) --set 'evaluate.vob_row=true'
@@ -179,7 +193,7 @@ report: $(STAMP)
 	$(DISPRCNN) report $(PROFILE_ARGS)
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 bench: $(STAMP)
 	$(DISPRCNN) bench synth-sgbm $(PROFILE_ARGS)

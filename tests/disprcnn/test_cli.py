@@ -84,11 +84,16 @@ def test_makefile_has_a_target_per_stage_calling_that_stage() -> None:
     from pipeline.config import load_config
     from stages import SCHEMA
 
-    config = load_config("demo", [], SCHEMA)
-    upstream = {u for st in STAGES for u in st.upstream_for(config)}
-    sinks = {st.name for st in STAGES} - upstream
+    def sinks(overrides: list[str]) -> set[str]:
+        config = load_config("demo", overrides, SCHEMA)
+        return {st.name for st in STAGES} - {u for st in STAGES for u in st.upstream_for(config)}
+
     all_line = re.search(r"^all:(.*)$", text, re.M)
-    assert all_line and set(all_line.group(1).split()) == sinks
+    assert all_line and set(all_line.group(1).split()) == sinks(["evaluate.vob_row=true"])
+    # Without the optional vob row its family hangs off the DAG: `make vob-row` builds it.
+    assert sinks([]) - sinks(["evaluate.vob_row=true"]) == {"predict-box3d-vob"}
+    vob_row = re.search(r"^vob-row:.*\n\t(.*)$", text, re.M)
+    assert vob_row and "$(DISPRCNN) evaluate $(STAGE_ARGS) --set 'evaluate.vob_row=true'" in vob_row.group(1)
     assert "pip install --quiet torch==2.14.1 torchvision==0.29.1" in text
 
 
