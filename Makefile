@@ -7,6 +7,7 @@
 #   make synth-data PROFILE=tiny SET='synth_data.seed=7 synth_data.n_train=10'
 #   make bench                       benchmarks, results in artifacts/bench/
 #   make report                      the profile's measured results -> docs/results.md
+#   make report SET=evaluate.vob_row=true   the same with Table 1's vob row (how docs/results.md is made)
 
 PROFILE ?= demo
 SET ?=

@@ -249,7 +249,7 @@ def report_cmd(profile: str, overrides: tuple[str, ...], artifacts: Path | None,
 
     try:
         pipe = make_pipeline(profile, overrides, artifacts or default_artifacts())
-        click.echo(f"report written to {write_report(pipe, out)}")
+        click.echo(f"report written to {write_report(pipe, out, tuple(overrides))}")
     except (*USER_ERRORS, ValueError, OSError) as err:
         _fail(err)
 

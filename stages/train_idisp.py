@@ -126,7 +126,7 @@ def _run(ctx: StageContext) -> dict:
     atomic_write_text(ctx.output("network"), json.dumps(dataclasses.asdict(config), indent=1))
     prep = time.perf_counter() - t0
     result = launch(RoITask(config, train_set, val_set, training.jitter), schedule, ctx.workdir, training.nproc,
-                    description="train-idisp", threads=training.threads)
+                    description=ctx.stage, threads=training.threads)
     counts = Counter(r["status"] for r in train_rows if not r.get("copy"))
     return {"base_channels": config.base_channels, "roi_size": config.roi_size, "train_rois": len(train_set),
             "jittered_train_rois": sum(1 for r in train_rows if r.get("copy") and r["status"] == "ok"), "val_rois": len(val_set),
