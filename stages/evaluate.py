@@ -61,7 +61,8 @@ from viz.previews import bias_vs_depth, precision_recall, stack_pngs
 
 # 6: the precision-recall legend moved under the axes (it hid the curves).
 # 7: the Pseudo-LiDAR (full-frame network) row and its claim.
-CODE_VERSION = 8  # 8: the Ours (vob) row (evaluate.vob_row) and its claim
+# 8: the Ours (vob) row (evaluate.vob_row) and its claim.
+CODE_VERSION = 9  # 9: a colour of its own for each of up to seven precision-recall curves
 
 
 @dataclass(frozen=True)

@@ -463,6 +463,11 @@ def bias_vs_depth(cars: list[dict], png: Path, size: tuple[int, int] = (420, 260
     _write_tiles(panels, 2, png)
 
 
+# One colour per curve, apart for up to seven (Table 1 has six rows with the vob one).
+CURVE_COLOURS = ((30, 90, 200), (220, 120, 20), (40, 160, 60), (180, 40, 160), (120, 120, 120), (200, 30, 30),
+                 (0, 170, 190))
+
+
 def precision_recall(curves: list[tuple[str, np.ndarray, np.ndarray]], png: Path, title: str,
                      size: tuple[int, int] = (680, 380)) -> None:
     """Precision-recall curves ``(name, recall, precision)`` on one 0..1 square, one colour each and a
@@ -480,9 +485,8 @@ def precision_recall(curves: list[tuple[str, np.ndarray, np.ndarray]], png: Path
                     (90, 90, 90), 1)
     cv2.putText(img, "recall", ((x0 + x1) // 2 - 20, plot_h - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
     cv2.putText(img, "precision", (6, y1 - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
-    colours = [(30, 90, 200), (220, 120, 20), (40, 160, 60), (180, 40, 160), (120, 120, 120)]
     for k, (name, recall, precision) in enumerate(curves):
-        colour = colours[k % len(colours)]
+        colour = CURVE_COLOURS[k % len(CURVE_COLOURS)]
         r, p = np.asarray(recall, float), np.asarray(precision, float)
         pts = np.stack([x0 + (x1 - x0) * r, y0 + (y1 - y0) * p], 1).round().astype(np.int32)
         cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)

@@ -287,3 +287,18 @@ def test_bias_by_depth_against_hand_computed_bins() -> None:
     errors = [abs(12.0 - 360.0 / 30.3), abs(18.0 - 360.0 / 19.5)]
     assert near["median_depth_error"] == pytest.approx(np.median(errors))
     assert rows[">= 40 m"]["median_depth_error"] == pytest.approx(abs(45.0 - 360.0 / (8.0 + 0.1)))
+
+
+def test_every_precision_recall_curve_has_a_colour_of_its_own(tmp_path: Path) -> None:
+    """Table 1's six rows (seven curves here) in the PR plot: each legend swatch in another colour,
+    the one its curve is drawn in."""
+    import cv2
+
+    from viz.previews import CURVE_COLOURS, precision_recall
+
+    curves = [(f"row {k}", np.linspace(0, 1, 11), np.full(11, 0.1 + 0.1 * k)) for k in range(7)]
+    png = tmp_path / "pr.png"
+    precision_recall(curves, png, "title")
+    img = cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)
+    swatches = [tuple(int(c) for c in img[380 + 14 + 16 * k - 4, 46 + 10]) for k in range(7)]
+    assert swatches == [tuple(c) for c in CURVE_COLOURS[:7]] and len(set(swatches)) == 7
