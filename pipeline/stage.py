@@ -118,8 +118,9 @@ class Stage:
             raise ValueError(f"stage {self.name}: give fingerprint or parts, not both")
         if any(not names for names in self.reads_parts.values()):
             raise ValueError(f"stage {self.name}: reads_parts names an upstream without parts")
-        if set(self.pinned) - set(self.reads):
-            raise ValueError(f"stage {self.name}: pins sections it does not read: {sorted(set(self.pinned) - set(self.reads))}")
+        unread = sorted(set(self.pinned) - set(self.reads))
+        if unread:
+            raise ValueError(f"stage {self.name}: pins sections it does not read: {unread}")
         if not callable(self.upstream) and set(self.inputs_as) - set(self.upstream):
             raise ValueError(f"stage {self.name}: inputs_as names stages not upstream of it: "
                              f"{sorted(set(self.inputs_as) - set(self.upstream))}")
