@@ -148,8 +148,7 @@ class Pipeline:
         st = self.stage(name)
         params = self.config[st.section]
         inputs = {up: self.resolve(up).version for up in st.upstream_for(self.config)}
-        reads = {sec: params_to_dict(st.pinned[sec]) if sec in st.pinned else self._versioned_section(sec)
-                 for sec in st.reads}
+        reads = {sec: self._versioned_section(sec, st.section_value(sec, self.config)) for sec in st.reads}
         parts = st.parts(params) if st.parts else None
         if parts is not None:
             fingerprint: str | None = part_fingerprint(parts)
@@ -181,10 +180,11 @@ class Pipeline:
                "inputs": res.input_keys, "reads": res.reads, "parts": {n: res.parts[n] for n in sorted(names)}}
         return "parts:" + part_fingerprint(key)
 
-    def _versioned_section(self, section: str) -> dict:
-        """A section as another stage reading it sees it: without its owner's unversioned keys."""
+    def _versioned_section(self, section: str, value: Any) -> dict:
+        """A section's value (the profile's, or a stage's pinned one) as a stage reading it sees it:
+        without its owner's unversioned keys."""
         owners = [st for st in self.stages.values() if st.section == section]
-        return unversioned_removed(self.config[section], owners[0].unversioned if owners else ())
+        return unversioned_removed(value, owners[0].unversioned if owners else ())
 
     def chunk_size(self, st: Stage) -> int:
         """Items per chunk of a per-item stage: the profile's ``[chunk_size]`` entry for its section

@@ -437,7 +437,7 @@ def _run(ctx: StageContext) -> dict:
           _table1_markdown(detection, "R11"), "", "The same with 40 recall positions (R40):", "",
           _table1_markdown(detection, "R40"), "",
           "The paper's claims on these rows:", "", _markdown_table(claims(detection), CLAIM_COLUMNS), "",
-          *(() if ctx.params.vob_row or ctx.extra["pseudo_gt"].variant != "pob" else (
+          *(() if VOB_ROW in dict(detection_rows(ctx.extra["pseudo_gt"].variant, ctx.params.vob_row)) else (
               "Ours (vob) and its claim (pob >= 95 % of vob) are not in this evaluation: `make vob-row` "
               "builds them (evaluate.vob_row = true, the -vob stages).", "")),
           "Box errors: medians over the detections matched at 3D IoU >= 0.25 (depth: along the car's "

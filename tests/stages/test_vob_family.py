@@ -16,6 +16,15 @@ VOB_CHAIN = ("fit-shapes-vob", "render-pseudo-gt-vob", "train-idisp-vob", "predi
              "train-box3d-vob", "predict-box3d-vob")
 
 
+def _content(root: Path) -> dict:
+    """A version's files: sha256 of each, but tables as their rows without timing columns."""
+    out: dict = {rel: digest for rel, digest in tree_digest(root).items() if not rel.endswith(".parquet")}
+    for table in sorted(root.rglob("*.parquet")):
+        rows = pq.read_table(table).to_pylist()
+        out[table.relative_to(root).as_posix()] = [{k: v for k, v in r.items() if "seconds" not in k} for r in rows]
+    return out
+
+
 def test_the_family_is_built_pinned_to_lidar_and_wired_to_its_own_upstreams(tiny_dag) -> None:
     assert tiny_dag.config["pseudo_gt"].variant == "pob"
     for name in VOB_CHAIN:
@@ -35,16 +44,7 @@ def test_the_family_is_built_pinned_to_lidar_and_wired_to_its_own_upstreams(tiny
     # Another point source gives other shapes, hence another pseudo-GT and other weights.
     for vob, pob in (("fit-shapes-vob", "fit-shapes"), ("render-pseudo-gt-vob", "render-pseudo-gt"),
                      ("predict-idisp-detected-vob", "predict-idisp-detected")):
-        assert tree_digest(tiny_dag.artifact(vob).root) != tree_digest(tiny_dag.artifact(pob).root), vob
-
-
-def _content(root: Path) -> dict:
-    """A version's files: sha256 of each, but tables as their rows without timing columns."""
-    out: dict = {rel: digest for rel, digest in tree_digest(root).items() if not rel.endswith(".parquet")}
-    for table in sorted(root.rglob("*.parquet")):
-        rows = pq.read_table(table).to_pylist()
-        out[table.relative_to(root).as_posix()] = [{k: v for k, v in r.items() if "seconds" not in k} for r in rows]
-    return out
+        assert _content(tiny_dag.artifact(vob).root) != _content(tiny_dag.artifact(pob).root), vob
 
 
 def test_members_equal_their_base_stages_under_the_vob_variant(tiny_dag, dag_copy: Path) -> None:
