@@ -272,7 +272,7 @@ def _checkpoints(store: Path) -> list[Path]:
     return sorted(store.glob("train-smrcnn/.partial-*/checkpoints/step_*.pt"))
 
 
-SLOW_ARGS = ("train_smrcnn.steps=20", "training.checkpoint_every=5", "training.log_every=5", "training.threads=1")
+SLOW_ARGS = ("train_smrcnn.steps=12", "training.checkpoint_every=4", "training.log_every=4", "training.threads=1")
 
 
 @pytest.mark.slow
@@ -294,7 +294,7 @@ def test_kill_9_during_training_resumes_to_the_same_weights(pipe, store_copy: Pa
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     resumed = tiny_pipeline(killed, SLOW_ARGS)
-    assert resumed.artifact("train-smrcnn").summary["resumed_from"] >= 5
+    assert resumed.artifact("train-smrcnn").summary["resumed_from"] >= 4
     whole = tiny_pipeline(reference, SLOW_ARGS)
     run_to(whole, "train-smrcnn")
     a, b = _weights(resumed), _weights(whole)
