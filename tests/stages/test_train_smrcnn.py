@@ -294,7 +294,10 @@ def test_kill_9_during_training_resumes_to_the_same_weights(pipe, store_copy: Pa
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     resumed = tiny_pipeline(killed, SLOW_ARGS)
-    assert resumed.artifact("train-smrcnn").summary["resumed_from"] >= 4
+    # killed at its first checkpoint, so the resumed run had steps left to train (a kill after the
+    # last checkpoint would make the weight comparison below trivially true)
+    resumed_from = resumed.artifact("train-smrcnn").summary["resumed_from"]
+    assert 4 <= resumed_from < resumed.config["train_smrcnn"].steps
     whole = tiny_pipeline(reference, SLOW_ARGS)
     run_to(whole, "train-smrcnn")
     a, b = _weights(resumed), _weights(whole)
