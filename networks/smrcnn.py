@@ -1,8 +1,8 @@
 """The stereo Mask R-CNN of Disp R-CNN §3.1 (after Stereo R-CNN, Li et al. 2019), from torchvision's
 detection parts, trained from scratch.
 
-* **Backbone:** a torchvision ResNet (``weights=None``) with GroupNorm, which suits from-scratch
-  training with a batch of a few images, and an FPN (levels P2..P5 plus a max-pooled P6), shared by
+* **Backbone:** a torchvision ResNet or RegNetX (``weights=None``) with GroupNorm, which suits
+  from-scratch training with a batch of a few images, and an FPN (levels P2..P5 plus a max-pooled P6), shared by
   the left and the right image (one pass over both).
 * **Stereo RPN:** per FPN level the left and right features are concatenated; a 3x3 conv, then per
   anchor an objectness and six offsets ``[du_l, dv, dw_l, dh, du_r, dw_r]``: the left box
@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torchvision.models import resnet
+from torchvision.models import regnet, resnet
 from torchvision.models.detection import _utils as det_utils
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import BackboneWithFPN
@@ -44,8 +45,29 @@ __all__ = ["StereoMaskRCNNConfig", "StereoMaskRCNN", "StereoTargets", "Detection
 
 SIZE_DIVISIBLE = 32
 LOSS_NAMES = ("rpn_objectness", "rpn_box", "classifier", "box", "mask")
-_BACKBONES = {"resnet18": (resnet.resnet18, 64), "resnet34": (resnet.resnet34, 64),
-              "resnet50": (resnet.resnet50, 256), "resnet101": (resnet.resnet101, 256)}
+# RegNetX-400MF costs a third of ResNet-18's convolution time per step on a CPU (group
+# convolutions of width 16, a quarter of the FLOPs): the float32 demo's choice (docs/notebook.md).
+_BACKBONES: dict[str, Callable[..., nn.Module]] = {
+    "resnet18": resnet.resnet18, "resnet34": resnet.resnet34, "resnet50": resnet.resnet50,
+    "resnet101": resnet.resnet101, "regnet_x_400mf": regnet.regnet_x_400mf,
+    "regnet_x_800mf": regnet.regnet_x_800mf, "regnet_x_1_6gf": regnet.regnet_x_1_6gf}
+
+
+def _trunk(name: str, groups: int) -> tuple[nn.Module, dict[str, str], list[int]]:
+    """The classification network without its head, as a module whose children include the four
+    stages at strides 4, 8, 16, 32 (what ``BackboneWithFPN`` takes): the module, which children
+    feed the FPN (child -> level name) and their channels."""
+    net = _BACKBONES[name](weights=None, norm_layer=_group_norm(groups))
+    if isinstance(net, resnet.ResNet):
+        stages = ["layer1", "layer2", "layer3", "layer4"]
+    else:  # RegNet: a stem, then trunk_output's block1..block4
+        net = nn.Sequential(OrderedDict([("stem", net.stem), *net.trunk_output.named_children()]))
+        stages = ["block1", "block2", "block3", "block4"]
+    channels = []
+    for stage in stages:
+        convs = [m for m in getattr(net, stage).modules() if isinstance(m, nn.Conv2d)]
+        channels.append(convs[-1].out_channels)
+    return net, {stage: str(i) for i, stage in enumerate(stages)}, channels
 
 
 @dataclass(frozen=True)
@@ -259,11 +281,8 @@ class StereoMaskRCNN(nn.Module):
     def __init__(self, config: StereoMaskRCNNConfig) -> None:
         super().__init__()
         self.config = c = config
-        build, stem = _BACKBONES[c.backbone]
-        trunk = build(weights=None, norm_layer=_group_norm(c.norm_groups))
-        widths = [stem * 2 ** k for k in range(4)]  # layer1..layer4's output channels
-        self.backbone = BackboneWithFPN(trunk, {"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"},
-                                        widths, c.fpn_channels, extra_blocks=LastLevelMaxPool(),
+        trunk, levels, widths = _trunk(c.backbone, c.norm_groups)
+        self.backbone = BackboneWithFPN(trunk, levels, widths, c.fpn_channels, extra_blocks=LastLevelMaxPool(),
                                         norm_layer=_group_norm(c.norm_groups))
         self.anchors = AnchorGenerator(tuple((s,) for s in c.anchor_sizes), (tuple(c.aspect_ratios),) * 5)
         self.rpn_head = StereoRPNHead(c.fpn_channels, len(c.aspect_ratios))

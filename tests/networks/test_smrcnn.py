@@ -16,6 +16,7 @@ from networks.smrcnn import (
     StereoMaskRCNNConfig,
     StereoTargets,
     _balanced_sample,
+    _trunk,
     _decode6,
     _encode6,
     stereo_iou,
@@ -156,6 +157,35 @@ def test_bf16_autocast_losses_are_finite_and_near_float32() -> None:
         assert float(half[name].detach()) == pytest.approx(float(full[name].detach()), rel=0.1, abs=0.02), name
     sum(v.float() for v in half.values()).backward()
     assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in model.parameters() if p.requires_grad)
+
+
+@pytest.mark.parametrize("backbone", ["resnet18", "regnet_x_400mf"])
+def test_backbone_pyramid_strides_and_channels(backbone: str) -> None:
+    """Each trunk feeds the FPN its four stages at strides 4..32 with the channels it declares
+    (checked by running the stages), and the whole model trains a step on it."""
+    trunk, levels, channels = _trunk(backbone, 4)
+    x = torch.randn(1, 3, 64, 128)
+    outs = {}
+    for name, child in trunk.named_children():
+        x = child(x)
+        if name in levels:
+            outs[levels[name]] = x
+        if len(outs) == 4:
+            break
+    assert [tuple(outs[str(i)].shape[1:]) for i in range(4)] == [
+        (c, 64 // s, 128 // s) for c, s in zip(channels, (4, 8, 16, 32))]
+    model = StereoMaskRCNN(StereoMaskRCNNConfig(**{**SMALL.to_dict(), "backbone": backbone}))
+    feats = model.backbone(torch.randn(1, 3, 64, 128))
+    assert [tuple(v.shape[-2:]) for v in feats.values()] == [(16, 32), (8, 16), (4, 8), (2, 4), (1, 2)]
+    h, w = 64, 192
+    masks = torch.zeros(1, h, w, dtype=torch.uint8)
+    masks[0, 20:50, 40:110] = 1
+    t = StereoTargets(torch.tensor([[40.0, 20, 110, 50]]), torch.tensor([[30.0, 20, 98, 50]]),
+                      torch.tensor([True]), masks, torch.tensor([True]))
+    losses = model(torch.rand(1, 3, h, w), torch.rand(1, 3, h, w), [t])
+    assert all(torch.isfinite(v) for v in losses.values())
+    sum(losses.values()).backward()
+    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
 
 
 @pytest.mark.parametrize("field,value,message", [

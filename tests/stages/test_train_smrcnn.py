@@ -312,7 +312,10 @@ def test_torchrun_two_processes_equal_one_process(pipe, store_copy: Path, tmp_pa
     weights one process trains (each loss is a mean over images, jitter and sampling seeded per
     frame of the global batch), to float rounding. With SGD: AdamW's m / sqrt(v) turns the rounding
     of a near-zero gradient into a full-size step of either sign (measured: 2e-4 apart after 6 steps
-    against 6e-8 with SGD), so it would test the optimiser, not the split."""
+    against 6e-8 with SGD), so it would test the optimiser, not the split. The tolerance is float32
+    rounding of the tiny profile's grouped convolutions, whose kernels differ with the batch size (one
+    frame against two: up to 2.2e-6 on weights of 0.1 after 6 steps, measured), far below what a
+    wrong split moves (training on one of the two frames instead: 2.9e-3 apart, measured)."""
     args = ("train_smrcnn.steps=6", "training.threads=1", "train_smrcnn.bf16=false", "train_smrcnn.optimizer=sgd",
             "train_smrcnn.lr=0.01")
     one, two = tmp_path / "one", tmp_path / "two"
@@ -325,4 +328,4 @@ def test_torchrun_two_processes_equal_one_process(pipe, store_copy: Path, tmp_pa
     assert not (ranks.artifact("train-smrcnn").root / "payload.pt").exists()
     a, b = _weights(single), _weights(ranks)
     for k in a:
-        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=0, msg=k)
+        torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=0, msg=k)
