@@ -16,9 +16,9 @@ from networks.smrcnn import (
     StereoMaskRCNNConfig,
     StereoTargets,
     _balanced_sample,
-    _trunk,
     _decode6,
     _encode6,
+    _trunk,
     stereo_iou,
     union_boxes,
 )
