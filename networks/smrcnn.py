@@ -2,8 +2,8 @@
 detection parts, trained from scratch.
 
 * **Backbone:** a torchvision ResNet or RegNetX (``weights=None``) with GroupNorm, which suits
-  from-scratch training with a batch of a few images, and an FPN (levels P2..P5 plus a max-pooled P6), shared by
-  the left and the right image (one pass over both).
+  from-scratch training with a batch of a few images, and an FPN (levels P2..P5 plus a max-pooled
+  P6), shared by the left and the right image (one pass over both).
 * **Stereo RPN:** per FPN level the left and right features are concatenated; a 3x3 conv, then per
   anchor an objectness and six offsets ``[du_l, dv, dw_l, dh, du_r, dw_r]``: the left box
   (``du_l, dv, dw_l, dh``) and the right box, which shares its rows (``du_r, dv, dw_r, dh``).
@@ -45,12 +45,13 @@ __all__ = ["StereoMaskRCNNConfig", "StereoMaskRCNN", "StereoTargets", "Detection
 
 SIZE_DIVISIBLE = 32
 LOSS_NAMES = ("rpn_objectness", "rpn_box", "classifier", "box", "mask")
-# RegNetX-400MF costs a third of ResNet-18's convolution time per step on a CPU (group
-# convolutions of width 16, a quarter of the FLOPs): the float32 demo's choice (docs/notebook.md).
+# RegNetX-400MF's trunk costs a third of ResNet-18's time per step on a CPU (group convolutions of
+# width 16): the tiny profile's; on the demo it trained worse in the same minutes (docs/notebook.md).
+# Their stage widths are multiples of 16, so norm_groups = 1, 2, 4, 8 or 16 divides each.
 _BACKBONES: dict[str, Callable[..., nn.Module]] = {
     "resnet18": resnet.resnet18, "resnet34": resnet.resnet34, "resnet50": resnet.resnet50,
     "resnet101": resnet.resnet101, "regnet_x_400mf": regnet.regnet_x_400mf,
-    "regnet_x_800mf": regnet.regnet_x_800mf, "regnet_x_1_6gf": regnet.regnet_x_1_6gf}
+    "regnet_x_800mf": regnet.regnet_x_800mf}
 
 
 def _trunk(name: str, groups: int) -> tuple[nn.Module, dict[str, str], list[int]]:
