@@ -45,8 +45,8 @@ __all__ = ["StereoMaskRCNNConfig", "StereoMaskRCNN", "StereoTargets", "Detection
 
 SIZE_DIVISIBLE = 32
 LOSS_NAMES = ("rpn_objectness", "rpn_box", "classifier", "box", "mask")
-# RegNetX-400MF's trunk costs a third of ResNet-18's time per step on a CPU (group convolutions of
-# width 16): the tiny profile's; on the demo it trained worse in the same minutes (docs/notebook.md).
+# RegNetX-400MF's trunk (group convolutions of width 16) runs in a third of ResNet-18's trunk time on
+# a CPU: the tiny profile's; the demo trained worse with it at 1.3x the steps (docs/notebook.md).
 # Their stage widths are multiples of 16, so norm_groups = 1, 2, 4, 8 or 16 divides each.
 _BACKBONES: dict[str, Callable[..., nn.Module]] = {
     "resnet18": resnet.resnet18, "resnet34": resnet.resnet34, "resnet50": resnet.resnet50,

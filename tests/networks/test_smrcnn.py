@@ -29,6 +29,15 @@ SMALL = StereoMaskRCNNConfig(fpn_channels=16, norm_groups=4, mask_convs=1, mask_
                              rpn_post_nms_train=64, rpn_post_nms_test=32, roi_batch=32)
 
 
+def _one_car_64x192() -> StereoTargets:
+    """One image's GT for a 64 x 192 input: a car with its right box 10-12 px to the left and a
+    box-shaped mask."""
+    masks = torch.zeros(1, 64, 192, dtype=torch.uint8)
+    masks[0, 20:50, 40:110] = 1
+    return StereoTargets(torch.tensor([[40.0, 20, 110, 50]]), torch.tensor([[30.0, 20, 98, 50]]),
+                         torch.tensor([True]), masks, torch.tensor([True]))
+
+
 def _car(bbox, line_type="Car") -> LabelRecord:
     return LabelRecord(line_type, 0.0, 0, 0.0, bbox, (1.5, 1.6, 3.9), (0.0, 1.6, 10.0), 0.0, None)
 
@@ -139,12 +148,8 @@ def test_bf16_autocast_losses_are_finite_and_near_float32() -> None:
     float32's, and gradients in float32 for every parameter."""
     torch.manual_seed(0)
     model = StereoMaskRCNN(SMALL)
-    h, w = 64, 192
-    left, right = torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)
-    masks = torch.zeros(1, h, w, dtype=torch.uint8)
-    masks[0, 20:50, 40:110] = 1
-    t = StereoTargets(torch.tensor([[40.0, 20, 110, 50]]), torch.tensor([[30.0, 20, 98, 50]]),
-                      torch.tensor([True]), masks, torch.tensor([True]))
+    left, right = torch.rand(1, 3, 64, 192), torch.rand(1, 3, 64, 192)
+    t = _one_car_64x192()
 
     def losses(bf16: bool) -> dict[str, torch.Tensor]:
         gens = [torch.Generator().manual_seed(1)]
@@ -177,12 +182,7 @@ def test_backbone_pyramid_strides_and_channels(backbone: str) -> None:
     model = StereoMaskRCNN(StereoMaskRCNNConfig(**{**SMALL.to_dict(), "backbone": backbone}))
     feats = model.backbone(torch.randn(1, 3, 64, 128))
     assert [tuple(v.shape[-2:]) for v in feats.values()] == [(16, 32), (8, 16), (4, 8), (2, 4), (1, 2)]
-    h, w = 64, 192
-    masks = torch.zeros(1, h, w, dtype=torch.uint8)
-    masks[0, 20:50, 40:110] = 1
-    t = StereoTargets(torch.tensor([[40.0, 20, 110, 50]]), torch.tensor([[30.0, 20, 98, 50]]),
-                      torch.tensor([True]), masks, torch.tensor([True]))
-    losses = model(torch.rand(1, 3, h, w), torch.rand(1, 3, h, w), [t])
+    losses = model(torch.rand(1, 3, 64, 192), torch.rand(1, 3, 64, 192), [_one_car_64x192()])
     assert all(torch.isfinite(v) for v in losses.values())
     sum(losses.values()).backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
