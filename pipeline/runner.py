@@ -127,6 +127,49 @@ def _worker_init() -> None:
         pass
 
 
+# Variables that do not make a pool's workers differ: the thread counts are set for every worker,
+# and pytest renames the current test in the environment at every phase of every test.
+_NOT_INHERITED = frozenset(WORKER_THREAD_VARS) | {"PYTEST_CURRENT_TEST"}
+
+
+class _SharedPool:
+    """The worker processes, kept from one per-item stage to the next in this process.
+
+    A spawned worker spends most of its start importing the stages' libraries (about 10 s on 2
+    cores, torch and torchvision above all), which is more than many stages' own work. Workers hold
+    no state between chunks beyond those imports and pure caches, so one pool serves every stage a
+    process runs. What a spawned process inherits at its start (the environment, ``sys.path``, the
+    working directory) is part of the pool's key: a run under another of them gets fresh workers.
+    """
+
+    def __init__(self) -> None:
+        self._pool: ProcessPoolExecutor | None = None
+        self._key: tuple | None = None
+
+    @staticmethod
+    def _inherited(workers: int) -> tuple:
+        env = tuple(sorted((k, v) for k, v in os.environ.items() if k not in _NOT_INHERITED))
+        return workers, env, tuple(sys.path), os.getcwd()
+
+    def get(self, workers: int) -> ProcessPoolExecutor:
+        key = self._inherited(workers)
+        if self._pool is not None and (key != self._key or getattr(self._pool, "_broken", False)):
+            self.shutdown()
+        if self._pool is None:
+            mp = multiprocessing.get_context("spawn")
+            self._pool = ProcessPoolExecutor(workers, mp_context=mp, initializer=_worker_init)
+            self._key = key
+        return self._pool
+
+    def shutdown(self, cancel: bool = False) -> None:
+        pool, self._pool, self._key = self._pool, None, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=cancel)
+
+
+WORKER_POOL = _SharedPool()
+
+
 class Pipeline:
     def __init__(self, stages: Sequence[Stage], config: Config, store: Store) -> None:
         self.stages = {st.name: st for st in stages}
@@ -374,20 +417,20 @@ class Pipeline:
                     _run_chunk(st.process, ctx, i, chunks[i])
                     bar.update(len(chunks[i]))
                 return
+            # Workers spawned now (a pool starts them on demand) see single-threaded BLAS.
             saved = {k: os.environ.get(k) for k in WORKER_THREAD_VARS}
+            pool = WORKER_POOL.get(options.workers)
             os.environ.update({k: "1" for k in saved})
             try:
-                mp = multiprocessing.get_context("spawn")
-                with ProcessPoolExecutor(options.workers, mp_context=mp, initializer=_worker_init) as pool:
-                    futures = {pool.submit(_run_chunk, st.process, ctx, i, chunks[i]): i for i in todo}
-                    try:
-                        for fut in as_completed(futures):
-                            fut.result()  # re-raise a worker's error here
-                            bar.update(len(chunks[futures[fut]]))
-                    except BaseException:
-                        # Finished chunks stay recorded; drop the queued ones and let running ones end.
-                        pool.shutdown(wait=True, cancel_futures=True)
-                        raise
+                futures = {pool.submit(_run_chunk, st.process, ctx, i, chunks[i]): i for i in todo}
+                try:
+                    for fut in as_completed(futures):
+                        fut.result()  # re-raise a worker's error here
+                        bar.update(len(chunks[futures[fut]]))
+                except BaseException:
+                    # Finished chunks stay recorded; drop the queued ones and let running ones end.
+                    WORKER_POOL.shutdown(cancel=True)
+                    raise
             finally:
                 for k, v in saved.items():
                     if v is None:

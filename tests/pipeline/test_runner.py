@@ -1,6 +1,7 @@
 """The stage runner on toy stages: versions, reuse, atomic publish, resume, shards, workers, locks."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -174,6 +175,41 @@ def test_workers_give_identical_bytes(tmp_path: Path) -> None:
     assert tree_digest(serial.store.version_dir("source", v)) == tree_digest(parallel.store.version_dir("source", v))
 
 
+def _process_reporting_worker(ctx: StageContext, ids: list[str]) -> list[dict]:
+    rows = _process(ctx, ids)
+    for row in rows:
+        row.update(pid=os.getpid(), probe=os.environ.get("DISPRCNN_TEST_PROBE", ""),
+                   omp=os.environ.get("OMP_NUM_THREADS", ""))
+    return rows
+
+
+def _reporting(tmp_path: Path, scale: float) -> Pipeline:
+    cfg = Config("test", {"source": SourceParams(6, scale), "sum": SumParams(0.0)})
+    source = Stage("source", "source", SourceParams, 1, (), outputs=SOURCE_OUTPUTS, items=_items,
+                   process=_process_reporting_worker, finalize=_finalize, chunk_size=1)
+    return Pipeline([source, SUM], cfg, Store(tmp_path / "artifacts"))
+
+
+def _workers_seen(pipe: Pipeline) -> tuple[set[int], set[str], set[str]]:
+    pipe.run("source", RunOptions(workers=2, quiet=True))
+    table = pipe.artifact("source").table("items").to_pydict()
+    return set(table["pid"]), set(table["probe"]), set(table["omp"])
+
+
+def test_stages_of_one_process_share_its_workers_until_the_environment_changes(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Spawned workers are kept from one per-item stage to the next (their start is mostly
+    imports); a worker must still see the environment of the run it serves."""
+    monkeypatch.setenv("DISPRCNN_TEST_PROBE", "a")
+    first, probe, omp = _workers_seen(_reporting(tmp_path / "one", 1.0))
+    second, _, _ = _workers_seen(_reporting(tmp_path / "two", 2.0))
+    assert probe == {"a"} and omp == {"1"}
+    assert os.getpid() not in first and len(first) <= 2 and second <= first
+    monkeypatch.setenv("DISPRCNN_TEST_PROBE", "b")
+    third, probe, omp = _workers_seen(_reporting(tmp_path / "three", 3.0))
+    assert probe == {"b"} and omp == {"1"} and not third & first
+
+
 def test_lock_stops_a_second_writer(tmp_path: Path) -> None:
     pipe = make(tmp_path)
     v = pipe.resolve("source").version
@@ -226,7 +262,8 @@ def test_a_failing_worker_stops_the_run_and_keeps_finished_chunks(tmp_path: Path
     assert not pipe.store.is_complete("source", v)
     markers = sorted(p.name for p in (pipe.store.partial_dir("source", v) / "_chunks").glob("*.json"))
     assert "00003.json" not in markers and len(markers) >= 1
-    assert make(tmp_path, n_items=12).run("source")[0].status == "published"
+    # The failure shut the shared workers down; the resumed run gets fresh ones.
+    assert make(tmp_path, n_items=12).run("source", RunOptions(workers=2, quiet=True))[0].status == "published"
 
 
 def _process_failing_on_9(ctx: StageContext, ids: list[str]) -> list[dict]:
