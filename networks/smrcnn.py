@@ -432,11 +432,13 @@ class StereoMaskRCNN(nn.Module):
     @torch.no_grad()
     def detect(self, left: torch.Tensor, right: torch.Tensor, image_size: tuple[int, int] | None = None,
                score_floor: float = 0.05, nms: float = 0.5, max_detections: int = 50,
-               timings: dict[str, float] | None = None) -> list[Detections]:
+               box_vote: float = 0.0, timings: dict[str, float] | None = None) -> list[Detections]:
         """Detections per image: those scoring above ``score_floor``, after NMS of the left boxes
         at IoU ``nms``, at most ``max_detections``, best first; boxes are clipped to ``image_size``
-        (the images before padding; default their padded size). ``timings`` (if given) gains the
-        seconds of each part."""
+        (the images before padding; default their padded size). With ``box_vote`` > 0 each kept
+        pair becomes the score-weighted mean of the candidate pairs whose left and right boxes both
+        overlap its own at IoU >= ``box_vote`` (itself included), its score unchanged. ``timings``
+        (if given) gains the seconds of each part."""
         size = tuple(image_size) if image_size is not None else tuple(left.shape[-2:])
         clock = _Clock(timings)
         fl, fr = self._features(left, right)
@@ -460,7 +462,10 @@ class StereoMaskRCNN(nn.Module):
                                    & ((br[:, 2] - br[:, 0]) > 1e-2))
             keep = box_ops.nms(bl[ok], s[ok], nms)[:max_detections]
             sel = ok[keep]
-            out.append(Detections(bl[sel], br[sel], s[sel], torch.zeros((len(sel), 28, 28))))
+            left_kept, right_kept = bl[sel], br[sel]
+            if box_vote > 0 and len(sel):
+                left_kept, right_kept = _vote(bl[ok], br[ok], s[ok], left_kept, right_kept, box_vote)
+            out.append(Detections(left_kept, right_kept, s[sel], torch.zeros((len(sel), 28, 28))))
         clock("heads")
         if any(len(d.scores) for d in out):
             logits = self.mask_head(self.mask_pool(fl, [d.left for d in out], shapes)).float()
@@ -470,6 +475,17 @@ class StereoMaskRCNN(nn.Module):
                 start += len(d.scores)
         clock("masks")
         return out
+
+
+def _vote(left: torch.Tensor, right: torch.Tensor, scores: torch.Tensor, left_kept: torch.Tensor,
+          right_kept: torch.Tensor, iou: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Box voting for stereo pairs: each kept pair, the score-weighted mean of the candidates whose
+    left and right boxes both reach ``iou`` with its own. A candidate pair must agree on both views,
+    so that a box of the right car at the wrong disparity does not move the right box."""
+    voters = (box_ops.box_iou(left_kept, left) >= iou) & (box_ops.box_iou(right_kept, right) >= iou)
+    weights = voters.to(scores.dtype) * scores[None]
+    weights = weights / weights.sum(1, keepdim=True)
+    return weights @ left, weights @ right
 
 
 class _Clock:

@@ -56,6 +56,9 @@ class Predict2DParams:
     max_detections: int
     # torch's intra-op threads per worker process: the predictions' bytes depend on it (versioned)
     threads: int
+    # Box voting: each kept pair averaged with the candidates overlapping both its boxes at this
+    # IoU, by score (0: off). See StereoMaskRCNN.detect.
+    box_vote: float
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "splits", tuple(self.splits))
@@ -63,6 +66,8 @@ class Predict2DParams:
             raise ValueError("splits must be named, threads and max_detections >= 1")
         if not (0 <= self.score_floor < 1 and 0 < self.nms <= 1):
             raise ValueError(f"score_floor must be in [0, 1) and nms in (0, 1], got {self.score_floor}, {self.nms}")
+        if not 0 <= self.box_vote <= 1:
+            raise ValueError(f"box_vote must be in [0, 1] (0: no voting), got {self.box_vote}")
 
 
 def _items(ctx: StageContext) -> list[str]:
@@ -80,7 +85,7 @@ def detect_frame(model, config, left: np.ndarray, right: np.ndarray, params: Pre
     rt = torch.from_numpy(np.ascontiguousarray(resize_image(right, size).transpose(2, 0, 1)))[None]
     lp, rp = batch_inputs(lt, rt)
     det = model.detect(lp, rp, image_size=size, score_floor=params.score_floor, nms=params.nms,
-                       max_detections=params.max_detections, timings=timings)[0]
+                       max_detections=params.max_detections, box_vote=params.box_vote, timings=timings)[0]
     t0 = time.perf_counter()
     masks = det.mask_probabilities(height, width, tuple(1.0 / k)).numpy()
     if timings is not None:

@@ -8,6 +8,7 @@ import torch
 from torchvision.models.detection import _utils as det_utils
 from torchvision.ops import box_iou
 
+from kitti.box_iou import iou_2d
 from kitti.formats import LabelRecord
 from kitti.instances import Instances
 from networks.smrcnn import (
@@ -19,6 +20,7 @@ from networks.smrcnn import (
     _decode6,
     _encode6,
     _trunk,
+    _vote,
     stereo_iou,
     union_boxes,
 )
@@ -140,6 +142,52 @@ def test_model_losses_and_detections_have_their_shapes() -> None:
     floor = float(dets[0].scores.median()) if len(dets[0].scores) else 0.5
     high = model.detect(left, right, image_size=(90, 300), score_floor=floor, max_detections=7)[0]
     assert torch.all(high.scores > floor) and len(high.scores) <= len(dets[0].scores)
+
+
+def test_box_voting_against_a_brute_force_mean() -> None:
+    """Each kept pair is the score-weighted mean of the candidates whose left and right boxes both
+    reach the IoU with its own (checked pair by pair with the devkit's IoU); a candidate on the same
+    car in the left view but at another disparity does not move the pair."""
+    rng = np.random.default_rng(3)
+    base_l = np.array([[100.0, 50, 180, 100], [300, 60, 340, 90]])
+    base_r = base_l - np.array([[20.0, 0, 20, 0], [8, 0, 8, 0]])
+    left, right, scores = [], [], []
+    for bl, br in zip(base_l, base_r):
+        for _ in range(6):
+            jitter = rng.normal(0, 2.0, 4)
+            left.append(bl + jitter)
+            right.append(br + jitter + rng.normal(0, 1.0, 4))
+            scores.append(rng.uniform(0.2, 1.0))
+    left.append(base_l[0] + 0.5)
+    right.append(base_r[0] - np.array([30.0, 0, 30, 0]))  # the first car's left box, far right box
+    scores.append(0.99)
+    left, right, scores = (np.array(a) for a in (left, right, scores))
+    kept = np.array([0, 6])
+    tl, tr, ts = (torch.tensor(a, dtype=torch.float32) for a in (left, right, scores))
+    got_l, got_r = _vote(tl, tr, ts, tl[kept], tr[kept], 0.8)
+    for row, k in enumerate(kept):
+        voters = [j for j in range(len(left))
+                  if iou_2d(left[k][None], left[j][None])[0, 0] >= 0.8 and iou_2d(right[k][None], right[j][None])[0, 0] >= 0.8]
+        assert k in voters and len(left) - 1 not in voters
+        w = scores[voters] / scores[voters].sum()
+        np.testing.assert_allclose(got_l[row].numpy(), w @ left[voters], atol=1e-4)
+        np.testing.assert_allclose(got_r[row].numpy(), w @ right[voters], atol=1e-4)
+    assert len([j for j in range(6) if iou_2d(left[0][None], left[j][None])[0, 0] >= 0.8]) > 1, "nothing voted"
+    # voting at IoU 1 leaves every pair as it was
+    same_l, same_r = _vote(tl, tr, ts, tl[kept], tr[kept], 1.0)
+    assert torch.equal(same_l, tl[kept]) and torch.equal(same_r, tr[kept])
+
+
+def test_detect_with_box_voting_keeps_scores_and_count() -> None:
+    torch.manual_seed(0)
+    model = StereoMaskRCNN(SMALL).eval()
+    left, right = torch.randn(1, 3, 96, 320), torch.randn(1, 3, 96, 320)
+    plain = model.detect(left, right, score_floor=0.0, max_detections=20)[0]
+    voted = model.detect(left, right, score_floor=0.0, max_detections=20, box_vote=0.5)[0]
+    assert torch.equal(plain.scores, voted.scores) and len(plain.scores) > 1
+    assert voted.left.shape == plain.left.shape and not torch.equal(voted.left, plain.left)
+    # a voted box stays on its own detection
+    assert torch.all(box_iou(voted.left, plain.left).diagonal() >= 0.5)
 
 
 def test_bf16_autocast_losses_are_finite_and_near_float32() -> None:

@@ -28,7 +28,9 @@ from networks.smrcnn import LOSS_NAMES, StereoMaskRCNNConfig
 from networks.smrcnn_data import batch_inputs
 from networks.tasks import StereoDetectionTask
 from networks.training import TrainSchedule, cpu_has_native_bf16, latest_checkpoint_in, load_checkpoint, train
+from pipeline.config import ConfigError, load_config
 from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt
+from stages import SCHEMA
 from stages.train_smrcnn import training_frames
 from synthetic.exact_gt import instance_gt_path
 
@@ -257,6 +259,12 @@ def test_a_frame_without_detections_has_empty_files(pipe, dag_copy: Path) -> Non
         assert not read_png_uint16(art.path("masks", image_id)).any()
     ev = p.artifact("evaluate-2d")
     assert ev.summary["left_ap_R40_0.7"] == [0.0, 0.0, 0.0] and ev.summary["cars_matched"] == 0
+
+
+@pytest.mark.parametrize("value", ["-0.1", "1.5"])
+def test_box_vote_outside_0_1_names_the_field(value: str) -> None:
+    with pytest.raises(ConfigError, match=rf"\[predict_2d\]: box_vote must be in \[0, 1\] \(0: no voting\), got {value}"):
+        load_config("tiny", (f"predict_2d.box_vote={value}",), SCHEMA)
 
 
 def test_previews(pipe, tmp_path: Path) -> None:
