@@ -135,8 +135,8 @@ _NOT_INHERITED = frozenset(WORKER_THREAD_VARS) | {"PYTEST_CURRENT_TEST"}
 class _SharedPool:
     """The worker processes, kept from one per-item stage to the next in this process.
 
-    A spawned worker spends most of its start importing the stages' libraries (about 10 s on 2
-    cores, torch and torchvision above all), which is more than many stages' own work. Workers hold
+    A spawned worker spends most of its start importing the stages' libraries (7 to 9 s on a slow
+    2-core machine, torch and torchvision above all), more than many stages' own work. Workers hold
     no state between chunks beyond those imports and pure caches, so one pool serves every stage a
     process runs. What a spawned process inherits at its start (the environment, ``sys.path``, the
     working directory) is part of the pool's key: a run under another of them gets fresh workers.
