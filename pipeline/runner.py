@@ -138,8 +138,9 @@ class _SharedPool:
     A spawned worker spends most of its start importing the stages' libraries (7 to 9 s on a slow
     2-core machine, torch and torchvision above all), more than many stages' own work. Workers hold
     no state between chunks beyond those imports and pure caches, so one pool serves every stage a
-    process runs. What a spawned process inherits at its start (the environment, ``sys.path``, the
-    working directory) is part of the pool's key: a run under another of them gets fresh workers.
+    process runs, until a whole-stage run (a training) releases them. What a spawned process
+    inherits at its start (the environment, ``sys.path``, the working directory) is part of the
+    pool's key: a run under another of them gets fresh workers.
     """
 
     def __init__(self) -> None:
@@ -320,6 +321,9 @@ class Pipeline:
             return self._run_items(res, options)
         if options.shard is not None or options.merge:
             raise ValueError(f"stage {name} is not a per-item stage: --shard and --merge do not apply")
+        # Idle workers keep their memory (about 1 GB each after the tiny DAG): give it back to a
+        # training rather than keep it for the next per-item stage.
+        WORKER_POOL.shutdown()
         with self.store.lock(name, res.version):
             if self.store.is_complete(name, res.version):
                 return self._up_to_date(res)

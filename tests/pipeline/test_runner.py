@@ -196,7 +196,7 @@ def _workers_seen(pipe: Pipeline) -> tuple[set[int], set[str], set[str]]:
     return set(table["pid"]), set(table["probe"]), set(table["omp"])
 
 
-def test_stages_of_one_process_share_its_workers_until_the_environment_changes(
+def test_per_item_stages_share_workers_until_the_environment_changes_or_a_whole_stage_runs(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Spawned workers are kept from one per-item stage to the next (their start is mostly
     imports); a worker must still see the environment of the run it serves."""
@@ -208,6 +208,11 @@ def test_stages_of_one_process_share_its_workers_until_the_environment_changes(
     monkeypatch.setenv("DISPRCNN_TEST_PROBE", "b")
     third, probe, omp = _workers_seen(_reporting(tmp_path / "three", 3.0))
     assert probe == {"b"} and omp == {"1"} and not third & first
+    # a whole-stage run (a training, in the DAG) gives the idle workers' memory back
+    after = _reporting(tmp_path / "four", 4.0)
+    after.run("sum", RunOptions(workers=2, quiet=True))
+    fourth, _, _ = _workers_seen(_reporting(tmp_path / "four", 5.0))
+    assert not fourth & third
 
 
 def test_lock_stops_a_second_writer(tmp_path: Path) -> None:
