@@ -162,6 +162,10 @@ class _SharedPool:
             self._key = key
         return self._pool
 
+    def worker_pids(self) -> set[int]:
+        """The process ids of the current pool's workers (none without a pool)."""
+        return set(getattr(self._pool, "_processes", None) or {})
+
     def shutdown(self, cancel: bool = False) -> None:
         pool, self._pool, self._key = self._pool, None, None
         if pool is not None:

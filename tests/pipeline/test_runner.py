@@ -13,7 +13,7 @@ from disprcnn.inspect import diff_versions, inspect_version, list_artifacts
 from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Output
 from pipeline.config import Config
-from pipeline.runner import Pipeline, RunOptions
+from pipeline.runner import WORKER_POOL, Pipeline, RunOptions
 from pipeline.stage import Stage, StageContext, check_dag
 from pipeline.store import LockedError, Store
 
@@ -190,10 +190,12 @@ def _reporting(tmp_path: Path, scale: float) -> Pipeline:
     return Pipeline([source, SUM], cfg, Store(tmp_path / "artifacts"))
 
 
-def _workers_seen(pipe: Pipeline) -> tuple[set[int], set[str], set[str]]:
+def _workers_seen(pipe: Pipeline) -> tuple[set[int], set[int], set[str], set[str]]:
+    """The pool's worker pids after running ``pipe``'s source stage, and the pids, probe values and
+    OMP_NUM_THREADS that its chunks reported (which workers took chunks is up to the scheduler)."""
     pipe.run("source", RunOptions(workers=2, quiet=True))
     table = pipe.artifact("source").table("items").to_pydict()
-    return set(table["pid"]), set(table["probe"]), set(table["omp"])
+    return WORKER_POOL.worker_pids(), set(table["pid"]), set(table["probe"]), set(table["omp"])
 
 
 def test_per_item_stages_share_workers_until_the_environment_changes_or_a_whole_stage_runs(
@@ -201,18 +203,19 @@ def test_per_item_stages_share_workers_until_the_environment_changes_or_a_whole_
     """Spawned workers are kept from one per-item stage to the next (their start is mostly
     imports); a worker must still see the environment of the run it serves."""
     monkeypatch.setenv("DISPRCNN_TEST_PROBE", "a")
-    first, probe, omp = _workers_seen(_reporting(tmp_path / "one", 1.0))
-    second, _, _ = _workers_seen(_reporting(tmp_path / "two", 2.0))
+    pool, used, probe, omp = _workers_seen(_reporting(tmp_path / "one", 1.0))
+    assert len(pool) == 2 and used <= pool and os.getpid() not in pool
     assert probe == {"a"} and omp == {"1"}
-    assert os.getpid() not in first and len(first) <= 2 and second <= first
+    again, used, _, _ = _workers_seen(_reporting(tmp_path / "two", 2.0))
+    assert again == pool and used <= pool
     monkeypatch.setenv("DISPRCNN_TEST_PROBE", "b")
-    third, probe, omp = _workers_seen(_reporting(tmp_path / "three", 3.0))
-    assert probe == {"b"} and omp == {"1"} and not third & first
+    fresh, used, probe, omp = _workers_seen(_reporting(tmp_path / "three", 3.0))
+    assert probe == {"b"} and omp == {"1"} and used <= fresh and not fresh & pool
     # a whole-stage run (a training, in the DAG) gives the idle workers' memory back
-    after = _reporting(tmp_path / "four", 4.0)
-    after.run("sum", RunOptions(workers=2, quiet=True))
-    fourth, _, _ = _workers_seen(_reporting(tmp_path / "four", 5.0))
-    assert not fourth & third
+    _reporting(tmp_path / "four", 4.0).run("sum", RunOptions(workers=2, quiet=True))
+    assert WORKER_POOL.worker_pids() == set()
+    last, used, _, _ = _workers_seen(_reporting(tmp_path / "four", 5.0))
+    assert used <= last and not last & fresh
 
 
 def test_lock_stops_a_second_writer(tmp_path: Path) -> None:
