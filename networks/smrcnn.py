@@ -460,12 +460,12 @@ class StereoMaskRCNN(nn.Module):
             bl, br = box_ops.clip_boxes_to_image(bl, size), box_ops.clip_boxes_to_image(br, size)
             ok = _nonzero((s > score_floor) & ((bl[:, 2] - bl[:, 0]) > 1e-2) & ((bl[:, 3] - bl[:, 1]) > 1e-2)
                                    & ((br[:, 2] - br[:, 0]) > 1e-2))
-            keep = box_ops.nms(bl[ok], s[ok], nms)[:max_detections]
-            sel = ok[keep]
-            left_kept, right_kept = bl[sel], br[sel]
-            if box_vote > 0 and len(sel):
-                left_kept, right_kept = _vote(bl[ok], br[ok], s[ok], left_kept, right_kept, box_vote)
-            out.append(Detections(left_kept, right_kept, s[sel], torch.zeros((len(sel), 28, 28))))
+            cand_l, cand_r, cand_s = bl[ok], br[ok], s[ok]
+            keep = box_ops.nms(cand_l, cand_s, nms)[:max_detections]
+            left_kept, right_kept = cand_l[keep], cand_r[keep]
+            if box_vote > 0 and len(keep):
+                left_kept, right_kept = _vote(cand_l, cand_r, cand_s, left_kept, right_kept, box_vote)
+            out.append(Detections(left_kept, right_kept, cand_s[keep], torch.zeros((len(keep), 28, 28))))
         clock("heads")
         if any(len(d.scores) for d in out):
             logits = self.mask_head(self.mask_pool(fl, [d.left for d in out], shapes)).float()

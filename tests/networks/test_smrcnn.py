@@ -165,14 +165,16 @@ def test_box_voting_against_a_brute_force_mean() -> None:
     kept = np.array([0, 6])
     tl, tr, ts = (torch.tensor(a, dtype=torch.float32) for a in (left, right, scores))
     got_l, got_r = _vote(tl, tr, ts, tl[kept], tr[kept], 0.8)
+    voted = []
     for row, k in enumerate(kept):
         voters = [j for j in range(len(left))
                   if iou_2d(left[k][None], left[j][None])[0, 0] >= 0.8 and iou_2d(right[k][None], right[j][None])[0, 0] >= 0.8]
         assert k in voters and len(left) - 1 not in voters
+        voted.append(len(voters))
         w = scores[voters] / scores[voters].sum()
         np.testing.assert_allclose(got_l[row].numpy(), w @ left[voters], atol=1e-4)
         np.testing.assert_allclose(got_r[row].numpy(), w @ right[voters], atol=1e-4)
-    assert len([j for j in range(6) if iou_2d(left[0][None], left[j][None])[0, 0] >= 0.8]) > 1, "nothing voted"
+    assert voted[0] > 1, "nothing voted for the first car"
     # voting at IoU 1 leaves every pair as it was
     same_l, same_r = _vote(tl, tr, ts, tl[kept], tr[kept], 1.0)
     assert torch.equal(same_l, tl[kept]) and torch.equal(same_r, tr[kept])

@@ -67,10 +67,11 @@ SOURCE = Stage("source", "source", SourceParams, 1, (), outputs=SOURCE_OUTPUTS, 
 SUM = Stage("sum", "sum", SumParams, 1, ("source",), outputs=(Output("sum", "sum.txt", "text"),), run=_sum_run)
 
 
-def make(tmp_path: Path, n_items: int = 10, scale: float = 1.0, offset: float = 0.0, code: int = 1) -> Pipeline:
+def make(tmp_path: Path, n_items: int = 10, scale: float = 1.0, offset: float = 0.0, code: int = 1,
+         process=_process, chunk_size: int = 3) -> Pipeline:
     cfg = Config("test", {"source": SourceParams(n_items, scale), "sum": SumParams(offset)})
-    source = Stage("source", "source", SourceParams, code, (), outputs=SOURCE_OUTPUTS, items=_items, process=_process,
-                   finalize=_finalize, chunk_size=3)
+    source = Stage("source", "source", SourceParams, code, (), outputs=SOURCE_OUTPUTS, items=_items, process=process,
+                   finalize=_finalize, chunk_size=chunk_size)
     return Pipeline([source, SUM], cfg, Store(tmp_path / "artifacts"))
 
 
@@ -184,10 +185,7 @@ def _process_reporting_worker(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 
 def _reporting(tmp_path: Path, scale: float) -> Pipeline:
-    cfg = Config("test", {"source": SourceParams(6, scale), "sum": SumParams(0.0)})
-    source = Stage("source", "source", SourceParams, 1, (), outputs=SOURCE_OUTPUTS, items=_items,
-                   process=_process_reporting_worker, finalize=_finalize, chunk_size=1)
-    return Pipeline([source, SUM], cfg, Store(tmp_path / "artifacts"))
+    return make(tmp_path, n_items=6, scale=scale, process=_process_reporting_worker, chunk_size=1)
 
 
 def _workers_seen(pipe: Pipeline) -> tuple[set[int], set[int], set[str], set[str]]:
