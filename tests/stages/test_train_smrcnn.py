@@ -151,7 +151,7 @@ def test_evaluate_2d_tables(pipe) -> None:
 
 
 def test_overfits_two_frames_and_every_loss_decreases(pipe, tmp_path: Path) -> None:
-    """Two train frames at full resolution: after 200 steps every car of them is found at IoU 0.7
+    """Two train frames at full resolution: after 140 steps every car of them is found at IoU 0.7
     (AP 100), and each of the five losses falls: four below their first logged value, the box
     loss well below its peak (it starts near 0 because at first the only positive RoIs are the GT
     pairs added to the proposals, whose offsets are 0, and rises as the RPN finds the cars)."""
@@ -162,8 +162,10 @@ def test_overfits_two_frames_and_every_loss_decreases(pipe, tmp_path: Path) -> N
     assert [r["status"] for r in rows] == ["ok", "ok"]
     # bf16 where the CPU computes it natively (the demo's setting), float32 where torch would emulate it
     task = StereoDetectionTask(config, train_set, 0.0, bf16=cpu_has_native_bf16() is True)
-    schedule = TrainSchedule(steps=200, batch_size=2, lr=3e-3, warmup_steps=10, weight_decay=1e-4, min_lr_ratio=0.05,
-                             checkpoint_every=200, log_every=20, val_every=0)
+    # 140 steps at 5e-3 leave margin on every check here (probed: all cars found from step 100 on,
+    # the box loss at 0.51 of its peak); 100 steps at 3e-3 missed cars
+    schedule = TrainSchedule(steps=140, batch_size=2, lr=5e-3, warmup_steps=10, weight_decay=1e-4, min_lr_ratio=0.05,
+                             checkpoint_every=140, log_every=20, val_every=0)
     result = train(task, schedule, tmp_path, progress=False)
     first, last = result.log[0], result.log[-1]
     for name in ("rpn_objectness", "rpn_box", "classifier", "mask"):
