@@ -11,7 +11,7 @@ import click
 import numpy as np
 
 from kitti.formats import KittiFormatError
-from networks.training import CheckpointError
+from networks.configs import CheckpointError
 from pipeline.catalog import ArtifactError
 from pipeline.config import ConfigError, load_config
 from pipeline.runner import OptionError, Pipeline, RunOptions, parse_shard, run_standalone

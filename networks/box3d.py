@@ -34,45 +34,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from networks.configs import MEAN_CAR_HWL, Box3DConfig
+
 __all__ = ["MEAN_CAR_HWL", "Box3DConfig", "BoxCoder", "Box3DNet", "Box3DOutput", "canonicalise",
            "boxes_to_canonical", "canonical_to_boxes", "box_corners", "rotate_y", "box3d_losses",
            "BOX3D_LOSS_NAMES"]
 
-# KITTI's mean Car size (h, w, l) over the train split, the class mean F-PointNet regresses against.
-MEAN_CAR_HWL = (1.52, 1.63, 3.88)
 BOX3D_LOSS_NAMES = ("center", "heading_class", "heading_residual", "size", "corner", "refine", "iou")
-
-
-@dataclass(frozen=True)
-class Box3DConfig:
-    """The detector's architecture (profile section ``[box3d]``); part of the version id."""
-
-    num_points: int = 512  # points sampled per instance (with replacement where it has fewer)
-    heading_bins: int = 12
-    width: float = 0.5  # channel multiplier of F-PointNet v1's layer widths
-    norm_groups: int = 8
-    refine: bool = True  # the canonical second stage
-    mean_size: tuple[float, float, float] = MEAN_CAR_HWL
-    # loss weights: residuals are normalised (F-PointNet weighs them 20 x), corners in metres
-    residual_weight: float = 10.0
-    corner_weight: float = 1.0
-    depth_scale: float = 40.0  # the centroid's depth enters the heads as depth / depth_scale
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "mean_size", tuple(float(v) for v in self.mean_size))
-        if self.num_points < 8 or self.heading_bins < 2 or self.norm_groups < 1:
-            raise ValueError("num_points >= 8, heading_bins >= 2 and norm_groups >= 1 are required")
-        if not 0 < self.width <= 4:
-            raise ValueError(f"width must be in (0, 4], got {self.width}")
-        if len(self.mean_size) != 3 or min(self.mean_size) <= 0:
-            raise ValueError(f"mean_size must be three positive sizes (h, w, l), got {self.mean_size}")
-        if self.residual_weight < 0 or self.corner_weight < 0 or self.depth_scale <= 0:
-            raise ValueError("loss weights must be >= 0 and depth_scale > 0")
-
-    def channels(self, n: int) -> int:
-        """F-PointNet's width ``n`` scaled, rounded to a multiple of the GroupNorm groups."""
-        g = self.norm_groups
-        return max(g, int(round(n * self.width / g)) * g)
 
 
 # ------------------------------------------------------------------------------------------------

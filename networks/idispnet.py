@@ -33,6 +33,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from networks.configs import FEATURE_STRIDE, INPUT_MULTIPLE, IDispNetConfig
+from networks.configs import check_disparity_range as _check_disparity_range
+
 __all__ = [
     "IDispNetConfig",
     "IDispOutput",
@@ -46,108 +49,10 @@ __all__ = [
     "count_parameters",
 ]
 
-#: Resolution of the features and of the cost volume relative to the input.
-FEATURE_STRIDE = 4
-#: The hourglass halves the quarter-resolution volume twice, so H/4, W/4 and D/4 must divide by 4.
-HOURGLASS_STRIDE = 4
-INPUT_MULTIPLE = FEATURE_STRIDE * HOURGLASS_STRIDE
-
 
 # ----------------------------------------------------------------------------------------------
-# Configuration and output
+# Output (the configuration is in networks.configs)
 # ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class IDispNetConfig:
-    """Hyper-parameters of iDispNet, declared once.
-
-    ``base_channels`` C sets every width as in PSMNet: residual stages C, 2C, 4C, 4C; pyramid branches
-    C; fused features C; cost volume 2C; 3D aggregation C (2C inside the hourglasses).
-    ``feature_blocks`` counts the residual blocks of the four 2D stages (1/2, 1/4, 1/4, 1/4 dilated).
-    ``spp_levels`` are the pyramid's pooling levels relative to the feature map: level ``n`` pools
-    with a square window of ``min(h, w) // n`` quarter-resolution pixels (PSMNet's 64, 32, 16, 8 on the
-    64 x 128 features of a 256 x 512 input are levels 1, 2, 4, 8).
-    ``min_disp``/``max_disp``: the candidate disparities ``[min_disp, max_disp)`` in pixels at the
-    input (RoI) resolution, signed. ``loss_weights``: one weight per hourglass output, in order.
-    ``roi_size``: the side of the square RoI crops the network is trained on.
-    """
-
-    base_channels: int = 32
-    feature_blocks: tuple[int, int, int, int] = (3, 16, 3, 3)
-    spp_levels: tuple[int, ...] = (1, 2, 4, 8)
-    hourglasses: int = 3
-    min_disp: int = -48
-    max_disp: int = 48
-    loss_weights: tuple[float, ...] = (0.5, 0.7, 1.0)
-    roi_size: int = 224
-
-    def __post_init__(self) -> None:
-        if self.base_channels < 1:
-            raise ValueError(f"base_channels must be positive, got {self.base_channels}")
-        if len(self.feature_blocks) != 4 or min(self.feature_blocks) < 1:
-            raise ValueError(f"feature_blocks needs four counts >= 1, got {self.feature_blocks}")
-        if not self.spp_levels or min(self.spp_levels) < 1:
-            raise ValueError(f"spp_levels needs levels >= 1, got {self.spp_levels}")
-        if self.hourglasses < 1:
-            raise ValueError(f"hourglasses must be >= 1, got {self.hourglasses}")
-        if len(self.loss_weights) != self.hourglasses:
-            raise ValueError(
-                f"{len(self.loss_weights)} loss_weights for {self.hourglasses} hourglasses"
-            )
-        _check_disparity_range(self.min_disp, self.max_disp)
-        if self.roi_size % INPUT_MULTIPLE:
-            raise ValueError(f"roi_size must be a multiple of {INPUT_MULTIPLE}, got {self.roi_size}")
-
-    @property
-    def num_disparities(self) -> int:
-        """D, the number of candidate disparities at input resolution."""
-        return self.max_disp - self.min_disp
-
-    @classmethod
-    def paper(cls) -> IDispNetConfig:
-        """PSMNet's size (stacked hourglass, ~5.2 M parameters), 224 px RoIs, disparities -48..48."""
-        return cls()
-
-    @classmethod
-    def demo(cls) -> IDispNetConfig:
-        """A much smaller network for a CPU demo: 8 channels, one block per stage, 112 px RoIs.
-
-        The range -16..16 (32 bins): with render-pseudo-gt's unclipped RoI pairs, 99.9 % of the demo
-        pseudo-GT's instance disparities at 112 px lie within -9..+12 (the paper's -48..48 at
-        224 px is a wider margin, three times the cost volume)."""
-        return cls(
-            base_channels=8,
-            feature_blocks=(1, 1, 1, 1),
-            min_disp=-16,
-            max_disp=16,
-            roi_size=112,
-        )
-
-    @classmethod
-    def tiny(cls) -> IDispNetConfig:
-        """The smallest useful network, for tests: 4 channels, two hourglasses, 32 px RoIs."""
-        return cls(
-            base_channels=4,
-            feature_blocks=(1, 1, 1, 1),
-            spp_levels=(1, 2),
-            hourglasses=2,
-            min_disp=-8,
-            max_disp=8,
-            loss_weights=(0.7, 1.0),
-            roi_size=32,
-        )
-
-
-def _check_disparity_range(min_disp: int, max_disp: int) -> None:
-    if min_disp >= max_disp:
-        raise ValueError(f"empty disparity range [{min_disp}, {max_disp})")
-    if min_disp % FEATURE_STRIDE:
-        raise ValueError(f"min_disp must be a multiple of {FEATURE_STRIDE}, got {min_disp}")
-    if (max_disp - min_disp) % INPUT_MULTIPLE:
-        raise ValueError(
-            f"max_disp - min_disp must be a multiple of {INPUT_MULTIPLE}, got {max_disp - min_disp}"
-        )
 
 
 @dataclass(frozen=True)

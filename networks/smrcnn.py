@@ -21,7 +21,6 @@ boxes back.
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -40,6 +39,8 @@ from torchvision.ops import MultiScaleRoIAlign, box_iou
 from torchvision.ops import boxes as box_ops
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
+from networks.configs import BACKBONES, StereoMaskRCNNConfig
+
 __all__ = ["StereoMaskRCNNConfig", "StereoMaskRCNN", "StereoTargets", "Detections", "union_boxes",
            "stereo_iou", "LOSS_NAMES", "SIZE_DIVISIBLE"]
 
@@ -52,6 +53,7 @@ _BACKBONES: dict[str, Callable[..., nn.Module]] = {
     "resnet18": resnet.resnet18, "resnet34": resnet.resnet34, "resnet50": resnet.resnet50,
     "resnet101": resnet.resnet101, "regnet_x_400mf": regnet.regnet_x_400mf,
     "regnet_x_800mf": regnet.regnet_x_800mf}
+assert tuple(_BACKBONES) == BACKBONES, "networks.configs.BACKBONES lists the trunks built here"
 
 
 def _trunk(name: str, groups: int) -> tuple[nn.Module, dict[str, str], list[int]]:
@@ -69,54 +71,6 @@ def _trunk(name: str, groups: int) -> tuple[nn.Module, dict[str, str], list[int]
         convs = [m for m in getattr(net, stage).modules() if isinstance(m, nn.Conv2d)]
         channels.append(convs[-1].out_channels)
     return net, {stage: str(i) for i, stage in enumerate(stages)}, channels
-
-
-@dataclass(frozen=True)
-class StereoMaskRCNNConfig:
-    """The architecture (profile section ``[smrcnn]``): every size is part of the version id.
-    Pixel sizes are in the network's input pixels (after ``image_scale``)."""
-
-    backbone: str = "resnet18"
-    fpn_channels: int = 64
-    norm_groups: int = 16  # GroupNorm groups of the backbone, FPN and mask head
-    image_scale: float = 0.5  # input images are resized by this before the network
-    anchor_sizes: tuple[int, ...] = (12, 24, 48, 96, 192)  # one per FPN level, P2..P6
-    aspect_ratios: tuple[float, ...] = (0.5, 1.0, 2.0)  # height / width
-    rpn_fg_iou: float = 0.7
-    rpn_bg_iou: float = 0.3
-    rpn_batch: int = 256
-    rpn_pre_nms: int = 1000
-    rpn_post_nms_train: int = 500
-    rpn_post_nms_test: int = 300
-    rpn_nms: float = 0.7
-    roi_batch: int = 128
-    roi_fg_iou: float = 0.5
-    roi_positive_fraction: float = 0.25
-    representation: int = 256
-    mask_convs: int = 4
-    mask_channels: int = 64
-
-    def __post_init__(self) -> None:
-        if self.backbone not in _BACKBONES:
-            raise ValueError(f"smrcnn.backbone must be one of {', '.join(_BACKBONES)}, got {self.backbone!r}")
-        if len(self.anchor_sizes) != 5:
-            raise ValueError(f"smrcnn.anchor_sizes needs 5 sizes (P2..P6), got {list(self.anchor_sizes)}")
-        if not 0 < self.image_scale <= 2:
-            raise ValueError(f"smrcnn.image_scale must be in (0, 2], got {self.image_scale}")
-        for name in ("fpn_channels", "mask_channels"):
-            if getattr(self, name) % self.norm_groups:
-                raise ValueError(f"smrcnn.{name} = {getattr(self, name)} is not a multiple of norm_groups "
-                                 f"= {self.norm_groups}")
-        if not 0 <= self.rpn_bg_iou <= self.rpn_fg_iou <= 1 or not 0 < self.roi_fg_iou <= 1:
-            raise ValueError("smrcnn IoU thresholds must satisfy 0 <= rpn_bg_iou <= rpn_fg_iou <= 1 and "
-                             "0 < roi_fg_iou <= 1")
-
-    @classmethod
-    def from_dict(cls, raw: dict) -> "StereoMaskRCNNConfig":
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 @dataclass

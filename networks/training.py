@@ -48,6 +48,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from fileio.atomic import atomic_write_with
+from networks.configs import CheckpointError, TrainSchedule
 
 __all__ = [
     "CheckpointError",
@@ -73,67 +74,6 @@ _TEMP_GLOB = ".step_*.tmp"
 _RESUME_FIELDS = ("steps", "batch_size", "lr", "warmup_steps", "weight_decay", "min_lr_ratio", "seed", "optimizer")
 _CHECKPOINT_KEYS = ("step", "model", "optimizer", "scheduler", "log", "schedule", "world_size", "seconds")
 _BASE_LOG_KEYS = ("step", "loss", "lr", "seconds", "samples_per_second")
-
-
-@dataclass(frozen=True)
-class TrainSchedule:
-    """What to train and how often to log, validate and checkpoint (all counts are optimiser steps).
-
-    ``batch_size`` is the *global* batch, split evenly over the ranks of a distributed run.
-    ``warmup_steps`` must be smaller than ``steps`` (the peak rate is reached at step
-    ``warmup_steps``). ``val_every = 0`` validates only after the last step; the last step always
-    logs, validates and checkpoints.
-    """
-
-    steps: int
-    batch_size: int
-    lr: float
-    warmup_steps: int
-    weight_decay: float
-    min_lr_ratio: float
-    checkpoint_every: int
-    log_every: int
-    val_every: int
-    keep_checkpoints: int = 2
-    grad_clip: float = 0.0
-    seed: int = 0
-    optimizer: str = "adamw"  # "adamw", or "sgd" with momentum 0.9 (the detectors' papers)
-
-    def __post_init__(self) -> None:
-        def integer(name: str, minimum: int) -> int:
-            value = getattr(self, name)
-            # bool is an int subclass; True steps is a config bug, not 1.
-            if not isinstance(value, int) or isinstance(value, bool):
-                raise ValueError(f"TrainSchedule.{name} must be an int, got {value!r}")
-            if value < minimum:
-                raise ValueError(f"TrainSchedule.{name} must be >= {minimum}, got {value}")
-            return value
-
-        def real(name: str, lo: float, hi: float = math.inf, lo_open: bool = False) -> None:
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise ValueError(f"TrainSchedule.{name} must be a finite number, got {value!r}")
-            if value < lo or (lo_open and value == lo) or value > hi:
-                bound = f"> {lo}" if lo_open else f">= {lo}"
-                bound += f" and <= {hi}" if hi != math.inf else ""
-                raise ValueError(f"TrainSchedule.{name} must be {bound}, got {value}")
-
-        steps = integer("steps", 1)
-        integer("batch_size", 1)
-        real("lr", 0.0, lo_open=True)
-        if integer("warmup_steps", 0) >= steps:
-            raise ValueError(f"TrainSchedule.warmup_steps must be < steps ({steps}), got {self.warmup_steps}: "
-                             "the peak learning rate would never be reached")
-        real("weight_decay", 0.0)
-        real("min_lr_ratio", 0.0, 1.0)
-        integer("checkpoint_every", 1)
-        integer("log_every", 1)
-        integer("val_every", 0)
-        integer("keep_checkpoints", 1)
-        real("grad_clip", 0.0)
-        if self.optimizer not in ("adamw", "sgd"):
-            raise ValueError(f"TrainSchedule.optimizer must be 'adamw' or 'sgd', got {self.optimizer!r}")
-        integer("seed", 0)
 
 
 _SCHEDULE_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainSchedule)}
@@ -218,10 +158,6 @@ class TrainTask(Protocol):
     def validate(self, model: nn.Module) -> dict[str, float]:
         """Metrics of the unwrapped ``model`` (rank 0 only, in eval() mode, under no_grad)."""
         ...
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used; the message always names the file."""
 
 
 @dataclass(frozen=True)

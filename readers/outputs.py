@@ -4,7 +4,7 @@ damaged file is reported with its path by the handle."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -20,15 +20,17 @@ from kitti.formats import (
 )
 from kitti.geometry import Boxes3D
 from kitti.instances import Instances, box2d_columns
-from networks.box3d import Box3DConfig, Box3DNet
-from networks.idispnet import IDispNet, IDispNetConfig
-from networks.smrcnn import StereoMaskRCNN, StereoMaskRCNNConfig
-from networks.training import latest_checkpoint_in, load_model_weights
+from networks.configs import Box3DConfig, IDispNetConfig, StereoMaskRCNNConfig
 from pipeline.catalog import Artifact, ArtifactError, MissingArtifactError
 from shape_prior.fitting import to_basis_frame
 from shape_prior.meshes import MeshReadError, read_mesh
 from shape_prior.pca import ShapeBasis
 from viz.previews import colorize, detections_3d_frame, loss_curves, pseudo_gt_frame
+
+if TYPE_CHECKING:  # the loaders import torch when they are called: readers serve torch-free stages too
+    from networks.box3d import Box3DNet
+    from networks.idispnet import IDispNet
+    from networks.smrcnn import StereoMaskRCNN
 
 
 def kitti_root(dataset: Artifact) -> Path:
@@ -156,6 +158,8 @@ def training_preview(trained: Artifact, png: Path, item: str | None = None, inst
 
 def load_network(trained: Artifact, device: str = "cpu") -> tuple[IDispNetConfig, IDispNet]:
     """The trained network of a published train-idisp (or train-fullframe) version, in eval mode."""
+    from networks.idispnet import IDispNet
+
     raw = trained.json("network")
     config = IDispNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
     return config, _trained(trained, IDispNet.from_config(config), device)
@@ -163,6 +167,8 @@ def load_network(trained: Artifact, device: str = "cpu") -> tuple[IDispNetConfig
 
 def _trained(trained: Artifact, model, device: str):
     """``model`` with the weights of the version's newest checkpoint, in eval mode."""
+    from networks.training import latest_checkpoint_in, load_model_weights
+
     checkpoint = latest_checkpoint_in(trained.folder("checkpoints"))
     if checkpoint is None:
         raise MissingArtifactError(f"{trained.folder('checkpoints')}: no checkpoint ({trained.ref})")
@@ -172,12 +178,16 @@ def _trained(trained: Artifact, model, device: str):
 
 def load_detector(trained: Artifact, device: str = "cpu") -> tuple[StereoMaskRCNNConfig, StereoMaskRCNN]:
     """The stereo Mask R-CNN of a published train-smrcnn version, in eval mode."""
+    from networks.smrcnn import StereoMaskRCNN
+
     config = StereoMaskRCNNConfig.from_dict(trained.json("network"))
     return config, _trained(trained, StereoMaskRCNN(config), device)
 
 
 def load_box3d(trained: Artifact, device: str = "cpu") -> tuple[Box3DConfig, Box3DNet]:
     """The 3D detector of a published train-box3d version, in eval mode."""
+    from networks.box3d import Box3DNet
+
     config = Box3DConfig(**trained.json("network"))
     return config, _trained(trained, Box3DNet(config), device)
 

@@ -7,8 +7,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar, Literal
 
-from networks.idispnet import IDispNetConfig
-from networks.training import TrainSchedule
+from networks.configs import IDispNetConfig, TrainSchedule
 from pipeline.catalog import Output
 from pipeline.config import ConfigError
 

@@ -1,9 +1,11 @@
-"""The pipeline's stages, declared explicitly in run order (see pipeline/stage.py)."""
+"""The pipeline's stages, declared explicitly in run order (see pipeline/stage.py).
+
+Importing the registry imports every stage module, so none of them imports torch at module level:
+the network configurations come from ``networks.configs`` and each stage imports torch and the
+network modules in the functions that compute with them."""
 from __future__ import annotations
 
-from networks.box3d import Box3DConfig
-from networks.idispnet import IDispNetConfig
-from networks.smrcnn import StereoMaskRCNNConfig
+from networks.configs import Box3DConfig, IDispNetConfig, StereoMaskRCNNConfig
 from readers.sections import ChunkSizes, DetectedRoIParams, PseudoGtParams, TrainingParams
 from stages import (
                     cad_library,

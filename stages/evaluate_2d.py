@@ -30,7 +30,6 @@ from kitti.box_iou import iou_2d
 from kitti.formats import KittiLayout, read_label, read_png_uint16
 from kitti.instances import Instances
 from kitti.stereo_detection import greedy_matches, move_out_of_view, right_view_labels, stereo_misses
-from networks.smrcnn_data import frame_targets
 from pipeline.catalog import Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances
@@ -67,6 +66,8 @@ def _mask_iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _run(ctx: StageContext) -> dict:
+    from networks import smrcnn_data
+
     p: Evaluate2DParams = ctx.params
     dataset, predicted, render = ctx.inputs["dataset"], ctx.inputs["predict-2d"], ctx.inputs["render-pseudo-gt"]
     root = kitti_root(dataset)
@@ -105,7 +106,7 @@ def _run(ctx: StageContext) -> dict:
         # per car: its detection (greedy), the mask IoUs, the disparity errors
         match = greedy_matches(car_left, det_left, scores, p.match_iou)
         masks = predicted.read("masks", image_id, read_png_uint16) if status == "ok" else None
-        targets = frame_targets(labels, pgt.get(image_id))
+        targets = smrcnn_data.frame_targets(labels, pgt.get(image_id))
         target_of = {int(line): k for k, line in enumerate(targets.lines)}
         try:
             _, pgt_instance = load_pseudo_gt(render, image_id)

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import torch
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
@@ -35,8 +34,6 @@ from kitti.formats import (
     write_png_uint16,
 )
 from kitti.instances import Instances, box2d_columns
-from networks.smrcnn_data import batch_inputs, box_scale, network_size, resize_image
-from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import cached_detector, image_ids_of_splits, kitti_root, preview_item
@@ -78,6 +75,10 @@ def detect_frame(model, config, left: np.ndarray, right: np.ndarray, params: Pre
                  timings: dict[str, float] | None = None):
     """One stereo pair (HxWx3 uint8 each) -> (scores (K,), left boxes (K, 4), right boxes (K, 4) in
     image pixels, mask probabilities (K, H, W) float32), best first."""
+    import torch
+
+    from networks.smrcnn_data import batch_inputs, box_scale, network_size, resize_image
+
     height, width = left.shape[:2]
     size = network_size(height, width, config.image_scale)
     k = box_scale((height, width), size)
@@ -107,6 +108,8 @@ def instance_png(probabilities: np.ndarray) -> np.ndarray:
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    from networks.training import fixed_threads
+
     with fixed_threads(ctx.params.threads):
         return _predict(ctx, ids)
 

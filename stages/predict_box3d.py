@@ -34,8 +34,6 @@ from fileio.atomic import atomic_write_text
 from kitti.formats import LabelRecord, format_label_line
 from kitti.geometry import alpha_from_ry
 from kitti.instances import box2d_columns
-from networks.cloud_data import predict_boxes
-from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import (
@@ -77,6 +75,8 @@ def instance_seed(image_id: str, line: int) -> int:
 
 
 def _process(ctx: StageContext, ids: list[str], clouds: str, trained: str, oracle: bool) -> list[dict]:
+    from networks.training import fixed_threads
+
     with fixed_threads(ctx.params.threads):
         return _predict(ctx, ids, clouds, trained, oracle)
 
@@ -113,6 +113,8 @@ def frame_boxes(net, image_id: str, detections: dict[int, tuple], clouds: dict[i
     """One frame's 3D boxes: ``detections`` maps line -> (2D score, left box or None), ``clouds``
     line -> points (M, 3) rect. Returns a row per detection (status, points, box, predicted IoU,
     score = 2D score x predicted IoU) and the KITTI records of those with a box, by line."""
+    from networks.cloud_data import predict_boxes
+
     rows, usable = [], []
     for line in sorted(detections):
         cloud = clouds.get(line, np.zeros((0, 3)))

@@ -12,13 +12,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from fileio.arrays import write_table
 from kitti.formats import KittiLayout, read_image, write_png_uint16
-from networks.instance_data import image_tensor
-from networks.tasks import predict_full_frame
-from networks.training import fixed_threads
 from pipeline.catalog import Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import cached_network, disparity_preview, frames_of_split, kitti_root
@@ -44,11 +40,18 @@ def _items(ctx: StageContext) -> list[str]:
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    from networks.training import fixed_threads
+
     with fixed_threads(ctx.params.threads):
         return _predict(ctx, ids)
 
 
 def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
+    import torch
+
+    from networks.instance_data import image_tensor
+    from networks.tasks import predict_full_frame
+
     _, model = cached_network(ctx.inputs["train-fullframe"])
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     rows = []

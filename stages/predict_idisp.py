@@ -29,7 +29,6 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from fileio.arrays import save_npz, write_table
 from kitti.formats import (
@@ -41,9 +40,6 @@ from kitti.formats import (
     write_image,
 )
 from kitti.instances import box2d_columns
-from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise, unclip_right_boxes
-from networks.roi_align import crop_pair, to_full_frame, to_points
-from networks.training import fixed_threads
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import (
@@ -87,6 +83,11 @@ def _items(ctx: StageContext) -> list[str]:
 def predict_frame(model, config, left: np.ndarray, right: np.ndarray, instance_map: np.ndarray,
                   instances: list[dict], calib, batch_size: int, resample: str = "nearest"):
     """One frame: ``(disparity (H, W), rows, points, point_line)`` from its instance rows."""
+    import torch
+
+    from networks.instance_data import frame_rois, image_tensor, instance_rois, normalise
+    from networks.roi_align import crop_pair, to_full_frame, to_points
+
     height, width = instance_map.shape
     usable, rows = instance_rois(instances, height, width)
     disparity = np.zeros((height, width), np.float32)
@@ -123,6 +124,8 @@ def predict_frame(model, config, left: np.ndarray, right: np.ndarray, instance_m
 
 
 def _process(ctx: StageContext, ids: list[str]) -> list[dict]:
+    from networks.training import fixed_threads
+
     with fixed_threads(ctx.params.threads):
         return _predict(ctx, ids)
 
@@ -149,11 +152,15 @@ def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 
 def _process_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
+    from networks.training import fixed_threads
+
     with fixed_threads(ctx.params.threads):
         return _predict_detected(ctx, ids)
 
 
 def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
+    from networks.instance_data import unclip_right_boxes
+
     p: PredictIDispParams = ctx.params
     rois: DetectedRoIParams = ctx.extra["detected_rois"]
     config, model = cached_network(ctx.inputs["train-idisp"])

@@ -31,6 +31,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from functools import partial
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -40,13 +41,14 @@ from kitti.box_iou import greedy_assign, iou_2d
 from kitti.formats import KittiLayout, read_label
 from kitti.geometry import Boxes3D
 from kitti.instances import box2d_columns
-from networks.box3d import Box3DConfig
-from networks.cloud_data import CloudSet, build_cloud_set
-from networks.tasks import Box3DTask, launch
+from networks.configs import Box3DConfig
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames_of_split, instance_clouds, kitti_root, training_preview
 from readers.sections import DetectedRoIParams, TrainingParams
+
+if TYPE_CHECKING:  # torch is imported when the stage runs, not when the registry loads
+    from networks.cloud_data import CloudSet
 
 CODE_VERSION = 1
 
@@ -77,6 +79,8 @@ class TrainBox3DParams:
 def labelled_clouds(dataset: Artifact, predictions: Artifact, frames: list[dict], min_points: int,
                     split: str) -> tuple[CloudSet, list[dict]]:
     """The ``ok`` instances of ``frames`` as a CloudSet with their label boxes, and a row per instance."""
+    from networks.cloud_data import build_cloud_set
+
     layout = KittiLayout(kitti_root(dataset))
     lines_of: dict[str, list[int]] = {}
     for r in predictions.rows("instances"):
@@ -110,6 +114,8 @@ def matched_clouds(dataset: Artifact, clouds: Artifact, frames: list[dict], min_
     """The ``ok`` detected instances of ``frames`` matched to a ``label_2`` Car (2D IoU of the left
     boxes >= ``match_iou``, greedy by 2D score) as a CloudSet with those cars' boxes, and a row per
     detection (``unmatched``: no car left to match)."""
+    from networks.cloud_data import build_cloud_set
+
     layout = KittiLayout(kitti_root(dataset))
     dets_of: dict[str, list[dict]] = {}
     for r in clouds.rows("instances"):
@@ -142,6 +148,8 @@ def matched_clouds(dataset: Artifact, clouds: Artifact, frames: list[dict], min_
 
 
 def _run(ctx: StageContext, clouds: str, targets: str) -> dict:
+    from networks.tasks import Box3DTask, launch
+
     t0 = time.perf_counter()
     p: TrainBox3DParams = ctx.params
     training: TrainingParams = ctx.extra["training"]

@@ -18,13 +18,11 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from kitti.formats import KittiLayout, read_calib, read_image, read_velodyne
 from kitti.geometry import lidar_disparity
-from networks.tasks import FullFrameSet, FullFrameTask, launch
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames_of_split, kitti_root, training_preview
@@ -58,6 +56,10 @@ class TrainFullFrameParams:
 
 def lidar_frames(dataset: Artifact, frames: list[dict], min_depth: float, limit: int | None = None):
     """``(FullFrameSet, status rows)`` of frames: images and sparse LiDAR disparity targets."""
+    import torch
+
+    from networks.tasks import FullFrameSet
+
     layout = KittiLayout(kitti_root(dataset))
     lefts, rights, sparse, rows = [], [], [], []
     shape = None
@@ -96,6 +98,8 @@ def lidar_frames(dataset: Artifact, frames: list[dict], min_depth: float, limit:
 
 
 def _run(ctx: StageContext) -> dict:
+    from networks.tasks import FullFrameTask, launch
+
     t0 = time.perf_counter()
     p: TrainFullFrameParams = ctx.params
     training: TrainingParams = ctx.extra["training"]

@@ -29,9 +29,7 @@ import numpy as np
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from kitti.formats import KittiLayout, read_image
-from networks.idispnet import IDispNetConfig
-from networks.instance_data import RoISet, build_roi_set, jitter_roi_boxes
-from networks.tasks import RoITask, launch
+from networks.configs import IDispNetConfig
 from pipeline.catalog import Artifact, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances, training_preview
@@ -73,6 +71,8 @@ def roi_samples(dataset: Artifact, render: Artifact, frames: list[dict], size: i
     (``jitter_roi_boxes``, std ``jitter``), drawn from a generator seeded by ``seed``, the frame
     and the copy, so that a frame's samples do not depend on which other frames are read. Every
     sample has a status row; ``copy`` is 0 for the exact pair."""
+    from networks.instance_data import RoISet, build_roi_set, jitter_roi_boxes
+
     layout = KittiLayout(kitti_root(dataset))
     by_frame = pseudo_gt_instances(render)
     parts, rows, n = [], [], 0
@@ -108,6 +108,8 @@ ROI_COLUMNS = ("image_id", "line", "split", "copy", "status", "reason", "offset"
 
 
 def _run(ctx: StageContext) -> dict:
+    from networks.tasks import RoITask, launch
+
     t0 = time.perf_counter()
     p: TrainIDispParams = ctx.params
     training: TrainingParams = ctx.extra["training"]

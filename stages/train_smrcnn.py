@@ -26,15 +26,11 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import torch
 
 from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from kitti.formats import KittiFormatError, KittiLayout, StereoPairError, read_label, read_stereo_pair
-from networks.smrcnn import StereoMaskRCNNConfig
-from networks.smrcnn_data import StereoFrameSet, frame_targets
-from networks.tasks import StereoDetectionTask, launch
-from networks.training import cpu_has_native_bf16
+from networks.configs import StereoMaskRCNNConfig
 from pipeline.catalog import Artifact, ArtifactError, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances, training_preview
@@ -71,6 +67,10 @@ def resolve_bf16(setting: bool | str) -> bool:
     """The ``bf16`` setting as used: ``"auto"`` is bf16 where a GPU or the CPU computes it natively.
     (The version hashes the setting, not this outcome: a model's bytes already differ between
     machines, as float results do.)"""
+    import torch
+
+    from networks.training import cpu_has_native_bf16
+
     if setting != "auto":
         return bool(setting)
     if torch.cuda.is_available():
@@ -80,6 +80,8 @@ def resolve_bf16(setting: bool | str) -> bool:
 
 def training_frames(dataset: Artifact, render: Artifact, frames: list[dict], scale: float):
     """The ``StereoFrameSet`` of the ``ok`` frames among ``frames`` and a status row per frame."""
+    from networks.smrcnn_data import StereoFrameSet, frame_targets
+
     layout = KittiLayout(kitti_root(dataset))
     by_frame = pseudo_gt_instances(render)
     usable, rows = [], []
@@ -108,6 +110,11 @@ def training_frames(dataset: Artifact, render: Artifact, frames: list[dict], sca
 
 
 def _run(ctx: StageContext) -> dict:
+    import torch
+
+    from networks.tasks import StereoDetectionTask, launch
+    from networks.training import cpu_has_native_bf16
+
     t0 = time.perf_counter()
     p: TrainSMRCNNParams = ctx.params
     training: TrainingParams = ctx.extra["training"]

@@ -1,5 +1,7 @@
-"""The import graph points one way: each package imports only the layers below it, no stage module
-imports another, and module-level imports are the rule (checked by parsing every module)."""
+"""The import graph points one way: each package imports only the layers below it, and no stage
+module imports another (checked by parsing every module). Module-level imports are the rule, but
+stages and readers import torch and the network modules inside the functions that compute with
+them, so that the CLI and the data stages start without torch (tests/disprcnn/test_cli.py)."""
 from __future__ import annotations
 
 import ast

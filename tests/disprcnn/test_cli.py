@@ -276,3 +276,22 @@ def test_bench_ref_reaches_the_benchmarks_that_compare_revisions(tmp_path: Path,
     assert res.exit_code == 2 and "--ref is for" in res.output and "synth-speed-vs" in res.output
     with pytest.raises(ValueError, match="no-such-revision-anywhere"):
         bench.synth_speed_vs(make_pipeline("tiny", (), tmp_path), ref="no-such-revision-anywhere")
+
+
+def test_the_cli_and_a_data_stage_run_without_importing_torch(tiny_run, tmp_path: Path) -> None:
+    """`disprcnn` and the stage registry import torch only where a stage computes with it: a data
+    stage run through the console script (init-disparity on the tiny store, in-process) never
+    imports torch or torchvision, which cost about 6 s of every process's start on 2 cores.
+    ``-X importtime`` lists every module the process imported."""
+    import sys
+
+    store = tmp_path / "artifacts"
+    shutil.copytree(tiny_run.store.root, store, symlinks=True)
+    code = "import sys; from disprcnn.cli import main; sys.exit(main())"
+    done = subprocess.run([sys.executable, "-X", "importtime", "-c", code, "init-disparity", "--profile", "tiny",
+                           "--artifacts", str(store), "--workers", "1"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "init-disparity" in done.stdout and "published" in done.stdout, done.stdout
+    imported = {line.rsplit("|", 1)[1].strip() for line in done.stderr.splitlines() if line.startswith("import time:")}
+    assert {"stages.init_disparity", "cv2", "disprcnn.cli"} <= imported  # the listing is what it says
+    assert not {m for m in imported if m.split(".")[0] in ("torch", "torchvision")}

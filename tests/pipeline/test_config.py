@@ -91,11 +91,14 @@ def test_a_bool_or_literal_union_keeps_each_type_and_names_both_in_its_error() -
 
 
 def test_bf16_auto_follows_the_hardware(monkeypatch) -> None:
+    import torch
+
+    import networks.training
     import stages.train_smrcnn as ts
 
-    monkeypatch.setattr(ts.torch.cuda, "is_available", lambda: False)
-    for native in (True, False, None):
-        monkeypatch.setattr(ts, "cpu_has_native_bf16", lambda native=native: native)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for native in (True, False, None):  # resolve_bf16 imports it when called: patch it at its source
+        monkeypatch.setattr(networks.training, "cpu_has_native_bf16", lambda native=native: native)
         assert ts.resolve_bf16("auto") is (native is True)
         assert ts.resolve_bf16(True) is True and ts.resolve_bf16(False) is False
 
