@@ -66,7 +66,7 @@ def _mask_iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _run(ctx: StageContext) -> dict:
-    from networks import smrcnn_data
+    from networks.smrcnn_data import frame_targets
 
     p: Evaluate2DParams = ctx.params
     dataset, predicted, render = ctx.inputs["dataset"], ctx.inputs["predict-2d"], ctx.inputs["render-pseudo-gt"]
@@ -106,7 +106,7 @@ def _run(ctx: StageContext) -> dict:
         # per car: its detection (greedy), the mask IoUs, the disparity errors
         match = greedy_matches(car_left, det_left, scores, p.match_iou)
         masks = predicted.read("masks", image_id, read_png_uint16) if status == "ok" else None
-        targets = smrcnn_data.frame_targets(labels, pgt.get(image_id))
+        targets = frame_targets(labels, pgt.get(image_id))
         target_of = {int(line): k for k, line in enumerate(targets.lines)}
         try:
             _, pgt_instance = load_pseudo_gt(render, image_id)

@@ -67,6 +67,24 @@ def tiny_dag(tiny_run: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Pi
     return pipe
 
 
+# Two ranks of one thread each: what the torchrun tests train with.
+TORCHRUN_SETTINGS = ("training.nproc=2", "training.threads=1")
+
+
+@pytest.fixture(scope="session")
+def idisp_torchrun(tiny_dag: Pipeline, tmp_path_factory: pytest.TempPathFactory) -> Pipeline:
+    """train-idisp trained again by the stage's own ``torchrun`` (``TORCHRUN_SETTINGS``) on a copy of
+    the session's tiny DAG, once for the session: the torchrun test of train-idisp reads it, and the
+    multinode job's test compares its external ranks' weights against it."""
+    root = tmp_path_factory.mktemp("torchrun") / "artifacts"
+    shutil.copytree(tiny_dag.store.root, root, symlinks=True)
+    shutil.rmtree(root / "train-idisp")
+    pipe = tiny_pipeline(root, TORCHRUN_SETTINGS)
+    result = pipe.run("train-idisp", RunOptions(quiet=True))[-1]
+    assert result.status == "published", result.message
+    return pipe
+
+
 @pytest.fixture(scope="module")
 def store_copy(tiny_dag: Pipeline, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest) -> Path:
     """A private copy of the session's tiny DAG store, so a test module's new versions stay in it."""

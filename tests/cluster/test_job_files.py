@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import tiny_pipeline
+from conftest import TORCHRUN_SETTINGS, tiny_pipeline
 from testutil import REPO, tree_digest
 
 SLURM = REPO / "cluster" / "slurm"
@@ -143,10 +143,12 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_the_multinode_script_trains_through_external_ranks_as_torchrun_would(store_copy: Path, tmp_path: Path) -> None:
+def test_the_multinode_script_trains_through_external_ranks_as_torchrun_would(store_copy: Path, idisp_torchrun,
+                                                                             tmp_path: Path) -> None:
     """train_multinode.sbatch with one node of two ranks, its launcher (srun) replaced by a plain
     command: the stage prepares the payload and waits, the script's torchrun trains, the stage
-    publishes; the weights equal those of the stage starting torchrun itself."""
+    publishes; the weights equal those of the stage starting torchrun itself (the session's
+    ``idisp_torchrun``, trained with the same settings)."""
     from networks.training import latest_checkpoint_in, load_checkpoint
 
     store = tmp_path / "store"
@@ -156,8 +158,7 @@ def test_the_multinode_script_trains_through_external_ranks_as_torchrun_would(st
            "LAUNCH_RANKS": "", "MASTER_ADDR": "127.0.0.1", "RDZV_PORT": str(_free_port()), "SLURM_JOB_ID": "77"}
     for name in ("SLURM_NNODES", "RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_PORT"):
         env.pop(name, None)
-    settings = ("training.nproc=2", "training.threads=1")
-    pipe = tiny_pipeline(store, settings)
+    pipe = tiny_pipeline(store, TORCHRUN_SETTINGS)
     shutil.rmtree(store / "train-idisp", ignore_errors=True)
     done = subprocess.run(["bash", str(SLURM / "train_multinode.sbatch")], env=env, capture_output=True, text=True,
                           timeout=600)
@@ -170,11 +171,8 @@ def test_the_multinode_script_trains_through_external_ranks_as_torchrun_would(st
     assert not (store / ".launch" / "77.spec").exists() and not (art.root / "payload.pt").exists()
     external = load_checkpoint(latest_checkpoint_in(art.folder("checkpoints")))["model"]
 
-    inside = tmp_path / "inside"
-    shutil.copytree(store_copy, inside, symlinks=True)
-    shutil.rmtree(inside / "train-idisp", ignore_errors=True)
-    own = tiny_pipeline(inside, settings)
-    assert own.run("train-idisp")[-1].status == "published" and own.resolve("train-idisp").version == version
-    internal = load_checkpoint(latest_checkpoint_in(own.artifact("train-idisp").folder("checkpoints")))["model"]
+    assert idisp_torchrun.resolve("train-idisp").version == version
+    own = idisp_torchrun.artifact("train-idisp")
+    internal = load_checkpoint(latest_checkpoint_in(own.folder("checkpoints")))["model"]
     assert external.keys() == internal.keys()
     assert all(torch.equal(external[k], internal[k]) for k in external)

@@ -314,17 +314,14 @@ def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, r
 
 
 @pytest.mark.slow
-def test_torchrun_two_processes_trains_the_tiny_profile(store_copy: Path, run: Run, tmp_path: Path) -> None:
-    store = tmp_path / "artifacts"
-    shutil.copytree(store_copy, store, symlinks=True)
-    pipe = tiny_pipeline(store, ("training.nproc=2", "training.threads=1"))
-    result = pipe.run("train-idisp", RunOptions(quiet=True))[-1]
-    assert result.status == "published", result.message
-    steps = pipe.config["train_idisp"].steps
-    assert [c.name for c in (result.path / "checkpoints").glob("step_*.pt")] == [f"step_{steps:07d}.pt"]
-    assert result.summary["steps"] == steps
-    assert not (result.path / "payload.pt").exists()
-    log = pq.read_table(result.path / "log.parquet").to_pylist()
+def test_torchrun_two_processes_trains_the_tiny_profile(idisp_torchrun) -> None:
+    """The stage under ``torchrun`` with 2 ranks (the session's run, ``conftest.idisp_torchrun``)."""
+    art = idisp_torchrun.artifact("train-idisp")
+    steps = idisp_torchrun.config["train_idisp"].steps
+    assert [c.name for c in art.folder("checkpoints").glob("step_*.pt")] == [f"step_{steps:07d}.pt"]
+    assert art.summary["steps"] == steps
+    assert not (art.root / "payload.pt").exists()
+    log = pq.read_table(art.root / "log.parquet").to_pylist()
     assert log[-1]["step"] == steps and np.isfinite(log[-1]["loss"])
 
 
