@@ -5,6 +5,7 @@ import inspect
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -283,8 +284,6 @@ def test_the_cli_and_a_data_stage_run_without_importing_torch(tiny_run, tmp_path
     stage run through the console script (init-disparity on the tiny store, in-process) never
     imports torch or torchvision, which cost about 6 s of every process's start on 2 cores.
     ``-X importtime`` lists every module the process imported."""
-    import sys
-
     store = tmp_path / "artifacts"
     shutil.copytree(tiny_run.store.root, store, symlinks=True)
     code = "import sys; from disprcnn.cli import main; sys.exit(main())"
