@@ -607,6 +607,71 @@ def smrcnn_speed(pipe, train_steps: int = 6, n_frames: int = 10, threads: int = 
     return result
 
 
+def idisp_step(pipe, steps: int = 6, rounds: int = 3, threads: int = 2) -> dict:
+    """Seconds per iDispNet training step (the profile's [idispnet], [train_idisp].batch_size random
+    crops, forward, backward and AdamW), as built and in the reference formulation (the 3D part in
+    the default memory layout, the trilinear upsampling by ``F.interpolate``), alternating
+    ``rounds`` times in one process so that both see the same machine; the medians and their
+    ratio. Both formulations start from the same weights, and the first step's outputs are
+    compared too."""
+    import contextlib
+
+    import torch
+    import torch.nn.functional as F
+
+    import networks.idispnet as idispnet
+
+    torch.set_num_threads(threads)
+    config, batch = pipe.config["idispnet"], pipe.config["train_idisp"].batch_size
+    size = config.roi_size
+    generator = torch.Generator().manual_seed(0)
+    left, right = torch.rand(batch, 3, size, size, generator=generator), torch.rand(batch, 3, size, size,
+                                                                                      generator=generator)
+
+    def reference_upsample(volume, out_size):
+        return F.interpolate(volume[:, None], size=out_size, mode="trilinear", align_corners=False)[:, 0]
+
+    @contextlib.contextmanager
+    def reference():
+        upsample, layout = idispnet.trilinear_upsample, idispnet.AGGREGATION_MEMORY_FORMAT
+        idispnet.trilinear_upsample, idispnet.AGGREGATION_MEMORY_FORMAT = reference_upsample, torch.contiguous_format
+        try:
+            yield
+        finally:
+            idispnet.trilinear_upsample, idispnet.AGGREGATION_MEMORY_FORMAT = upsample, layout
+
+    def run(context) -> tuple[list[float], torch.Tensor]:
+        torch.manual_seed(0)
+        model = idispnet.IDispNet.from_config(config).train()
+        optimiser = torch.optim.AdamW(model.parameters(), lr=1e-3)
+        times, first = [], None
+        with context():
+            for _ in range(steps + 1):
+                t0 = time.perf_counter()
+                out = model(left, right)
+                loss = sum(stage.mean() for stage in out.stages)
+                optimiser.zero_grad()
+                loss.backward()
+                optimiser.step()
+                times.append(time.perf_counter() - t0)
+                first = out.disparity.detach() if first is None else first
+        return times[1:], first
+
+    seconds: dict[str, list[float]] = {"as_built": [], "reference": []}
+    for _ in range(rounds):
+        for name, context in (("reference", reference), ("as_built", contextlib.nullcontext)):
+            times, first = run(context)
+            seconds[name] += times
+            if name == "reference":
+                reference_first = first
+            else:
+                first_step_difference = float((first - reference_first).abs().max())
+    medians = {k: round(float(np.median(v)), 4) for k, v in seconds.items()}
+    return {"threads": threads, "batch_size": batch, "roi_size": size, "steps_per_round": steps, "rounds": rounds,
+            "step_seconds": medians, "speedup": round(medians["reference"] / medians["as_built"], 3),
+            "first_step_max_disparity_difference_px": first_step_difference}
+
+
 def infer_runtime(pipe, n_frames: int = 10, threads: int = 2) -> dict:
     """``disprcnn infer`` (stereo Mask R-CNN -> crop-and-align and iDispNet on the detected RoIs
     -> the 3D detector) in seconds per frame and per part, with the profile's trained networks
@@ -893,7 +958,8 @@ def occlusion_rules(pipe, variants: tuple[str, ...] = ("pob", "vob")) -> dict:
     return out
 
 
-BENCHMARKS: dict[str, Callable] = {"training-contention": training_contention, "infer-runtime": infer_runtime, "smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed,
+BENCHMARKS: dict[str, Callable] = {"training-contention": training_contention, "infer-runtime": infer_runtime, "smrcnn-speed": smrcnn_speed, "idisp-runtime": idisp_runtime,
+                                   "idisp-step": idisp_step, "synth-sgbm": synth_sgbm, "synth-speed": synth_speed,
                                    "synth-speed-vs": synth_speed_vs, "tsdf": tsdf,
                                    "field-sampling": field_sampling, "shape-solver": shape_solver,
                                    "real-pseudo-gt": real_pseudo_gt, "pseudo-gt-throughput": pseudo_gt_throughput,

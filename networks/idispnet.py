@@ -12,6 +12,12 @@ PSMNet (Chang & Chen, "Pyramid Stereo Matching Network", CVPR 2018) applied to a
 4. ``DisparityRegression``: trilinear upsampling to ``(D, H, W)``, softmax over ``D`` and the
    soft-argmin with the disparity bins ``[min_disp, max_disp)`` (a registered buffer).
 
+Speed on CPU (the demo trains on 2 cores): the 3D part runs in ``channels_last_3d``, where
+oneDNN's kernels for a few channels are about twice as fast as in the default layout, and the
+trilinear upsampling is three separable matrix products (:func:`trilinear_upsample`) instead of
+``F.interpolate``, whose CPU backward is a scalar loop; together a demo training step takes
+about 0.6x the time (``disprcnn bench idisp-step``).
+
 Sign convention (the project's one convention, see the calibration docstring): the left image is
 the reference and a left pixel at column ``x`` matches the right pixel at column ``x - d``; ``d > 0``
 for a point in front of the plane the RoI offset stands for. Instance disparities are relative to
@@ -45,6 +51,8 @@ __all__ = [
     "DisparityRegression",
     "build_cost_volume",
     "soft_argmin",
+    "linear_upsample_matrix",
+    "trilinear_upsample",
     "masked_smooth_l1",
     "count_parameters",
 ]
@@ -190,6 +198,10 @@ def build_cost_volume(left: Tensor, right: Tensor, shifts: Sequence[int]) -> Ten
 # ----------------------------------------------------------------------------------------------
 
 
+# The 3D layers' layout: oneDNN's CPU kernels for a few channels run about twice as fast in it.
+AGGREGATION_MEMORY_FORMAT = torch.channels_last_3d
+
+
 def _conv_bn3d(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     """3x3x3 Conv3d (no bias, padding 1) followed by batch norm."""
     return nn.Sequential(nn.Conv3d(cin, cout, 3, stride=stride, padding=1, bias=False), nn.BatchNorm3d(cout))
@@ -257,6 +269,7 @@ class CostAggregation(nn.Module):
         )
 
     def forward(self, volume: Tensor) -> list[Tensor]:
+        volume = volume.contiguous(memory_format=AGGREGATION_MEMORY_FORMAT)
         x = self.stem0(volume)  # (B, C, D/4, H/4, W/4)
         base = self.stem1(x) + x  # (B, C, D/4, H/4, W/4)
         costs: list[Tensor] = []
@@ -283,6 +296,39 @@ def soft_argmin(probability: Tensor, bins: Tensor) -> Tensor:
     return torch.einsum("bdhw,d->bhw", probability, bins.to(probability.dtype))
 
 
+def linear_upsample_matrix(n_out: int, n_in: int, dtype: torch.dtype = torch.float32,
+                           device: torch.device | str | None = None) -> Tensor:
+    """``(n_out, n_in)`` matrix of 1D linear interpolation with ``align_corners=False``: row ``i``
+    samples the input at ``(i + 0.5) n_in / n_out - 0.5`` (clamped at 0, the last sample repeated
+    past the end), the rule of ``F.interpolate(..., size=...)``."""
+    if n_out < 1 or n_in < 1:
+        raise ValueError(f"sizes must be positive, got {n_out} from {n_in}")
+    source = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0.0)
+    lower = source.floor().to(torch.int64).clamp(max=n_in - 1)
+    upper = (lower + 1).clamp(max=n_in - 1)
+    frac = source - lower
+    rows = torch.arange(n_out)
+    matrix = torch.zeros(n_out, n_in, dtype=torch.float64)
+    matrix.index_put_((rows, lower), 1.0 - frac, accumulate=True)
+    matrix.index_put_((rows, upper), frac, accumulate=True)
+    return matrix.to(dtype=dtype, device=device)
+
+
+def trilinear_upsample(volume: Tensor, size: tuple[int, int, int]) -> Tensor:
+    """``(B, d, h, w)`` -> ``(B, D, H, W)``: what ``F.interpolate(volume[:, None], size, "trilinear",
+    align_corners=False)[:, 0]`` gives, as one matrix product per axis (trilinear interpolation is
+    the product of three linear ones), which autograd differentiates with matrix products too."""
+    if volume.dim() != 4:
+        raise ValueError(f"volume must be (B, d, h, w), got {tuple(volume.shape)}")
+    d, h, w = volume.shape[-3:]
+    big_d, big_h, big_w = size
+    dtype, device = volume.dtype, volume.device
+    x = volume @ linear_upsample_matrix(big_w, w, dtype, device).T  # (B, d, h, W)
+    x = linear_upsample_matrix(big_h, h, dtype, device) @ x  # (B, d, H, W)
+    along_d = linear_upsample_matrix(big_d, d, dtype, device)
+    return (along_d @ x.flatten(2)).unflatten(2, (big_h, big_w))  # (B, D, H, W)
+
+
 class DisparityRegression(nn.Module):
     """Quarter-resolution cost ``(B, 1, D/4, H/4, W/4)`` -> (disparity ``(B, H, W)``, probability ``(B, D, H, W)``).
 
@@ -301,10 +347,10 @@ class DisparityRegression(nn.Module):
         self.register_buffer("bins", torch.arange(min_disp, max_disp, dtype=torch.float32))
 
     def forward(self, cost: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
-        full = F.interpolate(
-            cost, size=(self.bins.numel(), *size), mode="trilinear", align_corners=False
-        )  # (B, 1, D, H, W)
-        probability = F.softmax(full.squeeze(1), dim=1)  # (B, D, H, W)
+        if cost.dim() != 5 or cost.shape[1] != 1:
+            raise ValueError(f"cost must be (B, 1, D/4, H/4, W/4), got {tuple(cost.shape)}")
+        full = trilinear_upsample(cost[:, 0], (self.bins.numel(), *size))  # (B, D, H, W)
+        probability = F.softmax(full, dim=1)  # (B, D, H, W)
         return soft_argmin(probability, self.bins), probability
 
 

@@ -28,7 +28,7 @@ from pipeline.stage import Stage, StageContext
 from readers.outputs import frames_of_split, kitti_root, training_preview
 from readers.sections import TRAINING_OUTPUTS, TrainingParams, full_frame_network
 
-CODE_VERSION = 1
+CODE_VERSION = 2  # 2: channels-last 3D layers and separable trilinear upsampling (new weights bytes)
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ from pipeline.stage import Stage, StageContext
 from readers.outputs import frames_of_split, kitti_root, load_pseudo_gt, pseudo_gt_instances, training_preview
 from readers.sections import TRAINING_OUTPUTS, TrainingParams
 
-CODE_VERSION = 2
+CODE_VERSION = 3  # 3: channels-last 3D layers and separable trilinear upsampling (new weights bytes)
 
 
 @dataclass(frozen=True)

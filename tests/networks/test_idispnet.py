@@ -4,14 +4,17 @@ from __future__ import annotations
 import pytest
 import torch
 
+import networks.idispnet as idispnet
 from networks.idispnet import (
     IDispNet,
     IDispNetConfig,
     IDispOutput,
     build_cost_volume,
     count_parameters,
+    linear_upsample_matrix,
     masked_smooth_l1,
     soft_argmin,
+    trilinear_upsample,
 )
 
 
@@ -107,6 +110,47 @@ def test_soft_argmin_of_a_delta_picks_the_bin(tiny: tuple[IDispNetConfig, IDispN
     half = torch.zeros(1, d, 1, 1)
     half[0, [2, 5]] = 0.5
     torch.testing.assert_close(soft_argmin(half, model.bins), (model.bins[2:3] + model.bins[5:6]).view(1, 1, 1) / 2)
+
+
+@pytest.mark.parametrize("shape, size", [((2, 8, 28, 28), (32, 112, 112)),  # the demo's RoI regression
+                                         ((1, 5, 7, 9), (17, 30, 41)),  # ratios that are not whole
+                                         ((1, 3, 4, 4), (3, 2, 9)),  # one axis kept, one shrunk
+                                         ((1, 1, 1, 2), (4, 3, 5))])  # a single slice repeated
+def test_trilinear_upsample_is_torchs_trilinear_interpolation(shape, size) -> None:
+    x = torch.randn(*shape, dtype=torch.float64, generator=torch.Generator().manual_seed(4), requires_grad=True)
+    ours = trilinear_upsample(x, size)
+    torch_s = torch.nn.functional.interpolate(x[:, None], size=size, mode="trilinear", align_corners=False)[:, 0]
+    torch.testing.assert_close(ours, torch_s, rtol=0, atol=1e-12)
+    weights = torch.randn(ours.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    (grad_ours,) = torch.autograd.grad((ours * weights).sum(), x)
+    (grad_torch,) = torch.autograd.grad((torch_s * weights).sum(), x)
+    torch.testing.assert_close(grad_ours, grad_torch, rtol=0, atol=1e-12)
+
+
+def test_linear_upsample_matrix_keeps_constants_and_doubles_as_torch_does() -> None:
+    m = linear_upsample_matrix(8, 4, torch.float64)
+    torch.testing.assert_close(m.sum(1), torch.ones(8, dtype=torch.float64))
+    # align_corners=False, factor 2: output i samples input (i + 0.5) / 2 - 0.5, clamped at both ends.
+    expected = torch.tensor([[1, 0, 0, 0], [0.75, 0.25, 0, 0], [0.25, 0.75, 0, 0], [0, 0.75, 0.25, 0],
+                             [0, 0.25, 0.75, 0], [0, 0, 0.75, 0.25], [0, 0, 0.25, 0.75], [0, 0, 0, 1]],
+                            dtype=torch.float64)
+    torch.testing.assert_close(m, expected)
+    with pytest.raises(ValueError, match="positive"):
+        linear_upsample_matrix(0, 4)
+
+
+def test_the_channels_last_aggregation_computes_what_the_default_layout_does(
+        tiny: tuple[IDispNetConfig, IDispNet], monkeypatch: pytest.MonkeyPatch) -> None:
+    _, model = tiny
+    left, right = stereo_pair()
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        fast = model(left, right).disparity
+        monkeypatch.setattr(idispnet, "AGGREGATION_MEMORY_FORMAT", torch.contiguous_format)
+        plain = model(left, right).disparity
+    model.train(was_training)
+    torch.testing.assert_close(fast, plain, rtol=0, atol=1e-4)
 
 
 @pytest.mark.parametrize("s", [3, -2])
