@@ -295,3 +295,16 @@ def test_the_network_learns_eight_rois() -> None:
         opt.step()
         losses.append(loss.item())
     assert losses[0] > 1.0 and min(losses[-10:]) < 0.02 * losses[0] and min(losses[-10:]) < 0.05
+
+
+def test_the_step_benchmark_times_both_formulations_and_restores_the_module() -> None:
+    from types import SimpleNamespace
+
+    from disprcnn.bench import idisp_step
+
+    upsample, layout = idispnet.trilinear_upsample, idispnet.AGGREGATION_MEMORY_FORMAT
+    config = SimpleNamespace(config={"idispnet": IDispNetConfig.tiny(), "train_idisp": SimpleNamespace(batch_size=2)})
+    result = idisp_step(config, steps=1, rounds=1, threads=1)
+    assert set(result["step_seconds"]) == {"as_built", "reference"} and min(result["step_seconds"].values()) > 0
+    assert result["first_step_max_disparity_difference_px"] < 1e-2  # the same network, two formulations
+    assert idispnet.trilinear_upsample is upsample and idispnet.AGGREGATION_MEMORY_FORMAT is layout
