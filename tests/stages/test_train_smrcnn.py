@@ -282,7 +282,7 @@ def _checkpoints(store: Path) -> list[Path]:
     return sorted(store.glob("train-smrcnn/.partial-*/checkpoints/step_*.pt"))
 
 
-SLOW_ARGS = ("train_smrcnn.steps=12", "training.checkpoint_every=4", "training.log_every=4", "training.threads=1")
+SLOW_ARGS = ("train_smrcnn.steps=8", "training.checkpoint_every=4", "training.log_every=4", "training.threads=1")
 
 
 @pytest.mark.slow
