@@ -659,17 +659,14 @@ def idisp_step(pipe, steps: int = 6, rounds: int = 3, threads: int = 2) -> dict:
 
     seconds: dict[str, list[float]] = {"as_built": [], "reference": []}
     for _ in range(rounds):
-        for name, context in (("reference", reference), ("as_built", contextlib.nullcontext)):
-            times, first = run(context)
-            seconds[name] += times
-            if name == "reference":
-                reference_first = first
-            else:
-                first_step_difference = float((first - reference_first).abs().max())
+        reference_times, reference_first = run(reference)
+        built_times, built_first = run(contextlib.nullcontext)
+        seconds["reference"] += reference_times
+        seconds["as_built"] += built_times
     medians = {k: round(float(np.median(v)), 4) for k, v in seconds.items()}
     return {"threads": threads, "batch_size": batch, "roi_size": size, "steps_per_round": steps, "rounds": rounds,
             "step_seconds": medians, "speedup": round(medians["reference"] / medians["as_built"], 3),
-            "first_step_max_disparity_difference_px": first_step_difference}
+            "first_step_max_disparity_difference_px": float((built_first - reference_first).abs().max())}
 
 
 def infer_runtime(pipe, n_frames: int = 10, threads: int = 2) -> dict:

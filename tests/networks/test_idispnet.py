@@ -143,6 +143,9 @@ def test_the_channels_last_aggregation_computes_what_the_default_layout_does(
         tiny: tuple[IDispNetConfig, IDispNet], monkeypatch: pytest.MonkeyPatch) -> None:
     _, model = tiny
     left, right = stereo_pair()
+    layouts: list[bool] = []  # whether the first 3D layer's input is channels-last, per forward
+    hook = model.aggregation.stem0[0][0].register_forward_pre_hook(
+        lambda _, args: layouts.append(args[0].is_contiguous(memory_format=torch.channels_last_3d)))
     was_training = model.training
     model.eval()
     with torch.no_grad():
@@ -150,6 +153,8 @@ def test_the_channels_last_aggregation_computes_what_the_default_layout_does(
         monkeypatch.setattr(idispnet, "AGGREGATION_MEMORY_FORMAT", torch.contiguous_format)
         plain = model(left, right).disparity
     model.train(was_training)
+    hook.remove()
+    assert layouts == [True, False]  # the switch reaches the 3D layers
     torch.testing.assert_close(fast, plain, rtol=0, atol=1e-4)
 
 
@@ -297,14 +302,25 @@ def test_the_network_learns_eight_rois() -> None:
     assert losses[0] > 1.0 and min(losses[-10:]) < 0.02 * losses[0] and min(losses[-10:]) < 0.05
 
 
-def test_the_step_benchmark_times_both_formulations_and_restores_the_module() -> None:
+def test_the_step_benchmark_times_both_formulations_and_restores_the_module(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     from types import SimpleNamespace
 
     from disprcnn.bench import idisp_step
 
-    upsample, layout = idispnet.trilinear_upsample, idispnet.AGGREGATION_MEMORY_FORMAT
-    config = SimpleNamespace(config={"idispnet": IDispNetConfig.tiny(), "train_idisp": SimpleNamespace(batch_size=2)})
+    calls = []
+
+    def counted(volume, size):
+        calls.append(size)
+        return trilinear_upsample(volume, size)
+
+    monkeypatch.setattr(idispnet, "trilinear_upsample", counted)
+    layout = idispnet.AGGREGATION_MEMORY_FORMAT
+    tiny_config = IDispNetConfig.tiny()
+    config = SimpleNamespace(config={"idispnet": tiny_config, "train_idisp": SimpleNamespace(batch_size=2)})
     result = idisp_step(config, steps=1, rounds=1, threads=1)
     assert set(result["step_seconds"]) == {"as_built", "reference"} and min(result["step_seconds"].values()) > 0
     assert result["first_step_max_disparity_difference_px"] < 1e-2  # the same network, two formulations
-    assert idispnet.trilinear_upsample is upsample and idispnet.AGGREGATION_MEMORY_FORMAT is layout
+    # only the as-built run's 2 forward passes (a warm-up and one timed step) reached our upsampling
+    assert len(calls) == 2 * tiny_config.hourglasses
+    assert idispnet.trilinear_upsample is counted and idispnet.AGGREGATION_MEMORY_FORMAT is layout
