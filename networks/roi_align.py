@@ -47,7 +47,6 @@ from typing import Literal, Sequence
 
 import numpy as np
 import torch
-from torchvision.ops import roi_align
 
 from kitti.geometry import Boxes2D, Calibration
 
@@ -264,6 +263,10 @@ def crop_pair(
     if int(rois.batch_index.max()) >= b:
         k = int(torch.nonzero(rois.batch_index >= b)[0, 0])
         raise ValueError(f"batch_index of instance {k} is {int(rois.batch_index[k])} but the batch has {b} images")
+    # imported here: training processes (torchrun ranks, passive children) use this module's
+    # jitter only and so start without torchvision, about 3 s sooner on 2 cores
+    from torchvision.ops import roi_align
+
     out = []
     for images, side in ((left_images, "left"), (right_images, "right")):
         boxes = rois.roi_align_boxes(side).to(device=images.device, dtype=images.dtype)

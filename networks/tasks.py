@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
@@ -32,6 +32,7 @@ from torch import nn
 from fileio.atomic import atomic_write_text, atomic_write_with
 from networks.box3d import BOX3D_LOSS_NAMES, Box3DConfig, Box3DNet, box3d_losses
 from networks.cloud_data import CloudSet, canonical_iou, sample_points
+from networks.configs import StereoMaskRCNNConfig
 from networks.contention import ADAPTIVE_ENV, BUSY_CORES, PASSIVE, PolicySwitch, adaptive_wait_enabled, other_cores_now
 from networks.idispnet import INPUT_MULTIPLE, IDispNet, IDispNetConfig, masked_smooth_l1
 from networks.instance_data import (
@@ -41,8 +42,6 @@ from networks.instance_data import (
     random_crop_origin,
 )
 from networks.roi_align import photometric_jitter
-from networks.smrcnn import LOSS_NAMES, StereoMaskRCNN, StereoMaskRCNNConfig
-from networks.smrcnn_data import StereoFrameSet, batch_inputs
 from networks.training import (
     CheckpointError,
     TrainResult,
@@ -51,6 +50,12 @@ from networks.training import (
     fixed_threads,
     train,
 )
+
+if TYPE_CHECKING:
+    from networks.smrcnn_data import StereoFrameSet
+
+# The stereo Mask R-CNN's modules (torchvision's detection parts) are imported where its task needs
+# them, so that the ranks and children of the other trainings start without torchvision.
 
 PAYLOAD = "payload.pt"
 SPEC = "spec.json"
@@ -218,12 +223,17 @@ class StereoDetectionTask:
         self.loss_terms: dict[str, float] = {}
 
     def build_model(self) -> nn.Module:
+        from networks.smrcnn import StereoMaskRCNN
+
         return StereoMaskRCNN(self.config)
 
     def num_samples(self) -> int:
         return len(self.train_set)
 
     def loss(self, model: nn.Module, indices: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        from networks.smrcnn import LOSS_NAMES
+        from networks.smrcnn_data import batch_inputs
+
         device = next(model.parameters()).device
         s = self.train_set
         rank, world, _ = distributed_env()
@@ -316,6 +326,8 @@ def _task_from_payload(payload: dict):
         return Box3DTask(Box3DConfig(**payload["config"]), CloudSet(**payload["train"]), CloudSet(**payload["val"]),
                          payload["flip"])
     if payload["kind"] == "smrcnn":
+        from networks.smrcnn_data import StereoFrameSet
+
         return StereoDetectionTask(StereoMaskRCNNConfig.from_dict(payload["config"]),
                                    StereoFrameSet(**payload["train"]), payload["jitter"], payload["bf16"])
     config = IDispNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()})

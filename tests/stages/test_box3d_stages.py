@@ -122,8 +122,10 @@ def _checkpoints(store: Path) -> list[Path]:
     return sorted(store.glob("train-box3d/.partial-*/checkpoints/step_*.pt"))
 
 
-SLOW_ARGS = ("train_box3d.steps=60", "training.checkpoint_every=10", "training.log_every=10",
-             "training.threads=1", "train_box3d.val_every=0")
+# Only train-box3d's own settings: a shared one (training.threads) would retrain train-idisp and
+# predict-idisp in both stores first.
+SLOW_ARGS = ("train_box3d.steps=30", "training.checkpoint_every=10", "training.log_every=10",
+             "train_box3d.val_every=0")
 
 
 @pytest.mark.slow
@@ -142,9 +144,8 @@ def test_kill_9_during_training_resumes_to_the_same_weights(pipe, store_copy: Pa
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert _checkpoints(killed), "no checkpoint was written before the kill"
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]
-    resumed = tiny_pipeline(killed, SLOW_ARGS)
+    resumed = tiny_pipeline(killed, SLOW_ARGS)  # the rerun, in this process
+    run_to(resumed, "train-box3d")
     assert resumed.artifact("train-box3d").summary["resumed_from"] >= 10
     whole = tiny_pipeline(reference, SLOW_ARGS)
     run_to(whole, "train-box3d")

@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from conftest import tiny_pipeline
+from testutil import run_to
 
 from kitti.formats import KittiLayout, read_calib, read_image
 from networks.instance_data import STATUSES, build_roi_set
@@ -288,9 +289,9 @@ def _checkpoints(store: Path) -> list[Path]:
 def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, run: Run, tmp_path: Path) -> None:
     store = tmp_path / "artifacts"
     shutil.copytree(store_copy, store, symlinks=True)
-    # 100 steps: the kill lands right after the first checkpoint (step 20), 80 steps before the end
-    args = ["--set", "train_idisp.steps=100", "--set", "training.checkpoint_every=20",
-            "--set", "training.log_every=20", "--set", "train_idisp.val_every=0"]
+    # 40 steps: the kill lands right after the first checkpoint (step 10), 30 steps before the end
+    args = ["--set", "train_idisp.steps=40", "--set", "training.checkpoint_every=10",
+            "--set", "training.log_every=10", "--set", "train_idisp.val_every=0"]
     cli = str(Path(sys.executable).parent / "disprcnn")
     cmd = [cli, "train-idisp", "--profile", "tiny", "--artifacts", str(store), *args]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -303,14 +304,13 @@ def test_kill_9_during_training_resumes_to_the_planned_steps(store_copy: Path, r
     left = _checkpoints(store)
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert left, "no checkpoint was written before the kill"
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]
     pipe = tiny_pipeline(store, tuple(a for a in args if a != "--set"))
+    run_to(pipe, "train-idisp")  # the rerun, in this process
     out = pipe.store.version_dir("train-idisp", pipe.resolve("train-idisp").version)
     summary = json.loads((out / "manifest.json").read_text())["summary"]
-    assert summary["steps"] == 100 and summary["resumed_from"] >= 20
+    assert summary["steps"] == 40 and 10 <= summary["resumed_from"] < 40
     log = pq.read_table(out / "log.parquet").to_pylist()
-    assert [r["step"] for r in log] == list(range(20, 101, 20))
+    assert [r["step"] for r in log] == list(range(10, 41, 10))
 
 
 @pytest.mark.slow

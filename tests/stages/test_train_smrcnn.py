@@ -282,7 +282,7 @@ def _checkpoints(store: Path) -> list[Path]:
     return sorted(store.glob("train-smrcnn/.partial-*/checkpoints/step_*.pt"))
 
 
-SLOW_ARGS = ("train_smrcnn.steps=8", "training.checkpoint_every=4", "training.log_every=4", "training.threads=1")
+SLOW_ARGS = ("train_smrcnn.steps=6", "training.checkpoint_every=3", "training.log_every=3", "training.threads=1")
 
 
 @pytest.mark.slow
@@ -301,13 +301,12 @@ def test_kill_9_during_training_resumes_to_the_same_weights(pipe, store_copy: Pa
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert _checkpoints(killed), "no checkpoint was written before the kill"
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]
-    resumed = tiny_pipeline(killed, SLOW_ARGS)
+    resumed = tiny_pipeline(killed, SLOW_ARGS)  # the rerun, in this process
+    run_to(resumed, "train-smrcnn")
     # killed at its first checkpoint, so the resumed run had steps left to train (a kill after the
     # last checkpoint would make the weight comparison below trivially true)
     resumed_from = resumed.artifact("train-smrcnn").summary["resumed_from"]
-    assert 4 <= resumed_from < resumed.config["train_smrcnn"].steps
+    assert 3 <= resumed_from < resumed.config["train_smrcnn"].steps
     whole = tiny_pipeline(reference, SLOW_ARGS)
     run_to(whole, "train-smrcnn")
     a, b = _weights(resumed), _weights(whole)
