@@ -123,6 +123,30 @@ def instance_bias(pred: np.ndarray, gt: np.ndarray, instances: np.ndarray,
     return {"id": uniq, "bias": bias, "gt_median": medians, "pixels": counts}
 
 
+def own_detection_pixels(instances: np.ndarray, detections: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of each reference instance (id > 0) that lie in the mask of its own
+    detection, the detection (id > 0) sharing the most pixels with it (ties: the lowest id).
+
+    A detected map gives a car's pixels inside a neighbour's mask that neighbour's disparity; those
+    pixels measure the mask, not the disparity, so a per-car bias of detected RoIs reads only these.
+    """
+    inst = np.asarray(instances).astype(np.int64)
+    det = np.asarray(detections).astype(np.int64)
+    if inst.shape != det.shape:
+        raise ValueError(f"instances {inst.shape} and detections {det.shape} differ in size")
+    both = (inst > 0) & (det > 0)
+    pairs, counts = np.unique(np.stack([inst[both], det[both]], axis=1), axis=0, return_counts=True)
+    if not len(pairs):
+        return np.zeros(inst.shape, bool)
+    # per instance the pair with the most pixels; lexsort keeps the lowest detection id among ties
+    order = np.lexsort((pairs[:, 1], -counts, pairs[:, 0]))
+    pairs = pairs[order]
+    first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
+    own = np.zeros(int(inst.max()) + 1, np.int64)
+    own[pairs[first, 0]] = pairs[first, 1]
+    return both & (det == own[inst])
+
+
 def mask_iou(pred_instances: np.ndarray, gt_instances: np.ndarray, match: str = "overlap") -> dict[int, float]:
     """IoU of each GT instance (id > 0) with its predicted mask, ``{gt_id: iou}``.
 

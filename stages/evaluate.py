@@ -42,7 +42,7 @@ from fileio.arrays import write_table
 from fileio.atomic import atomic_write_text
 from kitti import evaluation as kitti_eval
 from kitti.detection3d import box_errors, match_3d
-from kitti.disparity_metrics import DisparityAccumulator, instance_bias
+from kitti.disparity_metrics import DisparityAccumulator, instance_bias, own_detection_pixels
 from kitti.formats import KittiLayout, read_calib, read_label, read_velodyne
 from kitti.geometry import Boxes3D, lidar_disparity
 from pipeline.catalog import Artifact, Output
@@ -62,7 +62,9 @@ from viz.previews import bias_vs_depth, precision_recall, stack_pngs
 # 6: the precision-recall legend moved under the axes (it hid the curves).
 # 7: the Pseudo-LiDAR (full-frame network) row and its claim.
 # 8: the Ours (vob) row (evaluate.vob_row) and its claim.
-CODE_VERSION = 9  # 9: a colour of its own for each of up to seven precision-recall curves
+# 11: detected RoIs' per-car bias on each car's own detection; 10: the per-car bias table's spread
+# and share off by > 1 px; 9: a colour of its own for each of up to seven precision-recall curves
+CODE_VERSION = 11
 
 
 @dataclass(frozen=True)
@@ -153,13 +155,21 @@ def _disparity_table(ctx: StageContext, frames: list[dict]) -> tuple[list[dict],
                    "idispnet": idisp["disparity"].astype(np.float64),
                    "fullframe_net": load_disparity(ctx.inputs["predict-fullframe"], image_id)}
         detected = ctx.inputs["predict-idisp-detected"]
-        detected_map = (detected.npz("predictions", image_id)["disparity"].astype(np.float64)
-                        if detected.path("predictions", image_id).exists() else np.zeros_like(pgt))
+        if detected.path("predictions", image_id).exists():
+            detected_npz = detected.npz("predictions", image_id)
+            detected_map = detected_npz["disparity"].astype(np.float64)
+            detected_inst = detected_npz["instance"].astype(np.int64)
+        else:
+            detected_map, detected_inst = np.zeros_like(pgt), np.zeros(pgt.shape, np.int64)
         bias_ref = "exact" if "exact" in refs else "lidar" if "lidar" in refs else None
         if bias_ref:
+            bias_masks = masks if bias_ref == "exact" else pinst
             for name in BIAS_METHODS:
-                pred = detected_map if name == "idispnet_detected" else methods[name]
-                b = instance_bias(pred, refs[bias_ref], masks if bias_ref == "exact" else pinst)
+                if name == "idispnet_detected":  # each car on its own detection's pixels
+                    b = instance_bias(detected_map, refs[bias_ref], bias_masks,
+                                      valid_pred=own_detection_pixels(bias_masks, detected_inst))
+                else:
+                    b = instance_bias(methods[name], refs[bias_ref], bias_masks)
                 cars.extend({"image_id": image_id, "car": int(i), "method": name, "reference": bias_ref,
                              "bias": float(v), "disparity": float(g), "depth": float(fb / g), "pixels": int(n)}
                             for i, v, g, n in zip(b["id"], b["bias"], b["gt_median"], b["pixels"]))
@@ -189,7 +199,9 @@ DEPTH_BINS = (0.0, 10.0, 20.0, 30.0, 40.0, float("inf"))
 
 
 def bias_by_depth(cars: list[dict]) -> list[dict]:
-    """Per method and depth bin: the cars, their median signed bias and median |bias| (px), and the
+    """Per method and depth bin: the cars, their median signed bias and median |bias| (px), the
+    bias's spread (median |b - median b|, px: the part of it a 3D detector trained on these clouds
+    cannot learn away, as it can a shared offset), the share of cars off by more than 1 px, and the
     median depth error the bias alone makes (m: |Z - f*B / (d + b)| at the car's disparity d)."""
     rows = []
     for method in dict.fromkeys(c["method"] for c in cars):
@@ -205,6 +217,8 @@ def bias_by_depth(cars: list[dict]) -> list[dict]:
             rows.append({"method": method, "reference": sel[0]["reference"],
                          "depth": f"{lo:g}-{hi:g} m" if np.isfinite(hi) else f">= {lo:g} m", "cars": len(sel),
                          "median_bias": float(np.median(bias)), "median_abs_bias": float(np.median(np.abs(bias))),
+                         "bias_spread": float(np.median(np.abs(bias - np.median(bias)))),
+                         "share_over_1px": float(np.mean(np.abs(bias) > 1.0)),
                          "median_depth_error": float(np.median(np.abs(depth - depth * d / shifted)))})
     return rows
 
@@ -405,8 +419,8 @@ DISPARITY_COLUMNS = [("method", "method", ""), ("reference", "reference", ""), (
 TABLE3_COLUMNS = [DISPARITY_COLUMNS[1], DISPARITY_COLUMNS[0], *DISPARITY_COLUMNS[3:]]
 BIAS_COLUMNS = [("method", "method", ""), ("reference", "reference", ""), ("depth", "depth", ""),
                 ("cars", "cars", "d"), ("median_bias", "median bias (px)", "+.3f"),
-                ("median_abs_bias", "median abs bias (px)", ".3f"),
-                ("median_depth_error", "depth error (m)", ".3f")]
+                ("median_abs_bias", "median abs bias (px)", ".3f"), ("bias_spread", "spread (px)", ".3f"),
+                ("share_over_1px", "off > 1 px", ".1%"), ("median_depth_error", "depth error (m)", ".3f")]
 CAR_BIAS_SCHEMA = pa.schema([("image_id", pa.string()), ("car", pa.int64()), ("method", pa.string()),
                              ("reference", pa.string()), ("bias", pa.float64()), ("disparity", pa.float64()),
                              ("depth", pa.float64()), ("pixels", pa.int64())])
@@ -456,9 +470,12 @@ def _run(ctx: StageContext) -> dict:
           "## Per-car disparity bias against depth", "",
           "Each reference car's signed mean error (method - reference) over its pixels the method covers; "
           "at AP_3d 0.7 a car's bias, not its per-pixel noise, decides the box (0.1 px is about 0.1 m at "
-          "20 m). `idispnet`: on the pseudo-GT RoIs; `idispnet_detected`: on predict-2d's RoIs and masks; "
-          "the full-frame maps on the same car pixels. Depth error: what the bias alone does to a car at "
-          "its disparity.", "",
+          "20 m). `idispnet`: on the pseudo-GT RoIs; `idispnet_detected`: on predict-2d's RoIs and masks, "
+          "each car on the pixels of its own detection (the one whose mask covers most of it: a car's "
+          "pixels in a neighbour's mask measure that mask); the full-frame maps on every car pixel they cover. Spread: the median distance of a car's bias from "
+          "its bin's median, what a 3D detector trained on the method's clouds cannot learn away (a bias "
+          "shared by every car it can); off > 1 px: the share of cars whose |bias| exceeds 1 px. Depth "
+          "error: what the bias alone does to a car at its disparity.", "",
           _markdown_table(bias_by_depth(cars), BIAS_COLUMNS), "",
           "## Table 4: inference runtime per frame", "",
           "The chain `disprcnn infer` runs, as the DAG's stages timed it on this machine (CPU, the stages' "

@@ -6,7 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from kitti.disparity_metrics import DisparityAccumulator, disparity_errors, instance_bias, mask_iou, mean_mask_iou
+from kitti.disparity_metrics import (
+    DisparityAccumulator,
+    disparity_errors,
+    instance_bias,
+    mask_iou,
+    mean_mask_iou,
+    own_detection_pixels,
+)
 
 # Three cars: 1 (gt 10 px), 2 (gt 80 px, one pixel without GT), 3 (no valid prediction at all).
 INSTANCES = np.array([
@@ -136,3 +143,27 @@ def test_instance_bias_against_a_loop_over_instances() -> None:
     np.testing.assert_array_equal(out["id"], ids)
     empty = instance_bias(np.zeros_like(gt), gt, inst)
     assert all(len(v) == 0 for v in empty.values())
+
+
+def test_own_detection_pixels_against_a_loop_over_instances() -> None:
+    """Each instance keeps the pixels of the detection sharing most pixels with it (ties: the lowest
+    id), against a per-instance loop on random maps; instance 0 and detection 0 are nothing."""
+    rng = np.random.default_rng(7)
+    inst = rng.integers(0, 6, (40, 50))
+    det = rng.integers(0, 5, (40, 50))
+    det[:8] = np.where(inst[:8] == 5, 4, det[:8])  # instance 5's own detection: 4, by a margin
+    own = own_detection_pixels(inst, det)
+    expected = np.zeros(inst.shape, bool)
+    for i in range(1, 6):
+        counts = [((inst == i) & (det == d)).sum() for d in range(1, 5)]
+        if max(counts):
+            expected |= (inst == i) & (det == 1 + int(np.argmax(counts)))
+    np.testing.assert_array_equal(own, expected)
+    assert own[inst == 5].sum() == ((inst == 5) & (det == 4)).sum()
+    # a tie between detections 2 and 3 goes to 2; no detection, no pixel
+    tie_inst = np.array([[1, 1, 1, 1, 0]])
+    tie_det = np.array([[3, 2, 2, 3, 2]])
+    np.testing.assert_array_equal(own_detection_pixels(tie_inst, tie_det), [[False, True, True, False, False]])
+    assert not own_detection_pixels(tie_inst, np.zeros_like(tie_det)).any()
+    with pytest.raises(ValueError, match="differ in size"):
+        own_detection_pixels(tie_inst, tie_det[:, :3])

@@ -274,19 +274,24 @@ def test_table_4_has_no_whole_when_a_part_recorded_no_time() -> None:
 
 
 def test_bias_by_depth_against_hand_computed_bins() -> None:
-    """Two cars at 12 m and 18 m (f*B = 360: disparities 30 and 20) and one at 45 m: the bins hold
-    them, with their median signed and absolute bias and the depth error Z - f*B / (d + b)."""
+    """Two cars at 12 m and 18 m (f*B = 360: disparities 30 and 20), three at 40-60 m: the bins hold
+    them, with their median signed and absolute bias, the spread about the median, the share off by
+    more than 1 px and the depth error Z - f*B / (d + b)."""
     from stages.evaluate import bias_by_depth
 
     cars = [{"method": "m", "reference": "exact", "bias": b, "disparity": 360.0 / z, "depth": z}
-            for b, z in ((0.3, 12.0), (-0.5, 18.0), (0.1, 45.0))]
+            for b, z in ((0.3, 12.0), (-0.5, 18.0), (0.1, 45.0), (-1.5, 50.0), (0.2, 60.0))]
     rows = {r["depth"]: r for r in bias_by_depth(cars)}
     assert set(rows) == {"10-20 m", ">= 40 m"}
-    near = rows["10-20 m"]
+    near, far = rows["10-20 m"], rows[">= 40 m"]
     assert near["cars"] == 2 and near["median_bias"] == pytest.approx(-0.1) and near["median_abs_bias"] == pytest.approx(0.4)
+    assert near["bias_spread"] == pytest.approx(0.4) and near["share_over_1px"] == 0.0  # |0.3 + 0.1|, |-0.5 + 0.1|
     errors = [abs(12.0 - 360.0 / 30.3), abs(18.0 - 360.0 / 19.5)]
     assert near["median_depth_error"] == pytest.approx(np.median(errors))
-    assert rows[">= 40 m"]["median_depth_error"] == pytest.approx(abs(45.0 - 360.0 / (8.0 + 0.1)))
+    # far: median 0.1; distances 0, 1.6, 0.1 -> 0.1; one car of three beyond 1 px
+    assert far["cars"] == 3 and far["bias_spread"] == pytest.approx(0.1) and far["share_over_1px"] == pytest.approx(1 / 3)
+    assert far["median_depth_error"] == pytest.approx(np.median(
+        [abs(z - 360.0 / (360.0 / z + b)) for b, z in ((0.1, 45.0), (-1.5, 50.0), (0.2, 60.0))]))
 
 
 def test_every_precision_recall_curve_has_a_colour_of_its_own(tmp_path: Path) -> None:
