@@ -472,10 +472,11 @@ def _run(ctx: StageContext) -> dict:
           "at AP_3d 0.7 a car's bias, not its per-pixel noise, decides the box (0.1 px is about 0.1 m at "
           "20 m). `idispnet`: on the pseudo-GT RoIs; `idispnet_detected`: on predict-2d's RoIs and masks, "
           "each car on the pixels of its own detection (the one whose mask covers most of it: a car's "
-          "pixels in a neighbour's mask measure that mask); the full-frame maps on every car pixel they cover. Spread: the median distance of a car's bias from "
-          "its bin's median, what a 3D detector trained on the method's clouds cannot learn away (a bias "
-          "shared by every car it can); off > 1 px: the share of cars whose |bias| exceeds 1 px. Depth "
-          "error: what the bias alone does to a car at its disparity.", "",
+          "pixels in a neighbour's mask measure that mask); the full-frame maps on every car pixel they "
+          "cover. Spread: the median distance of a car's bias from its bin's median, what a 3D detector "
+          "trained on the method's clouds cannot learn away (a bias shared by every car it can); off > 1 "
+          "px: the share of cars whose |bias| exceeds 1 px. Depth error: what the bias alone does to a car "
+          "at its disparity.", "",
           _markdown_table(bias_by_depth(cars), BIAS_COLUMNS), "",
           "## Table 4: inference runtime per frame", "",
           "The chain `disprcnn infer` runs, as the DAG's stages timed it on this machine (CPU, the stages' "

@@ -66,3 +66,45 @@ def test_the_checker_sees_a_violation(tmp_path: Path) -> None:
     bad = tmp_path / "m.py"
     bad.write_text("from stages.fit_shapes import STAGE\n\ndef f():\n    import kitti.formats\n")
     assert _imports(bad) == [("stages.fit_shapes.STAGE", True), ("kitti.formats", False)]
+
+
+def _module_level_closure(module: str) -> tuple[set[str], set[str]]:
+    """(project modules, other top-level packages) that importing ``module`` runs: its module-level
+    imports, followed through the project's modules (and their packages' ``__init__``)."""
+    seen, others, todo = set(), set(), [module]
+    while todo:
+        name = todo.pop()
+        parts = name.split(".")
+        # "pkg.mod.Symbol" names a module "pkg.mod"; take the longest prefix that is a file
+        for k in range(len(parts), 0, -1):
+            path = ROOT.joinpath(*parts[:k]).with_suffix(".py")
+            if path.is_file():
+                break
+        else:
+            continue
+        mod = ".".join(parts[:k])
+        if mod in seen:
+            continue
+        seen.add(mod)
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in tree.body:
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [f"{node.module}.{a.name}" for a in node.names]
+            else:
+                continue
+            for n in names:
+                (todo.append(n) if n.split(".")[0] in ALLOWED else others.add(n.split(".")[0]))
+    return seen, others
+
+
+def test_training_ranks_start_without_torchvision() -> None:
+    """A torchrun rank or passive child runs ``python -m networks.tasks``: importing it must not
+    import torchvision at module level (about 3 s of each start on 2 cores, torch._dynamo through
+    torchvision.ops); the stereo detector's modules are imported where its task needs them."""
+    modules, others = _module_level_closure("networks.tasks")
+    assert {"networks.tasks", "networks.idispnet", "networks.roi_align", "networks.box3d"} <= modules
+    assert "torch" in others and "torchvision" not in others, sorted(m for m in modules)
+    # the checker sees torchvision where it is imported at module level
+    assert "torchvision" in _module_level_closure("networks.smrcnn")[1]
