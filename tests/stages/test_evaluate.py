@@ -61,8 +61,9 @@ def test_tables_match_an_independent_recomputation(evaluated) -> None:
 
 def test_detected_roi_disparity_and_per_car_bias_recomputed_by_loops(evaluated) -> None:
     """iDispNet on detected RoIs has its full-frame reading, and each car's signed bias (method -
-    exact over the car's pixels the method covers) is a plain loop's mean; the report tabulates it
-    by depth and the page inlines its plot."""
+    exact over the car's pixels the method covers; detected RoIs: those in its own detection, the
+    one covering most of the car) is a plain loop's mean; the report tabulates it by depth and the
+    page inlines its plot."""
     from kitti.formats import KittiLayout, read_calib, read_label, read_png_uint16
 
     pipe, out = evaluated
@@ -78,12 +79,17 @@ def test_detected_roi_disparity_and_per_car_bias_recomputed_by_loops(evaluated) 
         gt = np.load(root / "training" / "disparity_gt_2" / f"{image_id}.npz")["disparity"]
         inst = read_png_uint16(root / "training" / "instance_gt_2" / f"{image_id}.png")
         fb = read_calib(layout.calib(image_id)).fu * read_calib(layout.calib(image_id)).baseline
-        maps = {"idispnet_detected": detected.npz("predictions", image_id)["disparity"],
+        predicted = detected.npz("predictions", image_id)
+        maps = {"idispnet_detected": predicted["disparity"],
                 "sgbm": load_disparity(pipe.artifact("init-disparity"), image_id)}
         mine = {(c["method"], c["car"]): c for c in cars if c["image_id"] == image_id}
         for line, rec in enumerate(read_label(layout.label_2(image_id)), start=1):
             for method, pred in maps.items():
                 sel = (inst == line) & (gt > 0) & (pred > 0)
+                if method == "idispnet_detected":
+                    ids, counts = np.unique(predicted["instance"][(inst == line) & (predicted["instance"] > 0)],
+                                            return_counts=True)
+                    sel &= predicted["instance"] == (ids[np.argmax(counts)] if len(ids) else -1)
                 if rec.type != "Car" or not sel.any():
                     assert (method, line) not in mine
                     continue
