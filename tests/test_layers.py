@@ -75,9 +75,11 @@ def _module_level_closure(module: str) -> tuple[set[str], set[str]]:
     while todo:
         name = todo.pop()
         parts = name.split(".")
-        # "pkg.mod.Symbol" names a module "pkg.mod"; take the longest prefix that is a file
+        # "pkg.mod.Symbol" names the module "pkg.mod": the longest prefix that is a module or a package
         for k in range(len(parts), 0, -1):
             path = ROOT.joinpath(*parts[:k]).with_suffix(".py")
+            if not path.is_file():
+                path = ROOT.joinpath(*parts[:k], "__init__.py")
             if path.is_file():
                 break
         else:
@@ -86,6 +88,7 @@ def _module_level_closure(module: str) -> tuple[set[str], set[str]]:
         if mod in seen:
             continue
         seen.add(mod)
+        todo.extend(".".join(parts[:j]) for j in range(1, k))  # importing pkg.mod runs pkg/__init__ first
         tree = ast.parse(path.read_text(), filename=str(path))
         for node in tree.body:
             if isinstance(node, ast.Import):
