@@ -123,9 +123,27 @@ def instance_bias(pred: np.ndarray, gt: np.ndarray, instances: np.ndarray,
     return {"id": uniq, "bias": bias, "gt_median": medians, "pixels": counts}
 
 
+def _overlaps(gt: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joint histogram of (gt id, pred id) over the pixels where both are > 0: ``(pairs (2, K),
+    counts (K,))``, pairs sorted by gt id, then pred id."""
+    both = (gt > 0) & (pred > 0)
+    return np.unique(np.stack([gt[both], pred[both]]), axis=1, return_counts=True)
+
+
+def overlap_matches(gt_instances: np.ndarray, pred_instances: np.ndarray) -> dict[int, tuple[int, int]]:
+    """Each GT instance's (id > 0) predicted id (> 0) sharing the most pixels with it (ties: the
+    lowest id), with that pixel count: ``{gt_id: (pred_id, shared)}``; GT instances without any
+    overlapping prediction are absent. Several GT instances may pick one prediction."""
+    pairs, counts = _overlaps(np.asarray(gt_instances).astype(np.int64), np.asarray(pred_instances).astype(np.int64))
+    order = np.lexsort((pairs[1], -counts, pairs[0]))  # per gt id: most pixels first, then the lowest pred id
+    pairs, counts = pairs[:, order], counts[order]
+    first = np.r_[True, pairs[0, 1:] != pairs[0, :-1]] if counts.size else np.zeros(0, bool)
+    return {int(g): (int(d), int(n)) for g, d, n in zip(pairs[0][first], pairs[1][first], counts[first])}
+
+
 def own_detection_pixels(instances: np.ndarray, detections: np.ndarray) -> np.ndarray:
     """(H, W) bool: the pixels of each reference instance (id > 0) that lie in the mask of its own
-    detection, the detection (id > 0) sharing the most pixels with it (ties: the lowest id).
+    detection, the one :func:`overlap_matches` gives it.
 
     A detected map gives a car's pixels inside a neighbour's mask that neighbour's disparity; those
     pixels measure the mask, not the disparity, so a per-car bias of detected RoIs reads only these.
@@ -134,26 +152,20 @@ def own_detection_pixels(instances: np.ndarray, detections: np.ndarray) -> np.nd
     det = np.asarray(detections).astype(np.int64)
     if inst.shape != det.shape:
         raise ValueError(f"instances {inst.shape} and detections {det.shape} differ in size")
-    both = (inst > 0) & (det > 0)
-    pairs, counts = np.unique(np.stack([inst[both], det[both]], axis=1), axis=0, return_counts=True)
-    if not len(pairs):
-        return np.zeros(inst.shape, bool)
-    # per instance the pair with the most pixels; lexsort keeps the lowest detection id among ties
-    order = np.lexsort((pairs[:, 1], -counts, pairs[:, 0]))
-    pairs = pairs[order]
-    first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
-    own = np.zeros(int(inst.max()) + 1, np.int64)
-    own[pairs[first, 0]] = pairs[first, 1]
-    return both & (det == own[inst])
+    own = np.zeros(int(inst.max(initial=0)) + 1, np.int64)
+    for gid, (did, _) in overlap_matches(inst, det).items():
+        own[gid] = did
+    return (inst > 0) & (det > 0) & (det == own[inst])
 
 
 def mask_iou(pred_instances: np.ndarray, gt_instances: np.ndarray, match: str = "overlap") -> dict[int, float]:
     """IoU of each GT instance (id > 0) with its predicted mask, ``{gt_id: iou}``.
 
     ``match="overlap"``: the predicted id (> 0) sharing the most pixels with the GT instance (ties:
-    the lowest id), as for detector output whose ids mean nothing; several GT instances may pick one
-    prediction. ``match="id"``: the predicted mask with the same id, for maps whose ids are the label
-    lines (pseudo-GT renders do this). A GT instance with no overlapping prediction scores 0.
+    the lowest id, :func:`overlap_matches`), as for detector output whose ids mean nothing; several
+    GT instances may pick one prediction. ``match="id"``: the predicted mask with the same id, for
+    maps whose ids are the label lines (pseudo-GT renders do this). A GT instance with no
+    overlapping prediction scores 0.
     """
     pred = np.asarray(pred_instances).astype(np.int64)
     gt = np.asarray(gt_instances).astype(np.int64)
@@ -164,22 +176,19 @@ def mask_iou(pred_instances: np.ndarray, gt_instances: np.ndarray, match: str = 
     gt_ids, gt_area = np.unique(gt[gt > 0], return_counts=True)
     pred_ids, pred_area = np.unique(pred[pred > 0], return_counts=True)
     pred_area_of = dict(zip(pred_ids.tolist(), pred_area.tolist()))
-    both = (gt > 0) & (pred > 0)
-    # Joint histogram of (gt id, pred id) over overlapping pixels.
-    pairs, inter = np.unique(np.stack([gt[both], pred[both]]), axis=1, return_counts=True)
+    if match == "overlap":
+        chosen = overlap_matches(gt, pred)
+    else:
+        pairs, counts = _overlaps(gt, pred)
+        same = pairs[0] == pairs[1]
+        chosen = {int(g): (int(g), int(n)) for g, n in zip(pairs[0][same], counts[same])}
     out: dict[int, float] = {}
     for gid, area in zip(gt_ids.tolist(), gt_area.tolist()):
-        sel = pairs[0] == gid
-        cand, cand_inter = pairs[1][sel], inter[sel]
-        if match == "id":
-            hit = cand == gid
-            cand, cand_inter = cand[hit], cand_inter[hit]
-        if cand.size == 0:
+        if gid not in chosen:
             out[gid] = 0.0
             continue
-        best = int(np.argmax(cand_inter))  # pairs are sorted, so the first maximum is the lowest id
-        i = int(cand_inter[best])
-        out[gid] = i / (area + pred_area_of[int(cand[best])] - i)
+        pid, i = chosen[gid]
+        out[gid] = i / (area + pred_area_of[pid] - i)
     return out
 
 

@@ -32,8 +32,9 @@ def _modules() -> list[Path]:
     return sorted(p for pkg in ALLOWED for p in (ROOT / pkg).rglob("*.py"))
 
 
-def _imports(path: Path) -> list[tuple[str, bool]]:
-    """(imported module, at module level) for every project import in ``path``."""
+def _imports(path: Path, project_only: bool = True) -> list[tuple[str, bool]]:
+    """(imported module, at module level) for every project import in ``path`` (every import with
+    ``project_only=False``)."""
     tree = ast.parse(path.read_text(), filename=str(path))
     top = {id(node) for node in tree.body}
     found = []
@@ -43,7 +44,7 @@ def _imports(path: Path) -> list[tuple[str, bool]]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names = [f"{node.module}.{a.name}" for a in node.names]
             found += [(n, id(node) in top) for n in names]
-    return [(name, level) for name, level in found if name.split(".")[0] in ALLOWED]
+    return [(name, level) for name, level in found if not project_only or name.split(".")[0] in ALLOWED]
 
 
 @pytest.mark.parametrize("path", _modules(), ids=lambda p: p.relative_to(ROOT).as_posix())
@@ -89,16 +90,13 @@ def _module_level_closure(module: str) -> tuple[set[str], set[str]]:
             continue
         seen.add(mod)
         todo.extend(".".join(parts[:j]) for j in range(1, k))  # importing pkg.mod runs pkg/__init__ first
-        tree = ast.parse(path.read_text(), filename=str(path))
-        for node in tree.body:
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [f"{node.module}.{a.name}" for a in node.names]
-            else:
+        for n, at_module_level in _imports(path, project_only=False):
+            if not at_module_level:
                 continue
-            for n in names:
-                (todo.append(n) if n.split(".")[0] in ALLOWED else others.add(n.split(".")[0]))
+            if n.split(".")[0] in ALLOWED:
+                todo.append(n)
+            else:
+                others.add(n.split(".")[0])
     return seen, others
 
 
@@ -108,6 +106,6 @@ def test_training_ranks_start_without_torchvision() -> None:
     torchvision.ops); the stereo detector's modules are imported where its task needs them."""
     modules, others = _module_level_closure("networks.tasks")
     assert {"networks.tasks", "networks.idispnet", "networks.roi_align", "networks.box3d"} <= modules
-    assert "torch" in others and "torchvision" not in others, sorted(m for m in modules)
+    assert "torch" in others and "torchvision" not in others, sorted(modules)
     # the checker sees torchvision where it is imported at module level
     assert "torchvision" in _module_level_closure("networks.smrcnn")[1]

@@ -146,7 +146,8 @@ def test_kill_9_during_training_resumes_to_the_same_weights(pipe, store_copy: Pa
     assert _checkpoints(killed), "no checkpoint was written before the kill"
     resumed = tiny_pipeline(killed, SLOW_ARGS)  # the rerun, in this process
     run_to(resumed, "train-box3d")
-    assert resumed.artifact("train-box3d").summary["resumed_from"] >= 10
+    # killed at its first checkpoint, so the rerun had steps left (else the comparison is trivial)
+    assert 10 <= resumed.artifact("train-box3d").summary["resumed_from"] < resumed.config["train_box3d"].steps
     whole = tiny_pipeline(reference, SLOW_ARGS)
     run_to(whole, "train-box3d")
 
