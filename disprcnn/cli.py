@@ -10,10 +10,12 @@ from typing import Any
 import click
 import numpy as np
 
+from fileio.atomic import atomic_write_text
 from kitti.formats import KittiFormatError
 from networks.configs import CheckpointError
 from pipeline.catalog import ArtifactError
 from pipeline.config import ConfigError, load_config
+from pipeline.machine import machine
 from pipeline.runner import OptionError, Pipeline, RunOptions, parse_shard, run_standalone
 from pipeline.store import LockedError, Store
 
@@ -357,8 +359,9 @@ def bench_cmd(name: str, profile: str, overrides: tuple[str, ...], artifacts: Pa
     out = out or root / "bench" / bench_file_name(name, profile, tail)
     if overrides:
         result = {**result, "overrides": list(overrides)}
+    result = {**result, "machine": machine()}
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out, json.dumps(result, indent=2) + "\n")
     click.echo(json.dumps(result, indent=2))
     click.echo(f"written to {out}")
 

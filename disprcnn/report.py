@@ -1,7 +1,7 @@
 """``disprcnn report``: the measured results, written from the manifests so no figure is typed by hand.
 
 For a profile, every stage's version (the ones the profile resolves to, where published), its wall
-time, items and summary metrics, the evaluation's tables as the evaluate stage wrote them, and every
+time and the machine it ran on, items and summary metrics, the evaluation's tables as the evaluate stage wrote them, and every
 benchmark result under ``<store>/bench/``. Rerun it after a run and the figures follow the code.
 """
 from __future__ import annotations
@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from pipeline.machine import machine_label
 from pipeline.runner import Pipeline
 
 
@@ -53,24 +54,31 @@ def build_report(pipe: Pipeline, overrides: tuple[str, ...] = ()) -> str:
              f"(store `{pipe.store.root.name}/`); rerun it to refresh. Machine-dependent figures (seconds) "
              "are those of the machine that ran the stages.", "", "## Stages", ""]
     rows, published = [], []
+    machines: dict[str, str] = {}  # label -> its key in the table, in order of first appearance
     for name in pipe.order:
         version = pipe.resolve(name).version
         if not pipe.store.is_complete(name, version):
             rows.append({"stage": name, "version": version, "status": "not run", "created": "", "wall (s)": "",
-                         "items": ""})
+                         "machine": "", "items": ""})
             continue
         art = pipe.artifact(name)
         m = art.manifest
         items = m.get("items") or {}
+        label = machine_label(m.get("machine"))
+        key = machines.setdefault(label, _machine_key(len(machines)))
         rows.append({"stage": name, "version": version, "status": m.get("status", "?"),
                      "created": m.get("created", ""), "wall (s)": round(float(m.get("wall_seconds", 0.0)), 1),
+                     "machine": key,
                      "items": ", ".join(f"{v} {k}" for k, v in sorted((items.get("by_status") or {}).items()))})
         published.append(art)
     if published:  # what a fresh run of these versions costs, one stage after another
         total = sum(float(a.manifest.get("wall_seconds", 0.0)) for a in published)
         rows.append({"stage": f"total ({len(published)} stages)", "version": "", "status": "", "created": "",
-                     "wall (s)": f"{total:.0f} ({total / 60:.1f} min)", "items": ""})
+                     "wall (s)": f"{total:.0f} ({total / 60:.1f} min)", "machine": "", "items": ""})
     lines += _table(rows) + [""]
+    if machines:
+        lines += ["Machines (the stages' wall times are comparable only on one machine):", ""]
+        lines += [f"- {key}: {label}" for label, key in machines.items()] + [""]
     for art in published:
         summary = art.summary
         if not summary:
@@ -90,9 +98,14 @@ def build_report(pipe: Pipeline, overrides: tuple[str, ...] = ()) -> str:
         lines += ["## Benchmarks", "", "`make bench` results of this profile (`disprcnn bench NAME`).", ""]
         for path in bench:
             result = json.loads(path.read_text())
-            lines += [f"### {path.stem}", ""]
+            lines += [f"### {path.stem}", "", f"Machine: {machine_label(result.pop('machine', None))}.", ""]
             lines += _table([{"metric": k, "value": v} for k, v in _flat(result)][:60]) + [""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _machine_key(index: int) -> str:
+    """A, B, ..., Z, then M27, M28, ..."""
+    return chr(ord("A") + index) if index < 26 else f"M{index + 1}"
 
 
 def write_report(pipe: Pipeline, out: Path, overrides: tuple[str, ...] = ()) -> Path:

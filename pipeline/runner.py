@@ -25,6 +25,7 @@ from tqdm import tqdm
 from fileio.atomic import atomic_write_text
 from pipeline.catalog import Artifact, ArtifactError
 from pipeline.config import Config, params_to_dict
+from pipeline.machine import machine
 from pipeline.stage import Stage, StageContext, check_dag, unversioned_removed
 from pipeline.store import (
     CHUNKS_DIR,
@@ -492,6 +493,7 @@ class Pipeline:
             "created": now_iso(),
             "wall_seconds": round(wall, 3),
             "work_seconds": round(work, 3),
+            "machine": machine(),
             "items": items,
             "chunk_size": self.chunk_size(res.stage) if res.stage.per_item else None,
             "summary": summary,

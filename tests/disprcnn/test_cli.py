@@ -151,6 +151,7 @@ def test_bench_results_with_overrides_get_their_own_file(tmp_path: Path) -> None
     import json
 
     from disprcnn.cli import bench_file_name
+    from pipeline.machine import machine
 
     assert bench_file_name("shape-solver", "demo") == "shape-solver-demo.json"
     assert (bench_file_name("real-pseudo-gt", "paper", ("fit_shapes.box_normalise=true", "cad.dir=/a b"))
@@ -162,6 +163,7 @@ def test_bench_results_with_overrides_get_their_own_file(tmp_path: Path) -> None
     plain = json.loads((tmp_path / "bench" / "field-sampling-tiny.json").read_text())
     other = json.loads((tmp_path / "bench" / "field-sampling-tiny-shape_basis.voxel_size=0.1.json").read_text())
     assert "overrides" not in plain and other["overrides"] == ["shape_basis.voxel_size=0.1"]
+    assert plain["machine"] == other["machine"] == machine()
 
 
 def test_bad_run_options_read_as_user_errors(tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ from disprcnn.inspect import diff_versions, inspect_version, list_artifacts
 from fileio.arrays import save_npz, write_table
 from pipeline.catalog import Output
 from pipeline.config import Config
+from pipeline.machine import machine
 from pipeline.runner import WORKER_POOL, Pipeline, RunOptions
 from pipeline.stage import Stage, StageContext, check_dag
 from pipeline.store import LockedError, Store
@@ -91,6 +92,7 @@ def test_run_publishes_manifest_latest_and_reuses(tmp_path: Path) -> None:
     m = store.manifest("sum", pipe.resolve("sum").version)
     assert m["inputs"] == {"source": src_v} and m["params"] == {"offset": 0.0}
     assert m["summary"]["sum"] == 45.0 and m["status"] == "complete"
+    assert m["machine"] == machine() and m["machine"]["cpus"] == os.cpu_count()  # beside its wall_seconds
     src_m = store.manifest("source", src_v)
     assert src_m["items"] == {"total": 10, "by_status": {"ok": 8, "empty": 2}}
     assert store.latest("source") == src_v
