@@ -1,8 +1,9 @@
 """``disprcnn report``: the measured results, written from the manifests so no figure is typed by hand.
 
 For a profile, every stage's version (the ones the profile resolves to, where published), its wall
-time and the machine it ran on, items and summary metrics, the evaluation's tables as the evaluate stage wrote them, and every
-benchmark result under ``<store>/bench/``. Rerun it after a run and the figures follow the code.
+time and the machine it ran on, items and summary metrics, the evaluation's tables as the evaluate
+stage wrote them, and every benchmark result under ``<store>/bench/``. Rerun it after a run and the
+figures follow the code.
 """
 from __future__ import annotations
 
