@@ -51,9 +51,10 @@ def machine(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
 @lru_cache(maxsize=4)
 def _machine(cpuinfo: Path) -> dict:
     try:
-        info = parse_cpuinfo(cpuinfo.read_text())
+        text = cpuinfo.read_text()
     except OSError:
-        info = {"cpu": None, "cpu_family": None, "cpu_flags": []}
+        text = ""  # not Linux: no model, family or flags
+    info = parse_cpuinfo(text)
     if info["cpu"] is None:
         info["cpu"] = platform.processor() or platform.machine() or None
     return {**info, "cpus": os.cpu_count(), "usable_cpus": _usable_cpus(),
@@ -61,8 +62,9 @@ def _machine(cpuinfo: Path) -> dict:
 
 
 def machine_label(record: dict | None) -> str:
-    """One line for a report: 'AMD EPYC (family 23), 2 of 2 CPUs, avx2'; 'not recorded' for a
-    manifest written before machines were recorded."""
+    """One line for a report: 'AMD EPYC (family 23), 2 CPUs, avx2' ('16 of 64 CPUs' where the
+    process may use fewer than the machine has); 'not recorded' for a manifest written before
+    machines were recorded."""
     if not record:
         return "not recorded"
     cpu = record.get("cpu") or "unknown CPU"
