@@ -386,13 +386,17 @@ class StereoMaskRCNN(nn.Module):
     @torch.no_grad()
     def detect(self, left: torch.Tensor, right: torch.Tensor, image_size: tuple[int, int] | None = None,
                score_floor: float = 0.05, nms: float = 0.5, max_detections: int = 50,
-               box_vote: float = 0.0, timings: dict[str, float] | None = None) -> list[Detections]:
+               box_vote: float = 0.0, refine_steps: int = 0,
+               timings: dict[str, float] | None = None) -> list[Detections]:
         """Detections per image: those scoring above ``score_floor``, after NMS of the left boxes
         at IoU ``nms``, at most ``max_detections``, best first; boxes are clipped to ``image_size``
         (the images before padding; default their padded size). With ``box_vote`` > 0 each kept
         pair becomes the score-weighted mean of the candidate pairs whose left and right boxes both
-        overlap its own at IoU >= ``box_vote`` (itself included), its score unchanged. ``timings``
-        (if given) gains the seconds of each part."""
+        overlap its own at IoU >= ``box_vote`` (itself included), its score unchanged. With
+        ``refine_steps`` > 0 the box head is applied again that many times to its own decoded pairs
+        (iterative box regression), each pass refining the pairs of the one before; the scores stay
+        those of the first pass, the one the classifier was trained on (proposals). ``timings`` (if
+        given) gains the seconds of each part."""
         size = tuple(image_size) if image_size is not None else tuple(left.shape[-2:])
         clock = _Clock(timings)
         fl, fr = self._features(left, right)
@@ -405,13 +409,16 @@ class StereoMaskRCNN(nn.Module):
         pooled_r = self.box_pool(fr, [p[1] for p in proposals], shapes)
         score, d6 = self.box_head(pooled_l, pooled_r)
         prob = F.softmax(score.float(), -1)[:, 1]
+        pairs = self._decode_pairs(d6, [p[0] for p in proposals], size)
+        for _ in range(refine_steps):
+            lefts = [bl for bl, _ in pairs]
+            _, d6 = self.box_head(self.box_pool(fl, lefts, shapes), self.box_pool(fr, [br for _, br in pairs], shapes))
+            pairs = self._decode_pairs(d6, lefts, size)
         out, start = [], 0
-        for pl, pr, _ in proposals:
-            n = len(pl)
-            s, d = prob[start:start + n], d6[start:start + n].float()
+        for bl, br in pairs:
+            n = len(bl)
+            s = prob[start:start + n]
             start += n
-            bl, br = _decode6(self.box_coder, d, pl)
-            bl, br = box_ops.clip_boxes_to_image(bl, size), box_ops.clip_boxes_to_image(br, size)
             ok = _nonzero((s > score_floor) & ((bl[:, 2] - bl[:, 0]) > 1e-2) & ((bl[:, 3] - bl[:, 1]) > 1e-2)
                                    & ((br[:, 2] - br[:, 0]) > 1e-2))
             cand_l, cand_r, cand_s = bl[ok], br[ok], s[ok]
@@ -428,6 +435,17 @@ class StereoMaskRCNN(nn.Module):
                 d.mask_logits = logits[start:start + len(d.scores)]
                 start += len(d.scores)
         clock("masks")
+        return out
+
+    def _decode_pairs(self, d6: torch.Tensor, references: list[torch.Tensor], size: tuple[int, int]
+                      ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The box head's offsets (all images' RoIs, in order) decoded against each image's left
+        reference boxes, both views clipped to ``size``."""
+        out, start = [], 0
+        for ref in references:
+            bl, br = _decode6(self.box_coder, d6[start:start + len(ref)].float(), ref)
+            start += len(ref)
+            out.append((box_ops.clip_boxes_to_image(bl, size), box_ops.clip_boxes_to_image(br, size)))
         return out
 
 

@@ -56,6 +56,8 @@ class Predict2DParams:
     # Box voting: each kept pair averaged with the candidates overlapping both its boxes at this
     # IoU, by score (0: off). See StereoMaskRCNN.detect.
     box_vote: float
+    # Iterative box regression: passes of the box head over its own pairs after the first (0: off).
+    refine_steps: int
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "splits", tuple(self.splits))
@@ -65,6 +67,8 @@ class Predict2DParams:
             raise ValueError(f"score_floor must be in [0, 1) and nms in (0, 1], got {self.score_floor}, {self.nms}")
         if not 0 <= self.box_vote <= 1:
             raise ValueError(f"box_vote must be in [0, 1] (0: no voting), got {self.box_vote}")
+        if not 0 <= self.refine_steps <= 5:
+            raise ValueError(f"refine_steps must be an integer in [0, 5] (0: no refinement), got {self.refine_steps}")
 
 
 def _items(ctx: StageContext) -> list[str]:
@@ -86,7 +90,8 @@ def detect_frame(model, config, left: np.ndarray, right: np.ndarray, params: Pre
     rt = torch.from_numpy(np.ascontiguousarray(resize_image(right, size).transpose(2, 0, 1)))[None]
     lp, rp = batch_inputs(lt, rt)
     det = model.detect(lp, rp, image_size=size, score_floor=params.score_floor, nms=params.nms,
-                       max_detections=params.max_detections, box_vote=params.box_vote, timings=timings)[0]
+                       max_detections=params.max_detections, box_vote=params.box_vote,
+                       refine_steps=params.refine_steps, timings=timings)[0]
     t0 = time.perf_counter()
     masks = det.mask_probabilities(height, width, tuple(1.0 / k)).numpy()
     if timings is not None:

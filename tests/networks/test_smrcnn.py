@@ -192,6 +192,33 @@ def test_detect_with_box_voting_keeps_scores_and_count() -> None:
     assert torch.all(box_iou(voted.left, plain.left).diagonal() >= 0.5)
 
 
+def test_refinement_applies_the_box_head_again_to_its_own_pairs() -> None:
+    """With the box head's offsets made constant, a second pass must move each pair by the box
+    coder's decode of those offsets once more, relative to the first pass's left box (the reference
+    of both views), clipped to the image; the scores stay the first pass's."""
+    torch.manual_seed(0)
+    model = StereoMaskRCNN(SMALL).eval()
+    offsets = torch.tensor([0.05, -0.03, 0.1, -0.05, -0.2, 0.08])  # [du_l, dv, dw_l, dh, du_r, dw_r]
+    with torch.no_grad():
+        model.box_head.deltas.weight.zero_()
+        model.box_head.deltas.bias.copy_(offsets)
+    left, right = torch.randn(1, 3, 96, 320), torch.randn(1, 3, 96, 320)
+    size = (90, 300)
+    kwargs = dict(image_size=size, score_floor=0.0, nms=1.0, max_detections=500)
+    once = model.detect(left, right, **kwargs)[0]
+    assert len(once.scores) > 5
+    twice = model.detect(left, right, refine_steps=1, **kwargs)[0]
+    assert torch.equal(twice.scores, once.scores)
+    coder = det_utils.BoxCoder(weights=(10.0, 10.0, 5.0, 5.0))
+    d = offsets.repeat(len(once.left), 1)
+    want_l = coder.decode_single(d[:, :4], once.left)
+    want_r = coder.decode_single(torch.stack([d[:, 4], d[:, 1], d[:, 5], d[:, 3]], 1), once.left)
+    clip = torch.tensor([size[1], size[0], size[1], size[0]], dtype=torch.float32)
+    np.testing.assert_allclose(twice.left.numpy(), torch.minimum(want_l.clamp(min=0), clip).numpy(), atol=1e-3)
+    np.testing.assert_allclose(twice.right.numpy(), torch.minimum(want_r.clamp(min=0), clip).numpy(), atol=1e-3)
+    assert torch.equal(model.detect(left, right, refine_steps=0, **kwargs)[0].left, once.left)
+
+
 def test_bf16_autocast_losses_are_finite_and_near_float32() -> None:
     """The demo trains under bf16 autocast (the tiny profile does not: CPUs without AMX emulate it
     slowly), so one step of both on the same weights: every loss finite, within bf16's rounding of

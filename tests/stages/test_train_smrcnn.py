@@ -269,6 +269,13 @@ def test_box_vote_outside_0_1_names_the_field(value: str) -> None:
         load_config("tiny", (f"predict_2d.box_vote={value}",), SCHEMA)
 
 
+@pytest.mark.parametrize("value", ["-1", "6", "0.5"])
+def test_refine_steps_outside_0_5_or_not_an_integer_names_the_field(value: str) -> None:
+    with pytest.raises(ConfigError, match="predict_2d") as err:
+        load_config("tiny", (f"predict_2d.refine_steps={value}",), SCHEMA)
+    assert "refine_steps" in str(err.value) and f"got {value}" in str(err.value)
+
+
 def test_previews(pipe, tmp_path: Path) -> None:
     png = write_preview(pipe.artifact("train-smrcnn"), tmp_path / "log.png")
     assert read_image(png).shape[1] >= 800  # the loss, the rate and five loss terms
