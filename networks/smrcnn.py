@@ -328,7 +328,7 @@ class StereoMaskRCNN(nn.Module):
                 reg.append(torch.zeros((len(pl), 6)))
                 right_valid.append(torch.zeros(len(pl), dtype=torch.bool))
         shapes = [size] * len(targets)
-        score, d6 = self.box_head(self.box_pool(fl, boxes_l, shapes), self.box_pool(fr, boxes_r, shapes))
+        score, d6 = self._box_outputs(fl, fr, boxes_l, boxes_r, shapes)
         start = 0
         for lab, target6, rv in zip(labels, reg, right_valid):
             sl = slice(start, start + len(lab))
@@ -405,15 +405,14 @@ class StereoMaskRCNN(nn.Module):
         proposals = self._proposals(logits, deltas, counts, anchors, size, training=False)
         clock("rpn")
         shapes = [tuple(left.shape[-2:])] * left.shape[0]
-        pooled_l = self.box_pool(fl, [p[0] for p in proposals], shapes)
-        pooled_r = self.box_pool(fr, [p[1] for p in proposals], shapes)
-        score, d6 = self.box_head(pooled_l, pooled_r)
+        lefts, rights = [p[0] for p in proposals], [p[1] for p in proposals]
+        score, d6 = self._box_outputs(fl, fr, lefts, rights, shapes)
         prob = F.softmax(score.float(), -1)[:, 1]
-        pairs = self._decode_pairs(d6, [p[0] for p in proposals], size)
-        for _ in range(refine_steps):
-            lefts = [bl for bl, _ in pairs]
-            _, d6 = self.box_head(self.box_pool(fl, lefts, shapes), self.box_pool(fr, [br for _, br in pairs], shapes))
+        for step in range(refine_steps + 1):
+            if step:
+                _, d6 = self._box_outputs(fl, fr, lefts, rights, shapes)
             pairs = self._decode_pairs(d6, lefts, size)
+            lefts, rights = [bl for bl, _ in pairs], [br for _, br in pairs]
         out, start = [], 0
         for bl, br in pairs:
             n = len(bl)
@@ -436,6 +435,11 @@ class StereoMaskRCNN(nn.Module):
                 start += len(d.scores)
         clock("masks")
         return out
+
+    def _box_outputs(self, fl: dict, fr: dict, lefts: list[torch.Tensor], rights: list[torch.Tensor],
+                     shapes: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stereo box head on each image's pairs: class logits and the six offsets per RoI."""
+        return self.box_head(self.box_pool(fl, lefts, shapes), self.box_pool(fr, rights, shapes))
 
     def _decode_pairs(self, d6: torch.Tensor, references: list[torch.Tensor], size: tuple[int, int]
                       ) -> list[tuple[torch.Tensor, torch.Tensor]]:
