@@ -841,14 +841,16 @@ def _labels_digest(texts: dict[str, str]) -> str:
 
 
 def box3d_seeds(pipe, seeds: tuple[int, ...] = (1, 2),
-                rows: tuple[str, ...] = ("predict-box3d-detected", "predict-box3d-sgbm")) -> dict:
+                rows: tuple[str, ...] = ("predict-box3d-detected", "predict-box3d-sgbm"),
+                subset_frames: int = 50) -> dict:
     """How much of a Table 1 gap one 3D-detector training's seed can make: each row's detector
     retrained (its train-box3d stage, the store's clouds, the profile's recipe) with
     ``training.seed`` = each of ``seeds``, in a scratch folder, its boxes predicted as its
     predict-box3d stage predicts them (the same functions and threads), and AP_bev / AP_3d at 0.7
-    (R11 and R40, easy / moderate / hard) on evaluate's frames by the devkit; the store's version
-    (the profile's seed) first. Only [training].seed changes, so nothing upstream is retrained
-    (as a profile override it would reach every training); the store is left as it was."""
+    (R11 and R40, easy / moderate / hard) on evaluate's frames by the devkit, and AP_3d R11 on the
+    first ``subset_frames`` of them too (how much of the spread a smaller val set adds); the store's
+    version (the profile's seed) first. Only [training].seed changes, so nothing upstream is
+    retrained (as a profile override it would reach every training); the store is left as it was."""
     import dataclasses
     import tempfile
 
@@ -867,11 +869,18 @@ def box3d_seeds(pipe, seeds: tuple[int, ...] = (1, 2),
     gt = {i: read_label(layout.label_2(i)) for i in ids}
     predict = pipe.config["predict_box3d"]
 
+    subset = ids[:subset_frames] if 0 < subset_frames < len(ids) else []
+
     def table(pred: dict) -> dict:
         car = kitti_eval.evaluate(gt, pred, ["Car"])["Car"]["0.7"]
-        return {f"{metric}_{d}": [round(v, 2) for v in car[d][metric]] for d in ("R11", "R40") for metric in ("bev", "3d")}
+        out = {f"{metric}_{d}": [round(v, 2) for v in car[d][metric]] for d in ("R11", "R40") for metric in ("bev", "3d")}
+        if subset:
+            first = kitti_eval.evaluate({i: gt[i] for i in subset}, {i: pred[i] for i in subset}, ["Car"])["Car"]["0.7"]
+            out["3d_R11_subset"] = [round(v, 2) for v in first["R11"]["3d"]]
+        return out
 
-    out: dict = {"frames": len(ids), "seeds": [pipe.config["training"].seed, *seeds], "rows": {}}
+    out: dict = {"frames": len(ids), "subset_frames": len(subset), "seeds": [pipe.config["training"].seed, *seeds],
+                 "rows": {}}
     for row in rows:
         clouds, trained = pipe.artifact(CLOUDS_OF[row]), TRAINED_BY[row]
         store_boxes = pipe.artifact(row)
@@ -904,9 +913,13 @@ def box3d_seeds(pipe, seeds: tuple[int, ...] = (1, 2),
                                for k, line in enumerate(texts[i].splitlines(), start=1)]
             runs.append({"seed": seed, "train_seconds": round(seconds, 1), "labels_sha256": _labels_digest(texts),
                          **table(pred)})
-        moderate = [r["3d_R11"][1] for r in runs]
-        out["rows"][row] = {"runs": runs, "ap_3d_R11_moderate_mean": round(float(np.mean(moderate)), 2),
-                            "ap_3d_R11_moderate_spread": round(float(np.max(moderate) - np.min(moderate)), 2)}
+        summary = {}
+        for key, suffix in (("3d_R11", ""), ("3d_R11_subset", "_subset")):
+            if key in runs[0]:
+                moderate = [r[key][1] for r in runs]
+                summary[f"ap_3d_R11_moderate_mean{suffix}"] = round(float(np.mean(moderate)), 2)
+                summary[f"ap_3d_R11_moderate_spread{suffix}"] = round(float(np.max(moderate) - np.min(moderate)), 2)
+        out["rows"][row] = {"runs": runs, **summary}
     return out
 
 

@@ -338,15 +338,18 @@ def test_box3d_seed_bench_retrains_with_only_the_seed_changed(pipe) -> None:
 
     seed = pipe.config["training"].seed
     versions = set(pipe.store.versions("train-box3d-sgbm"))
-    out = box3d_seeds(pipe, seeds=(seed, seed + 1), rows=("predict-box3d-sgbm",))
+    out = box3d_seeds(pipe, seeds=(seed, seed + 1), rows=("predict-box3d-sgbm",), subset_frames=1)
     runs = out["rows"]["predict-box3d-sgbm"]["runs"]
     assert [r["seed"] for r in runs] == [seed, seed, seed + 1]
+    assert out["subset_frames"] == 1 < out["frames"]
     keys = [k for k in runs[0] if k.startswith(("bev_", "3d_"))]
-    assert len(keys) == 4 and all(runs[1][k] == runs[0][k] for k in keys)
+    assert len(keys) == 5 and "3d_R11_subset" in keys and all(runs[1][k] == runs[0][k] for k in keys)
     # the same label files, byte for byte; another seed trains another detector
     assert runs[1]["labels_sha256"] == runs[0]["labels_sha256"] != runs[2]["labels_sha256"]
     moderate = [r["3d_R11"][1] for r in runs]
     assert out["rows"]["predict-box3d-sgbm"]["ap_3d_R11_moderate_spread"] == pytest.approx(max(moderate) - min(moderate), abs=0.006)
+    first = [r["3d_R11_subset"][1] for r in runs]
+    assert out["rows"]["predict-box3d-sgbm"]["ap_3d_R11_moderate_mean_subset"] == pytest.approx(sum(first) / 3, abs=0.006)
     assert set(pipe.store.versions("train-box3d-sgbm")) == versions
 
 
