@@ -85,7 +85,6 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
                 ) -> tuple[list[dict], str]:
     """One pair -> (a row per detection: 2D score, status, points, box, score; the KITTI label text)."""
     from networks.instance_data import unclip_right_boxes
-    from networks.pair_offset import realign_far_pairs
     from stages.predict_2d import detect_frame, instance_png
     from stages.predict_box3d import frame_boxes, label_text
     from stages.predict_idisp import predict_frame
@@ -105,7 +104,6 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
         rois = unclip_right_boxes(rois)
         t1 = time.perf_counter()
         p = models.predict_idisp
-        rois, _ = realign_far_pairs(rois, left, right, masks, p.realign_share, p.realign_max_disp)
         _, _, points, point_line = predict_frame(models.idisp[1], models.idisp[0], left, right, masks, rois, calib,
                                                  p.batch_size, p.resample)
         clouds = {line: points[point_line == line].astype(np.float64) for line in np.unique(point_line)}

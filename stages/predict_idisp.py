@@ -67,19 +67,11 @@ class PredictIDispParams:
     threads: int
     batch_size: int  # RoIs per forward pass
     resample: str  # crop grid -> image: "nearest" or "bilinear" (among valid crop pixels)
-    # detected pairs only (networks.pair_offset): a right box is moved to the offset its mask's pixels
-    # match at when that is more than realign_share x the box width from the detector's (0 = never);
-    # shifts searched: 0..realign_max_disp px
-    realign_share: float
-    realign_max_disp: int
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "splits", tuple(self.splits))
         if not self.splits or self.batch_size < 1 or self.threads < 1:
             raise ValueError("splits must be named, threads and batch_size >= 1")
-        if not (self.realign_share >= 0 and self.realign_max_disp >= 1):
-            raise ValueError(f"realign_share must be >= 0 and realign_max_disp >= 1, "
-                             f"got {self.realign_share!r}, {self.realign_max_disp!r}")
         if self.resample not in ("nearest", "bilinear"):
             raise ValueError(f"resample must be nearest or bilinear, got {self.resample!r}")
 
@@ -168,7 +160,6 @@ def _process_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
 
 def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
     from networks.instance_data import unclip_right_boxes
-    from networks.pair_offset import realign_far_pairs
 
     p: PredictIDispParams = ctx.params
     rois: DetectedRoIParams = ctx.extra["detected_rois"]
@@ -179,7 +170,7 @@ def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
     for image_id, problem, mine in detected_frames(detected, ids, rois.min_score):
         t0 = time.perf_counter()
         row = {"image_id": image_id, "status": "ok", "reason": "", "instances": 0, "rois": 0, "points": 0,
-               "realigned": 0, "seconds": 0.0, "instance_rows": []}
+               "seconds": 0.0, "instance_rows": []}
         rows.append(row)
         if problem:
             row.update(status=problem[0], reason=problem[1])
@@ -190,8 +181,7 @@ def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
             row.update(status=err.status, reason=str(err))
             continue
         masks = detected_masks(detected, image_id, mine, left.shape[:2])
-        mine, realigned = realign_far_pairs(unclip_right_boxes(mine), left, right, masks, p.realign_share,
-                                            p.realign_max_disp)
+        mine = unclip_right_boxes(mine)
         disparity, inst_rows, points, point_line = predict_frame(
             model, config, left, right, masks, mine, read_calib(layout.calib(image_id)), p.batch_size, p.resample)
         with_detection(inst_rows, mine)
@@ -199,8 +189,7 @@ def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
         save_npz(ctx.output("predictions", image_id), compress=1, disparity=disparity, instance=instance,
                  points=points, point_line=point_line)
         row.update(instances=len(inst_rows), rois=sum(1 for r in inst_rows if r["status"] == "ok"),
-                   points=len(points), realigned=realigned, seconds=round(time.perf_counter() - t0, 4),
-                   instance_rows=inst_rows)
+                   points=len(points), seconds=round(time.perf_counter() - t0, 4), instance_rows=inst_rows)
     return rows
 
 
@@ -231,9 +220,8 @@ def _finalize(ctx: StageContext, rows: list[dict], detected: bool = False) -> di
     seconds = sum(r["seconds"] for r in rows)
     rois = sum(r["rois"] for r in rows)
     frames = dict(sorted(Counter(r["status"] for r in rows).items())) if detected else len(rows)
-    extra = {"realigned_pairs": int(sum(r["realigned"] for r in rows))} if detected else {}
     return {"frames": frames, "instances": dict(sorted(Counter(i["status"] for i in instances).items())),
-            "points": int(sum(r["points"] for r in rows)), **extra,
+            "points": int(sum(r["points"] for r in rows)),
             "seconds_per_frame": round(seconds / len(rows), 4) if rows else 0.0,
             "rois_per_second": round(rois / seconds, 2) if seconds else 0.0}
 
@@ -267,8 +255,7 @@ STAGE = Stage(
     finalize=_finalize,
     preview=_preview,
     chunk_size=25,
-    # the pseudo-GT's pairs are never realigned
-    unversioned=("batch_size", "realign_share", "realign_max_disp"),
+    unversioned=("batch_size",),
     description="iDispNet instance disparity -> full-frame disparity on masks -> instance point clouds.",
 )
 
