@@ -7,10 +7,14 @@ that runs them in this process or under ``torchrun``.
 * :class:`StereoDetectionTask`: the stereo Mask R-CNN on whole frames.
 * :class:`Box3DTask`: the 3D detector on instance point clouds.
 
-:func:`launch` trains a task in this process (``nproc = 1``) or writes its payload and spec into the
-work directory and starts ``python -m torch.distributed.run --standalone --nproc_per_node N -m
-networks.tasks SPEC``: every rank rebuilds the same task from the payload and calls the same
-``networks.training.train``, so one code path serves both (gloo on CPU, NCCL on GPU).
+:func:`launch` writes the task's payload and spec into the work directory and trains it in a fresh
+child process, ``python -m networks.tasks SPEC`` (``nproc = 1``), or starts ``python -m
+torch.distributed.run --standalone --nproc_per_node N -m networks.tasks SPEC``: every rank rebuilds
+the same task from the payload and calls the same ``networks.training.train``, so one code path
+serves both (gloo on CPU, NCCL on GPU). The one-process training runs in a child because the
+3D detectors trained at about half their speed late in a long ``make all`` process, with the same
+thread count and the same weights (docs/notebook.md, 2026-12-25); ``DISPRCNN_TRAIN_PROCESS=same``
+trains in the calling process instead (a debugger, the tests).
 """
 from __future__ import annotations
 
@@ -64,6 +68,10 @@ ERROR = "error.json"  # a training child's error of a type in CHILD_ERRORS, for 
 # Set to a file path, a training of nproc > 1 prepares its payload, writes its spec's path there and
 # waits for ranks started elsewhere (several nodes) instead of starting torchrun itself.
 EXTERNAL_LAUNCH_ENV = "DISPRCNN_EXTERNAL_LAUNCH"
+# "fresh" (default): a one-process training runs in a child process; "same": in the caller's.
+TRAIN_PROCESS_ENV = "DISPRCNN_TRAIN_PROCESS"
+# Set for a training child: the pid of the process that started it, so the child dies with it.
+PARENT_PID_ENV = "DISPRCNN_TRAIN_PARENT"
 CHILD_ERRORS: dict[str, type[Exception]] = {e.__name__: e for e in (CheckpointError, FloatingPointError, ValueError,
                                                                     TypeError)}
 
@@ -356,21 +364,39 @@ def _payload(task) -> dict:
     return out
 
 
+def fresh_process_enabled(environ: dict[str, str] | None = None) -> bool:
+    """Whether a one-process training runs in a fresh child process (``DISPRCNN_TRAIN_PROCESS``:
+    ``fresh``, the default, or ``same``)."""
+    value = (os.environ if environ is None else environ).get(TRAIN_PROCESS_ENV, "fresh")
+    if value not in ("fresh", "same"):
+        raise ValueError(f"{TRAIN_PROCESS_ENV} must be 'fresh' or 'same', got {value!r}")
+    return value == "fresh"
+
+
 def launch(task, schedule: TrainSchedule, out_dir: Path, nproc: int = 1, progress: bool = True,
-           description: str = "train", threads: int | None = None) -> dict:
+           description: str = "train", threads: int | None = None, fresh_process: bool | None = None) -> dict:
     """Train ``task`` into ``out_dir`` with ``nproc`` processes; returns the log's last row plus
-    ``steps``, ``resumed_from`` and ``seconds``. With ``nproc > 1`` the payload (the samples) is
-    written once to ``out_dir/payload.pt`` and removed when training ends. ``threads``: torch's
-    intra-op threads per process (CPU kernels reduce in thread-dependent order, so the weights'
-    bytes depend on it); None keeps torch's default."""
+    ``steps``, ``resumed_from`` and ``seconds``. The payload (the samples) is written once to
+    ``out_dir/payload.pt`` for the child processes and removed when training ends. ``threads``:
+    torch's intra-op threads per process (CPU kernels reduce in thread-dependent order, so the
+    weights' bytes depend on it); None keeps torch's default. ``fresh_process`` (default: from
+    ``DISPRCNN_TRAIN_PROCESS``): whether a one-process training runs in a child process."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if nproc < 1:
         raise ValueError(f"nproc must be >= 1, got {nproc}")
     if nproc == 1:
-        if not adaptive_wait_enabled():
+        fresh = fresh_process_enabled() if fresh_process is None else fresh_process
+        _remove_hand_over_files(out_dir)  # of a launch that was killed: its payload is rewritten
+        if adaptive_wait_enabled():
+            return _launch_by_load(task, schedule, out_dir, progress, description, threads, fresh=fresh)
+        if not fresh:
             with fixed_threads(threads):
                 return _result_summary(train(task, schedule, out_dir, progress=progress, description=description))
-        return _launch_by_load(task, schedule, out_dir, progress, description, threads)
+        try:
+            _write_payload(task, schedule, out_dir, progress, description)
+            return _train_child(out_dir, threads, switch_from=None)
+        finally:
+            _remove_hand_over_files(out_dir)
     _write_payload(task, schedule, out_dir, progress, description, nproc=nproc)
     if os.environ.get(EXTERNAL_LAUNCH_ENV):
         return _await_external_ranks(out_dir, nproc, Path(os.environ[EXTERNAL_LAUNCH_ENV]))
@@ -420,12 +446,14 @@ def _write_payload(task, schedule: TrainSchedule, out_dir: Path, progress: bool,
 
 def _launch_by_load(task, schedule: TrainSchedule, out_dir: Path, progress: bool, description: str,
                     threads: int | None, passive: bool | None = None,
-                    switch: Callable[[bool], Callable[[int], bool]] | None = None) -> dict:
+                    switch: Callable[[bool], Callable[[int], bool]] | None = None, fresh: bool = True) -> dict:
     """One training process at a time, each under the wait policy the machine's load asks for
-    (``networks.contention``): this process under libgomp's default, a child process under
-    ``PASSIVE``, handing over at a checkpoint whenever the load crosses a threshold for a while.
-    ``passive``: the first policy (default: from half a second's sample of the load); ``switch(passive)``:
-    the stop rule of a process under that policy (default: ``PolicySwitch``), for the tests."""
+    (``networks.contention``): libgomp's default or ``PASSIVE``, handing over to a fresh process
+    under the other policy at a checkpoint whenever the load crosses a threshold for a while.
+    ``fresh``: the default-policy parts run in a child process too (else in this one).
+    ``passive``: the first policy (default: from half a second's sample of the load);
+    ``switch(passive)``: the stop rule of a process under that policy in this process (default:
+    ``PolicySwitch``), for the tests."""
     others = None
     if passive is None:
         others = other_cores_now()
@@ -437,10 +465,10 @@ def _launch_by_load(task, schedule: TrainSchedule, out_dir: Path, progress: bool
     segments: list[dict] = []
     try:
         while True:
-            if passive:
+            if passive or fresh:
                 if not (out_dir / PAYLOAD).exists():
                     _write_payload(task, schedule, out_dir, progress, description)
-                summary = _train_passive_child(out_dir, threads)
+                summary = _train_child(out_dir, threads, switch_from=PASSIVE if passive else "default")
             else:
                 rule = switch(False)
                 with fixed_threads(threads):
@@ -455,9 +483,7 @@ def _launch_by_load(task, schedule: TrainSchedule, out_dir: Path, progress: bool
             switches.append({"step": summary["steps"], "to": PASSIVE if passive else "default",
                              "other_cores": None if cores is None else round(float(cores), 3)})
     finally:
-        # Hand-over files only: an in-process training leaves none of them in its version.
-        for name in (PAYLOAD, SPEC, RESULT, ERROR):
-            (out_dir / name).unlink(missing_ok=True)
+        _remove_hand_over_files(out_dir)
     summary = {k: v for k, v in segments[-1].items() if k != "other_cores"}
     summary.update(resumed_from=segments[0]["resumed_from"],
                    seconds=round(sum(float(seg["seconds"]) for seg in segments), 2), **start,
@@ -465,14 +491,27 @@ def _launch_by_load(task, schedule: TrainSchedule, out_dir: Path, progress: bool
     return summary
 
 
-def _train_passive_child(out_dir: Path, threads: int | None) -> dict:
-    """Go on training in a fresh process under ``OMP_WAIT_POLICY=PASSIVE`` until done or until the
-    machine is idle again; its result summary (``steps`` below the schedule's when it stopped)."""
+def _remove_hand_over_files(out_dir: Path) -> None:
+    # They are the launch's, not the version's: a published training keeps none of them.
+    for name in (PAYLOAD, SPEC, RESULT, ERROR):
+        (out_dir / name).unlink(missing_ok=True)
+
+
+def _train_child(out_dir: Path, threads: int | None, switch_from: str | None) -> dict:
+    """Train (or go on training) in a fresh process from the payload and spec in ``out_dir``; its
+    result summary. ``switch_from``: the wait policy it runs under, ``PASSIVE`` or ``"default"``,
+    and it stops at a checkpoint when the load asks for the other one (``steps`` below the
+    schedule's then); None: the environment's policy, no switching."""
     spec = json.loads((out_dir / SPEC).read_text())
-    spec["stop_when_idle"] = True
+    spec.pop("stop_when_idle", None)  # the key of specs written before switch_from
+    spec["switch_from"] = switch_from
+    spec["threads"] = threads
     (out_dir / SPEC).write_text(json.dumps(spec, indent=1))
-    env = {**os.environ, "OMP_WAIT_POLICY": PASSIVE}
-    env.pop(ADAPTIVE_ENV, None)
+    env = {**os.environ, PARENT_PID_ENV: str(os.getpid())}
+    if switch_from is not None:
+        env.pop(ADAPTIVE_ENV, None)
+        if switch_from == PASSIVE:
+            env["OMP_WAIT_POLICY"] = PASSIVE
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
     for stale in (RESULT, ERROR):
@@ -483,9 +522,24 @@ def _train_passive_child(out_dir: Path, threads: int | None) -> dict:
         error = json.loads((out_dir / ERROR).read_text())
         raise CHILD_ERRORS[error["type"]](error["message"])
     if done.returncode != 0:
-        raise RuntimeError(f"the training process under OMP_WAIT_POLICY={PASSIVE} failed (exit {done.returncode}): "
-                           f"{' '.join(cmd)}")
+        policy = f" under OMP_WAIT_POLICY={PASSIVE}" if switch_from == PASSIVE else ""
+        raise RuntimeError(f"the training process{policy} failed (exit {done.returncode}): {' '.join(cmd)}")
     return json.loads((out_dir / RESULT).read_text())
+
+
+def _die_with_parent() -> None:
+    """A training child started by ``_train_child`` ends when its parent does (a ``kill -9`` of the
+    stage): else it would go on writing checkpoints beside the rerun that resumes them."""
+    parent = os.environ.pop(PARENT_PID_ENV, None)
+    if parent is None or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+    if os.getppid() != int(parent):  # the parent died before the request took effect
+        os._exit(1)
 
 
 def _result_summary(result: TrainResult) -> dict:
@@ -496,12 +550,14 @@ def _result_summary(result: TrainResult) -> dict:
 
 
 def _main(spec_path: str) -> None:
+    _die_with_parent()
     spec = json.loads(Path(spec_path).read_text())
     out_dir = Path(spec["out_dir"])
     payload = torch.load(out_dir / PAYLOAD, weights_only=True)
     task = _task_from_payload(payload)
-    # A process launched for a busy machine hands back when it is idle again (_launch_by_load).
-    rule = PolicySwitch(passive=True) if spec.get("stop_when_idle") else None
+    # A process under one wait policy hands over when the load asks for the other (_launch_by_load).
+    switch_from = spec.get("switch_from", PASSIVE if spec.get("stop_when_idle") else None)
+    rule = PolicySwitch(passive=switch_from == PASSIVE) if switch_from else None
     rank, world_size, _ = distributed_env()
     if spec.get("nproc") not in (None, world_size):
         # The global batch splits over the ranks and the version names their number.
@@ -510,8 +566,9 @@ def _main(spec_path: str) -> None:
             atomic_write_text(out_dir / ERROR, json.dumps({"type": "ValueError", "message": message}))
         raise ValueError(message)
     try:
-        result = train(task, TrainSchedule(**spec["schedule"]), out_dir, progress=spec["progress"],
-                       description=spec["description"], should_stop=rule)
+        with fixed_threads(spec.get("threads")):
+            result = train(task, TrainSchedule(**spec["schedule"]), out_dir, progress=spec["progress"],
+                           description=spec["description"], should_stop=rule)
     except tuple(CHILD_ERRORS.values()) as err:
         if rank == 0:  # for a parent that waits on this training (a PASSIVE child, external ranks)
             atomic_write_text(out_dir / ERROR, json.dumps({"type": type(err).__name__, "message": str(err)}))

@@ -14,6 +14,11 @@ from pipeline.store import Store
 
 FIXTURES = kitti_fixtures()
 
+# The tests' many short trainings run in the test's process (and in the CLI processes it starts):
+# a fresh child per training would add seconds of imports to each. tests/networks/test_launch.py
+# covers the child (the default outside the tests).
+os.environ.setdefault("DISPRCNN_TRAIN_PROCESS", "same")
+
 
 def missing_fixtures(reason: str) -> None:
     """Skip a test whose real KITTI frames are absent; under CI (``CI=true``) fail instead, so a

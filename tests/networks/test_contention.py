@@ -110,9 +110,9 @@ def test_a_training_handed_to_a_passive_child_ends_on_the_same_weights(tmp_path:
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        plain = launch(_task(), _schedule(), tmp_path / "plain", progress=False, threads=1)
+        plain = launch(_task(), _schedule(), tmp_path / "plain", progress=False, threads=1, fresh_process=False)
         switched = _launch_by_load(_task(), _schedule(), tmp_path / "switched", False, "t", threads=1,
-                                   passive=False, switch=lambda passive: StopAt(4))
+                                   passive=False, switch=lambda passive: StopAt(4), fresh=False)
     finally:
         torch.set_num_threads(before)
     # This process trained 4 steps, the PASSIVE child the other 5 (its machine idle, but not for
