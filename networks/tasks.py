@@ -503,7 +503,6 @@ def _train_child(out_dir: Path, threads: int | None, switch_from: str | None) ->
     and it stops at a checkpoint when the load asks for the other one (``steps`` below the
     schedule's then); None: the environment's policy, no switching."""
     spec = json.loads((out_dir / SPEC).read_text())
-    spec.pop("stop_when_idle", None)  # the key of specs written before switch_from
     spec["switch_from"] = switch_from
     spec["threads"] = threads
     (out_dir / SPEC).write_text(json.dumps(spec, indent=1))
@@ -556,7 +555,7 @@ def _main(spec_path: str) -> None:
     payload = torch.load(out_dir / PAYLOAD, weights_only=True)
     task = _task_from_payload(payload)
     # A process under one wait policy hands over when the load asks for the other (_launch_by_load).
-    switch_from = spec.get("switch_from", PASSIVE if spec.get("stop_when_idle") else None)
+    switch_from = spec.get("switch_from")
     rule = PolicySwitch(passive=switch_from == PASSIVE) if switch_from else None
     rank, world_size, _ = distributed_env()
     if spec.get("nproc") not in (None, world_size):
