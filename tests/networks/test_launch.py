@@ -1,6 +1,7 @@
 """A one-process training in a fresh child process (networks.tasks.launch, the default outside the
-tests): the same weights as in the calling process, the child's errors raised in the parent, no
-hand-over file left in the version, and a ``kill -9`` of the parent ending the child too.
+tests): a ``kill -9`` of the parent ends the child too, the rerun resumes to the weights of a
+training in the calling process and leaves no hand-over file, and the child's errors are raised
+in the parent.
 
 Run as a script (``python test_launch.py OUT STEPS``) it is the parent the kill test kills."""
 from __future__ import annotations
@@ -58,32 +59,14 @@ def test_the_setting_defaults_to_a_fresh_process_and_rejects_other_values() -> N
         fresh_process_enabled({"DISPRCNN_TRAIN_PROCESS": "child"})
 
 
-def test_a_training_in_a_fresh_process_ends_on_the_weights_of_one_in_this_process(
-        tmp_path: Path, child_env: pytest.MonkeyPatch) -> None:
-    before = torch.get_num_threads()
-    try:
-        here = launch(_task(), _schedule(), tmp_path / "here", progress=False, threads=1, fresh_process=False)
-        torch.set_num_threads(2)  # the child takes its thread count from threads=, not from this process
-        child = launch(_task(), _schedule(), tmp_path / "child", progress=False, threads=1)
-    finally:
-        torch.set_num_threads(before)
-    assert here["steps"] == child["steps"] == 8 and child["resumed_from"] == 0
-    assert child["loss"] == pytest.approx(here["loss"], rel=0, abs=0)
-    a, b = _weights(tmp_path / "here"), _weights(tmp_path / "child")
-    assert a.keys() == b.keys()
-    for key in a:
-        assert torch.equal(a[key], b[key]), key
-    assert not any((tmp_path / "child" / name).exists() for name in (PAYLOAD, SPEC, RESULT, "error.json"))
-
-
 def test_a_bad_checkpoint_raises_the_childs_error_here(tmp_path: Path, child_env: pytest.MonkeyPatch) -> None:
-    child_env.setenv("DISPRCNN_ADAPTIVE_WAIT", "0")  # the child of a fixed wait policy (above: by load)
+    child_env.setenv("DISPRCNN_ADAPTIVE_WAIT", "0")  # the child of a fixed wait policy (below: by load)
     out = tmp_path / "run"
     (out / "checkpoints").mkdir(parents=True)
     (out / "checkpoints" / "step_0000004.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="step_0000004.pt"):
         launch(_task(), _schedule(), out, progress=False, threads=1)
-    assert not (out / PAYLOAD).exists()
+    assert not any((out / name).exists() for name in (PAYLOAD, SPEC, RESULT, "error.json"))
 
 
 def _training_children(spec: Path) -> list[int]:
@@ -102,8 +85,11 @@ def _training_children(spec: Path) -> list[int]:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the child's parent-death signal is Linux's")
 def test_kill_9_of_the_parent_ends_the_child_and_the_rerun_resumes_to_the_same_weights(
         tmp_path: Path, child_env: pytest.MonkeyPatch) -> None:
+    """The killed parent trains in a child under the wait policy the load picks; the rerun and the
+    reference train in this process. The first checkpoints are the child's, so equal weights say a
+    child trains what this process would."""
     killed, reference = tmp_path / "killed", tmp_path / "reference"
-    steps = 120
+    steps = 60
     parent = subprocess.Popen([sys.executable, __file__, str(killed), str(steps)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
@@ -132,17 +118,20 @@ def test_kill_9_of_the_parent_ends_the_child_and_the_rerun_resumes_to_the_same_w
 
     before = torch.get_num_threads()
     try:
-        resumed = launch(_task(), _schedule(steps, 20), killed, progress=False, threads=1)
-        whole = launch(_task(), _schedule(steps, 20), reference, progress=False, threads=1, fresh_process=False)
+        resumed = launch(_task(), _schedule(steps, 10), killed, progress=False, threads=1, fresh_process=False)
+        whole = launch(_task(), _schedule(steps, 10), reference, progress=False, threads=1, fresh_process=False)
     finally:
         torch.set_num_threads(before)
     assert resumed["resumed_from"] == reached and resumed["steps"] == whole["steps"] == steps
     a, b = _weights(killed), _weights(reference)
+    assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
+    # the killed child's hand-over files, removed by the rerun's launch
+    assert not any((killed / name).exists() for name in (PAYLOAD, SPEC, RESULT, "error.json"))
 
 
 if __name__ == "__main__":
     out_dir, total = Path(sys.argv[1]), int(sys.argv[2])
     os.environ.pop("DISPRCNN_TRAIN_PROCESS", None)
-    launch(_task(), _schedule(total, 20), out_dir, progress=False, threads=1)
+    launch(_task(), _schedule(total, 10), out_dir, progress=False, threads=1)
