@@ -9,10 +9,9 @@ import pytest
 import torch
 
 from networks.contention import BUSY_CORES, IDLE_CORES, LoadMonitor, PolicySwitch, adaptive_wait_enabled, cpu_seconds
-from networks.idispnet import IDispNetConfig
-from networks.instance_data import RoISet
 from networks.tasks import PAYLOAD, _launch_by_load, launch
 from networks.training import CheckpointError, TrainSchedule, latest_checkpoint, load_checkpoint
+from train_task_fixture import roi_schedule, tiny_roi_task
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -77,21 +76,11 @@ def test_a_user_choice_or_no_proc_turns_the_switching_off(tmp_path: Path) -> Non
 
 
 def _task():
-    from networks.tasks import RoITask
-
-    config = IDispNetConfig.tiny()
-    n, size = 12, config.roi_size
-    gen = torch.Generator().manual_seed(3)
-    rois = RoISet(torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8, generator=gen),
-                  torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8, generator=gen),
-                  torch.rand((n, size, size), generator=gen) * 4, torch.rand((n, size, size), generator=gen) > 0.3,
-                  torch.ones(n, dtype=torch.float64), [{}] * n)
-    return RoITask(config, rois, RoISet.empty(size), 0.1)
+    return tiny_roi_task(seed=3)
 
 
 def _schedule(steps: int = 9) -> TrainSchedule:
-    return TrainSchedule(steps=steps, batch_size=4, lr=1e-3, warmup_steps=2, weight_decay=0.0, min_lr_ratio=0.5,
-                         checkpoint_every=100, log_every=1, val_every=0)
+    return roi_schedule(steps)
 
 
 class StopAt:

@@ -20,26 +20,17 @@ REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:  # run as a script
     sys.path.insert(0, str(REPO))
 
-from networks.idispnet import IDispNetConfig  # noqa: E402
-from networks.instance_data import RoISet  # noqa: E402
-from networks.tasks import PAYLOAD, RESULT, SPEC, RoITask, fresh_process_enabled, launch  # noqa: E402
+from networks.tasks import PAYLOAD, RESULT, SPEC, fresh_process_enabled, launch  # noqa: E402
 from networks.training import CheckpointError, TrainSchedule, latest_checkpoint, load_checkpoint  # noqa: E402
+from train_task_fixture import roi_schedule, tiny_roi_task  # noqa: E402
 
 
-def _task() -> RoITask:
-    config = IDispNetConfig.tiny()
-    n, size = 12, config.roi_size
-    gen = torch.Generator().manual_seed(5)
-    rois = RoISet(torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8, generator=gen),
-                  torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8, generator=gen),
-                  torch.rand((n, size, size), generator=gen) * 4, torch.rand((n, size, size), generator=gen) > 0.3,
-                  torch.ones(n, dtype=torch.float64), [{}] * n)
-    return RoITask(config, rois, RoISet.empty(size), 0.1)
+def _task():
+    return tiny_roi_task(seed=5)
 
 
 def _schedule(steps: int = 8, checkpoint_every: int = 100) -> TrainSchedule:
-    return TrainSchedule(steps=steps, batch_size=4, lr=1e-3, warmup_steps=2, weight_decay=0.0, min_lr_ratio=0.5,
-                         checkpoint_every=checkpoint_every, log_every=1, val_every=0)
+    return roi_schedule(steps, checkpoint_every)
 
 
 def _weights(out: Path) -> dict[str, torch.Tensor]:

@@ -1,4 +1,5 @@
-"""Tiny training tasks for tests/networks/test_training.py, importable and runnable as a script.
+"""Tiny training tasks for tests/networks/test_training.py (and a tiny iDispNet task for the launch
+tests), importable and runnable as a script.
 
 ``python train_task_fixture.py OUT_DIR [--steps N ...]`` trains :class:`RegressionTask` (an MLP) into
 OUT_DIR -- the kill -9 and torchrun tests run it in subprocesses. ``TRAIN_FIXTURE_SLEEP`` (seconds)
@@ -122,6 +123,31 @@ def main(argv: list[str] | None = None) -> None:
     rank = distributed_env()[0]
     (args.out_dir / f"indices_rank{rank}.json").write_text(json.dumps({"indices": task.indices, "seeds": task.seeds}))
     print(json.dumps({"rank": rank, "steps": result.steps, "resumed_from": result.resumed_from}))
+
+
+def tiny_roi_task(seed: int):
+    """A networks.tasks.RoITask of twelve random RoIs of the tiny iDispNet: the smallest task the
+    launcher can hand to a child process (its payload kinds are the project's tasks)."""
+    from networks.idispnet import IDispNetConfig
+    from networks.instance_data import RoISet
+    from networks.tasks import RoITask
+
+    config = IDispNetConfig.tiny()
+    n, size = 12, config.roi_size
+    gen = torch.Generator().manual_seed(seed)
+    rois = RoISet(torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8, generator=gen),
+                  torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8, generator=gen),
+                  torch.rand((n, size, size), generator=gen) * 4, torch.rand((n, size, size), generator=gen) > 0.3,
+                  torch.ones(n, dtype=torch.float64), [{}] * n)
+    return RoITask(config, rois, RoISet.empty(size), 0.1)
+
+
+def roi_schedule(steps: int, checkpoint_every: int = 100) -> TrainSchedule:
+    """tiny_roi_task's schedule: batches of 4, no validation."""
+    from networks.training import TrainSchedule
+
+    return TrainSchedule(steps=steps, batch_size=4, lr=1e-3, warmup_steps=2, weight_decay=0.0, min_lr_ratio=0.5,
+                         checkpoint_every=checkpoint_every, log_every=1, val_every=0)
 
 
 def fixture_schedule(steps: int, batch_size: int, checkpoint_every: int) -> TrainSchedule:
