@@ -707,7 +707,10 @@ def infer_runtime(pipe, n_frames: int = 10, threads: int = 2) -> dict:
     full = round(float(np.mean(full_s)), 4)
     return {"frames": len(val), "threads": threads, "versions": models.versions, "boxes_per_frame": boxes / len(val),
             "seconds_per_frame": mean, "full_frame_network_seconds_per_frame": full,
-            "idispnet_speedup_over_full_frame": round(full / mean["idispnet"], 2) if mean["idispnet"] else None}
+            "idispnet_speedup_over_full_frame": round(full / mean["idispnet"], 2) if mean["idispnet"] else None,
+            # with the SGBM offset prior ([predict_idisp] offset_prior) counted as part of iDispNet's work
+            "idispnet_and_offset_prior_speedup_over_full_frame":
+                round(full / (mean["idispnet"] + mean["offset_prior"]), 2) if mean["idispnet"] else None}
 
 
 # One training through networks.tasks.launch in a fresh process: the OpenMP settings of its

@@ -2,7 +2,9 @@
 
 The chain is the DAG's own on the detected RoIs, function for function: the stereo Mask R-CNN
 (``stages.predict_2d.detect_frame``, its masks as ``instance_png``), crop-and-align and iDispNet on
-each detection scoring at least ``[detected_rois] min_score`` (``stages.predict_idisp.predict_frame``),
+each detection scoring at least ``[detected_rois] min_score`` (``stages.predict_idisp.predict_frame``;
+with ``offset_prior = "sgbm"`` the far-off pairs first move to the SGBM map's offset, the map computed
+here as init-disparity computes it),
 the instance clouds, and the 3D detector (``stages.predict_box3d.frame_boxes``). With the profile's
 threads it writes the bytes predict-box3d-detected writes. It opens the left and right images and the
 calibration, and the trained versions in the store; nothing else (no label, LiDAR or GT).
@@ -23,7 +25,7 @@ from readers.outputs import load_box3d, load_detector, load_network
 
 # The trained versions inference loads, by the stage that trained them.
 TRAINED_STAGES = ("train-smrcnn", "train-idisp", "train-box3d-detected")
-PARTS = ("detection_2d", "idispnet", "box3d")
+PARTS = ("detection_2d", "offset_prior", "idispnet", "box3d")
 
 
 class InferenceError(ValueError):
@@ -40,6 +42,7 @@ class Models:
     box3d: tuple
     predict_2d: object
     predict_idisp: object
+    init_disparity: object  # the SGBM settings of the offset prior ([predict_idisp] offset_prior)
     predict_box3d: object
     min_score: float
     threads: int = 1
@@ -60,6 +63,7 @@ def load_models(pipe, threads: int | None = None) -> Models:
     return Models(versions={s: a.version for s, a in arts.items()}, smrcnn=load_detector(arts["train-smrcnn"]),
                   idisp=load_network(arts["train-idisp"]), box3d=load_box3d(arts["train-box3d-detected"]),
                   predict_2d=config["predict_2d"], predict_idisp=config["predict_idisp"],
+                  init_disparity=config["init_disparity"],
                   predict_box3d=config["predict_box3d"], min_score=config["detected_rois"].min_score,
                   threads=threads or config["predict_box3d"].threads)
 
@@ -84,10 +88,10 @@ def read_pair(left_path: Path, right_path: Path, calib_path: Path) -> tuple[np.n
 def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarray, calib: Calibration
                 ) -> tuple[list[dict], str]:
     """One pair -> (a row per detection: 2D score, status, points, box, score; the KITTI label text)."""
-    from networks.instance_data import unclip_right_boxes
+    from stages.init_disparity import sgbm_map
     from stages.predict_2d import detect_frame, instance_png
     from stages.predict_box3d import frame_boxes, label_text
-    from stages.predict_idisp import predict_frame
+    from stages.predict_idisp import detected_pairs, predict_frame
 
     with fixed_threads(models.threads):
         t0 = time.perf_counter()
@@ -101,9 +105,10 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
             row.update(zip(box2d_columns("roi_left"), map(float, boxes_l[k])))
             row.update(zip(box2d_columns("roi_right"), map(float, boxes_r[k])))
             rois.append(row)
-        rois = unclip_right_boxes(rois)
         t1 = time.perf_counter()
         p = models.predict_idisp
+        rois, _ = detected_pairs(rois, masks, p, lambda: sgbm_map(models.init_disparity, left, right)[0])
+        t1b = time.perf_counter()
         _, _, points, point_line = predict_frame(models.idisp[1], models.idisp[0], left, right, masks, rois, calib,
                                                  p.batch_size, p.resample)
         clouds = {line: points[point_line == line].astype(np.float64) for line in np.unique(point_line)}
@@ -112,7 +117,7 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
         rows, records = frame_boxes(models.box3d[1], image_id, detections, {int(k): v for k, v in clouds.items()},
                                     models.predict_box3d.min_points, models.predict_box3d.batch_size)
         t3 = time.perf_counter()
-    for part, seconds in zip((*PARTS, "total"), (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+    for part, seconds in zip((*PARTS, "total"), (t1 - t0, t1b - t1, t2 - t1b, t3 - t2, t3 - t0)):
         models.timings[part].append(seconds)
     for r in rows:
         r["score_2d"] = detections[r["line"]][0]

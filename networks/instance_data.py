@@ -167,6 +167,36 @@ def unclip_right_boxes(rows: list[dict], border: float = 0.5) -> list[dict]:
     return out
 
 
+def offsets_from_disparity(rows: list[dict], masks: np.ndarray, disparity: np.ndarray, switch: float,
+                           min_pixels: int) -> tuple[list[dict], int]:
+    """Detected RoI rows with the right box of each far-off pair moved to a full-frame disparity's
+    offset: ``(rows, how many moved)``.
+
+    iDispNet corrects a pair's offset ``x1_l - x1_r`` by about +-14 % of the box width at most (its
+    crop range), and a fifth of the demo's detected pairs are off by more. A full-frame stereo map
+    (SGBM), whose smoothness terms see the whole scene, places the car far more reliably than a
+    box regressor or a match of the mask alone. Per row, ``d`` is the median of ``disparity``
+    (H, W; <= 0 or NaN = none) over the pixels of ``masks`` (the frame's label map) equal to the row's
+    ``line``; where at least ``min_pixels`` of them have a value and ``|offset - d|`` exceeds
+    ``switch`` x the left box's width, the right box is shifted (its width kept) so that the offset
+    is ``d``. Other rows are returned unchanged. ``switch = inf`` moves nothing."""
+    out, moved = [], 0
+    for r in rows:
+        values = disparity[masks == int(r["line"])]
+        values = values[np.isfinite(values) & (values > 0)]
+        if len(values) >= min_pixels:
+            target = float(np.median(values))
+            offset = float(r["roi_left_x1"]) - float(r["roi_right_x1"])
+            width = float(r["roi_left_x2"]) - float(r["roi_left_x1"])
+            if abs(offset - target) > switch * width:
+                shift = offset - target
+                r = {**r, "roi_right_x1": float(r["roi_right_x1"]) + shift,
+                     "roi_right_x2": float(r["roi_right_x2"]) + shift}
+                moved += 1
+        out.append(r)
+    return out, moved
+
+
 def frame_rois(usable: list[dict], height: int, width: int):
     """The ``StereoRoIs`` of a frame's usable instances (pixel-centre boxes -> edge boxes, unclipped)."""
     left = edge_boxes([r["left_box"] for r in usable], inclusive=False)

@@ -62,9 +62,10 @@ from viz.previews import bias_vs_depth, precision_recall, stack_pngs
 # 6: the precision-recall legend moved under the axes (it hid the curves).
 # 7: the Pseudo-LiDAR (full-frame network) row and its claim.
 # 8: the Ours (vob) row (evaluate.vob_row) and its claim.
+# 12: the detected pairs' placement (offset prior) under Table 1, the SGBM prior's row in Table 4;
 # 11: detected RoIs' per-car bias on each car's own detection; 10: the per-car bias table's spread
 # and share off by > 1 px; 9: a colour of its own for each of up to seven precision-recall curves
-CODE_VERSION = 11
+CODE_VERSION = 12
 
 
 @dataclass(frozen=True)
@@ -371,6 +372,20 @@ def _runtime_table(ctx: StageContext) -> list[dict]:
     return [{k: v for k, v in r.items() if k != "_created"} for r in rows]
 
 
+def pair_placement(clouds: Artifact) -> str:
+    """How the Ours rows' detected RoI pairs were placed (predict-idisp-detected's offset prior)."""
+    params = clouds.manifest.get("params") or {}
+    if params.get("offset_prior") != "sgbm":
+        return "The Ours rows crop each detection at the detector's own left/right box pair, as the paper does."
+    moved = clouds.summary.get("offsets_moved")
+    rois = sum((clouds.summary.get("instances") or {}).values())
+    return (f"The Ours rows crop each detection at the detector's left/right box pair, but a pair whose offset is "
+            f"more than {params['offset_switch']:g} x the box width from the median SGBM disparity on its mask "
+            f"(init-disparity, at least {params['offset_min_pixels']} pixels) is moved to that offset "
+            f"(`[predict_idisp] offset_prior = \"sgbm\"`: {moved} of {rois} pairs on train and val): iDispNet "
+            f"corrects +-14 % of the width at most. The paper crops at Stereo R-CNN's pairs.")
+
+
 def inference_runtime(box3d: Artifact) -> list[dict]:
     """Seconds per frame of the inference chain behind ``box3d`` (predict-box3d-detected), from its
     stages' manifests: 2D detection (and its parts), iDispNet on the detected RoIs, 3D detection,
@@ -384,6 +399,11 @@ def inference_runtime(box3d: Artifact) -> list[dict]:
                  "seconds_per_frame": detect.summary.get("seconds_per_frame"),
                  "threads": (detect.manifest.get("params") or {}).get("threads"),
                  "detail": ", ".join(f"{k} {v:.3f}" for k, v in parts.items() if v is not None)})
+    if (clouds.manifest.get("params") or {}).get("offset_prior") == "sgbm":
+        sgbm = clouds.input("init-disparity")
+        rows.append({"part": "SGBM offset prior (the pairs' placement)", "stage": sgbm.stage,
+                     "seconds_per_frame": sgbm.summary.get("seconds_per_frame"), "threads": 1,
+                     "detail": "OpenCV SGBM and its left-right check on the pair"})
     for art, name in ((clouds, "iDispNet on the detected RoIs (crop, network, back-projection)"),
                       (box3d, "3D detection")):
         rows.append({"part": name, "stage": art.stage, "seconds_per_frame": art.summary.get("seconds_per_frame"),
@@ -450,6 +470,7 @@ def _run(ctx: StageContext) -> dict:
           "share of GT cars a detection matches at 3D IoU >= 0.7.", "",
           _table1_markdown(detection, "R11"), "", "The same with 40 recall positions (R40):", "",
           _table1_markdown(detection, "R40"), "",
+          pair_placement(ctx.inputs["predict-idisp-detected"]), "",
           "The paper's claims on these rows:", "", _markdown_table(claims(detection), CLAIM_COLUMNS), "",
           *(() if VOB_ROW in dict(detection_rows(ctx.extra["pseudo_gt"].variant, ctx.params.vob_row)) else (
               "Ours (vob) and its claim (pob >= 95 % of vob) are not in this evaluation: `make vob-row` "

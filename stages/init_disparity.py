@@ -122,14 +122,21 @@ def _from_sgbm(params: InitDisparityParams, layout: KittiLayout, image_id: str,
     if right.shape != left.shape:
         raise KittiFormatError(layout.image_3(image_id), f"size {right.shape[1]}x{right.shape[0]} differs from "
                                                          f"image_2's {left.shape[1]}x{left.shape[0]}", field="image")
+    disp, rejected = sgbm_map(params, left, right)
+    # SGBM's 1/16 px steps are exact in KITTI's 1/256 px scale, so the PNG loses nothing.
+    return np.round(disp * 256.0).astype(np.uint16), rejected
+
+
+def sgbm_map(params: InitDisparityParams, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, float]:
+    """(disparity in px, 0 = invalid; lr_rejected fraction) of one pair, as the stage stores it
+    (``disprcnn infer`` computes the same map for its offset prior)."""
     disp = sgbm_disparity(left, right, **params.sgbm_kwargs())
     rejected = 0.0
     if params.lr_check:
         keep = left_right_check(disp, sgbm_disparity_right(left, right, **params.sgbm_kwargs()), params.lr_max_diff)
         rejected = float(((disp > 0) & ~keep).mean())
         disp = np.where(keep, disp, 0.0)
-    # SGBM's 1/16 px steps are exact in KITTI's 1/256 px scale, so the PNG loses nothing.
-    return np.round(disp * 256.0).astype(np.uint16), rejected
+    return disp, rejected
 
 
 def _from_source(params: InitDisparityParams, image_id: str, left: np.ndarray) -> np.ndarray:

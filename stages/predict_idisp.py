@@ -15,6 +15,14 @@ mask selects the pixels; ``line`` is then the detection's value in predict-2d's 
 and the instance rows carry its 2D score and left box. A frame predict-2d could not detect on (a
 missing right image) keeps predict-2d's status and gets no file.
 
+iDispNet corrects a pair's offset ``x1_l - x1_r`` by about +-14 % of the box width at most, and on
+the demo a fifth of the detected pairs are off by more (mostly loose boxes on occluded cars). With
+``offset_prior = "sgbm"`` a pair whose offset is more than ``offset_switch`` x the width from the
+median of init-disparity's SGBM map on its mask has its right box moved to that median
+(``networks.instance_data.offsets_from_disparity``); the instance rows record the offset cropped at
+(``pair_offset``) and ``offset_moved``. A frame without an SGBM map keeps the detector's pairs, and
+its row's reason says so. The paper crops at Stereo R-CNN's pairs (``offset_prior = "detector"``).
+
 Output: ``predictions/<image_id>.npz`` with ``disparity`` (H, W float32, 0 = none), ``instance``
 (uint16 label lines), ``points`` (M, 3 float32, rect frame) and ``point_line`` (M int32);
 ``frames.parquet`` and ``instances.parquet`` (per instance: status, points, mean disparity and depth).
@@ -27,8 +35,10 @@ from collections import Counter
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
+import pyarrow as pa
 
 from fileio.arrays import save_npz, write_table
 from kitti.formats import (
@@ -40,7 +50,7 @@ from kitti.formats import (
     write_image,
 )
 from kitti.instances import box2d_columns
-from pipeline.catalog import Artifact, Output
+from pipeline.catalog import Artifact, MissingArtifactError, Output
 from pipeline.stage import Stage, StageContext
 from readers.outputs import (
     DETECTED_INSTANCES_SCHEMA,
@@ -49,6 +59,7 @@ from readers.outputs import (
     detected_masks,
     image_ids_of_splits,
     kitti_root,
+    load_disparity,
     load_pseudo_gt,
     preview_item,
     pseudo_gt_instances,
@@ -57,7 +68,14 @@ from readers.sections import DetectedRoIParams
 from viz.previews import colorize
 
 CODE_VERSION = 1
-DETECTED_CODE_VERSION = 2  # 2: right boxes clipped at the left border rebuilt (unclip_right_boxes)
+# 2: right boxes clipped at the left border rebuilt (unclip_right_boxes); 3: init-disparity an input
+# (offset_prior)
+DETECTED_CODE_VERSION = 3
+
+# The detected instances with the pair iDispNet cropped at: x1_l - x1_r, and whether the offset
+# prior moved the right box there.
+PAIRED_INSTANCES_SCHEMA = DETECTED_INSTANCES_SCHEMA.append(pa.field("pair_offset", pa.float64())).append(
+    pa.field("offset_moved", pa.bool_()))
 
 
 @dataclass(frozen=True)
@@ -67,11 +85,23 @@ class PredictIDispParams:
     threads: int
     batch_size: int  # RoIs per forward pass
     resample: str  # crop grid -> image: "nearest" or "bilinear" (among valid crop pixels)
+    # Detected pairs only (networks.instance_data.offsets_from_disparity): "sgbm" moves a right box to
+    # the median of init-disparity's map on its mask where the detector's offset is more than
+    # offset_switch x the box width from it and at least offset_min_pixels mask pixels have SGBM
+    # values; "detector" keeps the detector's pairs as they are.
+    offset_prior: str
+    offset_switch: float
+    offset_min_pixels: int
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "splits", tuple(self.splits))
         if not self.splits or self.batch_size < 1 or self.threads < 1:
             raise ValueError("splits must be named, threads and batch_size >= 1")
+        if self.offset_prior not in ("sgbm", "detector"):
+            raise ValueError(f"offset_prior must be sgbm or detector, got {self.offset_prior!r}")
+        if not (self.offset_switch >= 0 and self.offset_min_pixels >= 1):
+            raise ValueError(f"offset_switch must be >= 0 and offset_min_pixels >= 1, got "
+                             f"{self.offset_switch!r}, {self.offset_min_pixels!r}")
         if self.resample not in ("nearest", "bilinear"):
             raise ValueError(f"resample must be nearest or bilinear, got {self.resample!r}")
 
@@ -158,6 +188,19 @@ def _process_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
         return _predict_detected(ctx, ids)
 
 
+def detected_pairs(rows: list[dict], masks: np.ndarray, params: PredictIDispParams,
+                   sgbm: Callable[[], np.ndarray]) -> tuple[list[dict], int]:
+    """A frame's detected RoI rows as iDispNet gets them: right boxes clipped at the border rebuilt,
+    then, with ``offset_prior = "sgbm"``, the far-off pairs moved to ``sgbm()``'s offset (called
+    only then): ``(rows, pairs moved)``."""
+    from networks.instance_data import offsets_from_disparity, unclip_right_boxes
+
+    rows = unclip_right_boxes(rows)
+    if params.offset_prior != "sgbm" or not rows:
+        return rows, 0
+    return offsets_from_disparity(rows, masks, sgbm(), params.offset_switch, params.offset_min_pixels)
+
+
 def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
     from networks.instance_data import unclip_right_boxes
 
@@ -167,10 +210,18 @@ def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
     detected = ctx.inputs["predict-2d"]
     rows = []
+
+    def sgbm_or_none(row: dict, shape: tuple[int, int]) -> np.ndarray:
+        try:
+            return load_disparity(ctx.inputs["init-disparity"], row["image_id"])
+        except MissingArtifactError as err:  # init-disparity's frames table says why
+            row["reason"] = f"no SGBM map for the offset prior, the detector's pairs kept: {err}"
+            return np.zeros(shape, np.float32)  # no value: no pair moves
+
     for image_id, problem, mine in detected_frames(detected, ids, rois.min_score):
         t0 = time.perf_counter()
         row = {"image_id": image_id, "status": "ok", "reason": "", "instances": 0, "rois": 0, "points": 0,
-               "seconds": 0.0, "instance_rows": []}
+               "offsets_moved": 0, "seconds": 0.0, "instance_rows": []}
         rows.append(row)
         if problem:
             row.update(status=problem[0], reason=problem[1])
@@ -181,21 +232,26 @@ def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
             row.update(status=err.status, reason=str(err))
             continue
         masks = detected_masks(detected, image_id, mine, left.shape[:2])
-        mine = unclip_right_boxes(mine)
+        as_detected = unclip_right_boxes(mine)
+        mine, moved = detected_pairs(mine, masks, p, partial(sgbm_or_none, row, masks.shape))
         disparity, inst_rows, points, point_line = predict_frame(
             model, config, left, right, masks, mine, read_calib(layout.calib(image_id)), p.batch_size, p.resample)
-        with_detection(inst_rows, mine)
+        with_detection(inst_rows, mine, as_detected)
         instance = np.where(disparity > 0, masks, 0).astype(np.uint16)
         save_npz(ctx.output("predictions", image_id), compress=1, disparity=disparity, instance=instance,
                  points=points, point_line=point_line)
         row.update(instances=len(inst_rows), rois=sum(1 for r in inst_rows if r["status"] == "ok"),
-                   points=len(points), seconds=round(time.perf_counter() - t0, 4), instance_rows=inst_rows)
+                   points=len(points), offsets_moved=moved, seconds=round(time.perf_counter() - t0, 4),
+                   instance_rows=inst_rows)
     return rows
 
 
-def with_detection(instance_rows: list[dict], detections: list[dict]) -> None:
-    """Give each instance row its detection's 2D score and left box (what predict-box3d reports)."""
+def with_detection(instance_rows: list[dict], detections: list[dict], as_detected: list[dict] | None = None) -> None:
+    """Give each instance row its detection's 2D score and left box (what predict-box3d reports),
+    and the pair offset it was cropped at, moved or not from ``as_detected`` (the rows before the
+    offset prior; default: ``detections``)."""
     by_line = {d["line"]: d for d in detections}
+    before = {d["line"]: d for d in (as_detected or detections)}
     for r in instance_rows:
         for key in ("points", "mean_disparity", "median_depth"):  # a rejected RoI (bad_box, empty_mask)
             r.setdefault(key, 0)
@@ -203,6 +259,8 @@ def with_detection(instance_rows: list[dict], detections: list[dict]) -> None:
         r["score_2d"] = d["score_2d"]
         for src, dst in zip(box2d_columns("roi_left"), box2d_columns("left")):
             r[dst] = d[src]
+        r["pair_offset"] = float(d["roi_left_x1"]) - float(d["roi_right_x1"])
+        r["offset_moved"] = float(d["roi_right_x1"]) != float(before[r["line"]]["roi_right_x1"])
 
 
 def _finalize(ctx: StageContext, rows: list[dict], detected: bool = False) -> dict:
@@ -210,9 +268,9 @@ def _finalize(ctx: StageContext, rows: list[dict], detected: bool = False) -> di
     rows = sorted(rows, key=lambda r: r["image_id"])
     instances = [dict(i, reason=i.get("reason", "")) for r in rows for i in r["instance_rows"]]
     if detected:
-        cols = DETECTED_INSTANCES_SCHEMA.names
+        cols = PAIRED_INSTANCES_SCHEMA.names
         write_table(ctx.output("instances"), [{k: i.get(k) for k in cols} for i in instances],
-                    schema=DETECTED_INSTANCES_SCHEMA)
+                    schema=PAIRED_INSTANCES_SCHEMA)
     else:
         cols = ("image_id", "line", "status", "reason", "points", "mean_disparity", "median_depth")
         write_table(ctx.output("instances"), [{k: i.get(k) for k in cols} for i in instances])
@@ -220,8 +278,9 @@ def _finalize(ctx: StageContext, rows: list[dict], detected: bool = False) -> di
     seconds = sum(r["seconds"] for r in rows)
     rois = sum(r["rois"] for r in rows)
     frames = dict(sorted(Counter(r["status"] for r in rows).items())) if detected else len(rows)
+    moved = {"offsets_moved": int(sum(r["offsets_moved"] for r in rows))} if detected else {}
     return {"frames": frames, "instances": dict(sorted(Counter(i["status"] for i in instances).items())),
-            "points": int(sum(r["points"] for r in rows)),
+            "points": int(sum(r["points"] for r in rows)), **moved,
             "seconds_per_frame": round(seconds / len(rows), 4) if rows else 0.0,
             "rois_per_second": round(rois / seconds, 2) if seconds else 0.0}
 
@@ -255,7 +314,8 @@ STAGE = Stage(
     finalize=_finalize,
     preview=_preview,
     chunk_size=25,
-    unversioned=("batch_size",),
+    # the pseudo-GT's pairs are its own geometry: no offset prior moves them
+    unversioned=("batch_size", "offset_prior", "offset_switch", "offset_min_pixels"),
     description="iDispNet instance disparity -> full-frame disparity on masks -> instance point clouds.",
 )
 
@@ -266,7 +326,7 @@ DETECTED_STAGE = Stage(
     section="predict_idisp",
     params_cls=PredictIDispParams,
     code_version=DETECTED_CODE_VERSION,
-    upstream=("dataset", "predict-2d", "train-idisp"),
+    upstream=("dataset", "predict-2d", "train-idisp", "init-disparity"),
     outputs=OUTPUTS,
     reads=("detected_rois",),
     items=_items,
@@ -280,6 +340,6 @@ DETECTED_STAGE = Stage(
 
 # Table 1's Ours (vob) row: the same detections, through the iDispNet trained on the LiDAR-fitted pseudo-GT.
 DETECTED_VOB_STAGE = dataclasses.replace(
-    DETECTED_STAGE, name="predict-idisp-detected-vob", upstream=("dataset", "predict-2d", "train-idisp-vob"),
+    DETECTED_STAGE, name="predict-idisp-detected-vob", upstream=("dataset", "predict-2d", "train-idisp-vob", "init-disparity"),
     inputs_as={"train-idisp-vob": "train-idisp"},
     description="predict-idisp-detected with train-idisp-vob's iDispNet (Table 1's Ours (vob) row).")

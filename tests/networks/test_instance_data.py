@@ -12,6 +12,7 @@ from networks.instance_data import (
     instance_rois,
     jitter_roi_boxes,
     normalise,
+    offsets_from_disparity,
     pad_to_multiple,
     random_crop_origin,
     unclip_right_boxes,
@@ -158,3 +159,43 @@ def test_a_right_box_clipped_at_the_left_border_is_rebuilt_from_its_right_edge()
     assert v.sum() > 0.9 * 32 * 32 and torch.allclose(samples.target[0][v], torch.tensor(0.0), atol=1e-5)
     inside = _row(2, [40.0, 10.0, 79.0, 49.0], [24.0, 10.0, 59.0, 49.0])
     assert unclip_right_boxes([inside]) == [inside]
+
+
+def test_offset_prior_moves_only_far_off_pairs_to_the_maps_median() -> None:
+    """Against a per-row computation: the median of the map's valid values on the row's mask, and
+    the rule (far off, enough pixels); moved right boxes keep their width."""
+    rng = np.random.default_rng(3)
+    masks = np.zeros((H, W), np.uint16)
+    masks[10:30, 10:50] = 1  # 800 px
+    masks[10:30, 60:100] = 2
+    masks[40:45, 60:62] = 3  # 10 px: too few for the prior
+    sgbm = rng.normal(20.0, 1.0, (H, W)).astype(np.float32)
+    sgbm[12, 12:30] = 0.0  # invalid values are no vote
+    sgbm[13, 12:20] = np.nan
+    rows = [_row(1, [10.0, 10.0, 49.0, 29.0], [-25.0, 10.0, 14.0, 29.0]),  # offset 35 px, 15 from the map
+            _row(2, [60.0, 10.0, 99.0, 29.0], [39.5, 10.0, 79.0, 29.0]),  # 20.5: within 0.04 x 40 px
+            _row(3, [60.0, 40.0, 61.0, 44.0], [0.0, 40.0, 1.0, 44.0])]
+    out, moved = offsets_from_disparity(rows, masks, sgbm, switch=0.04, min_pixels=20)
+    values = sgbm[masks == 1]
+    target = float(np.median(values[np.isfinite(values) & (values > 0)]))
+    assert moved == 1
+    assert out[0]["roi_left_x1"] - out[0]["roi_right_x1"] == pytest.approx(target, abs=1e-9)
+    assert out[0]["roi_right_x2"] - out[0]["roi_right_x1"] == pytest.approx(39.0)
+    assert out[1] == rows[1] and out[2] == rows[2]
+    # a switch wider than every error moves nothing; a map with no values moves nothing
+    assert offsets_from_disparity(rows, masks, sgbm, switch=1.0, min_pixels=20) == (rows, 0)
+    assert offsets_from_disparity(rows, masks, np.zeros_like(sgbm), 0.0, 1) == (rows, 0)
+
+
+def test_a_pair_beyond_the_crop_range_comes_back_into_it() -> None:
+    """An object of constant disparity 20 px, its detected pair off by 30 px (beyond the crop's
+    +-16): out of range as detected; after the prior, the target is 0 on the object (closed form)."""
+    disp, inst, left, right = _frame(20.0, (40, 10, 79, 49))
+    far = _row(1, [40.0, 10.0, 79.0, 49.0], [-6.0, 10.0, 33.0, 49.0], pixels=int((inst > 0).sum()))
+    assert build_roi_set(left, right, disp, inst, [far], 32, (-16, 16))[1][0]["status"] == "out_of_range"
+    (mended,), moved = offsets_from_disparity([far], inst, disp, switch=0.04, min_pixels=20)
+    assert moved == 1
+    samples, rows = build_roi_set(left, right, disp, inst, [mended], 32, (-16, 16))
+    assert rows[0]["status"] == "ok" and rows[0]["offset"] == pytest.approx(20.0)
+    v = samples.valid[0]
+    assert v.sum() > 0.9 * 32 * 32 and torch.allclose(samples.target[0][v], torch.tensor(0.0), atol=1e-5)

@@ -4,6 +4,7 @@ label targets, predict-box3d-detected's files, and ``disprcnn infer`` (the same 
 reading only image_2, image_3 and calib; one user pair; bad pairs)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -21,10 +22,12 @@ from kitti import evaluation as kitti_eval
 from kitti.box_iou import iou_2d, iou_3d
 from kitti.formats import KittiLayout, read_calib, read_label, read_png_uint16
 from kitti.geometry import Boxes3D, Calibration
+from networks.instance_data import unclip_right_boxes
 from readers.outputs import frames as dataset_frames
 from readers.outputs import image_ids_of_splits, instance_clouds, kitti_root, load_disparity
 from stages.evaluate import detection_rows
 from stages.mask_clouds import mask_points
+from stages.predict_idisp import detected_pairs
 from synthetic.exact_gt import read_disparity_gt
 
 CLOUD_STAGES = ("predict-idisp-detected", "predict-idisp-detected-vob", "clouds-sgbm", "clouds-fullframe", "clouds-exact")
@@ -78,6 +81,81 @@ def test_every_cloud_stage_lifts_the_same_detections_on_their_masks(pipe, stage:
                 u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
                 assert np.all(masks[v, u] == r["line"]) and np.all(depth > 0)
                 assert np.abs(uv - np.round(uv)).max() < 1e-3
+
+
+def _expected_pairs(pipe, image_id: str, dets: list[dict], sgbm: np.ndarray | None) -> dict[int, tuple[float, bool]]:
+    """line -> (offset x1_l - x1_r, moved) by the offset prior's rule, recomputed pixel set by
+    pixel set from predict-2d's boxes and masks and init-disparity's map (None: no map)."""
+    p = pipe.config["predict_idisp"]
+    masks = pipe.artifact("predict-2d").read("masks", image_id, read_png_uint16)
+    out = {}
+    for d in dets:
+        line = d["rank"] + 1
+        (r,) = unclip_right_boxes([{f"roi_{k}": d[k] for k in ("left_x1", "left_x2", "right_x1", "right_x2")}])
+        offset, width = r["roi_left_x1"] - r["roi_right_x1"], r["roi_left_x2"] - r["roi_left_x1"]
+        values = [] if sgbm is None else [v for v in sgbm[masks == line].tolist() if v > 0]
+        if len(values) >= p.offset_min_pixels and abs(offset - float(np.median(values))) > p.offset_switch * width:
+            out[line] = (float(np.median(values)), True)
+        else:
+            out[line] = (offset, False)
+    return out
+
+
+def test_detected_pairs_follow_the_sgbm_offset_prior(pipe) -> None:
+    """Each detection's cropped pair (instances.parquet) against the rule recomputed from
+    predict-2d's boxes and masks and init-disparity's maps; the frames' counts add up."""
+    assert pipe.config["predict_idisp"].offset_prior == "sgbm"
+    art = pipe.artifact("predict-idisp-detected")
+    rows = {(r["image_id"], r["line"]): r for r in art.rows("instances")}
+    moved = 0
+    for image_id, dets in _detections(pipe).items():
+        sgbm = load_disparity(pipe.artifact("init-disparity"), image_id)
+        for line, (offset, was_moved) in _expected_pairs(pipe, image_id, dets, sgbm).items():
+            r = rows[(image_id, line)]
+            assert r["offset_moved"] == was_moved and r["pair_offset"] == pytest.approx(offset, abs=1e-6)
+            moved += was_moved
+    assert moved > 0 and art.summary["offsets_moved"] == moved
+    assert sum(f["offsets_moved"] for f in art.rows("frames")) == moved
+
+
+def test_the_detector_setting_keeps_the_pairs_and_never_computes_sgbm(pipe) -> None:
+    params = dataclasses.replace(pipe.config["predict_idisp"], offset_prior="detector")
+    dets = _detections(pipe)
+    image_id = next(iter(dets))
+    rows = [{"line": d["rank"] + 1, **{f"roi_{k}": d[k] for k in ("left_x1", "left_x2", "right_x1", "right_x2")}}
+            for d in dets[image_id]]
+    masks = pipe.artifact("predict-2d").read("masks", image_id, read_png_uint16)
+
+    def no_sgbm() -> np.ndarray:
+        raise AssertionError("the SGBM map was asked for")
+
+    assert detected_pairs(rows, masks, params, no_sgbm) == (unclip_right_boxes(rows), 0)
+    for bad, key in (({"offset_prior": "lidar"}, "offset_prior"), ({"offset_switch": -0.1}, "offset_switch"),
+                     ({"offset_min_pixels": 0}, "offset_min_pixels")):
+        with pytest.raises(ValueError, match=key):
+            dataclasses.replace(params, **bad)
+
+
+def test_a_frame_without_its_sgbm_map_keeps_the_detectors_pairs(pipe, dag_copy: Path) -> None:
+    p = tiny_pipeline(dag_copy)
+    p.verify_upstream("predict-idisp-detected")  # before the edit: the runner trusts a version it verified
+    dets = _detections(pipe)
+    moved_frames = [i for i in dets if any(m for _, m in _expected_pairs(
+        pipe, i, dets[i], load_disparity(pipe.artifact("init-disparity"), i)).values())]
+    image_id = moved_frames[0]
+    p.artifact("init-disparity").path("disparity", image_id).unlink()
+    shutil.rmtree(dag_copy / "predict-idisp-detected")
+    run_to(p, "predict-idisp-detected")
+    art = p.artifact("predict-idisp-detected")
+    frame = next(f for f in art.rows("frames") if f["image_id"] == image_id)
+    assert frame["status"] == "ok" and frame["offsets_moved"] == 0
+    assert "no SGBM map" in frame["reason"] and image_id in frame["reason"]
+    rows = {r["line"]: r for r in art.rows("instances") if r["image_id"] == image_id}
+    for line, (offset, was_moved) in _expected_pairs(pipe, image_id, dets[image_id], None).items():
+        assert not was_moved and not rows[line]["offset_moved"] and rows[line]["pair_offset"] == pytest.approx(offset)
+    others = {f["image_id"]: f["offsets_moved"] for f in pipe.artifact("predict-idisp-detected").rows("frames")}
+    assert {f["image_id"]: f["offsets_moved"] for f in art.rows("frames") if f["image_id"] != image_id} == {
+        i: n for i, n in others.items() if i != image_id}
 
 
 @pytest.mark.parametrize("stage", ("clouds-sgbm", "clouds-fullframe", "clouds-exact"))
@@ -288,7 +366,7 @@ def test_infer_writes_the_dags_bytes_and_reads_only_images_and_calib(pipe, tmp_p
     summary = json.loads((out / "infer.json").read_text())
     assert set(summary["frames"]) == set(ids) and summary["versions"]["train-box3d-detected"] == \
         pipe.artifact("train-box3d-detected").version
-    assert set(summary["seconds_per_frame"]) == {"detection_2d", "idispnet", "box3d", "total"}
+    assert set(summary["seconds_per_frame"]) == {"detection_2d", "offset_prior", "idispnet", "box3d", "total"}
 
 
 def test_infer_one_pair_and_bad_inputs(pipe, tmp_path: Path) -> None:

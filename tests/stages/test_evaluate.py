@@ -173,7 +173,9 @@ def test_runtime_and_report(evaluated) -> None:
     assert tables[-1][0] == ["stage", "version", "items", "wall (s)", "s per item"]
     # Table 4: each part's seconds per frame is its stage's own figure, and the whole is their sum
     pipe = evaluated[0]
-    parts = {stage: pipe.artifact(stage) for stage in ("predict-2d", "predict-idisp-detected", "predict-box3d-detected")}
+    # init-disparity: the SGBM map of the detected pairs' offset prior ([predict_idisp] offset_prior)
+    parts = {stage: pipe.artifact(stage)
+             for stage in ("predict-2d", "init-disparity", "predict-idisp-detected", "predict-box3d-detected")}
     table4 = {row[1]: float(row[2]) for row in tables[-2][1:]}
     for stage, art in parts.items():
         assert table4[stage] == pytest.approx(art.summary["seconds_per_frame"], abs=6e-4)

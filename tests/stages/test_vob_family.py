@@ -36,7 +36,8 @@ def test_the_family_is_built_pinned_to_lidar_and_wired_to_its_own_upstreams(tiny
     inputs = {name: tiny_dag.artifact(name).manifest["inputs"] for name in VOB_CHAIN}
     assert set(inputs["render-pseudo-gt-vob"]) == {"dataset", "shape-basis", "fit-shapes-vob"}
     assert set(inputs["train-idisp-vob"]) == {"dataset", "render-pseudo-gt-vob"}
-    assert set(inputs["predict-idisp-detected-vob"]) == {"dataset", "predict-2d", "train-idisp-vob"}
+    # init-disparity: the SGBM offset prior of the detected pairs, as for predict-idisp-detected
+    assert set(inputs["predict-idisp-detected-vob"]) == {"dataset", "predict-2d", "train-idisp-vob", "init-disparity"}
     assert set(inputs["train-box3d-vob"]) == {"dataset", "predict-idisp-detected-vob"}
     assert set(inputs["predict-box3d-vob"]) == {"dataset", "predict-idisp-detected-vob", "train-box3d-vob"}
     assert tiny_dag.artifact("fit-shapes-vob").summary["variant"] == "vob"
