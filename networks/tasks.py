@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from fileio.atomic import atomic_write_text, atomic_write_with
+from fileio.lifetime import die_with_parent, tied_command
 from networks.box3d import BOX3D_LOSS_NAMES, Box3DConfig, Box3DNet, box3d_losses
 from networks.cloud_data import CloudSet, canonical_iou, sample_points
 from networks.configs import StereoMaskRCNNConfig
@@ -407,7 +408,7 @@ def launch(task, schedule: TrainSchedule, out_dir: Path, nproc: int = 1, progres
     env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // nproc)))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
            "-m", "networks.tasks", str(out_dir / SPEC)]
-    done = subprocess.run(cmd, env=env)
+    done = subprocess.run(tied_command(cmd), env=env)  # a kill -9 of the stage ends torchrun and its ranks
     if done.returncode != 0:
         raise RuntimeError(f"torchrun with {nproc} processes failed (exit {done.returncode}): {' '.join(cmd)}")
     summary = json.loads((out_dir / RESULT).read_text())
@@ -528,17 +529,13 @@ def _train_child(out_dir: Path, threads: int | None, switch_from: str | None) ->
 
 def _die_with_parent() -> None:
     """A training child started by ``_train_child`` ends when its parent does (a ``kill -9`` of the
-    stage): else it would go on writing checkpoints beside the rerun that resumes them."""
+    stage): else it would go on writing checkpoints beside the rerun that resumes them. A torchrun
+    rank ends with its torchrun, which ``_launch`` ties to the stage the same way."""
     parent = os.environ.pop(PARENT_PID_ENV, None)
-    if parent is None or not sys.platform.startswith("linux"):
-        return
-    import ctypes
-    import signal
-
-    pr_set_pdeathsig = 1
-    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
-    if os.getppid() != int(parent):  # the parent died before the request took effect
-        os._exit(1)
+    if parent is not None:
+        die_with_parent(int(parent))
+    elif os.environ.get("TORCHELASTIC_RUN_ID") is not None:  # torchrun's agent is the parent
+        die_with_parent(os.getppid())
 
 
 def _result_summary(result: TrainResult) -> dict:

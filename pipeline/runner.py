@@ -23,6 +23,7 @@ from typing import Any, Callable, Sequence
 from tqdm import tqdm
 
 from fileio.atomic import atomic_write_text
+from fileio.lifetime import die_with_parent
 from pipeline.catalog import Artifact, ArtifactError
 from pipeline.config import Config, params_to_dict
 from pipeline.machine import machine
@@ -117,7 +118,10 @@ def _run_chunk(process: Callable, ctx: StageContext, chunk_index: int, item_ids:
 WORKER_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
-def _worker_init() -> None:
+def _worker_init(parent_pid: int) -> None:
+    # A kill -9 of the run ends its workers too: else they would finish their chunks and write
+    # their markers into the work directory beside the rerun's.
+    die_with_parent(parent_pid)
     # One process per core: keep each worker's BLAS/OpenCV single-threaded. OpenCV is the stages'
     # dependency, not the framework's: imported here, where it exists.
     try:
@@ -159,7 +163,8 @@ class _SharedPool:
             self.shutdown()
         if self._pool is None:
             mp = multiprocessing.get_context("spawn")
-            self._pool = ProcessPoolExecutor(workers, mp_context=mp, initializer=_worker_init)
+            self._pool = ProcessPoolExecutor(workers, mp_context=mp, initializer=_worker_init,
+                                             initargs=(os.getpid(),))
             self._key = key
         return self._pool
 
