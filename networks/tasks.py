@@ -530,7 +530,7 @@ def _train_child(out_dir: Path, threads: int | None, switch_from: str | None) ->
 def _die_with_parent() -> None:
     """A training child started by ``_train_child`` ends when its parent does (a ``kill -9`` of the
     stage): else it would go on writing checkpoints beside the rerun that resumes them. A torchrun
-    rank ends with its torchrun, which ``_launch`` ties to the stage the same way."""
+    rank ends with its torchrun, which ``launch`` ties to the stage the same way."""
     parent = os.environ.pop(PARENT_PID_ENV, None)
     if parent is not None:
         die_with_parent(int(parent))
