@@ -88,10 +88,11 @@ def read_pair(left_path: Path, right_path: Path, calib_path: Path) -> tuple[np.n
 def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarray, calib: Calibration
                 ) -> tuple[list[dict], str]:
     """One pair -> (a row per detection: 2D score, status, points, box, score; the KITTI label text)."""
+    from networks.instance_data import unclip_right_boxes
     from stages.init_disparity import sgbm_map
     from stages.predict_2d import detect_frame, instance_png
     from stages.predict_box3d import frame_boxes, label_text
-    from stages.predict_idisp import detected_pairs, predict_frame
+    from stages.predict_idisp import placed_pairs, predict_frame
 
     with fixed_threads(models.threads):
         t0 = time.perf_counter()
@@ -107,7 +108,8 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
             rois.append(row)
         t1 = time.perf_counter()
         p = models.predict_idisp
-        rois, _ = detected_pairs(rois, masks, p, lambda: sgbm_map(models.init_disparity, left, right)[0])
+        rois, _ = placed_pairs(unclip_right_boxes(rois), masks, p,
+                               lambda: sgbm_map(models.init_disparity, left, right)[0])
         t1b = time.perf_counter()
         _, _, points, point_line = predict_frame(models.idisp[1], models.idisp[0], left, right, masks, rois, calib,
                                                  p.batch_size, p.resample)

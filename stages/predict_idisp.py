@@ -188,14 +188,13 @@ def _process_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
         return _predict_detected(ctx, ids)
 
 
-def detected_pairs(rows: list[dict], masks: np.ndarray, params: PredictIDispParams,
-                   sgbm: Callable[[], np.ndarray]) -> tuple[list[dict], int]:
-    """A frame's detected RoI rows as iDispNet gets them: right boxes clipped at the border rebuilt,
-    then, with ``offset_prior = "sgbm"``, the far-off pairs moved to ``sgbm()``'s offset (called
+def placed_pairs(rows: list[dict], masks: np.ndarray, params: PredictIDispParams,
+                 sgbm: Callable[[], np.ndarray]) -> tuple[list[dict], int]:
+    """A frame's detected RoI rows (right boxes already unclipped, ``unclip_right_boxes``) as iDispNet
+    gets them: with ``offset_prior = "sgbm"`` the far-off pairs moved to ``sgbm()``'s offset (called
     only then): ``(rows, pairs moved)``."""
-    from networks.instance_data import offsets_from_disparity, unclip_right_boxes
+    from networks.instance_data import offsets_from_disparity
 
-    rows = unclip_right_boxes(rows)
     if params.offset_prior != "sgbm" or not rows:
         return rows, 0
     return offsets_from_disparity(rows, masks, sgbm(), params.offset_switch, params.offset_min_pixels)
@@ -233,7 +232,7 @@ def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
             continue
         masks = detected_masks(detected, image_id, mine, left.shape[:2])
         as_detected = unclip_right_boxes(mine)
-        mine, moved = detected_pairs(mine, masks, p, partial(sgbm_or_none, row, masks.shape))
+        mine, moved = placed_pairs(as_detected, masks, p, partial(sgbm_or_none, row, masks.shape))
         disparity, inst_rows, points, point_line = predict_frame(
             model, config, left, right, masks, mine, read_calib(layout.calib(image_id)), p.batch_size, p.resample)
         with_detection(inst_rows, mine, as_detected)
@@ -246,12 +245,12 @@ def _predict_detected(ctx: StageContext, ids: list[str]) -> list[dict]:
     return rows
 
 
-def with_detection(instance_rows: list[dict], detections: list[dict], as_detected: list[dict] | None = None) -> None:
+def with_detection(instance_rows: list[dict], detections: list[dict], as_detected: list[dict]) -> None:
     """Give each instance row its detection's 2D score and left box (what predict-box3d reports),
-    and the pair offset it was cropped at, moved or not from ``as_detected`` (the rows before the
-    offset prior; default: ``detections``)."""
+    and the pair offset it was cropped at (``detections``), moved or not from ``as_detected`` (the
+    rows before the offset prior)."""
     by_line = {d["line"]: d for d in detections}
-    before = {d["line"]: d for d in (as_detected or detections)}
+    before = {d["line"]: d for d in as_detected}
     for r in instance_rows:
         for key in ("points", "mean_disparity", "median_depth"):  # a rejected RoI (bad_box, empty_mask)
             r.setdefault(key, 0)

@@ -27,7 +27,7 @@ from readers.outputs import frames as dataset_frames
 from readers.outputs import image_ids_of_splits, instance_clouds, kitti_root, load_disparity
 from stages.evaluate import detection_rows
 from stages.mask_clouds import mask_points
-from stages.predict_idisp import detected_pairs
+from stages.predict_idisp import placed_pairs
 from synthetic.exact_gt import read_disparity_gt
 
 CLOUD_STAGES = ("predict-idisp-detected", "predict-idisp-detected-vob", "clouds-sgbm", "clouds-fullframe", "clouds-exact")
@@ -129,7 +129,7 @@ def test_the_detector_setting_keeps_the_pairs_and_never_computes_sgbm(pipe) -> N
     def no_sgbm() -> np.ndarray:
         raise AssertionError("the SGBM map was asked for")
 
-    assert detected_pairs(rows, masks, params, no_sgbm) == (unclip_right_boxes(rows), 0)
+    assert placed_pairs(unclip_right_boxes(rows), masks, params, no_sgbm) == (unclip_right_boxes(rows), 0)
     for bad, key in (({"offset_prior": "lidar"}, "offset_prior"), ({"offset_switch": -0.1}, "offset_switch"),
                      ({"offset_min_pixels": 0}, "offset_min_pixels")):
         with pytest.raises(ValueError, match=key):
