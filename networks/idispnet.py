@@ -65,10 +65,11 @@ __all__ = [
 
 @dataclass(frozen=True)
 class IDispOutput:
-    """What iDispNet returns, in training and in eval alike.
+    """What iDispNet returns.
 
     ``disparity``: ``(B, H, W)`` the final estimate at input resolution (== ``stages[-1]``).
-    ``stages``: one ``(B, H, W)`` estimate per hourglass, in order.
+    ``stages``: one ``(B, H, W)`` estimate per hourglass, in order, in training mode (or with
+    ``every_stage=True``); in eval mode the final one alone.
     ``probability``: ``(B, D, H, W)`` the final stage's softmax over the bins ``[min_disp, max_disp)``.
     """
 
@@ -414,7 +415,12 @@ class IDispNet(nn.Module):
         """The candidate disparities ``[min_disp, max_disp)`` at input resolution, ``(D,)``."""
         return self.regression.bins
 
-    def forward(self, left: Tensor, right: Tensor) -> IDispOutput:
+    def forward(self, left: Tensor, right: Tensor, *, every_stage: bool | None = None) -> IDispOutput:
+        """``every_stage`` (default: in training mode) regresses every hourglass's cost, which only
+        the loss reads; otherwise only the last one (PSMNet's eval), whose result is the same bytes:
+        the regression is most of a full-frame pass's time on a CPU."""
+        if every_stage is None:
+            every_stage = self.training
         if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
             raise ValueError(f"left {tuple(left.shape)} and right {tuple(right.shape)} must be equal (B,3,H,W)")
         h, w = left.shape[-2:]
@@ -425,7 +431,7 @@ class IDispNet(nn.Module):
         volume = build_cost_volume(feat_left, feat_right, self.quarter_shifts)  # (B, 2C, D/4, H/4, W/4)
         costs = self.aggregation(volume)  # hourglasses x (B, 1, D/4, H/4, W/4)
         stages, probability = [], None
-        for cost in costs:
+        for cost in costs if every_stage else costs[-1:]:
             disparity, probability = self.regression(cost, (h, w))  # (B, H, W), (B, D, H, W)
             stages.append(disparity)
         assert probability is not None

@@ -68,7 +68,7 @@ def test_forward_shapes_and_range(tiny: tuple[IDispNetConfig, IDispNet], train: 
     model.train()
     assert isinstance(out, IDispOutput)
     assert out.disparity.shape == (2, 32, 32)
-    assert len(out.stages) == config.hourglasses
+    assert len(out.stages) == (config.hourglasses if train else 1)
     assert all(s.shape == (2, 32, 32) for s in out.stages)
     assert out.stages[-1] is out.disparity
     assert out.probability.shape == (2, config.num_disparities, 32, 32)
@@ -76,6 +76,22 @@ def test_forward_shapes_and_range(tiny: tuple[IDispNetConfig, IDispNet], train: 
     for s in out.stages:
         assert torch.isfinite(s).all()
         assert (s >= config.min_disp).all() and (s < config.max_disp).all()
+
+
+def test_eval_regresses_the_last_stage_alone_to_the_same_bytes(tiny: tuple[IDispNetConfig, IDispNet]) -> None:
+    config, model = tiny
+    model.eval()
+    try:
+        with torch.no_grad():
+            last = model(*stereo_pair(seed=3))
+            every = model(*stereo_pair(seed=3), every_stage=True)
+    finally:
+        model.train()
+    assert len(last.stages) == 1 and len(every.stages) == config.hourglasses
+    assert torch.equal(last.disparity, every.disparity)
+    assert torch.equal(last.probability, every.probability)
+    # the earlier stages differ from the last: skipping them is not a no-op
+    assert not torch.equal(every.stages[0], every.disparity)
 
 
 def test_training_step_reaches_every_parameter(tiny: tuple[IDispNetConfig, IDispNet]) -> None:
