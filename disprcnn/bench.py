@@ -674,14 +674,16 @@ def infer_runtime(pipe, n_frames: int = 10, threads: int = 2) -> dict:
     -> the 3D detector) in seconds per frame and per part, with the profile's trained networks
     (``make detect`` first, else this runs it), on the val frames with the most cars; beside it the
     full-frame network (train-fullframe's architecture; freshly built: runtime does not depend on
-    the weights) on the same frames, for iDispNet's speed-up over it."""
+    the weights) on the same frames, for iDispNet's speed-up over it: one frame a pass (a user's
+    single pair; PyTorch then runs the half-resolution 3D convolutions on its slow reference
+    kernels) and two a pass (predict-fullframe's way, oneDNN's kernels throughout)."""
     import torch
 
     from disprcnn.infer import infer_frame, load_models
     from kitti.formats import KittiLayout, read_calib, read_image, read_label
     from networks.idispnet import IDispNet
     from networks.instance_data import image_tensor
-    from networks.tasks import predict_full_frame
+    from networks.tasks import predict_full_frame, predict_full_frames
     from readers.outputs import frames_of_split, kitti_root
     from readers.sections import full_frame_network
 
@@ -703,6 +705,13 @@ def infer_runtime(pipe, n_frames: int = 10, threads: int = 2) -> dict:
             t0 = time.perf_counter()
             predict_full_frame(full_net, image_tensor(left).to(torch.uint8), image_tensor(right).to(torch.uint8), "cpu")
             full_s.append(time.perf_counter() - t0)
+    with torch.no_grad():
+        pairs = [(image_tensor(read_image(layout.image_2(i))).to(torch.uint8),
+                  image_tensor(read_image(layout.image_3(i))).to(torch.uint8)) for i in val]
+        t0 = time.perf_counter()
+        for first in range(0, len(pairs), 2):
+            predict_full_frames(full_net, pairs[first:first + 2], 2, "cpu")
+        two = round((time.perf_counter() - t0) / len(pairs), 4)
     mean = {k: round(float(np.mean(v)), 4) for k, v in models.timings.items()}
     full = round(float(np.mean(full_s)), 4)
     return {"frames": len(val), "threads": threads, "versions": models.versions, "boxes_per_frame": boxes / len(val),
@@ -710,7 +719,11 @@ def infer_runtime(pipe, n_frames: int = 10, threads: int = 2) -> dict:
             "idispnet_speedup_over_full_frame": round(full / mean["idispnet"], 2) if mean["idispnet"] else None,
             # with the SGBM offset prior ([predict_idisp] offset_prior) counted as part of iDispNet's work
             "idispnet_and_offset_prior_speedup_over_full_frame":
-                round(full / (mean["idispnet"] + mean["offset_prior"]), 2) if mean["idispnet"] else None}
+                round(full / (mean["idispnet"] + mean["offset_prior"]), 2) if mean["idispnet"] else None,
+            "full_frame_network_seconds_per_frame_two_a_pass": two,
+            "idispnet_speedup_over_full_frame_two_a_pass": round(two / mean["idispnet"], 2) if mean["idispnet"] else None,
+            "idispnet_and_offset_prior_speedup_over_full_frame_two_a_pass":
+                round(two / (mean["idispnet"] + mean["offset_prior"]), 2) if mean["idispnet"] else None}
 
 
 # One training through networks.tasks.launch in a fresh process: the OpenMP settings of its

@@ -214,6 +214,28 @@ def predict_full_frame(model: nn.Module, left: torch.Tensor, right: torch.Tensor
     return model(lp.to(device), rp.to(device)).disparity[:, :h, :w].cpu()
 
 
+def predict_full_frames(model: nn.Module, pairs: list[tuple[torch.Tensor, torch.Tensor]], batch: int,
+                        device: torch.device | str) -> list[torch.Tensor]:
+    """Each (left, right) uint8 (1, 3, H, W) pair's disparity (H, W), every forward pass holding
+    exactly ``batch`` frames: frames of one size go together and a short pass is filled with copies
+    of its last frame. A frame's bytes then depend on neither its neighbours nor the chunking (each
+    sample's kernels are the same at one batch size), and batch 1, where oneDNN's rule for small
+    inputs picks PyTorch's slow 3D convolutions, is avoided: about 1.4x the throughput at 2."""
+    out: list = [None] * len(pairs)
+    by_size: dict[tuple, list[int]] = {}
+    for k, (left, _) in enumerate(pairs):
+        by_size.setdefault(tuple(left.shape), []).append(k)
+    for members in by_size.values():
+        for first in range(0, len(members), batch):
+            chosen = members[first:first + batch]
+            filled = chosen + [chosen[-1]] * (batch - len(chosen))
+            disp = predict_full_frame(model, torch.cat([pairs[k][0] for k in filled]),
+                                      torch.cat([pairs[k][1] for k in filled]), device)
+            for slot, k in enumerate(chosen):
+                out[k] = disp[slot]
+    return out
+
+
 class StereoDetectionTask:
     """The stereo Mask R-CNN on whole frames at network scale: the sum of its five losses (each
     one logged as ``loss_<name>``), photometric jitter shared by both views (no flip: a flipped

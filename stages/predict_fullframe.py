@@ -52,6 +52,7 @@ def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
     import torch
 
     from networks.instance_data import image_tensor
+    from networks.tasks import predict_full_frames
 
     _, model = cached_network(ctx.inputs["train-fullframe"])
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
@@ -63,7 +64,7 @@ def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
         pairs = [(image_tensor(read_image(layout.image_2(i))).to(torch.uint8),
                   image_tensor(read_image(layout.image_3(i))).to(torch.uint8)) for i in group]
         with torch.no_grad():
-            disparities = [d.numpy() for d in _predict_batch(model, pairs, batch)]
+            disparities = [d.numpy() for d in predict_full_frames(model, pairs, batch, "cpu")]
         seconds = (time.perf_counter() - t0) / len(group)
         for image_id, disp in zip(group, disparities):
             raw = np.round(np.clip(disp, 0, 65535 / 256.0) * 256.0).astype(np.uint16)
@@ -71,31 +72,6 @@ def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
             rows.append({"image_id": image_id, "status": "ok", "error": "", "width": disp.shape[1],
                          "height": disp.shape[0], "density": float((raw > 0).mean()), "seconds": round(seconds, 4)})
     return rows
-
-
-def _predict_batch(model, pairs: list, batch: int) -> list:
-    """Each (left, right) uint8 (1, 3, H, W) pair's disparity (H, W), every forward pass holding
-    exactly ``batch`` frames: frames of one size go together and a short pass is filled with copies
-    of its last frame. A frame's bytes then depend on neither its neighbours nor the chunking (each
-    sample's kernels are the same at one batch size), and batch 1, where oneDNN's rule for small
-    inputs picks PyTorch's slow 3D convolutions, is avoided: about 1.4x the throughput at 2."""
-    import torch
-
-    from networks.tasks import predict_full_frame
-
-    out: list = [None] * len(pairs)
-    by_size: dict[tuple, list[int]] = {}
-    for k, (left, _) in enumerate(pairs):
-        by_size.setdefault(tuple(left.shape), []).append(k)
-    for members in by_size.values():
-        for first in range(0, len(members), batch):
-            chosen = members[first:first + batch]
-            filled = chosen + [chosen[-1]] * (batch - len(chosen))
-            disp = predict_full_frame(model, torch.cat([pairs[k][0] for k in filled]),
-                                      torch.cat([pairs[k][1] for k in filled]), "cpu")
-            for slot, k in enumerate(chosen):
-                out[k] = disp[slot]
-    return out
 
 
 def _finalize(ctx: StageContext, rows: list[dict]) -> dict:

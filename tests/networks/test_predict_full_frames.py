@@ -1,13 +1,13 @@
-"""predict-fullframe's batching: a frame's disparity is the same bytes whichever frames share its
-forward pass (and however the runner chunks the split), and within float rounding of a pass alone."""
+"""Full frames two a pass (predict-fullframe): a frame's disparity is the same bytes whichever
+frames share its forward pass (and however the runner chunks the split), and within float
+rounding of a pass of its own."""
 from __future__ import annotations
 
 import torch
 
 from networks.configs import IDispNetConfig
 from networks.idispnet import IDispNet
-from networks.tasks import predict_full_frame
-from stages.predict_fullframe import _predict_batch
+from networks.tasks import predict_full_frame, predict_full_frames
 
 
 def _frames(sizes: list[tuple[int, int]], seed: int = 0) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -27,8 +27,8 @@ def test_a_frame_gets_the_same_bytes_whatever_shares_its_pass() -> None:
     model = _model()
     frames = _frames([(30, 45), (30, 45), (20, 40), (30, 45)])  # two sizes, an odd count of one
     with torch.no_grad():
-        together = _predict_batch(model, frames, 2)
-        alone = [_predict_batch(model, [f], 2)[0] for f in frames]
+        together = predict_full_frames(model, frames, 2, "cpu")
+        alone = [predict_full_frames(model, [f], 2, "cpu")[0] for f in frames]
         single = [predict_full_frame(model, left, right, "cpu")[0] for left, right in frames]
     for k, frame in enumerate(frames):
         assert together[k].shape == frame[0].shape[-2:]
