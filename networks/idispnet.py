@@ -418,7 +418,7 @@ class IDispNet(nn.Module):
     def forward(self, left: Tensor, right: Tensor, *, every_stage: bool | None = None) -> IDispOutput:
         """``every_stage`` (default: in training mode) regresses every hourglass's cost, which only
         the loss reads; otherwise only the last one (PSMNet's eval), whose result is the same bytes:
-        the regression is most of a full-frame pass's time on a CPU."""
+        the three regressions were over a third of a full-frame pass's time on a CPU."""
         if every_stage is None:
             every_stage = self.training
         if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
