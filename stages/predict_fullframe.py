@@ -1,8 +1,8 @@
 """``predict-fullframe``: the full-frame baseline network's disparity over whole frames of a split.
 
 Each frame is padded to a multiple of 16 (bottom and right), run once, and cropped back;
-``batch_size`` frames of one size share a forward pass (``networks.tasks.predict_full_frames``). Output as
-init-disparity's, so that every consumer reads both the same way: ``disparity/<image_id>.png``
+``batch_size`` frames of one size share a forward pass (``networks.tasks.predict_full_frames``).
+Output as init-disparity's, so that every consumer reads both the same way: ``disparity/<image_id>.png``
 (KITTI 16-bit, value * 256, 0 = invalid) and ``frames.parquet`` (image_id, status, error, seconds).
 ``max_frames`` > 0 keeps the first frames of the split only (a full-frame pass is the slow part
 of the demo on a CPU); the evaluation compares every method on the frames this stage covers.
