@@ -695,22 +695,20 @@ def infer_runtime(pipe, n_frames: int = 10, threads: int = 2) -> dict:
                  key=lambda i: (-sum(r.type == "Car" for r in read_label(layout.label_2(i))), i))[:n_frames]
     full_net = IDispNet.from_config(full_frame_network(pipe.config["idispnet"],
                                                        pipe.config["train_fullframe"].max_disp)).eval()
-    full_s, boxes = [], 0
+    full_s, boxes, pairs = [], 0, []
     torch.set_num_threads(threads)
     for image_id in val:
         left, right = read_image(layout.image_2(image_id)), read_image(layout.image_3(image_id))
         rows, _ = infer_frame(models, image_id, left, right, read_calib(layout.calib(image_id)))
         boxes += sum(r["status"] == "ok" for r in rows)
+        pairs.append((image_tensor(left).to(torch.uint8), image_tensor(right).to(torch.uint8)))
         with torch.no_grad():
             t0 = time.perf_counter()
-            predict_full_frame(full_net, image_tensor(left).to(torch.uint8), image_tensor(right).to(torch.uint8), "cpu")
+            predict_full_frame(full_net, *pairs[-1], "cpu")
             full_s.append(time.perf_counter() - t0)
     with torch.no_grad():
-        pairs = [(image_tensor(read_image(layout.image_2(i))).to(torch.uint8),
-                  image_tensor(read_image(layout.image_3(i))).to(torch.uint8)) for i in val]
         t0 = time.perf_counter()
-        for first in range(0, len(pairs), 2):
-            predict_full_frames(full_net, pairs[first:first + 2], 2, "cpu")
+        predict_full_frames(full_net, pairs, 2, "cpu")
         two = round((time.perf_counter() - t0) / len(pairs), 4)
     mean = {k: round(float(np.mean(v)), 4) for k, v in models.timings.items()}
     full = round(float(np.mean(full_s)), 4)

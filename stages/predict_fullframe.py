@@ -57,21 +57,18 @@ def _predict(ctx: StageContext, ids: list[str]) -> list[dict]:
 
     _, model = cached_network(ctx.inputs["train-fullframe"])
     layout = KittiLayout(kitti_root(ctx.inputs["dataset"]))
-    batch = ctx.params.batch_size
+    t0 = time.perf_counter()
+    pairs = [(image_tensor(read_image(layout.image_2(i))).to(torch.uint8),
+              image_tensor(read_image(layout.image_3(i))).to(torch.uint8)) for i in ids]
+    with torch.no_grad():  # predict_full_frames makes the passes of batch_size frames
+        disparities = [d.numpy() for d in predict_full_frames(model, pairs, ctx.params.batch_size, "cpu")]
+    seconds = (time.perf_counter() - t0) / max(len(ids), 1)  # the chunk's mean: its frames share passes
     rows = []
-    for start in range(0, len(ids), batch):
-        t0 = time.perf_counter()
-        group = ids[start:start + batch]
-        pairs = [(image_tensor(read_image(layout.image_2(i))).to(torch.uint8),
-                  image_tensor(read_image(layout.image_3(i))).to(torch.uint8)) for i in group]
-        with torch.no_grad():
-            disparities = [d.numpy() for d in predict_full_frames(model, pairs, batch, "cpu")]
-        seconds = (time.perf_counter() - t0) / len(group)
-        for image_id, disp in zip(group, disparities):
-            raw = np.round(np.clip(disp, 0, 65535 / 256.0) * 256.0).astype(np.uint16)
-            write_png_uint16(ctx.output("disparity", image_id), raw)
-            rows.append({"image_id": image_id, "status": "ok", "error": "", "width": disp.shape[1],
-                         "height": disp.shape[0], "density": float((raw > 0).mean()), "seconds": round(seconds, 4)})
+    for image_id, disp in zip(ids, disparities):
+        raw = np.round(np.clip(disp, 0, 65535 / 256.0) * 256.0).astype(np.uint16)
+        write_png_uint16(ctx.output("disparity", image_id), raw)
+        rows.append({"image_id": image_id, "status": "ok", "error": "", "width": disp.shape[1],
+                     "height": disp.shape[0], "density": float((raw > 0).mean()), "seconds": round(seconds, 4)})
     return rows
 
 
