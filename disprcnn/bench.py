@@ -920,7 +920,7 @@ def box3d_seeds(pipe, seeds: tuple[int, ...] = (1, 2),
                 for i in ids:
                     mine = detections.get(i, {})
                     _, records = frame_boxes(net, i, mine, instance_clouds(clouds, i) if mine else {},
-                                             predict.min_points, predict.batch_size)
+                                             predict.min_points, predict.batch_size, predict.draws)
                     # through the label file's text, as evaluate reads the stage's files
                     texts[i] = label_text(records)
                     pred[i] = [parse_label_line(line, f"{trained}/seed{seed}/{i}.txt", k)

@@ -117,7 +117,8 @@ def infer_frame(models: Models, image_id: str, left: np.ndarray, right: np.ndarr
         t2 = time.perf_counter()
         detections = {r["line"]: (r["score_2d"], [r[k] for k in box2d_columns("roi_left")]) for r in rois}
         rows, records = frame_boxes(models.box3d[1], image_id, detections, {int(k): v for k, v in clouds.items()},
-                                    models.predict_box3d.min_points, models.predict_box3d.batch_size)
+                                    models.predict_box3d.min_points, models.predict_box3d.batch_size,
+                                    models.predict_box3d.draws)
         t3 = time.perf_counter()
     for part, seconds in zip((*PARTS, "total"), (t1 - t0, t1b - t1, t2 - t1b, t3 - t2, t3 - t0)):
         models.timings[part].append(seconds)

@@ -37,8 +37,8 @@ from torch import nn
 from networks.configs import MEAN_CAR_HWL, Box3DConfig
 
 __all__ = ["MEAN_CAR_HWL", "Box3DConfig", "BoxCoder", "Box3DNet", "Box3DOutput", "canonicalise",
-           "boxes_to_canonical", "canonical_to_boxes", "box_corners", "rotate_y", "box3d_losses",
-           "BOX3D_LOSS_NAMES"]
+           "boxes_to_canonical", "canonical_to_boxes", "mirror_canonical", "average_boxes", "box_corners",
+           "rotate_y", "box3d_losses", "BOX3D_LOSS_NAMES"]
 
 BOX3D_LOSS_NAMES = ("center", "heading_class", "heading_residual", "size", "corner", "refine", "iou")
 
@@ -93,6 +93,39 @@ def canonical_to_boxes(canonical: np.ndarray, angle: np.ndarray, centroid: np.nd
     centre = rotate_y(b[:, :3] + torch.as_tensor(np.asarray(centroid, np.float64)).reshape(-1, 3), a)
     centre[:, 1] += b[:, 3] / 2
     return torch.cat([centre, b[:, 3:6], _wrap(b[:, 6] + a)[:, None]], dim=1).numpy()
+
+
+def mirror_canonical(boxes: np.ndarray) -> np.ndarray:
+    """Canonical boxes (N, 7) mirrored about the centroid ray's vertical plane (``x -> -x``, ``ry ->
+    pi - ry``): the training's flip augmentation, its own inverse."""
+    out = np.array(boxes, np.float64).reshape(-1, 7)
+    out[:, 0] *= -1
+    out[:, 6] = np.remainder(2 * math.pi - out[:, 6], 2 * math.pi) - math.pi
+    return out
+
+
+def average_boxes(estimates: np.ndarray) -> np.ndarray:
+    """K canonical estimates of each of N boxes (K, N, 7) -> one box each (N, 7).
+
+    The centre is the mean, the size the geometric mean (sizes are regressed as log-ratios). A box
+    and its turn by pi are the same box, so the heading's axis is the mean of the doubled angles;
+    it then points the way the first estimate points. (A vote of the estimates turned more cars
+    the wrong way than the first draw alone: on the demo's val detections 166 of 724 against 139.
+    The devkit's 3D IoU does not see a car's direction, but a user and KITTI's AOS do.) One
+    estimate is returned as it is."""
+    est = np.asarray(estimates, np.float64)
+    if est.ndim != 3 or est.shape[2] != 7 or not est.shape[0]:
+        raise ValueError(f"estimates must be (K >= 1, N, 7), got shape {est.shape}")
+    if est.shape[0] == 1:
+        return est[0].copy()
+    out = np.empty(est.shape[1:])
+    out[:, :3] = est[:, :, :3].mean(axis=0)
+    out[:, 3:6] = np.exp(np.log(est[:, :, 3:6]).mean(axis=0))
+    heading = est[:, :, 6]
+    axis = 0.5 * np.arctan2(np.sin(2 * heading).sum(axis=0), np.cos(2 * heading).sum(axis=0))
+    axis = np.where(np.cos(heading[0] - axis) < 0, axis + math.pi, axis)
+    out[:, 6] = np.remainder(axis + math.pi, 2 * math.pi) - math.pi
+    return out
 
 
 _CORNER_SIGNS = torch.tensor([[1, 1, 1], [1, 1, -1], [-1, 1, -1], [-1, 1, 1],

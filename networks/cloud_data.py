@@ -16,9 +16,10 @@ import numpy as np
 import torch
 
 from kitti.box_iou import iou_3d
-from networks.box3d import Box3DNet, boxes_to_canonical, canonical_to_boxes, canonicalise
+from networks.box3d import (Box3DNet, average_boxes, boxes_to_canonical, canonical_to_boxes, canonicalise,
+                            mirror_canonical)
 
-__all__ = ["CloudSet", "build_cloud_set", "sample_points", "canonical_iou", "predict_boxes"]
+__all__ = ["CloudSet", "build_cloud_set", "sample_points", "canonical_iou", "draw_seed", "predict_boxes"]
 
 
 @dataclass
@@ -86,13 +87,24 @@ def canonical_iou(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.array([iou_3d(a[k:k + 1], b[k:k + 1])[0, 0] for k in range(len(a))])
 
 
+def draw_seed(seed: int, draw: int) -> int:
+    """The generator seed of an instance's ``draw``-th point draw: ``seed`` itself for the first, so
+    one draw gives the bytes it always gave (instance seeds are crc32 values, below 2**32)."""
+    return int(seed) + int(draw) * 2**32
+
+
 def predict_boxes(net: Box3DNet, clouds: Sequence[np.ndarray], seeds: Sequence[int],
-                  batch_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
+                  batch_size: int = 64, draws: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Instance clouds (each (M_i, 3) rect, non-empty) -> (KITTI boxes (N, 7), predicted 3D IoU (N,)).
 
-    Each instance's points are drawn with its own generator (``seeds[i]``), so an instance's box
-    does not depend on the others in its batch (GroupNorm; up to float rounding). Without the refinement stage
-    the predicted IoU is 1."""
+    Each instance's points are drawn with its own generator (``draw_seed(seeds[i], k)``), so an
+    instance's box does not depend on the others in its batch (GroupNorm; up to float rounding).
+    With ``draws > 1`` the network sees ``draws`` draws of each cloud, every second one mirrored
+    about the centroid ray's plane (as the training's flip augmentation does), and the estimates are
+    averaged (:func:`networks.box3d.average_boxes`; the predicted IoU by its mean): a box that does
+    not hang on which points one draw picked. Without the refinement stage the predicted IoU is 1."""
+    if draws < 1:
+        raise ValueError(f"draws must be >= 1, got {draws}")
     if not len(clouds):
         return np.zeros((0, 7)), np.zeros(0)
     data = build_cloud_set(clouds, [None] * len(clouds))
@@ -101,11 +113,20 @@ def predict_boxes(net: Box3DNet, clouds: Sequence[np.ndarray], seeds: Sequence[i
     with torch.no_grad():
         for start in range(0, len(clouds), batch_size):
             idx = torch.arange(start, min(start + batch_size, len(clouds)))
-            pts = torch.cat([sample_points(data, idx[k:k + 1], n, torch.Generator().manual_seed(int(seeds[int(i)])))
-                             for k, i in enumerate(idx)])
-            out = net(pts, data.depth[idx])
-            boxes.append(canonical_to_boxes(out.boxes.double().numpy(), data.angle[idx].numpy(),
+            estimates, confidences = [], []
+            for k in range(draws):
+                pts = torch.cat([sample_points(data, idx[j:j + 1], n,
+                                               torch.Generator().manual_seed(draw_seed(seeds[int(i)], k)))
+                                 for j, i in enumerate(idx)])
+                mirrored = k % 2 == 1
+                if mirrored:
+                    pts[:, :, 0] *= -1
+                out = net(pts, data.depth[idx])
+                box = out.boxes.double().numpy()
+                estimates.append(mirror_canonical(box) if mirrored else box)
+                confidences.append(torch.sigmoid(out.iou_logit).double().numpy() if out.iou_logit is not None
+                                   else np.ones(len(idx)))
+            boxes.append(canonical_to_boxes(average_boxes(np.stack(estimates)), data.angle[idx].numpy(),
                                             data.centroid[idx].numpy()))
-            ious.append(torch.sigmoid(out.iou_logit).double().numpy() if out.iou_logit is not None
-                        else np.ones(len(idx)))
+            ious.append(np.mean(confidences, axis=0) if draws > 1 else confidences[0])
     return np.concatenate(boxes), np.concatenate(ious)

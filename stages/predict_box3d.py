@@ -2,10 +2,12 @@
 named -> KITTI 3D detections.
 
 Each instance with at least ``min_points`` points is canonicalised, ``[box3d] num_points`` of its
-points are drawn (a generator seeded by the frame and the line, so reruns and any chunking give the
-same bytes) and the network's refined box is decoded back to the rect frame. The detection's score
-is ``score_2d x predicted 3D IoU``; on these oracle RoIs (pseudo-GT boxes and masks) the 2D score is
-1 and the 2D box is the pseudo-GT's left box. An instance with fewer points gets the status
+points are drawn ``draws`` times (generators seeded by the frame, the line and the draw, so reruns
+and any chunking give the same bytes), every second draw mirrored about the centroid ray's plane,
+and the network's refined boxes are averaged and decoded back to the rect frame. The detection's
+score is ``score_2d x predicted 3D IoU`` (the draws' mean); on these oracle RoIs (pseudo-GT boxes
+and masks) the 2D score is 1 and the 2D box is the pseudo-GT's left box. An instance with fewer
+points gets the status
 ``too_few_points`` and no box (the car counts as missed: a guessed box would hide the failure).
 
 The same stage on the detected RoIs' clouds (``predict-box3d-detected``, ``-sgbm``, ``-exact``, each
@@ -45,7 +47,7 @@ from readers.outputs import (
     pseudo_gt_instances,
 )
 
-CODE_VERSION = 2
+CODE_VERSION = 3
 BOXES_SCHEMA = pa.schema([("image_id", pa.string()), ("line", pa.int64()), ("points", pa.int64()),
                           ("status", pa.string()), ("score", pa.float64()), ("predicted_iou", pa.float64())]
                          + [(k, pa.float64()) for k in BOX_COLUMNS])
@@ -58,11 +60,13 @@ class PredictBox3DParams:
     # torch's intra-op threads per worker process (versioned: the boxes' bytes depend on it)
     threads: int
     batch_size: int  # instances per forward pass (not versioned: each instance samples alone)
+    # point draws per instance, every second one mirrored, their boxes averaged (networks.cloud_data)
+    draws: int
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "splits", tuple(self.splits))
-        if not self.splits or self.threads < 1 or self.batch_size < 1 or self.min_points < 1:
-            raise ValueError("splits must be named; threads, batch_size and min_points >= 1")
+        if not self.splits or min(self.threads, self.batch_size, self.min_points, self.draws) < 1:
+            raise ValueError("splits must be named; threads, batch_size, min_points and draws >= 1")
 
 
 def _items(ctx: StageContext) -> list[str]:
@@ -109,10 +113,11 @@ def _detected(clouds: Artifact, ids: list[str]) -> tuple[dict, dict]:
 
 
 def frame_boxes(net, image_id: str, detections: dict[int, tuple], clouds: dict[int, np.ndarray], min_points: int,
-                batch_size: int) -> tuple[list[dict], list[LabelRecord]]:
+                batch_size: int, draws: int = 1) -> tuple[list[dict], list[LabelRecord]]:
     """One frame's 3D boxes: ``detections`` maps line -> (2D score, left box or None), ``clouds``
     line -> points (M, 3) rect. Returns a row per detection (status, points, box, predicted IoU,
-    score = 2D score x predicted IoU) and the KITTI records of those with a box, by line."""
+    score = 2D score x predicted IoU) and the KITTI records of those with a box, by line. ``draws``:
+    see :func:`networks.cloud_data.predict_boxes`."""
     from networks.cloud_data import predict_boxes
 
     rows, usable = [], []
@@ -128,7 +133,7 @@ def frame_boxes(net, image_id: str, detections: dict[int, tuple], clouds: dict[i
             usable.append((row, cloud))
         rows.append(row)
     seeds = [instance_seed(image_id, r["line"]) for r, _ in usable]
-    boxes, ious = predict_boxes(net, [c for _, c in usable], seeds, batch_size)
+    boxes, ious = predict_boxes(net, [c for _, c in usable], seeds, batch_size, draws)
     records = []
     for (row, _), box, iou in zip(usable, boxes, ious):
         score_2d, bbox = detections[row["line"]]
@@ -164,7 +169,7 @@ def _predict(ctx: StageContext, ids: list[str], clouds: str, trained: str, oracl
             continue
         mine = detections.get(image_id, {})
         clouds_of = instance_clouds(predictions, image_id) if mine else {}
-        inst_rows, records = frame_boxes(net, image_id, mine, clouds_of, p.min_points, p.batch_size)
+        inst_rows, records = frame_boxes(net, image_id, mine, clouds_of, p.min_points, p.batch_size, p.draws)
         atomic_write_text(ctx.output("label_2", image_id), label_text(records))
         rows.append({"image_id": image_id, "status": "ok", "reason": "", "instances": len(inst_rows),
                      "boxes": len(records),

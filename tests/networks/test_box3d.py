@@ -1,5 +1,6 @@
 """The 3D detector: box coder round trips, the canonical frame against kitti.geometry, the corner
-loss's flip tolerance, batch independence, and an overfit of a handful of instances."""
+loss's flip tolerance, batch independence, the averaging of several draws' boxes, and an overfit
+of a handful of instances."""
 from __future__ import annotations
 
 import math
@@ -15,13 +16,15 @@ from networks.box3d import (
     Box3DNet,
     BoxCoder,
     _corner_loss,
+    average_boxes,
     box3d_losses,
     box_corners,
     boxes_to_canonical,
     canonical_to_boxes,
     canonicalise,
+    mirror_canonical,
 )
-from networks.cloud_data import build_cloud_set, canonical_iou, sample_points
+from networks.cloud_data import build_cloud_set, canonical_iou, predict_boxes, sample_points
 
 
 def _random_boxes(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -169,3 +172,77 @@ def test_overfits_a_handful_of_instances() -> None:
     assert ious.min() > 0.9, ious
     # the confidence follows the IoU it was trained on
     assert np.abs(torch.sigmoid(out.iou_logit).numpy() - ious).max() < 0.15
+
+
+def test_mirror_is_the_flip_augmentation_and_keeps_the_box_shape() -> None:
+    rng = np.random.default_rng(5)
+    boxes = _random_boxes(rng, 20)
+    boxes[:3, 6] = [-math.pi, 0.0, math.pi / 2]
+    mirrored = mirror_canonical(boxes)
+    assert np.allclose(mirror_canonical(mirrored)[:, :6], boxes[:, :6])
+    assert np.allclose(np.cos(mirror_canonical(mirrored)[:, 6] - boxes[:, 6]), 1.0)
+    assert np.all((mirrored[:, 6] >= -math.pi) & (mirrored[:, 6] < math.pi))
+    # the mirrored box's corners are the original's with x negated (as a set: the mirror swaps them)
+    def corners(b: np.ndarray) -> np.ndarray:
+        return box_corners(torch.from_numpy(b[:, :3]), torch.from_numpy(b[:, 3:6]), torch.from_numpy(b[:, 6])).numpy()
+    flipped = corners(boxes) * np.array([-1.0, 1.0, 1.0])
+    got = corners(mirrored)
+    for k in range(len(boxes)):
+        dist = np.linalg.norm(got[k][:, None] - flipped[k][None], axis=2)
+        assert dist.min(axis=1).max() < 1e-9
+
+
+def test_average_boxes_against_closed_forms() -> None:
+    rng = np.random.default_rng(6)
+    base = _random_boxes(rng, 6)
+    one = average_boxes(base[None])
+    assert np.array_equal(one, base)  # one draw: the box as it is
+    est = np.repeat(base[None], 4, axis=0) + rng.normal(0, 0.05, (4, 6, 7)) * [1, 1, 1, 0, 0, 0, 0]
+    est[:, :, 3:6] = base[None, :, 3:6] * np.exp(rng.normal(0, 0.05, (4, 6, 3)))
+    got = average_boxes(est)
+    assert np.allclose(got[:, :3], est[:, :, :3].mean(axis=0))
+    assert np.allclose(got[:, 3:6], np.prod(est[:, :, 3:6], axis=0) ** 0.25)
+    # headings across the wrap at +-pi average to pi, not to 0
+    near_pi = np.repeat(base[:1], 2, axis=0)[:, None]
+    near_pi[:, 0, 6] = [math.pi - 0.1, -math.pi + 0.1]
+    assert abs(math.cos(average_boxes(near_pi)[0, 6]) + 1) < 1e-12
+    # a turned-by-pi estimate is the same box: the axis is kept, and the first estimate's direction
+    turned = np.repeat(base[:1], 3, axis=0)[:, None]
+    turned[:, 0, 6] = [0.3, 0.5, 0.4 - math.pi]
+    assert abs(average_boxes(turned)[0, 6] - 0.4) < 1e-9
+    turned[:, 0, 6] = [0.3 - math.pi, 0.5, 0.4]
+    assert abs(average_boxes(turned)[0, 6] - (0.4 - math.pi)) < 1e-9
+    with pytest.raises(ValueError, match="K >= 1"):
+        average_boxes(np.zeros((0, 3, 7)))
+
+
+def test_predict_boxes_draws() -> None:
+    rng = np.random.default_rng(7)
+    clouds = [_visible_cloud(b, 200, rng) for b in _random_boxes(rng, 3)]
+    torch.manual_seed(0)
+    net = Box3DNet(Box3DConfig(num_points=32, width=0.25)).eval()
+    seeds = [11, 12, 13]
+    one, iou_one = predict_boxes(net, clouds, seeds)
+    again, _ = predict_boxes(net, clouds, seeds, draws=1)
+    assert np.array_equal(one, again)
+    # eight draws: the average of the single draws' canonical boxes (the mirrored ones mapped back)
+    eight, iou_eight = predict_boxes(net, clouds, seeds, batch_size=2, draws=8)
+    assert eight.shape == (3, 7) and np.all(np.isfinite(eight)) and np.all((iou_eight > 0) & (iou_eight < 1))
+    assert not np.allclose(eight, one)
+    data = build_cloud_set(clouds, [None] * 3)
+    est, conf = [], []
+    with torch.no_grad():
+        for k in range(8):
+            pts = torch.cat([sample_points(data, torch.tensor([i]), 32,
+                                           torch.Generator().manual_seed(seeds[i] + k * 2**32)) for i in range(3)])
+            if k % 2:
+                pts[:, :, 0] *= -1
+            out = net(pts, data.depth)
+            box = out.boxes.double().numpy()
+            est.append(mirror_canonical(box) if k % 2 else box)
+            conf.append(torch.sigmoid(out.iou_logit).double().numpy())
+    expect = canonical_to_boxes(average_boxes(np.stack(est)), data.angle.numpy(), data.centroid.numpy())
+    assert np.allclose(eight, expect, atol=1e-5)
+    assert np.allclose(iou_eight, np.mean(conf, axis=0), atol=1e-6)
+    with pytest.raises(ValueError, match="draws must be >= 1"):
+        predict_boxes(net, clouds, seeds, draws=0)
