@@ -37,7 +37,7 @@ from torch import nn
 from networks.configs import MEAN_CAR_HWL, Box3DConfig
 
 __all__ = ["MEAN_CAR_HWL", "Box3DConfig", "BoxCoder", "Box3DNet", "Box3DOutput", "canonicalise",
-           "boxes_to_canonical", "canonical_to_boxes", "mirror_canonical", "average_boxes", "box_corners",
+           "boxes_to_canonical", "canonical_to_boxes", "mirrored_heading", "mirror_canonical", "average_boxes", "box_corners",
            "rotate_y", "box3d_losses", "BOX3D_LOSS_NAMES"]
 
 BOX3D_LOSS_NAMES = ("center", "heading_class", "heading_residual", "size", "corner", "refine", "iou")
@@ -95,12 +95,19 @@ def canonical_to_boxes(canonical: np.ndarray, angle: np.ndarray, centroid: np.nd
     return torch.cat([centre, b[:, 3:6], _wrap(b[:, 6] + a)[:, None]], dim=1).numpy()
 
 
+def mirrored_heading(heading):
+    """A canonical heading (numpy array or tensor) mirrored about the centroid ray's vertical plane:
+    ``pi - ry``, wrapped to [-pi, pi). The flip augmentation's map (training) and its inverse
+    (prediction's mirrored draws)."""
+    return (math.pi - heading + math.pi) % (2 * math.pi) - math.pi
+
+
 def mirror_canonical(boxes: np.ndarray) -> np.ndarray:
-    """Canonical boxes (N, 7) mirrored about the centroid ray's vertical plane (``x -> -x``, ``ry ->
-    pi - ry``): the training's flip augmentation, its own inverse."""
+    """Canonical boxes (N, 7) mirrored about the centroid ray's vertical plane (``x -> -x``,
+    :func:`mirrored_heading`): the training's flip augmentation, its own inverse."""
     out = np.array(boxes, np.float64).reshape(-1, 7)
     out[:, 0] *= -1
-    out[:, 6] = np.remainder(2 * math.pi - out[:, 6], 2 * math.pi) - math.pi
+    out[:, 6] = mirrored_heading(out[:, 6])
     return out
 
 

@@ -128,5 +128,5 @@ def predict_boxes(net: Box3DNet, clouds: Sequence[np.ndarray], seeds: Sequence[i
                                    else np.ones(len(idx)))
             boxes.append(canonical_to_boxes(average_boxes(np.stack(estimates)), data.angle[idx].numpy(),
                                             data.centroid[idx].numpy()))
-            ious.append(np.mean(confidences, axis=0) if draws > 1 else confidences[0])
+            ious.append(np.mean(confidences, axis=0))  # one draw: its own values, exactly
     return np.concatenate(boxes), np.concatenate(ious)

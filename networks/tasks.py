@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import subprocess
 import sys
@@ -35,7 +34,7 @@ from torch import nn
 
 from fileio.atomic import atomic_write_text, atomic_write_with
 from fileio.lifetime import die_with_parent, tied_command
-from networks.box3d import BOX3D_LOSS_NAMES, Box3DConfig, Box3DNet, box3d_losses
+from networks.box3d import BOX3D_LOSS_NAMES, Box3DConfig, Box3DNet, box3d_losses, mirrored_heading
 from networks.cloud_data import CloudSet, canonical_iou, sample_points
 from networks.configs import StereoMaskRCNNConfig
 from networks.contention import ADAPTIVE_ENV, BUSY_CORES, PASSIVE, PolicySwitch, adaptive_wait_enabled, other_cores_now
@@ -319,7 +318,7 @@ class Box3DTask:
             mirror = torch.rand(len(indices), generator=generator) < 0.5
             points[mirror, :, 0] *= -1
             target[mirror, 0] *= -1
-            target[mirror, 6] = torch.remainder(math.pi - target[mirror, 6] + math.pi, 2 * math.pi) - math.pi
+            target[mirror, 6] = mirrored_heading(target[mirror, 6])
         target, has = target.to(device), s.has_target[indices].to(device)
         out = model(points.to(device), s.depth[indices].to(device))
         iou = None

@@ -113,7 +113,7 @@ def _detected(clouds: Artifact, ids: list[str]) -> tuple[dict, dict]:
 
 
 def frame_boxes(net, image_id: str, detections: dict[int, tuple], clouds: dict[int, np.ndarray], min_points: int,
-                batch_size: int, draws: int = 1) -> tuple[list[dict], list[LabelRecord]]:
+                batch_size: int, draws: int) -> tuple[list[dict], list[LabelRecord]]:
     """One frame's 3D boxes: ``detections`` maps line -> (2D score, left box or None), ``clouds``
     line -> points (M, 3) rect. Returns a row per detection (status, points, box, predicted IoU,
     score = 2D score x predicted IoU) and the KITTI records of those with a box, by line. ``draws``:

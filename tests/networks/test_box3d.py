@@ -223,8 +223,8 @@ def test_predict_boxes_draws() -> None:
     net = Box3DNet(Box3DConfig(num_points=32, width=0.25)).eval()
     seeds = [11, 12, 13]
     one, iou_one = predict_boxes(net, clouds, seeds)
-    again, _ = predict_boxes(net, clouds, seeds, draws=1)
-    assert np.array_equal(one, again)
+    again, iou_again = predict_boxes(net, clouds, seeds, draws=1)
+    assert np.array_equal(one, again) and np.array_equal(iou_one, iou_again)
     # eight draws: the average of the single draws' canonical boxes (the mirrored ones mapped back)
     eight, iou_eight = predict_boxes(net, clouds, seeds, batch_size=2, draws=8)
     assert eight.shape == (3, 7) and np.all(np.isfinite(eight)) and np.all((iou_eight > 0) & (iou_eight < 1))
